@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Set up .venv for 4-Doodle: torch first and pinned (so pip never swaps in a multi-GB CUDA build),
+# then the project with its model and dev extras (diffusers, transformers, pytest, ruff, bpy).
+# Idempotent: a second run with the same pyproject.toml does nothing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3.11}
+command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
+"$PYTHON" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || {
+  echo "setup: Python 3.11 is needed (the bpy module is built for it); set PYTHON=/path/to/python3.11" >&2
+  exit 1
+}
+TORCH=${DOODLE4D_TORCH:-torch==2.13.0}
+stamp=".venv/.doodle4d-setup"
+want="$(sha256sum pyproject.toml | cut -d' ' -f1) $TORCH"
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+  exit 0
+fi
+[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+.venv/bin/python -m pip install --quiet --upgrade pip
+.venv/bin/python -m pip install --quiet "$TORCH"
+.venv/bin/python -m pip install --quiet -e ".[models,dev]"
+.venv/bin/python -c "import torch, diffusers, transformers, bpy, pytest" 
+echo "$want" > "$stamp"

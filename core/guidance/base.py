@@ -1,0 +1,47 @@
+"""The one interface every guidance implements (threestudio's guidance modules are the model).
+
+Stage I and Stage II only ever call ``guidance(images, views, step=..., total=...)`` and
+backpropagate the returned loss; they never know whether they hold Stable Diffusion, a video model,
+or a weight-free target.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence, runtime_checkable
+
+import torch
+
+
+@dataclass
+class GuidanceOutput:
+    """What a guidance returns.
+
+    ``loss`` is a scalar whose gradient w.r.t. the rendered images drives the control points;
+    ``terms`` are detached floats for logging (e.g. ``{"sds": ..., "t": ...}``).
+    """
+
+    loss: torch.Tensor
+    terms: dict[str, float] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Guidance(Protocol):
+    """A prior or target that scores rendered views.
+
+    ``images``: (V, 3, H, W) float in [0, 1], white background, one per view, differentiable.
+    For video guidance the images are (V, K, 3, H, W): V views, K frames each.
+    ``views``: the view name of each of the V images ("front", "left", "right", "back", "top").
+    ``step`` / ``total``: the optimisation iteration and its count, for timestep schedules.
+    ``generator``: the torch generator that draws timesteps and noise, so a run is reproducible.
+    """
+
+    def __call__(
+        self,
+        images: torch.Tensor,
+        views: Sequence[str],
+        *,
+        step: int,
+        total: int,
+        generator: torch.Generator | None = None,
+    ) -> GuidanceOutput: ...

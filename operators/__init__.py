@@ -1,0 +1,15 @@
+"""Blender operators (generate, animate, cancel, bake, export/import) — registered from here."""
+
+import bpy
+
+classes: tuple[type, ...] = ()
+
+
+def register() -> None:
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister() -> None:
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,166 @@
+"""The rasterizer against its dense oracle, the analytic integral of eq. 1, and autograd."""
+
+import math
+
+import pytest
+import torch
+
+from core.cameras import CameraSettings, canonical_cameras
+from core.raster import RasterSettings, depth_cue_rgb, rasterize, rasterize_dense, render
+
+FIVE = ["front", "left", "right", "back", "top"]
+
+
+def random_strokes(n: int, seed: int, spread: float = 0.3, step: float = 0.1) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    start = (torch.rand(n, 3, generator=gen) * 2 - 1) * spread
+    steps = torch.randn(n, 3, 3, generator=gen) * step
+    return torch.cat([start[:, None], start[:, None] + steps.cumsum(1)], 1).double()  # (N, 4, 3)
+
+
+def line(p0, p1, fractions=(0.0, 1 / 3, 2 / 3, 1.0)) -> torch.Tensor:
+    """A straight 2D stroke from p0 to p1 with control points at the given fractions: (1, 1, 4, 2)."""
+    p0, p1 = torch.tensor(p0, dtype=torch.float64), torch.tensor(p1, dtype=torch.float64)
+    return torch.stack([p0 + f * (p1 - p0) for f in fractions])[None, None]
+
+
+@pytest.mark.parametrize("orthographic", [False, True])
+@pytest.mark.parametrize("width", [1.0, 2.7])
+def test_fast_equals_dense(orthographic, width):
+    cams = canonical_cameras(FIVE, CameraSettings(width=40, height=32, orthographic=orthographic))
+    cams = cams.to("cpu", torch.float64)
+    strokes = random_strokes(7, seed=3, spread=0.5)  # some strokes leave the frame
+    settings = RasterSettings(stroke_width=width * 512 / 32)  # sigma = width pixels
+    fast = render(strokes, cams, settings, with_depth=True)
+    dense = render(strokes, cams, settings, with_depth=True, dense=True)
+    assert fast.ink.shape == (5, 32, 40)
+    assert fast.ink.max() > 0.5
+    assert (fast.ink - dense.ink).abs().max() < 1e-4
+    assert (fast.image - dense.image).abs().max() < 1e-4
+    assert (fast.depth - dense.depth).abs().max() < 1e-4
+
+
+def test_fast_equals_dense_gradients():
+    cams = canonical_cameras(FIVE[:4], CameraSettings(width=24, height=24)).to("cpu", torch.float64)
+    a = random_strokes(4, seed=1).requires_grad_()
+    b = a.detach().clone().requires_grad_()
+    target = torch.rand(4, 24, 24, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    ((render(a, cams).ink - target) ** 2).sum().backward()
+    ((render(b, cams, dense=True).ink - target) ** 2).sum().backward()
+    assert a.grad.abs().max() > 0
+    assert torch.allclose(a.grad, b.grad, atol=1e-8, rtol=1e-6)
+
+
+@pytest.mark.parametrize("sigma", [1.5, 3.0])
+def test_straight_stroke_cross_section_matches_integral_of_kernel(sigma):
+    """∫ w(√(h² + s²)) ds = (16/15)σ(1 − h²/σ²)^{5/2}; normalised by its centre value."""
+    height, width = 40, 100
+    settings = RasterSettings(stroke_width=sigma * 512 / height)
+    y0 = 20.3
+    ink = rasterize(line((-50.0, y0), (150.0, y0)), height, width, settings).ink[0]
+    rows = torch.arange(height, dtype=torch.float64) + 0.5
+    h = (rows - y0).abs()
+    expected = torch.clamp(1 - h**2 / sigma**2, min=0) ** 2.5
+    assert (ink[:, 50] - expected).abs().max() < 1e-2
+    # Along the line the ink is the same everywhere: no gaps between samples.
+    assert ink[20, 5:95].min() > 0.98 * ink[20, 5:95].max()
+
+
+def test_ink_does_not_depend_on_control_point_spacing():
+    height = width = 64
+    settings = RasterSettings(stroke_width=2.0 * 512 / height)  # sigma = 2 px
+    even = rasterize(line((8.0, 30.0), (56.0, 30.0)), height, width, settings).ink.sum()
+    bunched = rasterize(
+        line((8.0, 30.0), (56.0, 30.0), fractions=(0.0, 0.02, 0.05, 1.0)), height, width, settings
+    ).ink.sum()
+    assert abs(float(bunched / even) - 1) < 0.02
+    # Total ink ≈ length × the cross-section's integral σ·5π/16 (ends add a little).
+    expected = 48 * 2.0 * 5 * math.pi / 16
+    assert abs(float(even) / expected - 1) < 0.05
+
+
+def test_gradcheck_float64():
+    cams = canonical_cameras(["front", "right"], CameraSettings(width=10, height=9, distance=1.5))
+    cams = cams.to("cpu", torch.float64)
+    strokes = (random_strokes(2, seed=5, spread=0.1, step=0.08)).requires_grad_()
+    settings = RasterSettings(stroke_width=2.2 * 512 / 9)
+
+    def ink(points: torch.Tensor) -> torch.Tensor:
+        return render(points, cams, settings).ink
+
+    assert ink(strokes).sum() > 0
+    assert torch.autograd.gradcheck(ink, (strokes,), eps=1e-6, atol=1e-5)
+
+
+def test_gradient_step_moves_stroke_towards_target():
+    cams = canonical_cameras(["front"], CameraSettings(width=64, height=64))
+    stroke = torch.tensor([[[-0.2, 0.0, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0], [0.2, 0.0, 0.0]]])
+    wide = RasterSettings(stroke_width=16.0)  # sigma = 2 px at 64 px
+    target = render(stroke + torch.tensor([0.0, 0.0, 0.02]), cams, wide).image.detach()  # up
+    points = stroke.clone().requires_grad_()
+    ((render(points, cams, wide).image - target) ** 2).sum().backward()
+    with torch.no_grad():
+        moved = points - 1e-4 * points.grad / points.grad.abs().max()
+    assert (moved[..., 2] > 0).all()
+    before = ((render(stroke, cams, wide).image - target) ** 2).sum()
+    after = ((render(moved, cams, wide).image - target) ** 2).sum()
+    assert after < before
+
+
+def test_degenerate_and_behind_camera_strokes_are_finite():
+    settings = CameraSettings(width=32, height=32, distance=1.5)
+    cams = canonical_cameras(["front", "back", "top"], settings)
+    points = torch.tensor(
+        [
+            [[0.1, 0.0, 0.1]] * 4,  # all four control points equal
+            [[0.0, -1.5, 0.0]] * 4,  # exactly at the front camera
+            [[0.0, -3.0, 0.0], [0.0, -2.0, 0.1], [0.0, -1.0, 0.0], [0.1, 0.0, 0.0]],  # behind it
+            [[0.0, 0.0, 1.5], [0.1, 0.0, 1.5], [0.2, 0.0, 1.5], [0.3, 0.0, 1.5]],  # in the top camera
+        ]
+    ).requires_grad_()
+    out = render(points, cams, with_depth=True)
+    assert torch.isfinite(out.image).all() and torch.isfinite(out.depth).all()
+    out.image.sum().backward()
+    assert torch.isfinite(points.grad).all()
+
+
+def test_depth_cue_colours_order_near_to_far():
+    cams = canonical_cameras(["front"], CameraSettings(width=64, height=64))
+    near = [[-0.2, -0.3, 0.1], [-0.1, -0.3, 0.1], [0.0, -0.3, 0.1], [0.1, -0.3, 0.1]]
+    far = [[-0.2, 0.3, -0.1], [-0.1, 0.3, -0.1], [0.0, 0.3, -0.1], [0.1, 0.3, -0.1]]
+    out = render(torch.tensor([near, far]), cams, RasterSettings(stroke_width=16.0), with_depth=True)
+    rgb = depth_cue_rgb(out)
+    assert rgb.shape == (1, 3, 64, 64)
+    assert 0 <= rgb.min() and rgb.max() <= 1
+    near_px = out.ink[0] == out.ink[0][: 32].max()
+    far_px = out.ink[0] == out.ink[0][32:].max()
+    # The near stroke is blue-ish (blue > red), the far one orange (red > blue).
+    assert rgb[0, 2][near_px].mean() > rgb[0, 0][near_px].mean()
+    assert rgb[0, 0][far_px].mean() > rgb[0, 2][far_px].mean()
+
+
+def test_batched_frames_render_view_major():
+    cams = canonical_cameras(["front", "right"], CameraSettings(width=16, height=16))
+    frames = random_strokes(3, seed=2).float()[None].repeat(5, 1, 1, 1)  # (K, N, 4, 3)
+    frames[2] += 0.05
+    out = render(frames, cams)
+    assert out.image.shape == (10, 16, 16)
+    single = render(frames[2], cams).image
+    assert torch.allclose(out.image[2], single[0]) and torch.allclose(out.image[7], single[1])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu():
+    cams = canonical_cameras(FIVE, CameraSettings(width=64, height=64))
+    strokes = random_strokes(8, seed=4).float()
+    cpu = render(strokes, cams).ink
+    gpu = render(strokes.cuda(), cams.to("cuda")).ink.cpu()
+    assert (cpu - gpu).abs().max() < 1e-4
+
+
+def test_dense_and_fast_agree_on_raw_2d_points():
+    gen = torch.Generator().manual_seed(7)
+    points = torch.rand(2, 3, 4, 2, generator=gen, dtype=torch.float64) * 30
+    a = rasterize(points, 30, 30)
+    b = rasterize_dense(points, 30, 30, chunk=97)
+    assert (a.ink - b.ink).abs().max() < 1e-10
