@@ -1,0 +1,31 @@
+"""Shared pytest fixtures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+# --- Tiny Stable Diffusion models (tests/tiny_models.py) ------------------------------------------
+# Built once per session, saved in diffusers' folder layout; tests load them back through
+# core.guidance.sd.load_sd_components, the same path a hub id takes. diffusers is imported inside
+# the fixtures so that test runs which never ask for a model do not pay for importing it.
+
+
+@pytest.fixture(scope="session")
+def tiny_sd_eps(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny epsilon-prediction SD folder (SD 2.1-base layout, PNDM scheduler config)."""
+    from tests.tiny_models import save_tiny_sd
+
+    return save_tiny_sd(tmp_path_factory.mktemp("tiny-sd") / "eps", "epsilon", seed=0)
+
+
+@pytest.fixture(scope="session")
+def tiny_sd_v(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny v-prediction SD folder (SD 2.1-768 layout, DDIM scheduler config)."""
+    from tests.tiny_models import save_tiny_sd
+
+    return save_tiny_sd(tmp_path_factory.mktemp("tiny-sd") / "v", "v_prediction", seed=1)
+
+
+# --- end of tiny Stable Diffusion models -------------------------------------------------------------
