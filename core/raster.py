@@ -41,6 +41,7 @@ class RasterSettings:
     stroke_width: float = 2.0
     spacing: float = 0.5
     max_samples_per_stroke: int = 4096
+    saturate: bool = True
 
     def sigma(self, height: int) -> float:
         return self.stroke_width * height / 512
@@ -126,14 +127,14 @@ def _kernel(d2: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def _finish(
-    ink: torch.Tensor, depth_sum: torch.Tensor | None, sigma: float
+    ink: torch.Tensor, depth_sum: torch.Tensor | None, sigma: float, saturate: bool = True
 ) -> RasterOutput:
     ink = ink / (16 * sigma / 15)
     depth = None
     if depth_sum is not None:
         depth_sum = depth_sum / (16 * sigma / 15)
         depth = torch.where(ink > 1e-6, depth_sum / ink.clamp_min(1e-6), torch.zeros_like(ink))
-    return RasterOutput(ink=ink, image=1 - ink.clamp(0, 1), depth=depth)
+    return RasterOutput(ink=ink, image=1 - (ink.clamp(0, 1) if saturate else ink), depth=depth)
 
 
 def rasterize(
@@ -185,7 +186,7 @@ def rasterize(
     if with_depth and samples.depth is not None:
         weighted = contribution * samples.depth[keep][:, None, None]
         depth_sum = canvas.index_add(0, flat_index, weighted.reshape(-1))[:-1].view(b, height, width)
-    return _finish(ink, depth_sum, sigma)
+    return _finish(ink, depth_sum, sigma, settings.saturate)
 
 
 def rasterize_dense(
@@ -230,7 +231,7 @@ def rasterize_dense(
     ]
     total = torch.cat(parts, dim=0).T.reshape(-1, height, width)  # (B or 2B, H, W)
     depth_sum = total[b:] if total.shape[0] > b else None
-    return _finish(total[:b], depth_sum, sigma)
+    return _finish(total[:b], depth_sum, sigma, settings.saturate)
 
 
 def render(

@@ -1,0 +1,92 @@
+"""Weight-free guidance: a multi-scale image loss toward given target views.
+
+No model, no download: the targets are images (rendered from known strokes, from a mesh's edges
+by :mod:`core.mesh`, or given), one per view name. Coarser levels of an average-pooling pyramid
+give a stroke far from its target a gradient to follow; the full-resolution level places it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from ..errors import Doodle4DError
+from .base import GuidanceOutput
+
+
+class ImageTargetGuidance:
+    """L = Σ_l mean((pool_l(I_v) − pool_l(T_v))²) over views v and pyramid levels l.
+
+    ``targets``: view name → (H, W) or (3, H, W) image in [0, 1] (black strokes on white).
+    ``levels``: pyramid depth; level l pools by 2^l and weighs ``level_gain``^l, so the coarse
+    levels, whose pooled differences are small, still pull. ``weight`` scales the whole loss.
+    ``blur_start``: coarse to fine, both images are first blurred by a Gaussian whose standard
+    deviation (as a fraction of the image height) falls linearly from ``blur_start`` to 0 over the
+    run, so strokes first find where the ink is and then settle on it.
+    """
+
+    def __init__(
+        self,
+        targets: dict[str, torch.Tensor],
+        levels: int = 5,
+        weight: float = 1.0,
+        blur_start: float = 0.2,
+        level_gain: float = 2.0,
+    ) -> None:
+        if not targets:
+            raise Doodle4DError("An image target guidance needs at least one target view.")
+        self.targets = {name: _as_grey(image) for name, image in targets.items()}
+        self.levels = levels
+        self.weight = weight
+        self.blur_start = blur_start
+        self.level_gain = level_gain
+
+    def __call__(
+        self,
+        images: torch.Tensor,
+        views: Sequence[str],
+        *,
+        step: int,
+        total: int,
+        generator: torch.Generator | None = None,
+    ) -> GuidanceOutput:
+        missing = [v for v in views if v not in self.targets]
+        if missing:
+            raise Doodle4DError(f"The image targets have no {missing[0]!r} view.")
+        rendered = images.mean(dim=1, keepdim=True) if images.ndim == 4 else images  # (V, 1, H, W)
+        target = torch.stack([self.targets[v] for v in views]).to(rendered)  # (V, 1, H, W)
+        if target.shape[-2:] != rendered.shape[-2:]:
+            target = F.interpolate(target, size=rendered.shape[-2:], mode="area")
+        blur = self.blur_start * rendered.shape[-2] * (1 - step / max(total, 1))
+        a, b = gaussian_blur(1 - rendered, blur), gaussian_blur(1 - target, blur)  # ink, blurred
+        loss = rendered.new_zeros(())
+        for level in range(self.levels):
+            loss = loss + self.level_gain**level * F.mse_loss(a, b)
+            if min(a.shape[-2:]) < 4:
+                break
+            a, b = F.avg_pool2d(a, 2), F.avg_pool2d(b, 2)
+        loss = self.weight * loss
+        return GuidanceOutput(loss=loss, terms={"image": float(loss.detach())})
+
+
+def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of (B, 1, H, W) images, zero padded; identity for sigma < 0.3 px."""
+    if sigma < 0.3:
+        return images
+    radius = max(1, int(3 * sigma))
+    x = torch.arange(-radius, radius + 1, dtype=images.dtype, device=images.device)
+    kernel = torch.exp(-0.5 * (x / sigma) ** 2)
+    kernel = kernel / kernel.sum()
+    out = F.conv2d(images, kernel.view(1, 1, 1, -1), padding=(0, radius))
+    return F.conv2d(out, kernel.view(1, 1, -1, 1), padding=(radius, 0))
+
+
+def _as_grey(image: torch.Tensor) -> torch.Tensor:
+    image = torch.as_tensor(image, dtype=torch.float32)
+    if image.ndim == 2:
+        return image[None]
+    if image.ndim == 3 and image.shape[0] in (1, 3):
+        return image.mean(dim=0, keepdim=True)
+    raise Doodle4DError(f"A target image must be (H, W) or (3, H, W), not {tuple(image.shape)}.")

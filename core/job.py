@@ -1,0 +1,93 @@
+"""What a long optimisation offers whoever drives it: progress, cancellation, checkpoints.
+
+Stage I and Stage II take a ``progress`` callback and a :class:`CancelToken`; the worker process
+turns each :class:`Progress` into a JSON line, the Blender add-on into a progress bar and a live
+preview, the batch CLI into a tqdm bar. A checkpoint holds everything the loop needs to go on
+(parameters, optimizer state, random generator state, iteration), so a resumed run ends bit for bit
+where an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import Doodle4DError
+
+
+@dataclass
+class Progress:
+    """One progress report. ``control_points`` ((N, 4, 3), or (K, N, 4, 3) frames in Stage II) is
+    set every ``preview_every`` iterations and on the last one, for a live preview."""
+
+    stage: str
+    iteration: int
+    total: int
+    loss: float
+    terms: dict[str, float] = field(default_factory=dict)
+    control_points: np.ndarray | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "type": "progress",
+            "stage": self.stage,
+            "iteration": self.iteration,
+            "total": self.total,
+            "loss": self.loss,
+            "terms": self.terms,
+            "control_points": None if self.control_points is None else self.control_points.tolist(),
+        }
+
+
+ProgressCallback = Callable[[Progress], None]
+
+
+class CancelToken:
+    """Cooperative cancellation: set from any thread, checked by the loop once per iteration."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+
+    def cancel(self) -> None:
+        self._event.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._event.is_set()
+
+
+def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> None:
+    """Write a checkpoint atomically (temporary file + rename). Only tensors, numbers, strings,
+    lists and dicts, so it loads back with ``weights_only=True`` and runs no code."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike[str], stage: str) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as exc:
+        raise Doodle4DError(f"There is no checkpoint at {path}.") from exc
+    except Exception as exc:  # a truncated or foreign file: torch raises many kinds
+        raise Doodle4DError(
+            f"The checkpoint {path} cannot be read ({exc}); delete it to start over."
+        ) from exc
+    if not isinstance(state, dict) or state.get("stage") != stage:
+        raise Doodle4DError(f"The checkpoint {path} is not a {stage} checkpoint; delete it to start over.")
+    return state
