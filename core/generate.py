@@ -1,0 +1,113 @@
+"""One generation job, as the batch CLI and the worker run it: request in, sketch document out.
+
+The request names the guidance by data (a prompt and an image model, a mesh, or both); this module
+builds the guidance, runs Stage I and returns a :class:`SketchDocument` that records the settings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from .cameras import CameraSettings, canonical_cameras
+from .config import to_dict
+from .devices import resolve_device
+from .errors import Doodle4DError
+from .guidance.base import Guidance
+from .job import CancelToken, ProgressCallback
+from .raster import RasterSettings, depth_cue_rgb, render
+from .sketch import SketchDocument
+from .stage1 import Stage1Settings, run_stage1
+
+PREVIEW_VIEWS = ("front", "left", "right", "back")
+
+
+@dataclass
+class GenerateRequest:
+    """``prompt`` with ``image_model`` drives text SDS; ``mesh`` adds (or, without a prompt, is)
+    the weight-free mesh guidance, weighted by ``mesh_weight`` when both are given."""
+
+    prompt: str = ""
+    seed: int = 0
+    device: str = "auto"
+    image_model: str = ""
+    sds_resolution: int = 512
+    mesh: str = ""
+    mesh_weight: float = 1.0
+    stage1: Stage1Settings = field(default_factory=Stage1Settings)
+
+
+def build_guidance(request: GenerateRequest, device: torch.device) -> Guidance:
+    from .guidance.combined import CombinedGuidance
+
+    parts: list[tuple[Guidance, float]] = []
+    if request.prompt.strip():
+        from .guidance.sd import DEFAULT_MODEL, SDSettings, StableDiffusionGuidance
+
+        settings = SDSettings(
+            model=request.image_model or DEFAULT_MODEL,
+            device=str(device),
+            resolution=request.sds_resolution,
+        )
+        parts.append((StableDiffusionGuidance(settings, request.prompt), 1.0))
+    if request.mesh:
+        from .mesh import MeshGuidance, load_mesh
+
+        mesh = MeshGuidance(load_mesh(request.mesh), request.stage1.camera, request.stage1.raster)
+        parts.append((mesh, request.mesh_weight))
+    if not parts:
+        raise Doodle4DError("Nothing to draw: give a prompt, a mesh, or both.")
+    return parts[0][0] if len(parts) == 1 else CombinedGuidance(parts)
+
+
+def generate(
+    request: GenerateRequest,
+    *,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    checkpoint: str | Path | None = None,
+    init_points: np.ndarray | None = None,
+    guidance: Guidance | None = None,
+) -> tuple[SketchDocument, bool]:
+    """Run Stage I for ``request`` (with ``guidance`` if already built from it). Returns the
+    document and whether it was cancelled."""
+    device = resolve_device(request.device)
+    guidance = guidance or build_guidance(request, device)
+    result = run_stage1(
+        guidance,
+        request.stage1,
+        seed=request.seed,
+        init_points=init_points,
+        device=device,
+        progress=progress,
+        cancel=cancel,
+        checkpoint=checkpoint,
+    )
+    settings = to_dict(request)
+    settings["device"] = str(device)
+    document = result.document(request.prompt, request.seed, settings)
+    return document, result.cancelled
+
+
+def write_views_png(document: SketchDocument, path: str | Path, size: int = 256) -> Path:
+    """The four side views side by side, strokes coloured by depth (near blue, far orange)."""
+    camera = CameraSettings(**{**to_dict(_camera_of(document)), "width": size, "height": size})
+    cameras = canonical_cameras(PREVIEW_VIEWS, camera)
+    points = torch.tensor(document.control_points, dtype=torch.float32)
+    raster = RasterSettings(stroke_width=3.0)
+    rgb = depth_cue_rgb(render(points, cameras, raster, with_depth=True))  # (4, 3, H, W)
+    strip = torch.cat(list(rgb), dim=2).permute(1, 2, 0)  # (H, 4W, 3)
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    Image.fromarray((strip.clamp(0, 1).numpy() * 255).round().astype(np.uint8)).save(partial, format="PNG")
+    partial.replace(path)
+    return path
+
+
+def _camera_of(document: SketchDocument) -> CameraSettings:
+    camera = document.settings.get("stage1", {}).get("camera")
+    return CameraSettings(**{**camera, "target": tuple(camera["target"])}) if camera else CameraSettings()

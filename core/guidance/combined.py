@@ -1,0 +1,36 @@
+"""Several guidances at once, e.g. a mesh's edges plus text SDS: L = Σ_k λ_k L_k."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from ..errors import Doodle4DError
+from .base import Guidance, GuidanceOutput
+
+
+class CombinedGuidance:
+    """Weighted sum of guidances; each term's own terms are kept, prefixed by its index."""
+
+    def __init__(self, parts: Sequence[tuple[Guidance, float]]) -> None:
+        if not parts:
+            raise Doodle4DError("A combined guidance needs at least one guidance.")
+        self.parts = list(parts)
+
+    def __call__(
+        self,
+        images: torch.Tensor,
+        views: Sequence[str],
+        *,
+        step: int,
+        total: int,
+        generator: torch.Generator | None = None,
+    ) -> GuidanceOutput:
+        loss = images.new_zeros(())
+        terms: dict[str, float] = {}
+        for index, (guidance, weight) in enumerate(self.parts):
+            out = guidance(images, views, step=step, total=total, generator=generator)
+            loss = loss + weight * out.loss
+            terms.update({f"{index}.{name}": value for name, value in out.terms.items()})
+        return GuidanceOutput(loss=loss, terms=terms)

@@ -1,0 +1,107 @@
+"""The headless batch entry, run as a real subprocess with the bpy module: files, errors, exit codes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from core.sketch import SketchDocument
+
+ROOT = Path(__file__).resolve().parents[1]
+BATCH = ROOT / "doodle4d_addon" / "batch.py"
+ENV = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+
+
+def run_batch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(BATCH), *args], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=600
+    )
+
+
+def inspect_blend(path: Path) -> list[dict]:
+    script = ROOT / "tests" / "blender_scripts" / "inspect_blend.py"
+    result = subprocess.run(
+        [sys.executable, str(script), str(path)], env=ENV, capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    line = next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))
+    return json.loads(line[len("RESULT ") :])
+
+
+def check_outputs(folder: Path, strokes: int, prompt: str) -> SketchDocument:
+    document = SketchDocument.load(folder / "sketch.json")
+    assert document.num_strokes == strokes and document.prompt == prompt
+    assert np.isfinite(document.control_points).all()
+    with Image.open(folder / "views.png") as image:
+        assert image.size == (4 * 256, 256) and image.mode == "RGB"
+        assert np.asarray(image).min() < 200  # there are strokes on the white
+    (curve,) = inspect_blend(folder / "scene.blend")
+    assert np.allclose(curve["strokes"], document.control_points, atol=1e-5)
+    assert curve["handle_types"] == ["FREE"] and curve["bevel_depth"] > 0
+    assert SketchDocument.from_json(curve["document"]).control_points.shape == (strokes, 4, 3)
+    assert not list(folder.glob("*.partial*"))
+    return document
+
+
+def test_batch_with_tiny_sd_from_a_prompts_file(tmp_path, tiny_sd_eps):
+    prompts = tmp_path / "prompts.txt"
+    prompts.write_text("a horse\n\n# a comment\na cat\n")
+    result = run_batch(
+        "--prompts-file", str(prompts), "--out", str(tmp_path / "out"), "--image-model", str(tiny_sd_eps),
+        "--strokes", "6", "--iters", "3", "--size", "64", "--sds-resolution", "64", cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a-cat", "a-horse"]
+    horse = check_outputs(tmp_path / "out" / "a-horse", 6, "a horse")
+    check_outputs(tmp_path / "out" / "a-cat", 6, "a cat")
+    assert horse.settings["image_model"] == str(tiny_sd_eps)
+    assert horse.settings["stage1"]["iterations"] == 3
+
+
+def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
+    mesh = tmp_path / "cube.obj"
+    trimesh.creation.box().export(mesh)
+    result = run_batch(
+        "--mesh", str(mesh), "--out", str(tmp_path / "out"), "--strokes", "12", "--iters", "5",
+        "--size", "64", cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    check_outputs(tmp_path / "out" / "cube", 12, "")
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--bogus"], "unrecognized arguments"),
+        ([], "give --prompt"),
+        (["--prompts-file", "missing.txt"], "cannot read the prompts file"),
+        (["--prompt", "a horse", "--strokes", "0"], "--strokes must be a positive"),
+        (["--prompt", "a horse", "--iters", "-1"], "--iters must be a positive"),
+        (["--prompt", "a horse", "--iters", "x"], "invalid int value"),
+    ],
+)
+def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, args, message):
+    result = run_batch(*args, "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert result.returncode != 0
+    errors = [line for line in result.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and message in errors[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_failing_prompt_is_reported_and_nothing_is_written(tmp_path):
+    result = run_batch(
+        "--prompt", "a horse", "--image-model", str(tmp_path / "nowhere.safetensors"),
+        "--out", str(tmp_path / "out"), "--iters", "2", cwd=tmp_path,
+    )
+    assert result.returncode == 1
+    assert "a-horse: The model file or folder" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "out").exists()
