@@ -29,3 +29,11 @@ def tiny_sd_v(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 # --- end of tiny Stable Diffusion models -------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def tiny_t2v_eps(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny epsilon text-to-video folder (ModelScope layout, DDIM scheduler config)."""
+    from tests.tiny_video_model import save_tiny_t2v
+
+    return save_tiny_t2v(tmp_path_factory.mktemp("tiny-t2v") / "eps", seed=0)

@@ -56,7 +56,7 @@ SINGLE_FILE_CONFIGS = {
 # The training step stored in the original SD 2.x-base checkpoints, diffusers' own tell-tale.
 SD2_BASE_GLOBAL_STEP = 875000
 
-_REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
+REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 PREDICTION_TYPES = ("epsilon", "v_prediction")
 
@@ -133,7 +133,7 @@ def load_sd_components(
         components = _load_folder(path, dtype, allow_pickle)
     elif path.is_file():
         components = _load_single_file(path, dtype, allow_pickle, config)
-    elif _REPO_ID.match(ref) and not ref.lower().endswith(SINGLE_FILE_SUFFIXES):
+    elif REPO_ID.match(ref) and not ref.lower().endswith(SINGLE_FILE_SUFFIXES):
         components = _load_hub(ref, dtype, allow_pickle)
     else:
         raise Doodle4DError(
@@ -201,7 +201,7 @@ def _load_folder(folder: Path, dtype: torch.dtype, allow_pickle: bool) -> SDComp
         return _from_pretrained(folder, dtype, allow_pickle)
     except (OSError, ValueError, RuntimeError) as err:
         raise Doodle4DError(
-            f"The model folder '{folder}' could not be loaded ({_first_line(err)}): download it "
+            f"The model folder '{folder}' could not be loaded ({first_line(err)}): download it "
             "again, or turn on allow_pickle if it only has .bin weights from a source you trust."
         ) from err
 
@@ -236,7 +236,7 @@ def _load_single_file(path: Path, dtype: torch.dtype, allow_pickle: bool, config
     except (OSError, ValueError, RuntimeError, KeyError) as err:
         raise Doodle4DError(
             f"The checkpoint '{path.name}' could not be loaded with the configs of '{config}' "
-            f"({_first_line(err)}): set single_file_config to a local diffusers folder of the same "
+            f"({first_line(err)}): set single_file_config to a local diffusers folder of the same "
             f"architecture, or download its configs with `hf download {config} --include '*.json' '*.txt'`."
         ) from err
     scheduler = DDPMScheduler.from_config(pipe.scheduler.config)
@@ -256,7 +256,7 @@ def _checkpoint_shapes(path: Path) -> dict[str, object]:
         checkpoint = torch.load(path, map_location="meta", weights_only=True, mmap=zipfile.is_zipfile(path))
     except (SafetensorError, OSError, RuntimeError, ValueError) as err:
         raise Doodle4DError(
-            f"'{path.name}' could not be read as a checkpoint ({_first_line(err)}): check that the "
+            f"'{path.name}' could not be read as a checkpoint ({first_line(err)}): check that the "
             "file is complete and is a Stable Diffusion checkpoint."
         ) from err
     except pickle.UnpicklingError as err:  # weights_only refused: the pickle holds code or objects
@@ -295,7 +295,7 @@ def _guess_single_file_config(path: Path, keys: dict[str, object]) -> str:
     )
 
 
-def _first_line(err: BaseException) -> str:
+def first_line(err: BaseException) -> str:
     return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
 
@@ -312,6 +312,24 @@ def epsilon_from_prediction(
     if prediction_type == "v_prediction":
         return alpha_bar.sqrt() * prediction + (1 - alpha_bar).sqrt() * x_t
     raise ValueError(f"unsupported prediction_type {prediction_type!r}")
+
+
+@torch.no_grad()
+def encode_prompt(
+    tokenizer: CLIPTokenizer, text_encoder: CLIPTextModel, text: str, device: torch.device
+) -> torch.Tensor:
+    """CLIP hidden states of one prompt, padded to the tokenizer's length: (1, L, D)."""
+    tokens = tokenizer(
+        text,
+        padding="max_length",
+        max_length=tokenizer.model_max_length,
+        truncation=True,
+        return_tensors="pt",
+    )
+    mask = None
+    if getattr(text_encoder.config, "use_attention_mask", False):
+        mask = tokens.attention_mask.to(device)
+    return text_encoder(tokens.input_ids.to(device), attention_mask=mask)[0]
 
 
 class StableDiffusionGuidance:
@@ -375,20 +393,9 @@ class StableDiffusionGuidance:
         self._view_embeddings: dict[str, torch.Tensor] = {}
         self.negative_embedding = self.encode_text(settings.negative_prompt)  # (1, L, D)
 
-    @torch.no_grad()
     def encode_text(self, text: str) -> torch.Tensor:
-        """CLIP hidden states of one prompt, padded to the tokenizer's length: (1, L, D)."""
-        tokens = self.tokenizer(
-            text,
-            padding="max_length",
-            max_length=self.tokenizer.model_max_length,
-            truncation=True,
-            return_tensors="pt",
-        )
-        mask = None
-        if getattr(self.text_encoder.config, "use_attention_mask", False):
-            mask = tokens.attention_mask.to(self.device)
-        return self.text_encoder(tokens.input_ids.to(self.device), attention_mask=mask)[0]
+        """CLIP hidden states of one prompt: (1, L, D)."""
+        return encode_prompt(self.tokenizer, self.text_encoder, text, self.device)
 
     def view_prompt(self, view: str) -> str:
         """y_v, e.g. "A front view of a horse"."""

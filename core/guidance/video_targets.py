@@ -1,0 +1,48 @@
+"""Weight-free video guidance: the image-target loss applied to every frame of every view.
+
+Stage II's analogue of :class:`ImageTargetGuidance`: given target videos (a known 3D motion
+rendered from the front and side views), it checks that the projection–reconstruction machinery
+recovers the 3D motion, with no model involved.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from ..errors import Doodle4DError
+from .base import GuidanceOutput
+from .targets import ImageTargetGuidance
+
+
+class VideoTargetGuidance:
+    """``targets``: view name → (K, H, W) or (K, 3, H, W) video in [0, 1]. The loss is the
+    image-target loss over all V·K frames, with the same coarse-to-fine schedule."""
+
+    def __init__(self, targets: dict[str, torch.Tensor], **image_target_options) -> None:
+        if not targets:
+            raise Doodle4DError("A video target guidance needs at least one target view.")
+        frames = {}
+        for view, video in targets.items():
+            for index, frame in enumerate(torch.as_tensor(video)):
+                frames[f"{view}#{index}"] = frame
+        self.num_frames = {view: len(video) for view, video in targets.items()}
+        self.frames = ImageTargetGuidance(frames, **image_target_options)
+
+    def __call__(
+        self,
+        images: torch.Tensor,
+        views: Sequence[str],
+        *,
+        step: int,
+        total: int,
+        generator: torch.Generator | None = None,
+    ) -> GuidanceOutput:
+        v, k = images.shape[:2]  # (V, K, 3, H, W)
+        for view in views:
+            if self.num_frames.get(view) != k:
+                raise Doodle4DError(f"The target video of the {view!r} view does not have {k} frames.")
+        names = [f"{view}#{index}" for view in views for index in range(k)]
+        out = self.frames(images.flatten(0, 1), names, step=step, total=total, generator=generator)
+        return GuidanceOutput(loss=out.loss, terms={"video": float(out.loss.detach())})

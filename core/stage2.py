@@ -1,0 +1,329 @@
+"""Stage II (Algorithm 2): 3D motion of a static sketch from front and side projections.
+
+Frame k of the animation is ``p^(k) = p^(0) + Δp^(k)``. The displacement has two parts
+(structure-aware, after LiveSketch's global and local paths, lifted to 3D):
+
+- a shape-preserving global part per frame: a 3D rotation about the sketch's centre, a uniform
+  scale and a translation, predicted from the frame time, so the whole sketch can turn or flip
+  (which a 2D method cannot do);
+- a local deformation predicted per view: ONE shared MLP takes the flattened plane coordinates of
+  a view's projected control points (front plane (x, z), side plane (y, z)), the frame time and
+  the view, and returns that view's 2D displacements; the two are recombined into 3D as in eq. 6-9
+  (x from the front, y from the side, the shared vertical z averaged).
+
+The magnitude is modulated over the optimisation by α(s) = 1 − exp(−β s), s the fraction of the
+run done, so motion starts small and grows. L_motion = L_video^front + L_video^side + λ_s L_smooth
+(eq. 11-13).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, CameraSettings, canonical_cameras
+from .errors import Doodle4DError
+from .guidance.base import Guidance
+from .job import CancelToken, Progress, ProgressCallback, load_checkpoint, save_checkpoint
+from .raster import RasterSettings, render
+from .sketch import SketchDocument
+
+STAGE = "stage2"
+
+
+@dataclass
+class Stage2Settings:
+    """The paper's Stage II defaults (§4.1: Adam lr 1e-4, 1000 iterations; 24 frames as in
+    LiveSketch). ``lambda_smooth``, ``beta`` and ``local_start`` are not given in the paper: β = 5
+    lets motion reach full amplitude after about half the run; λ_s = 0.1 is untuned (no real video
+    model could be run here) and worth adjusting per prompt. ``loop`` makes the
+    time encoding periodic, so the last frame flows into the first."""
+
+    iterations: int = 1000
+    lr: float = 1e-4
+    num_frames: int = 24
+    fps: float = 8.0
+    lambda_smooth: float = 0.1
+    beta: float = 5.0
+    loop: bool = False
+    hidden: int = 128
+    time_frequencies: int = 4
+    global_motion: bool = True
+    local_motion: bool = True
+    local_weight: float = 1.0
+    local_start: float = 0.5
+    preview_every: int = 10
+    checkpoint_every: int = 100
+    camera: CameraSettings = field(default_factory=lambda: CameraSettings(width=256, height=256))
+    raster: RasterSettings = field(default_factory=RasterSettings)
+
+    def validate(self) -> None:
+        if not isinstance(self.iterations, int) or self.iterations <= 0:
+            raise Doodle4DError(f"Stage II needs a positive number of iterations, not {self.iterations!r}.")
+        if not isinstance(self.num_frames, int) or self.num_frames < 2:
+            raise Doodle4DError(f"An animation needs at least 2 frames, not {self.num_frames!r}.")
+        if self.lr <= 0:
+            raise Doodle4DError(f"The learning rate must be positive, not {self.lr}.")
+        if not (self.global_motion or self.local_motion):
+            raise Doodle4DError("Turn on global motion, local motion or both.")
+
+
+def recombine(front: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
+    """Eq. 6-9 in Blender axes: 2D displacements of the front plane (x, z) and the side plane
+    (y, z), each (..., 2), become one 3D displacement (..., 3) with x from the front, y from the
+    side and the shared vertical z the mean of both views' z."""
+    out = front.new_zeros(*front.shape[:-1], 3)
+    front_axes, side_axes = PLANE_AXES[MOTION_VIEWS[0]], PLANE_AXES[MOTION_VIEWS[1]]
+    out[..., front_axes[0]] = front[..., 0]
+    out[..., side_axes[0]] = side[..., 0]
+    out[..., SHARED_AXIS] = (front[..., 1] + side[..., 1]) / 2
+    return out
+
+
+def plane_coordinates(points: torch.Tensor, view: str) -> torch.Tensor:
+    """The view's plane coordinates of 3D points (..., 3) → (..., 2), e.g. (x, z) for the front."""
+    a, b = PLANE_AXES[view]
+    return torch.stack([points[..., a], points[..., b]], dim=-1)
+
+
+def axis_angle_matrix(rotvec: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: (K, 3) rotation vectors → (K, 3, 3) matrices; smooth through zero angle."""
+    angle = torch.sqrt((rotvec**2).sum(-1, keepdim=True) + 1e-12)  # (K, 1)
+    axis = rotvec / angle
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(-1, 3, 3)
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand_as(cross)
+    sin, cos = torch.sin(angle)[..., None], torch.cos(angle)[..., None]
+    return eye + sin * cross + (1 - cos) * (cross @ cross)
+
+
+class MotionField(nn.Module):
+    """Displacements Δp^(k) of a fixed static sketch for K frames.
+
+    ``local``: the shared MLP of both views, input [plane coordinates (8N), time features (2F),
+    view one-hot (2)] → that view's 2D displacements (8N). ``global_``: time features → rotation
+    vector (3), log scale (1), translation (3). Both output layers start at zero, so the first
+    frames equal the static sketch (Algorithm 2 initialises Δp = 0).
+    """
+
+    def __init__(self, static: torch.Tensor, settings: Stage2Settings) -> None:
+        super().__init__()
+        self.register_buffer("static", static.detach().clone())  # (N, 4, 3)
+        self.settings = settings
+        n_points = static.shape[0] * 4
+        n_time = 2 * settings.time_frequencies
+        self.local = nn.Sequential(
+            nn.Linear(2 * n_points + n_time + 2, settings.hidden),
+            nn.SiLU(),
+            nn.Linear(settings.hidden, settings.hidden),
+            nn.SiLU(),
+            nn.Linear(settings.hidden, 2 * n_points),
+        )
+        self.global_ = nn.Sequential(
+            nn.Linear(n_time, settings.hidden),
+            nn.SiLU(),
+            nn.Linear(settings.hidden, 7),
+        )
+        for head in (self.local[-1], self.global_[-1]):
+            nn.init.zeros_(head.weight)
+            nn.init.zeros_(head.bias)
+
+    def time_features(self, k: int) -> torch.Tensor:
+        """(K, 2F) Fourier features of the frame time; periodic over K frames when looping."""
+        frames = torch.arange(k, dtype=self.static.dtype, device=self.static.device)
+        phase = 2 * math.pi * frames / k if self.settings.loop else math.pi * frames / (k - 1)
+        freqs = torch.arange(1, self.settings.time_frequencies + 1, dtype=phase.dtype, device=phase.device)
+        angles = phase[:, None] * freqs[None]  # (K, F)
+        return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+
+    def displacement(self, k: int, alpha: float = 1.0, local: float = 1.0) -> torch.Tensor:
+        """Δp for K frames: (K, N, 4, 3); ``local`` weighs the local part (0 leaves it out)."""
+        static = self.static
+        n = static.shape[0]
+        time = self.time_features(k)  # (K, 2F)
+        total = static.new_zeros(k, n, 4, 3)
+        if self.settings.global_motion:
+            params = self.global_(time)  # (K, 7)
+            rotation = axis_angle_matrix(params[:, :3])  # (K, 3, 3)
+            scale = torch.exp(params[:, 3]).view(k, 1, 1, 1)
+            centre = static.reshape(-1, 3).mean(0)
+            moved = torch.einsum("kij,npj->knpi", rotation, static - centre) * scale + centre
+            total = total + moved + params[:, 4:].view(k, 1, 1, 3) - static
+        if self.settings.local_motion and local > 0:
+            planes = []
+            for index, view in enumerate(MOTION_VIEWS):
+                coords = plane_coordinates(static, view).reshape(1, -1).expand(k, -1)  # (K, 8N)
+                onehot = static.new_zeros(k, 2)
+                onehot[:, index] = 1
+                out = self.local(torch.cat([coords, time, onehot], dim=-1))  # (K, 8N)
+                planes.append(out.view(k, n, 4, 2))
+            total = total + local * self.settings.local_weight * recombine(planes[0], planes[1])
+        return alpha * total
+
+    def frames(self, k: int, alpha: float = 1.0, local: float = 1.0) -> torch.Tensor:
+        """Absolute control points of every frame, p^(0) + Δp^(k): (K, N, 4, 3)."""
+        return self.static + self.displacement(k, alpha, local)
+
+
+def smoothness_loss(displacement: torch.Tensor, loop: bool = False) -> torch.Tensor:
+    """Eq. 13: Σ_{i,j,k} ‖Δp^(k+1) − Δp^(k)‖², plus the wrap-around pair when looping."""
+    steps = displacement[1:] - displacement[:-1]
+    loss = (steps**2).sum()
+    if loop:
+        loss = loss + ((displacement[0] - displacement[-1]) ** 2).sum()
+    return loss
+
+
+def local_schedule(iteration: int, total: int, start: float) -> float:
+    """Weight of the local part: 0 before ``start`` × the run, then linear up to 1 at its end."""
+    done = (iteration + 1) / total
+    if done <= start:
+        return 0.0
+    return 1.0 if start >= 1 else min(1.0, (done - start) / (1 - start))
+
+
+def alpha_schedule(iteration: int, total: int, beta: float) -> float:
+    """α(s) = 1 − exp(−β s) with s = (iteration + 1) / total, so the first step already moves."""
+    return 1.0 - math.exp(-beta * (iteration + 1) / total)
+
+
+@dataclass
+class Stage2Result:
+    frames: np.ndarray  # (K, N, 4, 3)
+    iterations_done: int
+    cancelled: bool
+    last_loss: float
+
+    def document(
+        self, static: SketchDocument, motion_prompt: str, settings: dict, fps: float
+    ) -> SketchDocument:
+        return SketchDocument(
+            control_points=static.control_points,
+            frames=self.frames,
+            fps=fps,
+            prompt=static.prompt,
+            motion_prompt=motion_prompt,
+            seed=static.seed,
+            settings={**static.settings, "stage2": settings},
+        )
+
+
+def run_stage2(
+    guidance: Guidance,
+    control_points: np.ndarray | torch.Tensor,
+    settings: Stage2Settings | None = None,
+    *,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    checkpoint: str | Path | None = None,
+) -> Stage2Result:
+    """Animate the static strokes ``control_points`` (N, 4, 3) under a video ``guidance``.
+
+    Each iteration renders the K frames from the front and side views, asks the guidance for a
+    loss on the two (2, K, 3, H, W) videos, adds λ_s·L_smooth and steps Adam on the motion field.
+    Checkpoints, cancel and seeds behave as in Stage I.
+    """
+    settings = settings or Stage2Settings()
+    settings.validate()
+    device = torch.device(device)
+    static = torch.as_tensor(np.asarray(control_points, dtype=np.float32), device=device)
+    if static.ndim != 3 or static.shape[1:] != (4, 3) or not torch.isfinite(static).all():
+        raise Doodle4DError("Stage II animates a sketch of shape (N, 4, 3) with finite control points.")
+    with torch.random.fork_rng(devices=[]):  # the MLP's initial weights, without touching global state
+        torch.manual_seed(seed)
+        field_ = MotionField(static, settings).to(device)
+    optimizer = torch.optim.Adam(field_.parameters(), lr=settings.lr)
+    generator = torch.Generator().manual_seed(int(seed))
+    cameras = canonical_cameras(MOTION_VIEWS, settings.camera).to(device)
+    k = settings.num_frames
+    s = settings.camera
+
+    first = 0
+    if checkpoint is not None and Path(checkpoint).exists():
+        state = load_checkpoint(checkpoint, STAGE)
+        if state["seed"] != seed or tuple(state["static"].shape) != tuple(static.shape):
+            raise Doodle4DError(
+                f"The checkpoint {checkpoint} belongs to another run (sketch or seed differ); "
+                "delete it or pick another output folder."
+            )
+        field_.load_state_dict(state["field"])
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        first = int(state["iteration"])
+
+    def save(iteration: int) -> None:
+        if checkpoint is not None:
+            save_checkpoint(
+                checkpoint,
+                {
+                    "stage": STAGE,
+                    "iteration": iteration,
+                    "seed": seed,
+                    "static": static.cpu(),
+                    "field": field_.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "generator": generator.get_state(),
+                },
+            )
+
+    total = settings.iterations
+    last_loss = float("nan")
+    for iteration in range(first, total):
+        if cancel is not None and cancel.cancelled:
+            save(iteration)
+            frames = field_.frames(
+                k,
+                alpha_schedule(iteration - 1, total, settings.beta),
+                local_schedule(iteration - 1, total, settings.local_start),
+            )
+            return Stage2Result(frames.detach().cpu().numpy(), iteration, True, last_loss)
+        alpha = alpha_schedule(iteration, total, settings.beta)
+        local = local_schedule(iteration, total, settings.local_start)
+        displacement = field_.displacement(k, alpha, local)  # (K, N, 4, 3)
+        frames = static + displacement
+        images = render(frames, cameras, settings.raster).rgb()  # (2·K, 3, H, W), view-major
+        videos = images.view(len(MOTION_VIEWS), k, 3, s.height, s.width)
+        guided = guidance(videos, list(MOTION_VIEWS), step=iteration, total=total, generator=generator)
+        smooth = smoothness_loss(displacement, settings.loop)
+        loss = guided.loss + settings.lambda_smooth * smooth
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        last_loss = float(loss.detach())
+        done = iteration + 1
+        if progress is not None:
+            preview = done % settings.preview_every == 0 or done == total
+            progress(
+                Progress(
+                    stage=STAGE,
+                    iteration=done,
+                    total=total,
+                    loss=last_loss,
+                    terms={
+                        **guided.terms,
+                        "smooth": float(smooth.detach()),
+                        "alpha": alpha,
+                        "local": local,
+                    },
+                    control_points=frames.detach().cpu().numpy() if preview else None,
+                )
+            )
+        if done % settings.checkpoint_every == 0 and done < total:
+            save(done)
+    with torch.no_grad():
+        final = field_.frames(
+            k,
+            alpha_schedule(total - 1, total, settings.beta),
+            local_schedule(total - 1, total, settings.local_start),
+        )
+    if checkpoint is not None:
+        Path(checkpoint).unlink(missing_ok=True)
+    return Stage2Result(final.cpu().numpy(), total, False, last_loss)

@@ -1,0 +1,192 @@
+"""Stage II: recombination (eq. 6-9), motion recovery through the projections, and the tiny
+text-to-video model end to end (smoothness, cancel, resume, seeds)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from core.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
+from core.errors import Doodle4DError
+from core.guidance.video import VideoSDSettings, VideoSDSGuidance
+from core.guidance.video_targets import VideoTargetGuidance
+from core.job import CancelToken, Progress
+from core.raster import RasterSettings, render
+from core.sketch import SketchDocument
+from core.stage2 import (
+    MotionField,
+    Stage2Settings,
+    alpha_schedule,
+    axis_angle_matrix,
+    recombine,
+    run_stage2,
+    smoothness_loss,
+)
+
+
+def test_recombination_is_eq_6_to_9():
+    """Front plane (x, z), side plane (y, z): Δx from the front, Δy from the side, Δz averaged."""
+    gen = torch.Generator().manual_seed(0)
+    front = torch.randn(5, 16, 4, 2, generator=gen, dtype=torch.float64)
+    side = torch.randn(5, 16, 4, 2, generator=gen, dtype=torch.float64)
+    out = recombine(front, side)
+    assert out.shape == (5, 16, 4, 3)
+    assert torch.equal(out[..., 0], front[..., 0])
+    assert torch.equal(out[..., 1], side[..., 0])
+    assert torch.equal(out[..., 2], (front[..., 1] + side[..., 1]) / 2)
+    # The paper's flat indexing: v[2(4i + j)] and v[2(4i + j) + 1] of the flattened views.
+    v_front, v_side = front.reshape(5, -1), side.reshape(5, -1)
+    i, j = 7, 2
+    assert out[3, i, j, 0] == v_front[3, 2 * (4 * i + j)]
+    assert out[3, i, j, 1] == v_side[3, 2 * (4 * i + j)]
+    assert out[3, i, j, 2] == (v_front[3, 2 * (4 * i + j) + 1] + v_side[3, 2 * (4 * i + j) + 1]) / 2
+
+
+def test_rotation_and_field_start_at_rest():
+    r = axis_angle_matrix(torch.tensor([[0.0, 0.0, math.pi / 2]]))[0]
+    assert torch.allclose(r @ torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
+    assert torch.allclose(axis_angle_matrix(torch.zeros(1, 3))[0], torch.eye(3))
+    static = torch.rand(3, 4, 3)
+    field = MotionField(static, Stage2Settings())
+    assert torch.allclose(field.frames(24), static.expand(24, -1, -1, -1))  # Δp = 0 at the start
+
+
+def test_smoothness_and_alpha():
+    still = torch.ones(6, 2, 4, 3)
+    assert float(smoothness_loss(still)) == 0
+    ramp = torch.arange(6.0).view(6, 1, 1, 1).expand(6, 2, 4, 3)
+    assert float(smoothness_loss(ramp)) == 5 * 2 * 4 * 3  # five unit steps per coordinate
+    assert float(smoothness_loss(ramp, loop=True)) == (5 + 25) * 2 * 4 * 3
+    assert 0 < alpha_schedule(0, 100, 5.0) < alpha_schedule(50, 100, 5.0) < alpha_schedule(99, 100, 5.0) < 1
+
+
+def sketch(n: int = 8, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    start = (torch.rand(n, 3, generator=gen) * 2 - 1) * 0.25
+    steps = torch.randn(n, 3, 3, generator=gen) * 0.06
+    return torch.cat([start[:, None], start[:, None] + steps.cumsum(1)], 1)  # (N, 4, 3)
+
+
+@pytest.mark.parametrize(
+    "axis, angle",
+    [((0.0, 0.0, 1.0), math.pi / 2), ((1.0, 0.0, 0.0), math.pi)],
+    ids=["turn-90-about-vertical", "flip-180-about-horizontal"],
+)
+def test_motion_recovery_through_front_and_side_videos(axis, angle):
+    """A known 3D motion, seen only as front and side videos, is recovered in 3D."""
+    frames, size = 24, 64
+    static = sketch()
+    centre = static.reshape(-1, 3).mean(0)
+    rotation = axis_angle_matrix(torch.linspace(0, angle, frames)[:, None] * torch.tensor(axis))
+    truth = torch.einsum("kij,npj->knpi", rotation, static - centre) + centre  # (K, N, 4, 3)
+    camera = CameraSettings(width=size, height=size)
+    raster = RasterSettings(stroke_width=8.0)
+    videos = render(truth, canonical_cameras(MOTION_VIEWS, camera), raster).image.view(2, frames, size, size)
+    guidance = VideoTargetGuidance({"front": videos[0], "right": videos[1]}, blur_start=0.1)
+    settings = Stage2Settings(
+        iterations=1000,
+        lr=3e-3,
+        num_frames=frames,
+        lambda_smooth=0.0,
+        local_start=0.75,
+        camera=camera,
+        raster=raster,
+        preview_every=1000,
+    )
+    result = run_stage2(guidance, static, settings, seed=0)
+    extent = float((static.reshape(-1, 3).amax(0) - static.reshape(-1, 3).amin(0)).norm())
+    error = (torch.tensor(result.frames) - truth).norm(dim=-1).mean((1, 2)) / extent  # (K,)
+    assert float(error.mean()) < 0.03, error
+    assert float(error.max()) < 0.05, error
+
+
+ITERATIONS = 6
+
+
+@pytest.fixture(scope="module")
+def video_guidance(tiny_t2v_eps):
+    return VideoSDSGuidance(
+        VideoSDSettings(model=str(tiny_t2v_eps), resolution=64, device="cpu", num_frames=8),
+        "a horse galloping",
+    )
+
+
+def tiny_settings(**changes) -> Stage2Settings:
+    base = dict(
+        iterations=ITERATIONS,
+        lr=1e-2,
+        num_frames=8,
+        preview_every=2,
+        checkpoint_every=3,
+        local_start=0.0,
+        camera=CameraSettings(width=64, height=64),
+    )
+    base.update(changes)
+    return Stage2Settings(**base)
+
+
+def test_end_to_end_with_tiny_video_model(video_guidance):
+    static = sketch(6)
+    events: list[Progress] = []
+    result = run_stage2(video_guidance, static, tiny_settings(), seed=1, progress=events.append)
+    assert result.frames.shape == (8, 6, 4, 3) and np.isfinite(result.frames).all()
+    assert [e.iteration for e in events] == list(range(1, ITERATIONS + 1))
+    assert {"video_sds", "t", "smooth", "alpha"} <= set(events[0].terms)
+    assert [e.iteration for e in events if e.control_points is not None] == [2, 4, 6]
+    assert events[-1].control_points.shape == (8, 6, 4, 3)
+    assert np.abs(result.frames - static.numpy()).max() > 0  # it moved
+    doc = result.document(SketchDocument(static.numpy(), prompt="a horse"), "galloping", {}, 8.0)
+    assert doc.num_frames == 8 and doc.motion_prompt == "galloping"
+
+
+def test_smoothness_term_lowers_frame_to_frame_change(video_guidance):
+    static = sketch(6)
+    rough = run_stage2(video_guidance, static, tiny_settings(lambda_smooth=0.0), seed=2)
+    smooth = run_stage2(video_guidance, static, tiny_settings(lambda_smooth=1e4), seed=2)
+
+    def jitter(frames: np.ndarray) -> float:
+        return float(((frames[1:] - frames[:-1]) ** 2).sum())
+
+    assert jitter(smooth.frames) < jitter(rough.frames)
+
+
+def test_seeds_cancel_and_resume(video_guidance, tmp_path):
+    static = sketch(6)
+    full = run_stage2(video_guidance, static, tiny_settings(), seed=3)
+    again = run_stage2(video_guidance, static, tiny_settings(), seed=3)
+    other = run_stage2(video_guidance, static, tiny_settings(), seed=4)
+    assert np.array_equal(full.frames, again.frames)
+    assert not np.allclose(full.frames, other.frames)
+    token = CancelToken()
+    ckpt = tmp_path / "stage2.ckpt"
+
+    def cancel_at_two(event: Progress) -> None:
+        if event.iteration == 2:
+            token.cancel()
+
+    part = run_stage2(
+        video_guidance, static, tiny_settings(), seed=3, progress=cancel_at_two, cancel=token, checkpoint=ckpt
+    )
+    assert part.cancelled and part.iterations_done == 2 and np.isfinite(part.frames).all()
+    resumed = run_stage2(video_guidance, static, tiny_settings(), seed=3, checkpoint=ckpt)
+    assert np.array_equal(resumed.frames, full.frames)
+    assert not ckpt.exists()
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [({"iterations": 0}, "iterations"), ({"num_frames": 1}, "2 frames"), ({"lr": -1.0}, "learning rate")],
+)
+def test_bad_settings(change, message):
+    guidance = VideoTargetGuidance({"front": torch.ones(8, 8, 8), "right": torch.ones(8, 8, 8)})
+    with pytest.raises(Doodle4DError, match=message):
+        run_stage2(guidance, sketch(2), tiny_settings(**change))
+
+
+def test_bad_sketch_is_refused():
+    guidance = VideoTargetGuidance({"front": torch.ones(8, 8, 8), "right": torch.ones(8, 8, 8)})
+    with pytest.raises(Doodle4DError, match="shape"):
+        run_stage2(guidance, np.zeros((2, 3, 3)), tiny_settings())

@@ -1,0 +1,330 @@
+"""Video SDS on a text-to-video model, checked by hand on a tiny random ModelScope-style model."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import huggingface_hub.constants
+import pytest
+import torch
+from diffusers import DDPMScheduler
+
+from core.errors import Doodle4DError
+from core.guidance import Guidance
+from core.guidance.video import (
+    VideoSDComponents,
+    VideoSDSettings,
+    VideoSDSGuidance,
+    load_video_components,
+)
+from tests.tiny_models import IMAGE_SIZE
+from tests.tiny_video_model import save_tiny_t2v
+
+CPU = torch.device("cpu")
+VIEWS = ["front", "right"]
+FRAMES = 4
+PROMPT = "a horse galloping"
+
+
+@pytest.fixture(scope="module")
+def tiny_t2v_v(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same architecture with a v-prediction scheduler config."""
+    return save_tiny_t2v(tmp_path_factory.mktemp("tiny-t2v") / "v", seed=1, prediction_type="v_prediction")
+
+
+@pytest.fixture(scope="module")
+def eps_components(tiny_t2v_eps: Path) -> VideoSDComponents:
+    return load_video_components(str(tiny_t2v_eps), CPU, torch.float32)
+
+
+@pytest.fixture(scope="module")
+def v_components(tiny_t2v_v: Path) -> VideoSDComponents:
+    return load_video_components(str(tiny_t2v_v), CPU, torch.float32)
+
+
+@pytest.fixture(params=["epsilon", "v_prediction"])
+def components(request: pytest.FixtureRequest) -> VideoSDComponents:
+    name = "eps_components" if request.param == "epsilon" else "v_components"
+    return request.getfixturevalue(name)
+
+
+def tiny_settings(**overrides) -> VideoSDSettings:
+    return VideoSDSettings(**{"resolution": IMAGE_SIZE, "device": "cpu", "num_frames": FRAMES, **overrides})
+
+
+def random_videos(n: int = len(VIEWS), frames: int = FRAMES, size: int = 48, seed: int = 0) -> torch.Tensor:
+    """(n, frames, 3, size, size) in [0, 1]; 48 px so the resize to the 64 px resolution is exercised."""
+    return torch.rand(n, frames, 3, size, size, generator=torch.Generator().manual_seed(seed))
+
+
+def random_latents(seed: int, n: int = len(VIEWS), frames: int = FRAMES) -> torch.Tensor:
+    return torch.randn(n, 4, frames, 8, 8, generator=torch.Generator().manual_seed(seed))  # (V, 4, K, h, w)
+
+
+def scaled_linear_alphas_cumprod() -> torch.Tensor:
+    """ᾱ of ModelScope's scaled_linear betas, from the formula, not the loaded scheduler: (1000,)."""
+    betas = torch.linspace(0.00085**0.5, 0.012**0.5, 1000, dtype=torch.float64) ** 2
+    return torch.cumprod(1 - betas, 0).float()
+
+
+def hand_embedding(c: VideoSDComponents, text: str) -> torch.Tensor:
+    ids = c.tokenizer(
+        text, padding="max_length", max_length=c.tokenizer.model_max_length, return_tensors="pt"
+    )
+    with torch.no_grad():
+        return c.text_encoder(ids.input_ids)[0]  # (1, L, D)
+
+
+def hand_eps(c: VideoSDComponents, x_t: torch.Tensor, t: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """One UNet3D branch for one view at a time, converted to ε by hand."""
+    outs = []
+    for i in range(x_t.shape[0]):
+        with torch.no_grad():
+            outs.append(c.unet(x_t[i : i + 1], t[i : i + 1], encoder_hidden_states=text).sample)
+    out = torch.cat(outs)
+    if c.scheduler.config.prediction_type == "epsilon":
+        return out
+    alpha_bar = scaled_linear_alphas_cumprod()[t].view(-1, 1, 1, 1, 1)
+    return alpha_bar.sqrt() * out + (1 - alpha_bar).sqrt() * x_t  # ε = sqrt(ᾱ) v + sqrt(1-ᾱ) x_t
+
+
+def hand_sds(c: VideoSDComponents, latents, t, noise, scale: float) -> tuple[torch.Tensor, ...]:
+    """w(t) (ε̂_cfg - ε) and both branches, each step written out."""
+    alpha_bar = scaled_linear_alphas_cumprod()[t].view(-1, 1, 1, 1, 1)  # (V, 1, 1, 1, 1)
+    x_t = alpha_bar.sqrt() * latents + (1 - alpha_bar).sqrt() * noise
+    eps_cond = hand_eps(c, x_t, t, hand_embedding(c, PROMPT))
+    eps_uncond = hand_eps(c, x_t, t, hand_embedding(c, ""))
+    eps_cfg = eps_uncond + scale * (eps_cond - eps_uncond)
+    return (1 - alpha_bar) * (eps_cfg - noise), eps_cond, eps_uncond
+
+
+# --- the video SDS gradient ------------------------------------------------------------------------
+
+
+def test_latent_gradient_is_w_times_cfg_residual(components: VideoSDComponents):
+    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=components)
+    latents = guidance.encode_frames(random_videos()).detach().requires_grad_()  # (2, 4, 4, 8, 8)
+    t = torch.tensor([60, 900])
+    noise = random_latents(1)
+
+    loss = guidance.sds_loss(latents, t, noise)
+    loss.backward()
+
+    expected, eps_cond, eps_uncond = hand_sds(components, latents.detach(), t, noise, scale=30.0)
+    assert (eps_cond - eps_uncond).abs().max() > 1e-3, "the prompt must matter, or CFG is untested"
+    assert expected.abs().max() > 1e-2
+    # ∂L/∂z = g / V, the documented scale.
+    torch.testing.assert_close(latents.grad * len(VIEWS), expected, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(loss, 0.5 * expected.pow(2).sum() / len(VIEWS), atol=1e-4, rtol=1e-5)
+
+    grad, eps_hat = guidance.sds_grad(latents.detach(), t, noise)
+    torch.testing.assert_close(grad, expected, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(eps_hat, eps_uncond + 30.0 * (eps_cond - eps_uncond), atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.0])
+def test_cfg_scale_one_is_conditional_and_zero_unconditional(eps_components: VideoSDComponents, scale: float):
+    guidance = VideoSDSGuidance(tiny_settings(guidance_scale=scale), PROMPT, components=eps_components)
+    latents, noise, t = random_latents(2), random_latents(3), torch.tensor([100, 600])
+    _, eps_hat = guidance.sds_grad(latents, t, noise)
+    _, eps_cond, eps_uncond = hand_sds(eps_components, latents, t, noise, scale=scale)
+    torch.testing.assert_close(eps_hat, eps_cond if scale == 1.0 else eps_uncond, atol=1e-5, rtol=1e-4)
+
+
+def test_frames_are_encoded_one_by_one_into_the_unet3d_layout(eps_components: VideoSDComponents):
+    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
+    videos = random_videos(size=IMAGE_SIZE)
+    latents = guidance.encode_frames(videos)
+    assert latents.shape == (2, 4, FRAMES, 8, 8) and latents.dtype == torch.float32
+    scaling = eps_components.vae.config.scaling_factor
+    with torch.no_grad():
+        for view, frame in [(0, 0), (1, 2), (1, 3)]:
+            alone = eps_components.vae.encode(2 * videos[view, frame : frame + 1] - 1).latent_dist.mean
+            torch.testing.assert_close(latents[view, :, frame], alone[0] * scaling, atol=1e-5, rtol=1e-5)
+
+
+def test_frame_gradient_is_the_vae_pullback_of_the_sds_gradient(components: VideoSDComponents):
+    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=components)
+    videos = random_videos().requires_grad_()
+    out = guidance(videos, VIEWS, step=3, total=10, generator=torch.Generator().manual_seed(7))
+    out.loss.backward()
+
+    assert out.loss.dtype == torch.float32 and out.loss.ndim == 0
+    assert torch.isfinite(videos.grad).all()
+    per_frame = videos.grad.abs().sum(dim=(2, 3, 4))  # (V, K)
+    assert (per_frame > 0).all(), "every frame of every view must receive a gradient"
+
+    # Redo it by hand with the same draw (t first, then ε, from the same seed).
+    again = random_videos().requires_grad_()
+    latents = guidance.encode_frames(again)
+    t, noise = guidance.draw(latents.shape, torch.Generator().manual_seed(7))
+    grad, *_ = hand_sds(components, latents.detach(), t, noise, scale=30.0)
+    (expected,) = torch.autograd.grad(latents, again, grad_outputs=grad / len(VIEWS))
+    torch.testing.assert_close(videos.grad, expected, atol=1e-6, rtol=1e-4)
+    assert out.terms["t"] == pytest.approx(t.float().mean().item() / 1000)
+    assert out.terms["video_sds"] == pytest.approx(out.loss.item())
+
+
+def test_views_one_at_a_time_and_memory_knobs_give_the_same_gradients(tiny_t2v_eps: Path):
+    def run(**knobs) -> tuple[torch.Tensor, torch.Tensor]:
+        # Fresh components: slicing and checkpointing are switched on the shared VAE.
+        c = load_video_components(str(tiny_t2v_eps), CPU, torch.float32)
+        guidance = VideoSDSGuidance(tiny_settings(**knobs), PROMPT, components=c)
+        assert c.vae.use_slicing == knobs.get("enable_vae_slicing", False)
+        assert c.vae.encoder.gradient_checkpointing == knobs.get("gradient_checkpointing", False)
+        videos = random_videos().requires_grad_()
+        out = guidance(videos, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(8))
+        out.loss.backward()
+        return out.loss.detach(), videos.grad
+
+    loss, grad = run()
+    for knobs in ({"batch_views": False}, {"enable_vae_slicing": True, "gradient_checkpointing": True}):
+        other_loss, other_grad = run(**knobs)
+        torch.testing.assert_close(other_loss, loss, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(other_grad, grad, atol=1e-6, rtol=1e-4)
+
+
+# --- schedule, determinism, interface --------------------------------------------------------------
+
+
+def test_timesteps_cover_the_fixed_range(eps_components: VideoSDComponents):
+    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
+    t, noise = guidance.draw(torch.Size([4000, 4, 1, 1, 1]), torch.Generator().manual_seed(10))
+    assert t.shape == (4000,) and noise.shape == (4000, 4, 1, 1, 1)
+    assert t.min() == 50 and t.max() == 950
+
+
+def test_same_seed_same_loss_other_seed_other_loss(v_components: VideoSDComponents):
+    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=v_components)
+    videos = random_videos(frames=3)  # any frame count, not only num_frames
+
+    def loss(seed: int) -> float:
+        return guidance(
+            videos, VIEWS, step=5, total=10, generator=torch.Generator().manual_seed(seed)
+        ).loss.item()
+
+    assert loss(11) == loss(11)
+    assert loss(11) != loss(12)
+
+
+def test_prompts_are_encoded_once_at_construction(eps_components: VideoSDComponents):
+    encoded: list[torch.Tensor] = []
+    hook = eps_components.text_encoder.register_forward_hook(lambda m, args, out: encoded.append(args[0]))
+    try:
+        guidance = VideoSDSGuidance(
+            tiny_settings(negative_prompt="static"), PROMPT, components=eps_components
+        )
+        guidance(random_videos(frames=2), VIEWS, step=0, total=2)
+        guidance(random_videos(frames=2), VIEWS, step=1, total=2)
+    finally:
+        hook.remove()
+    tokenizer = eps_components.tokenizer
+    assert [tokenizer.decode(ids[0], skip_special_tokens=True) for ids in encoded] == [PROMPT, "static"]
+
+
+def test_implements_the_guidance_protocol_and_settings_are_json(eps_components: VideoSDComponents):
+    assert isinstance(VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components), Guidance)
+    settings = VideoSDSettings()
+    assert VideoSDSettings(**json.loads(json.dumps(asdict(settings)))) == settings
+    assert (settings.model, settings.guidance_scale, settings.num_frames, settings.resolution) == (
+        "ali-vilab/text-to-video-ms-1.7b",
+        30.0,
+        24,
+        256,
+    )
+    assert (settings.t_min, settings.t_max, settings.batch_views) == (0.05, 0.95, True)
+
+
+def test_wrong_shapes_are_refused(eps_components: VideoSDComponents):
+    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
+    with pytest.raises(ValueError, match=r"\(V, K, 3, H, W\)"):
+        guidance(random_videos()[:, 0], VIEWS, step=0, total=1)
+    with pytest.raises(ValueError, match="view names"):
+        guidance(random_videos(), ["front"], step=0, total=1)
+
+
+# --- loading ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "fixture, prediction_type", [("tiny_t2v_eps", "epsilon"), ("tiny_t2v_v", "v_prediction")]
+)
+def test_loading_a_local_diffusers_folder(request, fixture: str, prediction_type: str):
+    folder: Path = request.getfixturevalue(fixture)
+    assert json.loads((folder / "model_index.json").read_text())["_class_name"] == "TextToVideoSDPipeline"
+    c = load_video_components(str(folder), CPU, torch.float32)
+    assert isinstance(c.scheduler, DDPMScheduler)
+    assert c.scheduler.config.prediction_type == prediction_type
+    torch.testing.assert_close(c.scheduler.alphas_cumprod, scaled_linear_alphas_cumprod())
+    for module in (c.unet, c.vae, c.text_encoder):
+        assert not module.training
+        assert not any(p.requires_grad for p in module.parameters())
+
+
+def test_settings_route_loads_the_folder_like_a_hub_id(tiny_t2v_eps: Path, eps_components: VideoSDComponents):
+    loaded = VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps)), PROMPT)
+    given = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
+    assert loaded.device == CPU and loaded.dtype == torch.float32
+    videos = random_videos()
+    losses = [
+        g(videos, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(13)).loss
+        for g in (loaded, given)
+    ]
+    assert losses[0].item() == losses[1].item()
+
+
+def test_a_folder_of_bin_weights_loads_only_when_pickles_are_allowed(tmp_path: Path):
+    folder = save_tiny_t2v(tmp_path / "bin", safetensors=False)
+    assert not list(folder.glob("unet/*.safetensors")) and list(folder.glob("unet/*.bin"))
+    with pytest.raises(Doodle4DError, match=r"only pickle \(.bin\) weights for unet, vae.*allow_pickle"):
+        load_video_components(str(folder), CPU, torch.float32)
+    c = load_video_components(str(folder), CPU, torch.float32, allow_pickle=True)
+    assert c.scheduler.config.prediction_type == "epsilon"
+
+
+@pytest.fixture
+def offline(monkeypatch: pytest.MonkeyPatch) -> None:
+    # huggingface_hub reads HF_HUB_OFFLINE once, at import, into its constants module.
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+
+
+def test_unknown_hub_id_offline_says_how_to_get_it(offline):
+    with pytest.raises(
+        Doodle4DError, match=r"could not be fetched.*hf download nobody/no-such-video-model.*local"
+    ):
+        load_video_components("nobody/no-such-video-model", CPU, torch.float32)
+
+
+def test_user_errors_say_what_to_do(tmp_path: Path, tiny_sd_eps: Path, eps_components: VideoSDComponents):
+    with pytest.raises(Doodle4DError, match="No text-to-video model"):
+        load_video_components("  ", CPU, torch.float32)
+    with pytest.raises(Doodle4DError, match="does not exist"):
+        load_video_components("./models/missing", CPU, torch.float32)
+    with pytest.raises(Doodle4DError, match="does not exist"):
+        load_video_components(str(tmp_path / "missing" / "t2v"), CPU, torch.float32)
+
+    (tmp_path / "notes.txt").write_text("not a model")
+    with pytest.raises(Doodle4DError, match="not a diffusers text-to-video folder.*unet/config.json"):
+        load_video_components(str(tmp_path), CPU, torch.float32)
+    single = tmp_path / "text-to-video.safetensors"
+    single.write_bytes(b"\x00" * 64)
+    with pytest.raises(Doodle4DError, match="single file.*diffusers folders.*hf download"):
+        load_video_components(str(single), CPU, torch.float32)
+    with pytest.raises(Doodle4DError, match="not a text-to-video model.*UNet2DConditionModel"):
+        load_video_components(str(tiny_sd_eps), CPU, torch.float32)
+
+    with pytest.raises(Doodle4DError, match="motion prompt is empty"):
+        VideoSDSGuidance(tiny_settings(), "  ", components=eps_components)
+    with pytest.raises(Doodle4DError, match="timestep range"):
+        VideoSDSGuidance(tiny_settings(t_min=0.95), PROMPT, components=eps_components)
+    with pytest.raises(Doodle4DError, match="timestep range"):
+        VideoSDSGuidance(tiny_settings(t_max=1.5), PROMPT, components=eps_components)
+    with pytest.raises(Doodle4DError, match="guidance scale is negative"):
+        VideoSDSGuidance(tiny_settings(guidance_scale=-1.0), PROMPT, components=eps_components)
+    with pytest.raises(Doodle4DError, match="cannot show motion"):
+        VideoSDSGuidance(tiny_settings(num_frames=1), PROMPT, components=eps_components)
+    with pytest.raises(Doodle4DError, match="multiple of 8"):
+        VideoSDSGuidance(tiny_settings(resolution=60), PROMPT, components=eps_components)
