@@ -22,6 +22,7 @@ from .job import CancelToken, ProgressCallback
 from .raster import RasterSettings, depth_cue_rgb, render
 from .sketch import SketchDocument
 from .stage1 import Stage1Settings, run_stage1
+from .stage2 import Stage2Settings, run_stage2
 
 PREVIEW_VIEWS = ("front", "left", "right", "back")
 
@@ -91,6 +92,91 @@ def generate(
     settings["device"] = str(device)
     document = result.document(request.prompt, request.seed, settings)
     return document, result.cancelled
+
+
+@dataclass
+class AnimateRequest:
+    """Stage II for an existing sketch: ``motion_prompt`` under the ``video_model`` prior."""
+
+    motion_prompt: str = ""
+    seed: int = 0
+    device: str = "auto"
+    video_model: str = ""
+    stage2: Stage2Settings = field(default_factory=Stage2Settings)
+
+
+def animate(
+    document: SketchDocument,
+    request: AnimateRequest,
+    *,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    checkpoint: str | Path | None = None,
+    guidance: Guidance | None = None,
+) -> tuple[SketchDocument, bool]:
+    """Run Stage II on ``document``'s strokes; returns the animated document and whether it was
+    cancelled (then the frames are those reached so far)."""
+    device = resolve_device(request.device)
+    if guidance is None:
+        guidance = build_video_guidance(request, device)
+    result = run_stage2(
+        guidance,
+        document.control_points,
+        request.stage2,
+        seed=request.seed,
+        device=device,
+        progress=progress,
+        cancel=cancel,
+        checkpoint=checkpoint,
+    )
+    settings = {**to_dict(request), "device": str(device)}
+    return result.document(document, request.motion_prompt, settings, request.stage2.fps), result.cancelled
+
+
+def build_video_guidance(request: AnimateRequest, device: torch.device) -> Guidance:
+    from .guidance.video import DEFAULT_VIDEO_MODEL, VideoSDSettings, VideoSDSGuidance
+
+    settings = VideoSDSettings(
+        model=request.video_model or DEFAULT_VIDEO_MODEL,
+        device=str(device),
+        num_frames=request.stage2.num_frames,
+        resolution=request.stage2.camera.height,
+    )
+    return VideoSDSGuidance(settings, request.motion_prompt)
+
+
+def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 256) -> list[Path]:
+    """``motion_front.gif`` and ``motion_side.gif``: the frames seen from the front and the right,
+    strokes depth-coloured, one GIF frame per animation frame at the document's fps."""
+    if document.frames is None:
+        raise Doodle4DError("This sketch has no motion to write as GIFs; animate it first.")
+    from .cameras import MOTION_VIEWS
+
+    camera = CameraSettings(**{**to_dict(_camera_of(document)), "width": size, "height": size})
+    frames = torch.tensor(document.frames, dtype=torch.float32)  # (K, N, 4, 3)
+    out = render(
+        frames, canonical_cameras(MOTION_VIEWS, camera), RasterSettings(stroke_width=3.0), with_depth=True
+    )
+    rgb = depth_cue_rgb(out).view(len(MOTION_VIEWS), len(frames), 3, size, size)
+    written = []
+    for view, name in zip(rgb, ("motion_front.gif", "motion_side.gif"), strict=True):
+        pictures = [
+            Image.fromarray((f.permute(1, 2, 0).clamp(0, 1).numpy() * 255).round().astype(np.uint8))
+            for f in view
+        ]
+        path = Path(folder) / name
+        partial = path.with_name(path.name + ".partial")
+        pictures[0].save(
+            partial,
+            format="GIF",
+            save_all=True,
+            append_images=pictures[1:],
+            duration=round(1000 / document.fps),
+            loop=0,
+        )
+        partial.replace(path)
+        written.append(path)
+    return written
 
 
 def write_views_png(document: SketchDocument, path: str | Path, size: int = 256) -> Path:

@@ -91,3 +91,54 @@ def load_checkpoint(path: str | os.PathLike[str], stage: str) -> dict[str, Any]:
     if not isinstance(state, dict) or state.get("stage") != stage:
         raise Doodle4DError(f"The checkpoint {path} is not a {stage} checkpoint; delete it to start over.")
     return state
+
+
+def restore_run(
+    path: str | os.PathLike[str] | None,
+    stage: str,
+    seed: int,
+    fingerprint: tuple[int, ...],
+    optimizer: torch.optim.Optimizer,
+    generator: torch.Generator,
+) -> dict[str, Any] | None:
+    """Load a run's checkpoint if there is one: restore the optimizer and the generator and return
+    the state (with its ``iteration`` and the stage's own entries), or None to start afresh.
+    ``fingerprint`` (e.g. the sketch's shape) and ``seed`` must match the run that saved it."""
+    if path is None or not Path(path).exists():
+        return None
+    state = load_checkpoint(path, stage)
+    if state.get("seed") != seed or tuple(state.get("fingerprint", ())) != tuple(fingerprint):
+        raise Doodle4DError(
+            f"The checkpoint {path} belongs to another run (sketch or seed differ); "
+            "delete it or pick another output folder."
+        )
+    optimizer.load_state_dict(state["optimizer"])
+    generator.set_state(state["generator"])
+    return state
+
+
+def store_run(
+    path: str | os.PathLike[str] | None,
+    stage: str,
+    iteration: int,
+    seed: int,
+    fingerprint: tuple[int, ...],
+    optimizer: torch.optim.Optimizer,
+    generator: torch.Generator,
+    **payload: Any,
+) -> None:
+    """Save what :func:`restore_run` needs, plus the stage's own ``payload`` (its parameters)."""
+    if path is None:
+        return
+    save_checkpoint(
+        path,
+        {
+            "stage": stage,
+            "iteration": iteration,
+            "seed": seed,
+            "fingerprint": list(fingerprint),
+            "optimizer": optimizer.state_dict(),
+            "generator": generator.get_state(),
+            **payload,
+        },
+    )

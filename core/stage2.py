@@ -29,7 +29,7 @@ from torch import nn
 from .cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, CameraSettings, canonical_cameras
 from .errors import Doodle4DError
 from .guidance.base import Guidance
-from .job import CancelToken, Progress, ProgressCallback, load_checkpoint, save_checkpoint
+from .job import CancelToken, Progress, ProgressCallback, restore_run, store_run
 from .raster import RasterSettings, render
 from .sketch import SketchDocument
 
@@ -210,7 +210,7 @@ class Stage2Result:
             prompt=static.prompt,
             motion_prompt=motion_prompt,
             seed=static.seed,
-            settings={**static.settings, "stage2": settings},
+            settings={**static.settings, "motion": settings},
         )
 
 
@@ -246,33 +246,17 @@ def run_stage2(
     k = settings.num_frames
     s = settings.camera
 
+    fingerprint = tuple(static.shape)
+    state = restore_run(checkpoint, STAGE, seed, fingerprint, optimizer, generator)
     first = 0
-    if checkpoint is not None and Path(checkpoint).exists():
-        state = load_checkpoint(checkpoint, STAGE)
-        if state["seed"] != seed or tuple(state["static"].shape) != tuple(static.shape):
-            raise Doodle4DError(
-                f"The checkpoint {checkpoint} belongs to another run (sketch or seed differ); "
-                "delete it or pick another output folder."
-            )
+    if state is not None:
         field_.load_state_dict(state["field"])
-        optimizer.load_state_dict(state["optimizer"])
-        generator.set_state(state["generator"])
         first = int(state["iteration"])
 
     def save(iteration: int) -> None:
-        if checkpoint is not None:
-            save_checkpoint(
-                checkpoint,
-                {
-                    "stage": STAGE,
-                    "iteration": iteration,
-                    "seed": seed,
-                    "static": static.cpu(),
-                    "field": field_.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "generator": generator.get_state(),
-                },
-            )
+        store_run(
+            checkpoint, STAGE, iteration, seed, fingerprint, optimizer, generator, field=field_.state_dict()
+        )
 
     total = settings.iterations
     last_loss = float("nan")

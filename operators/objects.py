@@ -72,3 +72,63 @@ def stored_document(obj: bpy.types.Object) -> dict | None:
     """The sketch document stored on an object, parsed, or None."""
     text = obj.get(DOCUMENT_PROPERTY)
     return json.loads(text) if text else None
+
+
+def _point_values(stroke: Sequence[Sequence[float]]) -> list[dict[str, list[float]]]:
+    """co and handles of a stroke's two spline points, as :func:`build_curve_object` sets them."""
+    p0, p1, p2, p3 = ([float(c) for c in p] for p in stroke)
+    return [
+        {"co": p0, "handle_left": [2 * a - b for a, b in zip(p0, p1, strict=True)], "handle_right": p1},
+        {"co": p3, "handle_left": p2, "handle_right": [2 * a - b for a, b in zip(p3, p2, strict=True)]},
+    ]
+
+
+def bake_curve_frames(
+    obj: bpy.types.Object,
+    frames: Sequence[Sequence[Sequence[Sequence[float]]]],
+    start_frame: int = 1,
+    frame_step: int = 1,
+    interpolation: str = "BEZIER",
+) -> bpy.types.Action:
+    """Keyframe every spline point's co, handle_left and handle_right for each of the K frames
+    (K, N, 4, 3), at ``start_frame + k * frame_step``.
+
+    The F-curves live in the curve data's action, in the channelbag of its slot (Blender 4.4+
+    slotted actions; ``action.fcurves`` is gone in 5.0). Re-baking replaces the F-curves it writes
+    (never duplicates keys) and leaves any other F-curve of that action alone.
+    """
+    from bpy_extras import anim_utils
+
+    curve = obj.data
+    if len(frames) == 0 or len(frames[0]) != len(curve.splines):
+        raise ValueError("the frames must hold one stroke per spline of the curve")
+    anim = curve.animation_data or curve.animation_data_create()
+    if anim.action is None:
+        anim.action = bpy.data.actions.new(f"{obj.name} Motion")
+    action = anim.action
+    if anim.action_slot is None:
+        anim.action_slot = action.slots.new(id_type="CURVE", name=curve.name)
+    channelbag = anim_utils.action_ensure_channelbag_for_slot(action, anim.action_slot)
+    times = [float(start_frame + k * frame_step) for k in range(len(frames))]
+    values = [[_point_values(stroke) for stroke in frame] for frame in frames]  # [K][N][2]{prop}
+    for i in range(len(curve.splines)):
+        for b in range(2):
+            for prop in ("co", "handle_left", "handle_right"):
+                path = f"splines[{i}].bezier_points[{b}].{prop}"
+                for axis in range(3):
+                    old = channelbag.fcurves.find(path, index=axis)
+                    if old is not None:
+                        channelbag.fcurves.remove(old)
+                    fcurve = channelbag.fcurves.new(path, index=axis)
+                    fcurve.keyframe_points.add(len(times))
+                    co = []
+                    for k, time in enumerate(times):
+                        co += [time, values[k][i][b][prop][axis]]
+                    fcurve.keyframe_points.foreach_set("co", co)
+                    for key in fcurve.keyframe_points:
+                        key.interpolation = interpolation
+                    fcurve.update()
+    scene = bpy.context.scene
+    scene.frame_start = start_frame
+    scene.frame_end = int(times[-1])
+    return action

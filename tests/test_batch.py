@@ -36,34 +36,69 @@ def inspect_blend(path: Path) -> list[dict]:
     return json.loads(line[len("RESULT ") :])
 
 
-def check_outputs(folder: Path, strokes: int, prompt: str) -> SketchDocument:
+def check_outputs(folder: Path, strokes: int, prompt: str, frames: int = 0) -> SketchDocument:
     document = SketchDocument.load(folder / "sketch.json")
+    assert document.num_frames == frames
     assert document.num_strokes == strokes and document.prompt == prompt
     assert np.isfinite(document.control_points).all()
     with Image.open(folder / "views.png") as image:
         assert image.size == (4 * 256, 256) and image.mode == "RGB"
         assert np.asarray(image).min() < 200  # there are strokes on the white
     (curve,) = inspect_blend(folder / "scene.blend")
-    assert np.allclose(curve["strokes"], document.control_points, atol=1e-5)
+    # The scene opens on frame 1: the static sketch, or the animation's first frame.
+    shown = document.control_points if not frames else document.frames[0]
+    assert np.allclose(curve["strokes"], shown, atol=1e-5)
     assert curve["handle_types"] == ["FREE"] and curve["bevel_depth"] > 0
     assert SketchDocument.from_json(curve["document"]).control_points.shape == (strokes, 4, 3)
     assert not list(folder.glob("*.partial*"))
+    if frames:
+        for name in ("motion_front.gif", "motion_side.gif"):
+            with Image.open(folder / name) as gif:
+                assert gif.n_frames == frames and gif.size == (256, 256)
+        # Keyframes at 1, 4, 7, ... (8 fps on a 24 fps scene) whose values are the frames.
+        step = 3
+        assert curve["frame_range"] == [1, 1 + (frames - 1) * step]
+        assert len(curve["keys"]) == strokes * 2 * 3 * 3  # 2 points × (co, 2 handles) × xyz
+        co_x = curve["keys"]["splines[1].bezier_points[1].co[0]"]
+        assert [t for t, _ in co_x] == [1 + k * step for k in range(frames)]
+        assert np.allclose([v for _, v in co_x], document.frames[:, 1, 3, 0], atol=1e-5)
+        handle = curve["keys"]["splines[0].bezier_points[0].handle_right[2]"]
+        assert np.allclose([v for _, v in handle], document.frames[:, 0, 1, 2], atol=1e-5)
+    else:
+        assert curve["keys"] == {}
     return document
 
 
-def test_batch_with_tiny_sd_from_a_prompts_file(tmp_path, tiny_sd_eps):
-    prompts = tmp_path / "prompts.txt"
-    prompts.write_text("a horse\n\n# a comment\na cat\n")
-    result = run_batch(
-        "--prompts-file", str(prompts), "--out", str(tmp_path / "out"), "--image-model", str(tiny_sd_eps),
-        "--strokes", "6", "--iters", "3", "--size", "64", "--sds-resolution", "64", cwd=tmp_path,
+def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_t2v_eps):
+    prompts = tmp_path / "prompts.jsonl"
+    prompts.write_text(
+        '{"prompt": "a horse", "motion": "a horse galloping", "seed": 3}\n\n# a comment\na cat\n'
     )
+    result = run_batch(
+        "--prompts-file", str(prompts), "--out", str(tmp_path / "out"),
+        "--image-model", str(tiny_sd_eps), "--video-model", str(tiny_t2v_eps),
+        "--strokes", "6", "--iters", "3", "--size", "64", "--sds-resolution", "64",
+        "--motion-iters", "2", "--frames", "5", "--motion-size", "64", cwd=tmp_path,
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a-cat", "a-horse"]
-    horse = check_outputs(tmp_path / "out" / "a-horse", 6, "a horse")
-    check_outputs(tmp_path / "out" / "a-cat", 6, "a cat")
+    horse = check_outputs(tmp_path / "out" / "a-horse", 6, "a horse", frames=5)
+    cat = check_outputs(tmp_path / "out" / "a-cat", 6, "a cat", frames=5)
     assert horse.settings["image_model"] == str(tiny_sd_eps)
     assert horse.settings["stage1"]["iterations"] == 3
+    assert (horse.seed, horse.motion_prompt) == (3, "a horse galloping")
+    assert (cat.seed, cat.motion_prompt) == (0, "a cat")
+    assert horse.settings["motion"]["stage2"]["num_frames"] == 5
+
+
+def test_no_motion_gives_a_static_sketch(tmp_path, tiny_sd_eps):
+    result = run_batch(
+        "--prompt", "a horse", "--no-motion", "--out", str(tmp_path / "out"),
+        "--image-model", str(tiny_sd_eps), "--strokes", "4", "--iters", "2", "--size", "64",
+        "--sds-resolution", "64", cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    check_outputs(tmp_path / "out" / "a-horse", 4, "a horse")
 
 
 def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
@@ -83,12 +118,16 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
         (["--bogus"], "unrecognized arguments"),
         ([], "give --prompt"),
         (["--prompts-file", "missing.txt"], "cannot read the prompts file"),
+        (["--prompts-file", "bad.jsonl"], "line 2 of bad.jsonl is not a prompt entry"),
         (["--prompt", "a horse", "--strokes", "0"], "--strokes must be a positive"),
         (["--prompt", "a horse", "--iters", "-1"], "--iters must be a positive"),
-        (["--prompt", "a horse", "--iters", "x"], "invalid int value"),
+        (["--prompt", "a horse", "--iters", "x"], "--iters must be a positive integer, not 'x'"),
+        (["--prompt", "a horse", "--frames", "1"], "--frames must be at least 2"),
+        (["--prompt", "a horse", "--frames", "0"], "--frames must be a positive"),
     ],
 )
 def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, args, message):
+    (tmp_path / "bad.jsonl").write_text('a horse\n{"motion": "no prompt"}\n')
     result = run_batch(*args, "--out", str(tmp_path / "out"), cwd=tmp_path)
     assert result.returncode != 0
     errors = [line for line in result.stderr.splitlines() if "error" in line]
@@ -100,7 +139,7 @@ def test_failing_prompt_is_reported_and_nothing_is_written(tmp_path):
     result = run_batch(
         "--prompt", "a horse", "--image-model", str(tmp_path / "nowhere.safetensors"),
         "--out", str(tmp_path / "out"), "--iters", "2", cwd=tmp_path,
-    )
+    )  # fmt: skip
     assert result.returncode == 1
     assert "a-horse: The model file or folder" in result.stderr
     assert "Traceback" not in result.stderr

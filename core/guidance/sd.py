@@ -332,7 +332,45 @@ def encode_prompt(
     return text_encoder(tokens.input_ids.to(device), attention_mask=mask)[0]
 
 
-class StableDiffusionGuidance:
+class FrozenPrior:
+    """What image and video SDS share: a frozen UNet, VAE and text encoder, the model's own noise
+    schedule (ᾱ_t), and the VAE's memory knobs."""
+
+    def adopt(self, components, settings, what: str, kind: str, resolution_hint: str) -> None:
+        """Take ``components`` after checking what SDS needs of them; ``what``/``kind``/
+        ``resolution_hint`` word the errors ("SDS", "a Stable Diffusion model", "use 512 ...")."""
+        prediction_type = components.scheduler.config.prediction_type
+        if prediction_type not in PREDICTION_TYPES:
+            raise Doodle4DError(
+                f"The model predicts '{prediction_type}', which {what} here does not support: use "
+                f"{kind} with epsilon or v_prediction."
+            )
+        vae_scale = 2 ** (len(components.vae.config.block_out_channels) - 1)
+        if settings.resolution % vae_scale:
+            raise Doodle4DError(
+                f"The {what} resolution {settings.resolution} is not a multiple of {vae_scale}: "
+                f"{resolution_hint}."
+            )
+        self.unet = components.unet
+        self.vae = components.vae
+        self.text_encoder = components.text_encoder
+        self.tokenizer = components.tokenizer
+        self.prediction_type = prediction_type
+        self.device = self.unet.device
+        self.dtype = self.unet.dtype
+        self.num_train_timesteps = components.scheduler.config.num_train_timesteps
+        self.alphas_cumprod = components.scheduler.alphas_cumprod.to(self.device, torch.float32)  # (T,)
+        if settings.enable_vae_slicing:
+            self.vae.enable_slicing()
+        if settings.gradient_checkpointing:
+            self.vae.enable_gradient_checkpointing()
+
+    def encode_text(self, text: str) -> torch.Tensor:
+        """CLIP hidden states of one prompt: (1, L, D)."""
+        return encode_prompt(self.tokenizer, self.text_encoder, text, self.device)
+
+
+class StableDiffusionGuidance(FrozenPrior):
     """Multi-view image SDS on a frozen Stable Diffusion model (implements ``Guidance``).
 
     One timestep is drawn *per view* (not one for the batch): the V views of a step then cover
@@ -363,39 +401,12 @@ class StableDiffusionGuidance:
                 settings.allow_pickle,
                 config=settings.single_file_config or None,
             )
-        prediction_type = components.scheduler.config.prediction_type
-        if prediction_type not in PREDICTION_TYPES:
-            raise Doodle4DError(
-                f"The model predicts '{prediction_type}', which SDS here does not support: use a "
-                "Stable Diffusion model with epsilon or v_prediction."
-            )
-        vae_scale = 2 ** (len(components.vae.config.block_out_channels) - 1)
-        if settings.resolution % vae_scale:
-            raise Doodle4DError(
-                f"The SDS resolution {settings.resolution} is not a multiple of {vae_scale}: "
-                "use 512 for SD 2.1-base or 768 for SD 2.1."
-            )
         self.settings = settings
         self.prompt = prompt
-        self.unet = components.unet
-        self.vae = components.vae
-        self.text_encoder = components.text_encoder
-        self.tokenizer = components.tokenizer
-        self.prediction_type = prediction_type
-        self.device = self.unet.device
-        self.dtype = self.unet.dtype
-        self.num_train_timesteps = components.scheduler.config.num_train_timesteps
-        self.alphas_cumprod = components.scheduler.alphas_cumprod.to(self.device, torch.float32)  # (T,)
-        if settings.enable_vae_slicing:
-            self.vae.enable_slicing()
-        if settings.gradient_checkpointing:
-            self.vae.enable_gradient_checkpointing()
+        hint = "use 512 for SD 2.1-base or 768 for SD 2.1"
+        self.adopt(components, settings, "SDS", "a Stable Diffusion model", hint)
         self._view_embeddings: dict[str, torch.Tensor] = {}
         self.negative_embedding = self.encode_text(settings.negative_prompt)  # (1, L, D)
-
-    def encode_text(self, text: str) -> torch.Tensor:
-        """CLIP hidden states of one prompt: (1, L, D)."""
-        return encode_prompt(self.tokenizer, self.text_encoder, text, self.device)
 
     def view_prompt(self, view: str) -> str:
         """y_v, e.g. "A front view of a horse"."""

@@ -60,27 +60,42 @@ class ImageTargetGuidance:
         if target.shape[-2:] != rendered.shape[-2:]:
             target = F.interpolate(target, size=rendered.shape[-2:], mode="area")
         blur = self.blur_start * rendered.shape[-2] * (1 - step / max(total, 1))
-        a, b = gaussian_blur(1 - rendered, blur), gaussian_blur(1 - target, blur)  # ink, blurred
+        # The blur is linear, so mean((G∗a − G∗b)²) = mean((G∗(a − b))²): one blur, of the
+        # difference of the inks a = 1 − rendered and b = 1 − target.
+        diff = gaussian_blur(target - rendered, blur)
         loss = rendered.new_zeros(())
         for level in range(self.levels):
-            loss = loss + self.level_gain**level * F.mse_loss(a, b)
-            if min(a.shape[-2:]) < 4:
+            loss = loss + self.level_gain**level * diff.square().mean()
+            if min(diff.shape[-2:]) < 4:
                 break
-            a, b = F.avg_pool2d(a, 2), F.avg_pool2d(b, 2)
+            diff = F.avg_pool2d(diff, 2)
         loss = self.weight * loss
         return GuidanceOutput(loss=loss, terms={"image": float(loss.detach())})
 
 
 def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Separable Gaussian blur of (B, 1, H, W) images, zero padded; identity for sigma < 0.3 px."""
+    """Separable Gaussian blur of (B, 1, H, W) images, zero padded; identity for sigma < 0.3 px.
+
+    The kernel is the normalised Gaussian truncated at 3σ, applied as a product of spectra on
+    images zero padded by the kernel radius: the same linear convolution as a direct one (not a
+    circular one), at a cost that does not grow with σ. On a CPU a direct single-channel
+    convolution was the most expensive part of a Stage I iteration, 3-4× the rasterizer.
+    """
     if sigma < 0.3:
         return images
     radius = max(1, int(3 * sigma))
     x = torch.arange(-radius, radius + 1, dtype=images.dtype, device=images.device)
     kernel = torch.exp(-0.5 * (x / sigma) ** 2)
     kernel = kernel / kernel.sum()
-    out = F.conv2d(images, kernel.view(1, 1, 1, -1), padding=(0, radius))
-    return F.conv2d(out, kernel.view(1, 1, -1, 1), padding=(radius, 0))
+    h, w = images.shape[-2:]
+    size = (h + 2 * radius, w + 2 * radius)  # no wrap-around reaches the h × w result
+    spectrum = torch.fft.rfft2(images, s=size)
+    # The kernel centred on index 0 (its negative taps wrapped to the end), as the FFT wants it.
+    ky = torch.fft.fft(torch.roll(F.pad(kernel, (0, size[0] - kernel.numel())), -radius))
+    kx = torch.fft.rfft(torch.roll(F.pad(kernel, (0, size[1] - kernel.numel())), -radius))
+    out = torch.fft.irfft2(spectrum * (ky[:, None] * kx[None, :]), s=size)
+    return out[..., :h, :w]
+
 
 
 def _as_grey(image: torch.Tensor) -> torch.Tensor:

@@ -39,7 +39,7 @@ from transformers import CLIPTextModel, CLIPTokenizer
 from ..devices import resolve_device, resolve_dtype
 from ..errors import Doodle4DError
 from .base import GuidanceOutput
-from .sd import PREDICTION_TYPES, REPO_ID, encode_prompt, epsilon_from_prediction, first_line
+from .sd import REPO_ID, FrozenPrior, epsilon_from_prediction, first_line
 
 DEFAULT_VIDEO_MODEL = "ali-vilab/text-to-video-ms-1.7b"
 VIDEO_UNET_CLASS = "UNet3DConditionModel"
@@ -209,7 +209,7 @@ def _load_folder(folder: Path, dtype: torch.dtype, allow_pickle: bool) -> VideoS
         ) from err
 
 
-class VideoSDSGuidance:
+class VideoSDSGuidance(FrozenPrior):
     """Video SDS on a frozen text-to-video model (implements ``Guidance`` for (V, K, 3, H, W)).
 
     All V views share the motion prompt y_motion; one timestep is drawn *per view*. With
@@ -239,39 +239,11 @@ class VideoSDSGuidance:
             components = load_video_components(
                 settings.model, device, resolve_dtype(settings.dtype, device), settings.allow_pickle
             )
-        prediction_type = components.scheduler.config.prediction_type
-        if prediction_type not in PREDICTION_TYPES:
-            raise Doodle4DError(
-                f"The model predicts '{prediction_type}', which video SDS here does not support: use a "
-                "text-to-video model with epsilon or v_prediction."
-            )
-        vae_scale = 2 ** (len(components.vae.config.block_out_channels) - 1)
-        if settings.resolution % vae_scale:
-            raise Doodle4DError(
-                f"The video SDS resolution {settings.resolution} is not a multiple of {vae_scale}: use 256, "
-                "ModelScope's own."
-            )
         self.settings = settings
         self.motion_prompt = motion_prompt
-        self.unet = components.unet
-        self.vae = components.vae
-        self.text_encoder = components.text_encoder
-        self.tokenizer = components.tokenizer
-        self.prediction_type = prediction_type
-        self.device = self.unet.device
-        self.dtype = self.unet.dtype
-        self.num_train_timesteps = components.scheduler.config.num_train_timesteps
-        self.alphas_cumprod = components.scheduler.alphas_cumprod.to(self.device, torch.float32)  # (T,)
-        if settings.enable_vae_slicing:
-            self.vae.enable_slicing()
-        if settings.gradient_checkpointing:
-            self.vae.enable_gradient_checkpointing()
+        self.adopt(components, settings, "video SDS", "a text-to-video model", "use 256, ModelScope's own")
         self.motion_embedding = self.encode_text(motion_prompt)  # (1, L, D)
         self.negative_embedding = self.encode_text(settings.negative_prompt)  # (1, L, D)
-
-    def encode_text(self, text: str) -> torch.Tensor:
-        """CLIP hidden states of one prompt, padded to the tokenizer's length: (1, L, D)."""
-        return encode_prompt(self.tokenizer, self.text_encoder, text, self.device)
 
     def draw(
         self, latent_shape: torch.Size, generator: torch.Generator | None = None
