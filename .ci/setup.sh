@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up .venv for 4-Doodle: torch first and pinned (so pip never swaps in a multi-GB CUDA build),
-# then the project with its model and dev extras (diffusers, transformers, pytest, ruff, bpy).
-# Idempotent: a second run with the same pyproject.toml does nothing.
+# then the project with its model and dev extras (diffusers, transformers, pytest, ruff, bpy 5.0),
+# and .venv45 with Blender 4.5 LTS as a module for the tests.
+# Idempotent: a second run with the same pyproject.toml and setup script does nothing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -13,7 +14,7 @@ command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
 }
 TORCH=${DOODLE4D_TORCH:-torch==2.13.0}
 stamp=".venv/.doodle4d-setup"
-want="$(sha256sum pyproject.toml | cut -d' ' -f1) $TORCH"
+want="$(cat pyproject.toml .ci/setup.sh | sha256sum | cut -d' ' -f1) $TORCH"
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
   exit 0
 fi
@@ -21,5 +22,10 @@ fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet "$TORCH"
 .venv/bin/python -m pip install --quiet -e ".[models,dev]"
-.venv/bin/python -c "import torch, diffusers, transformers, bpy, pytest" 
+.venv/bin/python -c "import torch, diffusers, transformers, bpy, pytest"
+# Blender 4.5 LTS as a module, without torch (like a stock Blender): the tests run the extension in
+# both 4.5 and 5.0, with .venv's Python as the worker backend.
+[ -x .venv45/bin/python ] || "$PYTHON" -m venv .venv45
+.venv45/bin/python -m pip install --quiet "bpy==4.5.*" numpy
+.venv45/bin/python -c "import bpy, sys; sys.exit(bpy.app.version[:2] != (4, 5))"
 echo "$want" > "$stamp"

@@ -36,6 +36,7 @@ class GenerateRequest:
     seed: int = 0
     device: str = "auto"
     image_model: str = ""
+    guidance_scale: float = 7.5
     sds_resolution: int = 512
     mesh: str = ""
     mesh_weight: float = 1.0
@@ -52,6 +53,7 @@ def build_guidance(request: GenerateRequest, device: torch.device) -> Guidance:
         settings = SDSettings(
             model=request.image_model or DEFAULT_MODEL,
             device=str(device),
+            guidance_scale=request.guidance_scale,
             resolution=request.sds_resolution,
         )
         parts.append((StableDiffusionGuidance(settings, request.prompt), 1.0))
@@ -102,6 +104,7 @@ class AnimateRequest:
     seed: int = 0
     device: str = "auto"
     video_model: str = ""
+    guidance_scale: float = 30.0
     stage2: Stage2Settings = field(default_factory=Stage2Settings)
 
 
@@ -139,6 +142,7 @@ def build_video_guidance(request: AnimateRequest, device: torch.device) -> Guida
     settings = VideoSDSettings(
         model=request.video_model or DEFAULT_VIDEO_MODEL,
         device=str(device),
+        guidance_scale=request.guidance_scale,
         num_frames=request.stage2.num_frames,
         resolution=request.stage2.camera.height,
     )

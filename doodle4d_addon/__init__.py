@@ -4,14 +4,20 @@ In the built extension this file is the package's ``__init__.py``; ``core``, ``o
 ``ui`` sit beside it as subpackages (see ``build.py``).
 """
 
-from . import operators, ui
+import bpy
+
+from . import operators, preferences, ui
 
 
 def register() -> None:
-    operators.register()
+    for cls in preferences.classes:
+        bpy.utils.register_class(cls)
     ui.register()
+    operators.register()
 
 
 def unregister() -> None:
-    ui.unregister()
     operators.unregister()
+    ui.unregister()
+    for cls in reversed(preferences.classes):
+        bpy.utils.unregister_class(cls)

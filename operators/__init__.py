@@ -1,15 +1,30 @@
-"""Blender operators (generate, animate, cancel, bake, export/import) — registered from here."""
+"""Blender operators: generate, animate, cancel, bake, export and import.
+
+The operator modules import the extension's ``core`` relatively, so they load inside the
+extension package only; ``objects`` (bpy only) is also importable from the source tree by the
+headless batch, hence the imports inside ``register``.
+"""
 
 import bpy
 
-classes: tuple[type, ...] = ()
+
+def _modules():
+    from . import files, jobs
+
+    return files, jobs
 
 
 def register() -> None:
-    for cls in classes:
+    files, jobs = _modules()
+    for cls in (*jobs.classes, *files.classes):
         bpy.utils.register_class(cls)
+    bpy.types.TOPBAR_MT_file_export.append(files.menu_export)
+    bpy.types.TOPBAR_MT_file_import.append(files.menu_import)
 
 
 def unregister() -> None:
-    for cls in reversed(classes):
+    files, jobs = _modules()
+    bpy.types.TOPBAR_MT_file_import.remove(files.menu_import)
+    bpy.types.TOPBAR_MT_file_export.remove(files.menu_export)
+    for cls in reversed((*jobs.classes, *files.classes)):
         bpy.utils.unregister_class(cls)

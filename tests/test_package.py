@@ -28,12 +28,12 @@ def test_zip_layout_and_validator(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
 
 
-def test_install_enable_disable_in_blender(tmp_path):
+def test_install_enable_disable_in_blender(tmp_path, blender_python):
     archive = build.build(tmp_path / "dist")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
     script = ROOT / "tests" / "blender_scripts" / "install_extension.py"
     result = subprocess.run(
-        [sys.executable, str(script), str(archive)], env=env, capture_output=True, text=True, timeout=300
+        [str(blender_python), str(script), str(archive)], env=env, capture_output=True, text=True, timeout=300
     )
     assert result.returncode == 0, result.stderr[-2000:]
     line = next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))

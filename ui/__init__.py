@@ -1,15 +1,17 @@
-"""The sidebar panel and preferences drawing — registered from here."""
+"""The sidebar panel and the scene settings it shows."""
 
 import bpy
 
-classes: tuple[type, ...] = ()
+from . import panel, properties
 
 
 def register() -> None:
-    for cls in classes:
+    properties.register()
+    for cls in panel.classes:
         bpy.utils.register_class(cls)
 
 
 def unregister() -> None:
-    for cls in reversed(classes):
+    for cls in reversed(panel.classes):
         bpy.utils.unregister_class(cls)
+    properties.unregister()

@@ -1,0 +1,96 @@
+"""Seconds per Stage II iteration and peak memory, through ``core.stage2.run_stage2`` itself.
+
+    python bench/stage2_speed.py                      # the tests' tiny text-to-video model
+    python bench/stage2_speed.py --model PATH_OR_ID   # any ModelScope-layout model
+
+The time per iteration is the median gap between consecutive progress events of a real run (the
+first ``--warmup`` iterations left out). Peak memory: CUDA max allocated, or on CPU the growth of
+the process's peak resident set over the run. Prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from core.cameras import CameraSettings  # noqa: E402
+from core.guidance.video import VideoSDSettings, VideoSDSGuidance  # noqa: E402
+from core.initialization import InitSettings, random_strokes  # noqa: E402
+from core.stage2 import Stage2Settings, run_stage2  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="", help="text-to-video reference; default: the tiny test model")
+    parser.add_argument("--size", type=int, default=0, help="video size (default: 64 tiny, 256)")
+    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--iterations", type=int, default=12)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--sequential-views", action="store_true", help="one view per UNet call")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        model = args.model
+        if not model:
+            from tests.tiny_video_model import save_tiny_t2v
+
+            model = str(save_tiny_t2v(Path(tmp) / "tiny"))
+        size = args.size or (256 if args.model else 64)
+        guidance = VideoSDSGuidance(
+            VideoSDSettings(
+                model=model, resolution=size, device=args.device, num_frames=args.frames,
+                batch_views=not args.sequential_views,
+            ),
+            "a horse galloping",
+        )  # fmt: skip
+        device = guidance.device
+        settings = Stage2Settings(
+            iterations=args.warmup + args.iterations,
+            num_frames=args.frames,
+            camera=CameraSettings(width=size, height=size),
+        )
+        static = random_strokes(InitSettings(), 0).numpy() * 2.5  # a sketch-sized spread
+        stamps: list[float] = []
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        start = time.perf_counter()
+        run_stage2(
+            guidance, static, settings, device=device, progress=lambda e: stamps.append(time.perf_counter())
+        )
+        wall = time.perf_counter() - start
+        if device.type == "cuda":
+            peak_mb = torch.cuda.max_memory_allocated(device) / 2**20
+        else:
+            peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+    gaps = [b - a for a, b in zip(stamps[args.warmup :], stamps[args.warmup + 1 :], strict=False)]
+    print(
+        json.dumps(
+            {
+                "bench": "stage2_speed",
+                "model": args.model or "tiny (tests/tiny_video_model.py)",
+                "device": str(device),
+                "threads": torch.get_num_threads(),
+                "frames": args.frames,
+                "size": size,
+                "views_batched": not args.sequential_views,
+                "seconds_per_iteration": round(statistics.median(gaps), 4),
+                "run_wall_s": round(wall, 2),
+                "peak_memory_mb": round(peak_mb, 1),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,146 @@
+"""The worker process: runs one job for the Blender add-on and talks in JSON lines.
+
+    <backend python> -m core.worker          (with the folder that holds ``core/`` on the path)
+
+A stock Blender has no torch, and a long optimisation must never freeze its UI or take it down
+(CUDA out of memory, a driver crash), so the add-on runs the core here. The protocol:
+
+stdin, one JSON object per line — first the request, then optionally a cancel:
+    {"type": "probe"}
+    {"type": "generate", "request": GenerateRequest, "checkpoint": path|null, "init_points": [[[x,y,z]]]|null}
+    {"type": "animate", "document": SketchDocument, "request": AnimateRequest, "checkpoint": path|null}
+    {"type": "cancel"}
+
+stdout, one JSON object per line:
+    {"type": "ready", "torch": "2.13.0", "device": "cpu"}
+    {"type": "progress", "stage": ..., "iteration": ..., "total": ..., "loss": ..., "terms": {...},
+     "control_points": [...] | null}
+    then exactly one of
+    {"type": "result", "document": SketchDocument, "cancelled": bool}
+    {"type": "error", "message": "one sentence for the user"}
+    and, for a probe, {"type": "probe", "torch": ..., "cuda": bool, "devices": [...], "diffusers": ...}.
+
+Library output that would land on stdout is sent to stderr, so stdout carries only the protocol.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import threading
+import traceback
+from typing import IO, Any
+
+from .config import from_dict
+from .errors import Doodle4DError
+from .job import CancelToken, Progress
+
+
+def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
+    for line in stream:
+        try:
+            message = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(message, dict) and message.get("type") == "cancel":
+            token.cancel()
+            return
+    token.cancel()  # the add-on went away (stdin closed): stop rather than run on unseen
+
+
+def probe() -> dict[str, Any]:
+    import torch
+
+    from .devices import available_devices
+
+    info: dict[str, Any] = {
+        "type": "probe",
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "cuda": torch.cuda.is_available(),
+        "devices": available_devices(),
+    }
+    try:
+        import diffusers
+
+        info["diffusers"] = diffusers.__version__
+    except ImportError:
+        info["diffusers"] = None
+    return info
+
+
+def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
+    """Carry out one request, emitting protocol messages."""
+    from .generate import AnimateRequest, GenerateRequest, animate, generate
+    from .sketch import SketchDocument
+
+    def progress(event: Progress) -> None:
+        emit(event.to_dict())
+
+    kind = message.get("type")
+    if kind == "generate":
+        request = from_dict(GenerateRequest, message.get("request"))
+        document, cancelled = generate(
+            request,
+            progress=progress,
+            cancel=cancel,
+            checkpoint=message.get("checkpoint"),
+            init_points=message.get("init_points"),
+        )
+    elif kind == "animate":
+        document = SketchDocument.from_dict(message.get("document"))
+        request = from_dict(AnimateRequest, message.get("request"))
+        document, cancelled = animate(
+            document, request, progress=progress, cancel=cancel, checkpoint=message.get("checkpoint")
+        )
+    else:
+        raise Doodle4DError(f"The worker does not know the request {kind!r}; update the extension.")
+    emit({"type": "result", "document": document.to_dict(), "cancelled": cancelled})
+
+
+def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
+    stdin = stdin or sys.stdin
+    if stdout is None:
+        stdout = os.fdopen(os.dup(sys.stdout.fileno()), "w", encoding="utf-8")
+        sys.stdout = sys.stderr  # stray prints from libraries must not corrupt the protocol
+    lock = threading.Lock()
+
+    def emit(obj: dict[str, Any]) -> None:
+        with lock:
+            stdout.write(json.dumps(obj, allow_nan=True) + "\n")
+            stdout.flush()
+
+    try:
+        message = json.loads(stdin.readline() or "null")
+        if not isinstance(message, dict):
+            raise ValueError("not an object")
+    except ValueError:
+        emit({"type": "error", "message": "The worker got no valid request; update the extension."})
+        return 2
+    try:
+        if message.get("type") == "probe":
+            emit(probe())
+            return 0
+        import torch
+
+        emit({"type": "ready", "torch": torch.__version__})
+        cancel = CancelToken()
+        threading.Thread(target=_watch_for_cancel, args=(stdin, cancel), daemon=True).start()
+        run(message, emit, cancel)
+        return 0
+    except Doodle4DError as exc:
+        emit({"type": "error", "message": str(exc)})
+        return 1
+    except ImportError as exc:
+        message = f"The backend Python lacks a package ({exc}); reinstall the backend."
+        emit({"type": "error", "message": message})
+        return 1
+    except Exception as exc:  # report, never a silent death: the add-on shows the message
+        traceback.print_exc(file=sys.stderr)
+        emit({"type": "error", "message": f"The worker failed: {type(exc).__name__}: {exc}"})
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""Bake, export and import: the sketch document to keyframes and files, and back."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from ..core.errors import Doodle4DError
+from ..core.sketch import SketchDocument
+from . import documents, objects
+
+
+class DOODLE4D_OT_bake(bpy.types.Operator):
+    """Bake the sketch's motion into keyframes (replaces earlier baked keys, one undo step)"""
+
+    bl_idname = "doodle4d.bake"
+    bl_label = "Bake Motion"
+    bl_options = {"REGISTER", "UNDO"}
+
+    start_frame: bpy.props.IntProperty(name="Start Frame", description="-1: the panel's", default=-1)
+    frame_step: bpy.props.IntProperty(name="Frame Step", description="0: the panel's", default=0, min=0)
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        return obj is not None and objects.DOCUMENT_PROPERTY in obj
+
+    def execute(self, context):
+        settings = context.scene.doodle4d
+        obj = context.active_object
+        try:
+            document = SketchDocument.from_json(obj[objects.DOCUMENT_PROPERTY])
+        except Doodle4DError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if document.frames is None:
+            self.report({"ERROR"}, "This sketch has no motion yet: press Animate first.")
+            return {"CANCELLED"}
+        start = self.start_frame if self.start_frame >= 0 else settings.start_frame
+        step = self.frame_step or settings.frame_step
+        documents.bake_document(obj, document, start, step)
+        self.report({"INFO"}, f"Baked {document.num_frames} frames from frame {start}, every {step}.")
+        return {"FINISHED"}
+
+
+class DOODLE4D_OT_export_sketch(bpy.types.Operator, ExportHelper):
+    """Write the active sketch as a 4-Doodle sketch document (.json)"""
+
+    bl_idname = "doodle4d.export_sketch"
+    bl_label = "Export 4-Doodle Sketch"
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        return obj is not None and obj.type in objects.SKETCH_TYPES
+
+    def execute(self, context):
+        try:
+            document = documents.document_of(context.active_object)
+            document.save(self.filepath)
+        except (Doodle4DError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Wrote {self.filepath}")
+        return {"FINISHED"}
+
+
+class DOODLE4D_OT_import_sketch(bpy.types.Operator, ImportHelper):
+    """Read a 4-Doodle sketch document (.json) as a Curve object, with its motion baked"""
+
+    bl_idname = "doodle4d.import_sketch"
+    bl_label = "Import 4-Doodle Sketch"
+    bl_options = {"REGISTER", "UNDO"}
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    def execute(self, context):
+        try:
+            document = SketchDocument.load(self.filepath)
+        except Doodle4DError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        name = document.prompt or bpy.path.display_name_from_filepath(self.filepath)
+        obj = objects.build_curve_object(name, document.control_points.tolist(), document.to_json())
+        if document.frames is not None:
+            settings = context.scene.doodle4d
+            documents.bake_document(obj, document, settings.start_frame, settings.frame_step)
+        for other in context.view_layer.objects:
+            other.select_set(False)
+        obj.select_set(True)
+        context.view_layer.objects.active = obj
+        return {"FINISHED"}
+
+
+def menu_export(self, context):
+    self.layout.operator(DOODLE4D_OT_export_sketch.bl_idname, text="4-Doodle Sketch (.json)")
+
+
+def menu_import(self, context):
+    self.layout.operator(DOODLE4D_OT_import_sketch.bl_idname, text="4-Doodle Sketch (.json)")
+
+
+classes = (DOODLE4D_OT_bake, DOODLE4D_OT_export_sketch, DOODLE4D_OT_import_sketch)

@@ -1,0 +1,322 @@
+"""Generate, Animate, Cancel: modal operators that drive the worker process.
+
+The worker (``core/worker.py``) runs the optimisation; these operators only start it, drain its
+messages from a timer on Blender's main thread (the only thread that touches bpy), update the
+live preview and turn the final document into objects. In background mode (``blender -b``) modal
+operators do not run, so the same job runs blocking.
+"""
+
+from __future__ import annotations
+
+import time
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+
+from ..core.errors import Doodle4DError
+from ..core.sketch import SketchDocument
+from . import documents, objects
+from .worker_client import WorkerJob
+
+PREVIEW_EVERY = 5
+CANCEL_GRACE_S = 1.0  # after Esc, how long the worker may take to answer before it is killed
+_ACTIVE: dict[str, object] = {"operator": None}
+
+
+def _settings(context):
+    return context.scene.doodle4d
+
+
+class _WorkerOperator:
+    """What Generate and Animate share: start a job, pump its messages, finish or clean up."""
+
+    _job: WorkerJob | None = None
+
+    def request(self, context) -> dict:
+        raise NotImplementedError
+
+    def preview(self, context, points) -> None:
+        raise NotImplementedError
+
+    def finish(self, context, document: SketchDocument, cancelled: bool) -> None:
+        raise NotImplementedError
+
+    def discard(self, context) -> None:
+        """Undo what the preview made, after an error."""
+
+    def start(self, context) -> bool:
+        from ..preferences import backend_python, package_root
+
+        if _ACTIVE["operator"] is not None:
+            self.report({"ERROR"}, "4-Doodle is already running a job; cancel it first.")
+            return False
+        try:
+            message = self.request(context)
+            self._job = WorkerJob(backend_python(), package_root(), message)
+        except (Doodle4DError, RuntimeError) as exc:
+            self.report({"ERROR"}, str(exc))
+            _settings(context).message = str(exc)
+            return False
+        state = _settings(context)
+        state.running, state.iteration, state.loss, state.message = True, 0, 0.0, "starting the worker"
+        self._cancel_at = None
+        self._done = False
+        _ACTIVE["operator"] = self
+        return True
+
+    def request_cancel(self) -> None:
+        if self._job is not None and self._cancel_at is None:
+            self._job.cancel()
+            self._cancel_at = time.monotonic()
+
+    def pump(self, context) -> bool:
+        """Handle the worker's messages; True once the job is over."""
+        state = _settings(context)
+        if self._cancel_at is not None and time.monotonic() - self._cancel_at > CANCEL_GRACE_S:
+            self._job.kill()  # it did not stop in time: keep what the preview shows
+            self._end(context, "Cancelled; the sketch keeps its last preview.", {"WARNING"})
+            return True
+        for message in self._job.poll():
+            kind = message["type"]
+            if kind == "ready":
+                state.message = "running"
+            elif kind == "progress":
+                state.stage, state.iteration, state.total = (
+                    message["stage"],
+                    message["iteration"],
+                    message["total"],
+                )
+                state.loss = float(message["loss"])
+                if message.get("control_points") is not None:
+                    self.preview(context, message["control_points"])
+            elif kind == "result":
+                document = SketchDocument.from_dict(message["document"])
+                self.finish(context, document, message["cancelled"])
+                note = "Cancelled; the sketch so far is kept." if message["cancelled"] else "Done."
+                self._end(context, note, {"INFO"})
+                return True
+            elif kind == "error":
+                self.discard(context)
+                self._end(context, message["message"], {"ERROR"})
+                return True
+            elif kind == "exit":
+                self.discard(context)
+                self._end(context, self._job.crash_message(message["code"]), {"ERROR"})
+                return True
+        return False
+
+    def _end(self, context, text: str, level: set[str]) -> None:
+        state = _settings(context)
+        state.running, state.message = False, text
+        self.report(level, text)
+        _ACTIVE["operator"] = None
+        self._done = True
+
+    def execute(self, context):
+        if not self.start(context):
+            return {"CANCELLED"}
+        while not self.pump(context):  # background mode: block, but never on a dead worker
+            time.sleep(0.05)
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        if not self.start(context):
+            return {"CANCELLED"}
+        self._timer = context.window_manager.event_timer_add(0.1, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self.request_cancel()
+        if event.type == "TIMER":
+            over = self.pump(context)
+            for area in context.screen.areas if context.screen else ():
+                area.tag_redraw()
+            if over:
+                context.window_manager.event_timer_remove(self._timer)
+                return {"FINISHED"}
+        return {"PASS_THROUGH"}
+
+
+def _stage1_request(op, context) -> dict:
+    s = _settings(context)
+    prompt = op.prompt if op.prompt else s.prompt
+    if not prompt.strip():
+        raise Doodle4DError("The prompt is empty: describe what to draw, for example 'a horse'.")
+    return {
+        "type": "generate",
+        "request": {
+            "prompt": prompt,
+            "seed": op.seed if op.seed >= 0 else s.seed,
+            "device": op.device or s.device,
+            "image_model": op.image_model or s.image_model,
+            "guidance_scale": op.guidance_scale if op.guidance_scale >= 0 else s.guidance_scale,
+            "stage1": {
+                "iterations": op.iterations or s.iterations,
+                "preview_every": PREVIEW_EVERY,
+                "init": {"num_strokes": op.strokes or s.strokes},
+                "camera": {"width": op.size, "height": op.size},
+            },
+            "sds_resolution": op.sds_resolution,
+        },
+    }
+
+
+class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
+    """Draw a 3D sketch from the prompt (Stage I); Esc cancels and keeps the sketch so far"""
+
+    bl_idname = "doodle4d.generate"
+    bl_label = "Generate 3D Sketch"
+    bl_options = {"REGISTER", "UNDO"}
+
+    prompt: StringProperty(name="Prompt", description="Empty: the panel's prompt", default="")
+    strokes: IntProperty(name="Strokes", description="0: the panel's", default=0, min=0)
+    iterations: IntProperty(name="Iterations", description="0: the panel's", default=0, min=0)
+    seed: IntProperty(name="Seed", description="-1: the panel's", default=-1, min=-1)
+    guidance_scale: FloatProperty(name="Guidance", description="-1: the panel's", default=-1.0)
+    image_model: StringProperty(name="Image Model", description="Empty: the panel's", default="")
+    device: StringProperty(name="Device", description="Empty: the panel's", default="")
+    output: EnumProperty(
+        name="Output",
+        items=[
+            ("PANEL", "Panel's", "The panel's choice"),
+            ("CURVE", "Curve", ""),
+            ("GPENCIL", "Grease Pencil", ""),
+            ("BOTH", "Both", ""),
+        ],
+        default="PANEL",
+    )
+    size: IntProperty(name="Render Size", default=512, min=16)
+    sds_resolution: IntProperty(name="Model Resolution", default=512, min=16)
+
+    def request(self, context) -> dict:
+        self._preview_obj = None
+        return _stage1_request(self, context)
+
+    def preview(self, context, points) -> None:
+        if self._preview_obj is None:
+            self._preview_obj = objects.build_curve_object("4-Doodle Sketch", points, "")
+        else:
+            objects.set_curve_points(self._preview_obj, points)
+
+    def finish(self, context, document: SketchDocument, cancelled: bool) -> None:
+        output = _settings(context).output if self.output == "PANEL" else self.output
+        name = document.prompt or "4-Doodle Sketch"
+        points = document.control_points.tolist()
+        made = []
+        if output in ("CURVE", "BOTH"):
+            if self._preview_obj is not None:
+                objects.set_curve_points(self._preview_obj, points)
+                self._preview_obj[objects.DOCUMENT_PROPERTY] = document.to_json()
+                self._preview_obj.name = name
+                made.append(self._preview_obj)
+            else:
+                made.append(objects.build_curve_object(name, points, document.to_json()))
+        elif self._preview_obj is not None:
+            bpy.data.objects.remove(self._preview_obj)
+        if output in ("GPENCIL", "BOTH"):
+            colours = "depth" if _settings(context).depth_colours else None
+            made.append(objects.build_grease_pencil_object(name, points, document.to_json(), colours=colours))
+        for obj in context.view_layer.objects:
+            obj.select_set(False)
+        for obj in made:
+            obj.select_set(True)
+        context.view_layer.objects.active = made[0]
+
+    def discard(self, context) -> None:
+        if self._preview_obj is not None:
+            bpy.data.objects.remove(self._preview_obj)
+            self._preview_obj = None
+
+
+class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
+    """Animate the active sketch (generated or drawn by hand) from the motion prompt (Stage II)"""
+
+    bl_idname = "doodle4d.animate"
+    bl_label = "Animate Sketch"
+    bl_options = {"REGISTER", "UNDO"}
+
+    motion_prompt: StringProperty(name="Motion", description="Empty: the panel's", default="")
+    iterations: IntProperty(name="Iterations", description="0: the panel's", default=0, min=0)
+    frames: IntProperty(name="Frames", description="0: the panel's", default=0, min=0)
+    seed: IntProperty(name="Seed", description="-1: the panel's", default=-1, min=-1)
+    video_model: StringProperty(name="Video Model", description="Empty: the panel's", default="")
+    device: StringProperty(name="Device", description="Empty: the panel's", default="")
+    size: IntProperty(name="Video Size", default=256, min=16)
+    bake: BoolProperty(name="Bake", description="Bake the motion into keyframes when done", default=True)
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        return obj is not None and obj.type in objects.SKETCH_TYPES
+
+    def request(self, context) -> dict:
+        s = _settings(context)
+        self._target = context.active_object
+        document = documents.document_of(self._target)
+        if self._target.type == "CURVE" and not documents.is_stroke_curve(self._target):
+            # A hand-made curve (long or poly splines): animate a stroke copy, leave the original be.
+            copy = objects.build_curve_object(
+                f"{self._target.name} Sketch", document.control_points.tolist(), ""
+            )
+            copy.matrix_world.identity()
+            self._target = copy
+        motion = self.motion_prompt or s.motion_prompt or document.prompt
+        if not motion.strip():
+            raise Doodle4DError("The motion prompt is empty: describe the motion, e.g. 'a horse galloping'.")
+        self._static = document
+        return {
+            "type": "animate",
+            "document": document.to_dict(),
+            "request": {
+                "motion_prompt": motion,
+                "seed": self.seed if self.seed >= 0 else s.seed,
+                "device": self.device or s.device,
+                "video_model": self.video_model or s.video_model,
+                "guidance_scale": s.motion_guidance_scale,
+                "stage2": {
+                    "iterations": self.iterations or s.motion_iterations,
+                    "num_frames": self.frames or s.frames,
+                    "preview_every": PREVIEW_EVERY,
+                    "camera": {"width": self.size, "height": self.size},
+                },
+            },
+        }
+
+    def preview(self, context, frames) -> None:
+        if self._target.type == "CURVE":
+            k = (context.scene.frame_current - 1) % len(frames)
+            objects.set_curve_points(self._target, frames[k])
+
+    def finish(self, context, document: SketchDocument, cancelled: bool) -> None:
+        self._target[objects.DOCUMENT_PROPERTY] = document.to_json()
+        if self._target.type == "CURVE":
+            objects.set_curve_points(self._target, document.control_points.tolist())
+        if self.bake and not cancelled:
+            s = _settings(context)
+            documents.bake_document(self._target, document, s.start_frame, s.frame_step)
+
+    def discard(self, context) -> None:
+        if self._target.type == "CURVE":
+            objects.set_curve_points(self._target, self._static.control_points.tolist())
+
+
+class DOODLE4D_OT_cancel(bpy.types.Operator):
+    """Stop the running 4-Doodle job after its current iteration, keeping what it made"""
+
+    bl_idname = "doodle4d.cancel"
+    bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context):
+        return _ACTIVE["operator"] is not None
+
+    def execute(self, context):
+        _ACTIVE["operator"].request_cancel()
+        return {"FINISHED"}
+
+
+classes = (DOODLE4D_OT_generate, DOODLE4D_OT_animate, DOODLE4D_OT_cancel)

@@ -1,0 +1,133 @@
+"""The worker process over its real JSON-lines protocol, driven by the add-on's client."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.config import to_dict
+from core.generate import AnimateRequest, GenerateRequest
+from core.initialization import InitSettings
+from core.sketch import SketchDocument
+from core.stage1 import Stage1Settings
+from core.stage2 import Stage2Settings
+from operators.worker_client import WorkerJob, probe_backend
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def generate_request(model: Path, iterations: int = 3, strokes: int = 5) -> dict:
+    from core.cameras import CameraSettings
+
+    request = GenerateRequest(
+        prompt="a horse",
+        seed=2,
+        device="cpu",
+        image_model=str(model),
+        sds_resolution=64,
+        stage1=Stage1Settings(
+            iterations=iterations,
+            preview_every=1,
+            init=InitSettings(num_strokes=strokes),
+            camera=CameraSettings(width=64, height=64),
+        ),
+    )
+    return {"type": "generate", "request": to_dict(request)}
+
+
+def run_to_end(job: WorkerJob, timeout: float = 300, on_message=None) -> list[dict]:
+    seen: list[dict] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for message in job.poll():
+            seen.append(message)
+            if on_message is not None:
+                on_message(message)
+            if message["type"] == "exit":
+                return seen
+        time.sleep(0.02)
+    job.kill()
+    raise AssertionError(f"the worker did not finish: {seen[-3:]}")
+
+
+def test_probe():
+    info = probe_backend(sys.executable, ROOT)
+    assert info["torch"] and info["devices"][-1] == "cpu" and info["cuda"] in (False, True)
+
+
+def test_generate_streams_progress_then_a_result(tiny_sd_eps):
+    job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps))
+    seen = run_to_end(job)
+    kinds = [m["type"] for m in seen]
+    assert kinds == ["ready", "progress", "progress", "progress", "result", "exit"], kinds
+    assert [m["iteration"] for m in seen if m["type"] == "progress"] == [1, 2, 3]
+    assert np.asarray(seen[1]["control_points"]).shape == (5, 4, 3)  # the live preview
+    document = SketchDocument.from_dict(seen[-2]["document"])
+    assert document.num_strokes == 5 and document.prompt == "a horse" and document.seed == 2
+    assert not seen[-2]["cancelled"] and seen[-1]["code"] == 0
+
+
+def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
+    from core.cameras import CameraSettings
+
+    static = SketchDocument(np.random.default_rng(0).normal(size=(3, 4, 3)) * 0.1, prompt="a cat")
+    request = AnimateRequest(
+        motion_prompt="a cat jumping",
+        device="cpu",
+        video_model=str(tiny_t2v_eps),
+        stage2=Stage2Settings(iterations=2, num_frames=4, camera=CameraSettings(width=64, height=64)),
+    )
+    message = {"type": "animate", "document": static.to_dict(), "request": to_dict(request)}
+    seen = run_to_end(WorkerJob(sys.executable, ROOT, message))
+    result = next(m for m in seen if m["type"] == "result")
+    document = SketchDocument.from_dict(result["document"])
+    assert document.num_frames == 4 and document.motion_prompt == "a cat jumping"
+    assert np.array_equal(document.control_points, static.control_points)
+
+
+def test_cancel_mid_run_returns_a_consistent_result(tiny_sd_eps):
+    job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps, iterations=500))
+
+    def cancel_after_first(message: dict) -> None:
+        if message["type"] == "progress" and message["iteration"] == 1:
+            job.cancel()
+
+    seen = run_to_end(job, on_message=cancel_after_first)
+    result = next(m for m in seen if m["type"] == "result")
+    assert result["cancelled"]
+    done = [m["iteration"] for m in seen if m["type"] == "progress"]
+    assert done[-1] < 10  # stopped within an iteration or two of the request, not at 500
+    assert SketchDocument.from_dict(result["document"]).num_strokes == 5
+
+
+def test_killed_worker_is_reported(tiny_sd_eps):
+    job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps, iterations=500))
+
+    def kill_after_first(message: dict) -> None:
+        if message["type"] == "progress":
+            job.kill()
+
+    seen = run_to_end(job, on_message=kill_after_first)
+    assert seen[-1]["type"] == "exit" and seen[-1]["code"] != 0
+    assert not any(m["type"] == "result" for m in seen)
+    assert "stopped unexpectedly" in job.crash_message(seen[-1]["code"])
+
+
+def test_errors_come_back_as_one_sentence(tmp_path):
+    request = generate_request(tmp_path / "missing-model")
+    seen = run_to_end(WorkerJob(sys.executable, ROOT, request))
+    error = next(m for m in seen if m["type"] == "error")
+    assert "does not exist" in error["message"] and "\n" not in error["message"]
+    bad = {"type": "generate", "request": {"no_such_setting": 1}}
+    error = next(m for m in run_to_end(WorkerJob(sys.executable, ROOT, bad)) if m["type"] == "error")
+    assert "Unknown setting 'no_such_setting'" in error["message"]
+
+
+def test_missing_backend_python_is_a_clear_error(tmp_path):
+    import pytest
+
+    with pytest.raises(RuntimeError, match="cannot be started"):
+        WorkerJob(str(tmp_path / "no-python"), ROOT, {"type": "probe"})
