@@ -53,3 +53,23 @@ def test_generate_animate_bake_save_reload(tmp_path, blender_python, tiny_sd_eps
     # Export then import gives the same strokes back, with the motion baked.
     assert seen["imported"]["keys"] == len(keys)
     assert len(seen["imported"]["points"]) == 5
+
+
+def test_cancel_and_killed_worker_leave_a_consistent_scene(tmp_path, blender_python, tiny_sd_eps):
+    archive = build.build(tmp_path / "dist")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), OMP_NUM_THREADS="1")
+    script = ROOT / "tests" / "blender_scripts" / "extension_cancel.py"
+    result = subprocess.run(
+        [str(blender_python), str(script), str(archive), sys.executable, str(tiny_sd_eps)],
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    seen = json.loads(next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))[7:])
+    cancel, kill = seen["cancel"], seen["kill"]
+    # Cancel: the operator finishes, keeps the sketch so far, and the curve matches its document.
+    assert cancel["error"] == "" and not cancel["running"] and cancel["curves"] == 1
+    assert "Cancelled" in cancel["message"]
+    assert np.allclose(cancel["points"], cancel["document_points"], atol=1e-5)
+    # Killed worker: Blender carries on, the operator reports it, the half-made preview is removed.
+    assert "stopped unexpectedly" in kill["error"] and not kill["running"] and kill["curves"] == 0
+    assert seen["ticks"] > 10
