@@ -201,3 +201,39 @@ def write_views_png(document: SketchDocument, path: str | Path, size: int = 256)
 def _camera_of(document: SketchDocument) -> CameraSettings:
     camera = document.settings.get("stage1", {}).get("camera")
     return CameraSettings(**{**camera, "target": tuple(camera["target"])}) if camera else CameraSettings()
+
+
+def pipeline(
+    generate_request: GenerateRequest,
+    animate_request: AnimateRequest | None = None,
+    *,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> tuple[SketchDocument, bool]:
+    """Stage I, then (with ``animate_request``) Stage II. Both guidances are built first, so a
+    missing model fails in seconds rather than after Stage I. Returns the document and whether it
+    was cancelled."""
+    device = resolve_device(generate_request.device)
+    guidance = build_guidance(generate_request, device)
+    video = None if animate_request is None else build_video_guidance(animate_request, device)
+    document, cancelled = generate(generate_request, guidance=guidance, progress=progress, cancel=cancel)
+    if animate_request is not None and not cancelled:
+        document, cancelled = animate(
+            document, animate_request, guidance=video, progress=progress, cancel=cancel
+        )
+    return document, cancelled
+
+
+def write_outputs(document: SketchDocument, folder: str | Path) -> list[Path]:
+    """Everything the batch writes but the .blend: sketch.json, views.png, the motion GIFs (when
+    animated), view_<name>.svg for the four side views and sketch.glb."""
+    from .exports import write_glb, write_svg
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = [document.save(folder / "sketch.json"), write_views_png(document, folder / "views.png")]
+    if document.frames is not None:
+        written += write_motion_gifs(document, folder)
+    written += [write_svg(document, folder / f"view_{view}.svg", view) for view in PREVIEW_VIEWS]
+    written.append(write_glb(document, folder / "sketch.glb"))
+    return written

@@ -9,6 +9,7 @@ stdin, one JSON object per line — first the request, then optionally a cancel:
     {"type": "probe"}
     {"type": "generate", "request": GenerateRequest, "checkpoint": path|null, "init_points": [[[x,y,z]]]|null}
     {"type": "animate", "document": SketchDocument, "request": AnimateRequest, "checkpoint": path|null}
+    {"type": "pipeline", "generate": GenerateRequest, "animate": AnimateRequest|null, "outputs": folder|null}
     {"type": "cancel"}
 
 stdout, one JSON object per line:
@@ -72,7 +73,7 @@ def probe() -> dict[str, Any]:
 
 def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
     """Carry out one request, emitting protocol messages."""
-    from .generate import AnimateRequest, GenerateRequest, animate, generate
+    from .generate import AnimateRequest, GenerateRequest, animate, generate, pipeline, write_outputs
     from .sketch import SketchDocument
 
     def progress(event: Progress) -> None:
@@ -88,6 +89,16 @@ def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
             checkpoint=message.get("checkpoint"),
             init_points=message.get("init_points"),
         )
+    elif kind == "pipeline":
+        animate_request = message.get("animate")
+        document, cancelled = pipeline(
+            from_dict(GenerateRequest, message.get("generate")),
+            None if animate_request is None else from_dict(AnimateRequest, animate_request),
+            progress=progress,
+            cancel=cancel,
+        )
+        if message.get("outputs") and not cancelled:
+            write_outputs(document, message["outputs"])
     elif kind == "animate":
         document = SketchDocument.from_dict(message.get("document"))
         request = from_dict(AnimateRequest, message.get("request"))

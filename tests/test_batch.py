@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 import pytest
@@ -20,13 +22,13 @@ BATCH = ROOT / "doodle4d_addon" / "batch.py"
 ENV = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
 
 
-def run_batch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+def run_batch(*args: str, cwd: Path, python: Path | str = sys.executable) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, str(BATCH), *args], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=600
+        [str(python), str(BATCH), *args], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=600
     )
 
 
-def inspect_blend(path: Path) -> list[dict]:
+def inspect_blend(path: Path) -> dict:
     script = ROOT / "tests" / "blender_scripts" / "inspect_blend.py"
     result = subprocess.run(
         [sys.executable, str(script), str(path)], env=ENV, capture_output=True, text=True, timeout=300
@@ -36,7 +38,9 @@ def inspect_blend(path: Path) -> list[dict]:
     return json.loads(line[len("RESULT ") :])
 
 
-def check_outputs(folder: Path, strokes: int, prompt: str, frames: int = 0) -> SketchDocument:
+def check_outputs(
+    folder: Path, strokes: int, prompt: str, frames: int = 0, objects: tuple[str, ...] = ("CURVE",)
+) -> SketchDocument:
     document = SketchDocument.load(folder / "sketch.json")
     assert document.num_frames == frames
     assert document.num_strokes == strokes and document.prompt == prompt
@@ -44,13 +48,30 @@ def check_outputs(folder: Path, strokes: int, prompt: str, frames: int = 0) -> S
     with Image.open(folder / "views.png") as image:
         assert image.size == (4 * 256, 256) and image.mode == "RGB"
         assert np.asarray(image).min() < 200  # there are strokes on the white
-    (curve,) = inspect_blend(folder / "scene.blend")
+    blend = inspect_blend(folder / "scene.blend")
+    assert blend["types"] == sorted(objects)
+    (curve,) = blend["curves"]
     # The scene opens on frame 1: the static sketch, or the animation's first frame.
     shown = document.control_points if not frames else document.frames[0]
     assert np.allclose(curve["strokes"], shown, atol=1e-5)
     assert curve["handle_types"] == ["FREE"] and curve["bevel_depth"] > 0
     assert SketchDocument.from_json(curve["document"]).control_points.shape == (strokes, 4, 3)
-    assert not list(folder.glob("*.partial*"))
+    assert not list(folder.glob("*.partial*")) and not list(folder.parent.glob(".*.partial"))
+    expected = {"sketch.json", "views.png", "scene.blend", "sketch.glb"}
+    expected |= {f"view_{v}.svg" for v in ("front", "left", "right", "back")}
+    if frames:
+        expected |= {"motion_front.gif", "motion_side.gif"}
+    assert {p.name for p in folder.iterdir()} == expected
+    for view in ("front", "left", "right", "back"):
+        svg = ElementTree.parse(folder / f"view_{view}.svg").getroot()
+        paths = svg.findall(".//{http://www.w3.org/2000/svg}path")
+        assert len(paths) == strokes and all(
+            p.get("d").startswith("M ") and " C " in p.get("d") for p in paths
+        )
+        animated = svg.findall(".//{http://www.w3.org/2000/svg}animate")
+        assert len(animated) == (strokes if frames else 0)
+    glb = trimesh.load(folder / "sketch.glb", force="mesh")
+    assert len(glb.faces) > 0 and np.isfinite(glb.vertices).all()
     if frames:
         for name in ("motion_front.gif", "motion_side.gif"):
             with Image.open(folder / name) as gif:
@@ -81,7 +102,7 @@ def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_
         "--motion-iters", "2", "--frames", "5", "--motion-size", "64", cwd=tmp_path,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a-cat", "a-horse"]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a-cat", "a-horse", "summary.json"]
     horse = check_outputs(tmp_path / "out" / "a-horse", 6, "a horse", frames=5)
     cat = check_outputs(tmp_path / "out" / "a-cat", 6, "a cat", frames=5)
     assert horse.settings["image_model"] == str(tiny_sd_eps)
@@ -89,6 +110,42 @@ def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_
     assert (horse.seed, horse.motion_prompt) == (3, "a horse galloping")
     assert (cat.seed, cat.motion_prompt) == (0, "a cat")
     assert horse.settings["motion"]["stage2"]["num_frames"] == 5
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert [(p["folder"], p["status"]) for p in summary["prompts"]] == [
+        ("a-horse", "done"),
+        ("a-cat", "done"),
+    ]
+    assert all(p["seconds"] > 0 and p["frames"] == 5 for p in summary["prompts"])
+    # --resume skips what is complete and redoes what is missing.
+    shutil.rmtree(tmp_path / "out" / "a-cat")
+    again = run_batch(
+        "--prompts-file", str(prompts), "--out", str(tmp_path / "out"), "--resume",
+        "--image-model", str(tiny_sd_eps), "--video-model", str(tiny_t2v_eps),
+        "--strokes", "6", "--iters", "3", "--size", "64", "--sds-resolution", "64",
+        "--motion-iters", "2", "--frames", "5", "--motion-size", "64", cwd=tmp_path,
+    )  # fmt: skip
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "a-horse: already done, skipped (--resume)" in again.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert [(p["folder"], p["status"]) for p in summary["prompts"]] == [
+        ("a-horse", "skipped"),
+        ("a-cat", "done"),
+    ]
+    check_outputs(tmp_path / "out" / "a-cat", 6, "a cat", frames=5)
+
+
+def test_blender_without_torch_runs_the_batch_through_the_worker(tmp_path, blender_python):
+    """Blender's own Python has no torch: the batch hands the job to a backend Python."""
+    mesh = tmp_path / "cube.obj"
+    trimesh.creation.box().export(mesh)
+    result = run_batch(
+        "--mesh", str(mesh), "--out", str(tmp_path / "out"), "--strokes", "12", "--iters", "4",
+        "--size", "64", "--output", "both", "--backend-python", sys.executable, cwd=tmp_path,
+        python=blender_python,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "Stage I  cube" in result.stderr  # the worker's progress reached the bars
+    check_outputs(tmp_path / "out" / "cube", 12, "", objects=("CURVE", "GREASEPENCIL"))
 
 
 def test_no_motion_gives_a_static_sketch(tmp_path, tiny_sd_eps):
@@ -105,8 +162,17 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
     mesh = tmp_path / "cube.obj"
     trimesh.creation.box().export(mesh)
     result = run_batch(
-        "--mesh", str(mesh), "--out", str(tmp_path / "out"), "--strokes", "12", "--iters", "5",
-        "--size", "64", cwd=tmp_path,
+        "--mesh",
+        str(mesh),
+        "--out",
+        str(tmp_path / "out"),
+        "--strokes",
+        "12",
+        "--iters",
+        "5",
+        "--size",
+        "64",
+        cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     check_outputs(tmp_path / "out" / "cube", 12, "")
@@ -144,3 +210,35 @@ def test_failing_prompt_is_reported_and_nothing_is_written(tmp_path):
     assert "a-horse: The model file or folder" in result.stderr
     assert "Traceback" not in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_extension_cli_command_runs_the_batch(tmp_path, blender_python):
+    """`blender -c doodle4d ARGS`: the handler the extension registers, with the backend Python
+    from its preferences. (The Blender binary is not available here; the bpy module is.)"""
+    import build
+
+    mesh = tmp_path / "cube.obj"
+    trimesh.creation.box().export(mesh)
+    archive = build.build(tmp_path / "dist")
+    env = dict(ENV, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
+    script = ROOT / "tests" / "blender_scripts" / "cli_command.py"
+    args = [
+        "--mesh",
+        str(mesh),
+        "--out",
+        str(tmp_path / "out"),
+        "--strokes",
+        "12",
+        "--iters",
+        "3",
+        "--size",
+        "64",
+    ]
+    result = subprocess.run(
+        [str(blender_python), str(script), str(archive), sys.executable, *args],
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    seen = json.loads(next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))[7:])
+    assert seen == {"code": 0, "registered": True}
+    check_outputs(tmp_path / "out" / "cube", 12, "")

@@ -38,4 +38,4 @@ for obj in bpy.data.objects:
             "document": obj.get("doodle4d_sketch"),
         }
     )
-print("RESULT " + json.dumps(found))
+print("RESULT " + json.dumps({"curves": found, "types": sorted(o.type for o in bpy.data.objects)}))
