@@ -35,6 +35,7 @@ from typing import IO, Any
 
 from .config import from_dict
 from .errors import Doodle4DError
+from .hub import quiet_model_libraries
 from .job import CancelToken, Progress
 
 
@@ -116,6 +117,7 @@ def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
         stdout = os.fdopen(os.dup(sys.stdout.fileno()), "w", encoding="utf-8")
         sys.stdout = sys.stderr  # stray prints from libraries must not corrupt the protocol
     lock = threading.Lock()
+    quiet_model_libraries()
 
     def emit(obj: dict[str, Any]) -> None:
         with lock:

@@ -335,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     jobs = read_jobs(args)
     backend = find_backend(args)
+    from core.hub import quiet_model_libraries
+
+    quiet_model_libraries()
     summary: dict = {"settings": {k: str(v) for k, v in vars(args).items()}, "prompts": []}
     failures = 0
     for index, job in enumerate(jobs):
