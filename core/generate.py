@@ -6,7 +6,7 @@ builds the guidance, runs Stage I and returns a :class:`SketchDocument` that rec
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -156,7 +156,7 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
         raise Doodle4DError("This sketch has no motion to write as GIFs; animate it first.")
     from .cameras import MOTION_VIEWS
 
-    camera = CameraSettings(**{**to_dict(_camera_of(document)), "width": size, "height": size})
+    camera = document_camera(document, size)
     frames = torch.tensor(document.frames, dtype=torch.float32)  # (K, N, 4, 3)
     out = render(
         frames, canonical_cameras(MOTION_VIEWS, camera), RasterSettings(stroke_width=3.0), with_depth=True
@@ -185,7 +185,7 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
 
 def write_views_png(document: SketchDocument, path: str | Path, size: int = 256) -> Path:
     """The four side views side by side, strokes coloured by depth (near blue, far orange)."""
-    camera = CameraSettings(**{**to_dict(_camera_of(document)), "width": size, "height": size})
+    camera = document_camera(document, size)
     cameras = canonical_cameras(PREVIEW_VIEWS, camera)
     points = torch.tensor(document.control_points, dtype=torch.float32)
     raster = RasterSettings(stroke_width=3.0)
@@ -198,9 +198,17 @@ def write_views_png(document: SketchDocument, path: str | Path, size: int = 256)
     return path
 
 
-def _camera_of(document: SketchDocument) -> CameraSettings:
-    camera = document.settings.get("stage1", {}).get("camera")
-    return CameraSettings(**{**camera, "target": tuple(camera["target"])}) if camera else CameraSettings()
+def document_camera(document: SketchDocument, size: int) -> CameraSettings:
+    """The document's Stage I camera (distance, field of view, projection) at ``size``² pixels, so
+    previews and metrics see the sketch as the guidance did; the default camera when none is set."""
+    stage1 = document.settings.get("stage1", {}) if isinstance(document.settings, dict) else {}
+    stored = dict(stage1.get("camera") or {})
+    if "target" in stored:
+        stored["target"] = tuple(stored["target"])
+    known = {f.name for f in fields(CameraSettings)}
+    kept = {k: v for k, v in stored.items() if k in known}
+    return CameraSettings(**{**kept, "width": size, "height": size})
+
 
 
 def pipeline(

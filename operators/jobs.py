@@ -70,7 +70,17 @@ class _WorkerOperator:
             self._cancel_at = time.monotonic()
 
     def pump(self, context) -> bool:
-        """Handle the worker's messages; True once the job is over."""
+        """Handle the worker's messages; True once the job is over. Whatever goes wrong here,
+        the job ends cleanly: the worker is stopped and the operator reports it."""
+        try:
+            return self._pump(context)
+        except Exception as exc:  # a bug must not leave a worker running and the panel locked
+            self._job.kill()
+            self.discard(context)
+            self._end(context, f"4-Doodle failed while updating the scene: {exc}", {"ERROR"})
+            return True
+
+    def _pump(self, context) -> bool:
         state = _settings(context)
         if self._cancel_at is not None and time.monotonic() - self._cancel_at > CANCEL_GRACE_S:
             self._job.kill()  # it did not stop in time: keep what the preview shows

@@ -1,0 +1,77 @@
+"""The paper's metrics for a batch output folder: CLIP (T2I) per view, CLIP (I2I) and X-CLIP per
+motion view, and optionally the VLM rubric (see core/evaluation.py for the formulas).
+
+Writes ``metrics.csv`` and ``metrics.md`` (into ``--out``, default the folder itself) and prints
+one JSON line: the mean of every metric, overall and per view.
+
+    python bench/eval.py OUT                                  # CLIP (T2I, I2I) only
+    python bench/eval.py OUT --xclip microsoft/xclip-base-patch32 --vlm Qwen/Qwen2-VL-2B-Instruct
+    python bench/eval.py OUT --clip /models/clip --text "A {view} view of {prompt}"
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from core import evaluation  # noqa: E402
+from core.errors import Doodle4DError  # noqa: E402
+
+
+def _json_safe(values: dict[str, float]) -> dict[str, float | None]:
+    return {k: (round(v, 6) if math.isfinite(v) else None) for k, v in values.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("folder", type=Path, help="a batch output folder (<slug>/sketch.json ...)")
+    parser.add_argument("--clip", default=evaluation.DEFAULT_CLIP, help="CLIP hub id or local folder")
+    parser.add_argument(
+        "--xclip", default="", help=f"X-CLIP hub id or folder, e.g. {evaluation.DEFAULT_XCLIP}"
+    )
+    parser.add_argument("--vlm", default="", help=f"chat VLM hub id or folder, e.g. {evaluation.DEFAULT_VLM}")
+    parser.add_argument("--out", type=Path, default=None, help="where the tables go (default: the folder)")
+    parser.add_argument("--size", type=int, default=224, help="render size in pixels (default 224)")
+    parser.add_argument("--text", default="{prompt}", help="CLIP text per view, with {prompt} and {view}")
+    parser.add_argument("--device", default="cpu", help="torch device for the models (default cpu)")
+    args = parser.parse_args(argv)
+    try:
+        import transformers
+
+        transformers.logging.set_verbosity_error()
+        evaluation.sketch_files(args.folder)  # fail on a bad folder before loading any model
+        clip = evaluation.load_clip(args.clip, args.device)
+        xclip = evaluation.load_xclip(args.xclip, args.device) if args.xclip else None
+        vlm = evaluation.load_vlm(args.vlm, args.device) if args.vlm else None
+        rows = evaluation.evaluate_folder(
+            args.folder, clip=clip, xclip=xclip, vlm=vlm, size=args.size, text_template=args.text
+        )
+        csv_path, md_path = evaluation.write_tables(rows, args.out or args.folder)
+    except Doodle4DError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    views = {
+        view: _json_safe(evaluation.means(r for r in rows if r["view"] == view))
+        for view in evaluation.EVAL_VIEWS
+    }
+    summary = {
+        "sketches": len({r["slug"] for r in rows}),
+        "rows": len(rows),
+        "mean": _json_safe(evaluation.means(rows)),
+        "per_view": {k: v for k, v in views.items() if any(r["view"] == k for r in rows)},
+        "csv": str(csv_path),
+        "md": str(md_path),
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
