@@ -1,0 +1,440 @@
+"""Seconds per iteration and peak memory of Stage I and Stage II with real-size (random) models.
+
+    python bench/stage_speed.py --stage 1                 # SD 2.1-base sized SDS, 4 views at 512²
+    python bench/stage_speed.py --stage 2 --frames 8      # ModelScope sized video SDS, 2 views
+    python bench/stage_speed.py --stage 1 --dtype bf16 --no-sdpa --sequential-views
+    python bench/stage_speed.py --stage 1 --sweep         # a few combinations, one JSON line each
+
+The networks are the real architectures (``bench/real_configs.py``: SD 2.1-base UNet, the SD VAE,
+the OpenCLIP ViT-H text encoder, ModelScope's UNet3D) with RANDOM weights: no download is needed,
+and compute and memory depend on the shapes only. They are handed to the project's own guidance
+(``StableDiffusionGuidance`` / ``VideoSDSGuidance`` through ``components=``), and each iteration
+makes the calls ``core.stage1.run_stage1`` / ``core.stage2.run_stage2`` make, in their order, timed
+piece by piece as ``bench/stage1_speed.py`` does:
+
+    motion          Stage II: the motion field's displacements (MotionField.displacement)
+    render          the rasterizer forward (core.raster.render)
+    encode          the VAE encoder forward (encode_images / encode_frames)
+    unet            timestep/noise draw + the CFG UNet call(s) (sds_loss, no gradients)
+    vae_backward    the SDS gradient back through the VAE encoder to the images
+    render_backward the images' gradient back through the rasterizer (+ geometric loss, Stage I)
+    motion_backward Stage II: back through the motion field (+ the smoothness loss)
+    step            Adam
+
+"own code" is motion + render + render_backward + motion_backward + step; the networks are the
+rest. Peak memory: on CUDA ``torch.cuda.max_memory_allocated`` over the iterations; on CPU the
+process's resident set, sampled every 50 ms (and ``ru_maxrss``), above what it was once the models
+were built. ``--max-rss-gb`` aborts the run (with a JSON line saying so) before it exhausts RAM.
+Prints one JSON line per run; ``--sweep`` runs each combination in a fresh process and ends with a
+line naming the fastest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel, UNet3DConditionModel  # noqa: E402
+from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0  # noqa: E402
+from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer  # noqa: E402
+
+from bench import real_configs as rc  # noqa: E402
+from core.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras  # noqa: E402
+from core.guidance.sd import SDComponents, SDSettings, StableDiffusionGuidance  # noqa: E402
+from core.guidance.video import VideoSDComponents, VideoSDSettings, VideoSDSGuidance  # noqa: E402
+from core.initialization import InitSettings, random_strokes  # noqa: E402
+from core.raster import RasterSettings, render  # noqa: E402
+from core.stage1 import geometric_loss  # noqa: E402
+from core.stage2 import MotionField, Stage2Settings, alpha_schedule, local_schedule, smoothness_loss  # noqa: E402
+
+DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
+STAGE1_VIEWS = ["front", "left", "right", "back"]
+PROGRESS = ["build"]  # the last finished piece, for the memory watch's abort message
+OWN = ("motion", "render", "render_backward", "motion_backward", "step")
+
+
+# ---------------------------------------------------------------- memory
+
+
+class MemoryWatch:
+    """Samples this process's resident set every ``period`` s; ends the process past ``limit_mb``."""
+
+    def __init__(self, limit_mb: float, info: dict, period: float = 0.05) -> None:
+        self.limit_mb, self.info, self.period = limit_mb, info, period
+        self.peak_mb = self.base_mb = rss_mb()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def reset(self) -> None:
+        self.peak_mb = self.base_mb = rss_mb()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            now = rss_mb()
+            self.peak_mb = max(self.peak_mb, now)
+            if self.limit_mb and now > self.limit_mb:
+                error = f"aborted: resident set {now:.0f} MB > limit, after {PROGRESS[-1]}"
+                print(json.dumps({**self.info, "error": error}))
+                sys.stdout.flush()
+                os._exit(3)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def maxrss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+# ---------------------------------------------------------------- models
+
+
+def build_text_side(folder: Path, device: torch.device) -> tuple[CLIPTextModel, CLIPTokenizer]:
+    """The ViT-H text encoder (random) and a tiny-vocabulary tokenizer padding to 77 tokens."""
+    from tests.tiny_models import write_tiny_clip_tokenizer
+
+    write_tiny_clip_tokenizer(folder)
+    tokenizer = CLIPTokenizer.from_pretrained(folder, model_max_length=rc.TOKENS)
+    text_encoder = CLIPTextModel(CLIPTextConfig(**rc.OPENCLIP_VIT_H_TEXT)).to(device)
+    return text_encoder, tokenizer
+
+
+def build_components(args: argparse.Namespace, folder: Path):
+    """Random real-size models of the stage, built directly in the run's dtype, frozen."""
+    device, dtype = torch.device(args.device), DTYPES[args.dtype]
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)  # no fp32 copy first: half the peak while building in bf16
+    try:
+        with torch.no_grad():
+            text_encoder, tokenizer = build_text_side(folder, device)
+            vae = AutoencoderKL(**rc.SD_VAE).to(device)
+            if args.stage == 1:
+                unet = UNet2DConditionModel(**rc.SD21_BASE_UNET).to(device)
+            else:
+                unet = UNet3DConditionModel(**rc.MODELSCOPE_UNET3D).to(device)
+    finally:
+        torch.set_default_dtype(previous)
+    for module in (unet, vae, text_encoder):
+        module.requires_grad_(False).eval()
+    processor = AttnProcessor2_0 if args.sdpa else AttnProcessor
+    unet.set_attn_processor(processor())
+    vae.set_attn_processor(processor())
+    if args.channels_last:
+        unet.to(memory_format=torch.channels_last)
+        vae.to(memory_format=torch.channels_last)
+    scheduler = DDPMScheduler(**rc.SD_SCHEDULER)
+    kind = SDComponents if args.stage == 1 else VideoSDComponents
+    return kind(unet=unet, vae=vae, text_encoder=text_encoder, tokenizer=tokenizer, scheduler=scheduler)
+
+
+def build_guidance(args: argparse.Namespace, folder: Path):
+    components = build_components(args, folder)
+    common = dict(
+        device=args.device,
+        dtype=args.dtype,
+        enable_vae_slicing=args.vae_slicing,
+        gradient_checkpointing=args.vae_checkpointing,
+    )
+    if args.stage == 1:
+        settings = SDSettings(model="random SD 2.1-base", resolution=args.size, **common)
+        guidance = StableDiffusionGuidance(settings, "a horse", components=components)
+        guidance.view_embeddings(STAGE1_VIEWS)  # cached once, as in a real run's first step
+    else:
+        settings = VideoSDSettings(
+            model="random ModelScope", resolution=args.size, num_frames=args.frames,
+            batch_views=not args.sequential_views, **common,
+        )  # fmt: skip
+        guidance = VideoSDSGuidance(settings, "a horse galloping", components=components)
+    if args.free_text_encoder:  # the prompts are cached: a run never calls the encoder again
+        guidance.text_encoder = None
+        components.text_encoder = None
+    if args.compile:
+        guidance.unet = torch.compile(guidance.unet)
+    return guidance
+
+
+# ---------------------------------------------------------------- iterations
+
+
+class Clock:
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.last = self.now()
+        self.spans: dict[str, float] = {}
+
+    def now(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = self.now()
+        self.spans[name] = self.spans.get(name, 0.0) + now - self.last
+        self.last = now
+        PROGRESS.append(name)
+
+
+def stage1_iteration(guidance: StableDiffusionGuidance, state: dict, i: int, total: int, args) -> dict:
+    """One ``run_stage1`` iteration (4 views, no top view), split at the images as stage1_speed does."""
+    points, optimizer = state["points"], state["optimizer"]
+    cameras, generator = state["cameras"], state["gen"]
+    clock = Clock(guidance.device)
+    images = render(points, cameras, RasterSettings()).rgb()  # (V, 3, H, W)
+    clock.lap("render")
+    latents = guidance.encode_images(images)  # (V, 4, h, w)
+    clock.lap("encode")
+    t, noise = guidance.draw(latents.shape, i, total, generator)
+    if args.sequential_views:  # one view (batch 2) per UNet call; the same loss, summed
+        n = latents.shape[0]
+        sds = sum(
+            guidance.sds_loss(latents[v : v + 1], t[v : v + 1], noise[v : v + 1], cameras.names[v : v + 1])
+            for v in range(n)
+        ) / n
+    else:
+        sds = guidance.sds_loss(latents, t, noise, cameras.names)
+    clock.lap("unet")
+    optimizer.zero_grad(set_to_none=True)
+    (image_grad,) = torch.autograd.grad(sds, images)  # through the VAE encoder
+    clock.lap("vae_backward")
+    images.backward(image_grad)  # through the rasterizer to the control points
+    (0.1 * geometric_loss(points)).backward()
+    clock.lap("render_backward")
+    optimizer.step()
+    clock.lap("step")
+    return clock.spans
+
+
+def stage1_state(args, device: torch.device) -> dict:
+    cameras = canonical_cameras(STAGE1_VIEWS, CameraSettings(width=args.size, height=args.size)).to(device)
+    points = random_strokes(InitSettings(), 0).to(device).requires_grad_()
+    return {
+        "points": points,
+        "optimizer": torch.optim.Adam([points], lr=1.5e-3),
+        "cameras": cameras,
+        "gen": torch.Generator().manual_seed(0),
+    }
+
+
+def stage2_state(args, device: torch.device) -> dict:
+    settings = Stage2Settings(
+        iterations=1000, num_frames=args.frames, camera=CameraSettings(width=args.size, height=args.size)
+    )
+    static = (random_strokes(InitSettings(), 0) * 2.5).to(device)  # a sketch-sized spread, as stage2_speed
+    field = MotionField(static, settings).to(device)
+    return {
+        "settings": settings,
+        "static": static,
+        "field": field,
+        "optimizer": torch.optim.Adam(field.parameters(), lr=settings.lr),
+        "cameras": canonical_cameras(MOTION_VIEWS, settings.camera).to(device),
+        "gen": torch.Generator().manual_seed(0),
+    }
+
+
+def stage2_iteration(guidance: VideoSDSGuidance, state: dict, i: int, total: int, args) -> dict:
+    """One ``run_stage2`` iteration, at 3/4 of a 1000-step run (global and local motion both on)."""
+    settings, field, optimizer = state["settings"], state["field"], state["optimizer"]
+    k, s, run_step = settings.num_frames, settings.camera, 750 + i
+    clock = Clock(guidance.device)
+    displacement = field.displacement(
+        k, alpha_schedule(run_step, 1000, settings.beta), local_schedule(run_step, 1000, settings.local_start)
+    )  # (K, N, 4, 3)
+    frames = state["static"] + displacement
+    clock.lap("motion")
+    images = render(frames, state["cameras"], settings.raster).rgb()  # (2·K, 3, H, W), view-major
+    videos = images.view(len(MOTION_VIEWS), k, 3, s.height, s.width)
+    clock.lap("render")
+    latents = guidance.encode_frames(videos)  # (V, 4, K, h, w)
+    clock.lap("encode")
+    t, noise = guidance.draw(latents.shape, state["gen"])
+    sds = guidance.sds_loss(latents, t, noise)
+    clock.lap("unet")
+    optimizer.zero_grad(set_to_none=True)
+    (video_grad,) = torch.autograd.grad(sds, videos)  # through the VAE encoder
+    clock.lap("vae_backward")
+    (frames_grad,) = torch.autograd.grad(videos, frames, video_grad)  # through the rasterizer
+    clock.lap("render_backward")
+    smooth = settings.lambda_smooth * smoothness_loss(displacement, settings.loop)
+    torch.autograd.backward([displacement, smooth], [frames_grad, None])  # through the motion field
+    clock.lap("motion_backward")
+    optimizer.step()
+    clock.lap("step")
+    return clock.spans
+
+
+# ---------------------------------------------------------------- one run
+
+
+def options_of(args: argparse.Namespace) -> dict:
+    return {
+        "dtype": args.dtype,
+        "sdpa": args.sdpa,
+        "channels_last": args.channels_last,
+        "compile": args.compile,
+        "sequential_views": args.sequential_views,
+        "vae_slicing": args.vae_slicing,
+        "vae_checkpointing": args.vae_checkpointing,
+        "free_text_encoder": args.free_text_encoder,
+    }
+
+
+def run_once(args: argparse.Namespace) -> dict:
+    device = torch.device(args.device)
+    info = {
+        "bench": "stage_speed",
+        "stage": args.stage,
+        "models": "SD 2.1-base (random)" if args.stage == 1 else "ModelScope t2v 1.7b (random)",
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        "size": args.size,
+        **({"frames": args.frames} if args.stage == 2 else {"views": len(STAGE1_VIEWS)}),
+        "options": options_of(args),
+    }
+    watch = MemoryWatch(args.max_rss_gb * 1024 if device.type == "cpu" else 0, info)
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        guidance = build_guidance(args, Path(tmp))
+    build_s = time.perf_counter() - start
+    state = stage1_state(args, device) if args.stage == 1 else stage2_state(args, device)
+    iteration = stage1_iteration if args.stage == 1 else stage2_iteration
+    model_mb = rss_mb() if device.type == "cpu" else torch.cuda.memory_allocated(device) / 2**20
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    watch.reset()
+    maxrss_before = maxrss_mb()
+    warmup = args.warmup if args.warmup >= 0 else (1 if device.type == "cuda" or args.compile else 0)
+    total = warmup + args.iterations
+    runs: list[dict] = []
+    for i in range(total):
+        spans = iteration(guidance, state, i, total, args)
+        spans["total"] = sum(spans.values())
+        runs.append(spans)
+        print(f"iteration {i + 1}/{total}: {spans['total']:.1f} s", file=sys.stderr, flush=True)
+    watch.stop()
+    measured = runs[warmup:]
+    names = list(measured[0])
+    median = {k: statistics.median(r[k] for r in measured) for k in names}
+    own = sum(median.get(k, 0.0) for k in OWN)
+    if device.type == "cuda":
+        peak = {"peak_memory_mb": round(torch.cuda.max_memory_allocated(device) / 2**20, 1)}
+    else:
+        peak = {
+            "peak_memory_mb": round(watch.peak_mb - watch.base_mb, 1),  # sampled RSS above the models
+            "peak_rss_mb": round(watch.peak_mb, 1),
+            "maxrss_growth_mb": round(maxrss_mb() - maxrss_before, 1),
+        }
+    result = {
+        **info,
+        "build_s": round(build_s, 1),
+        "model_memory_mb": round(model_mb, 1),
+        "iterations": args.iterations,
+        "warmup": warmup,
+        **{f"{k}_s": round(v, 3) for k, v in median.items()},
+        "iteration_s": [round(r["total"], 2) for r in runs],
+        "own_code_share": round(own / median["total"], 4),
+        "network_share": round(1 - own / median["total"], 4),
+        **peak,
+    }
+    if args.compile and warmup:  # the first call compiles: its excess over a compiled call
+        result["compile_s"] = round(runs[0]["unet"] - median["unet"], 1)
+    return result
+
+
+# ---------------------------------------------------------------- sweep
+
+
+def sweep(args: argparse.Namespace) -> None:
+    """Each combination in a fresh process (clean memory numbers); then the fastest."""
+    on_cpu = torch.device(args.device).type == "cpu"
+    dtypes = ("fp32", "bf16") if on_cpu else ("fp16", "bf16", "fp32")
+    results = []
+    for dtype, sdpa, sequential in itertools.product(dtypes, (True, False), (False, True)):
+        cmd = [
+            sys.executable, __file__, "--stage", str(args.stage), "--dtype", dtype,
+            "--sdpa" if sdpa else "--no-sdpa", "--iterations", str(args.iterations),
+            "--warmup", str(args.warmup), "--size", str(args.size), "--frames", str(args.frames),
+            "--device", args.device, "--max-rss-gb", str(args.max_rss_gb),
+        ]  # fmt: skip
+        if sequential:
+            cmd.append("--sequential-views")
+        for flag in ("channels_last", "vae_slicing", "vae_checkpointing", "free_text_encoder"):
+            if getattr(args, flag):
+                cmd.append("--" + flag.replace("_", "-"))
+        done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+        lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+        result = json.loads(lines[-1]) if lines else {"options": cmd, "error": f"exit {done.returncode}"}
+        print(json.dumps(result), flush=True)
+        results.append(result)
+    ok = [r for r in results if "total_s" in r]
+    best = min(ok, key=lambda r: r["total_s"]) if ok else None
+    print(
+        json.dumps(
+            {
+                "bench": "stage_speed_sweep",
+                "stage": args.stage,
+                "device": args.device,
+                "best": best and best["options"],
+                "best_total_s": best and best["total_s"],
+                "best_peak_memory_mb": best and best.get("peak_memory_mb"),
+                "failed": len(results) - len(ok),
+            }
+        )
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--stage", choices=("1", "2", "both"), default="1")
+    parser.add_argument("--iterations", type=int, default=0, help="measured iterations (2 on CPU, 10 on GPU)")
+    parser.add_argument("--warmup", type=int, default=-1, help="left-out iterations (0 on CPU, 1 on GPU)")
+    parser.add_argument("--dtype", choices=tuple(DTYPES), default="fp32")
+    parser.add_argument("--channels-last", action="store_true")
+    parser.add_argument("--sdpa", action=argparse.BooleanOptionalAction, default=True,
+                        help="AttnProcessor2_0 (torch SDPA) or the plain AttnProcessor")  # fmt: skip
+    parser.add_argument("--compile", action="store_true", help="torch.compile the UNet (first call compiles)")
+    parser.add_argument("--sequential-views", action="store_true", help="one view per UNet call")
+    parser.add_argument("--frames", type=int, default=24, help="Stage II frames per view")
+    parser.add_argument("--size", type=int, default=0, help="render = SDS size (512 Stage I, 256 Stage II)")
+    parser.add_argument("--vae-slicing", action="store_true", help="SDSettings.enable_vae_slicing")
+    parser.add_argument("--vae-checkpointing", action="store_true", help="SDSettings.gradient_checkpointing")
+    parser.add_argument("--free-text-encoder", action="store_true", help="drop it once prompts are cached")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--max-rss-gb", type=float, default=14.0, help="CPU: abort past this resident set")
+    parser.add_argument("--sweep", action="store_true", help="fp32/bf16 x sdpa on/off x batched/sequential")
+    args = parser.parse_args()
+    torch.set_flush_denormal(True)  # random weights must not hit slow denormal paths
+    on_gpu = torch.device(args.device).type != "cpu"
+    args.iterations = args.iterations or (10 if on_gpu else 2)
+    stages = (1, 2) if args.stage == "both" else (int(args.stage),)
+    explicit_size = args.size
+    for stage in stages:
+        args.stage = stage
+        args.size = explicit_size or (512 if stage == 1 else 256)
+        if args.sweep:
+            sweep(args)
+        else:
+            print(json.dumps(run_once(args)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
