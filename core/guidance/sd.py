@@ -150,6 +150,17 @@ def _from_pretrained(source: str | Path, dtype: torch.dtype, allow_pickle: bool)
 
     Without ``allow_pickle`` only ``.safetensors`` weights are accepted.
     """
+    scheduler, tokenizer, text_encoder, vae = load_common_parts(source, dtype, allow_pickle)
+    unet = UNet2DConditionModel.from_pretrained(
+        source, subfolder="unet", torch_dtype=dtype, use_safetensors=None if allow_pickle else True
+    )
+    return SDComponents(unet, vae, text_encoder, tokenizer, scheduler)
+
+
+def load_common_parts(source: str | Path, dtype: torch.dtype, allow_pickle: bool) -> tuple:
+    """Scheduler, tokenizer, CLIP text encoder and VAE of a diffusers folder or repo, which image and
+    video models lay out alike; only their UNets differ. Small files first, so a broken folder fails
+    before gigabytes are read."""
     use_safetensors = None if allow_pickle else True
     scheduler = DDPMScheduler.from_pretrained(source, subfolder="scheduler")
     tokenizer = CLIPTokenizer.from_pretrained(source, subfolder="tokenizer")
@@ -160,10 +171,7 @@ def _from_pretrained(source: str | Path, dtype: torch.dtype, allow_pickle: bool)
     vae = AutoencoderKL.from_pretrained(
         source, subfolder="vae", torch_dtype=dtype, use_safetensors=use_safetensors
     )
-    unet = UNet2DConditionModel.from_pretrained(
-        source, subfolder="unet", torch_dtype=dtype, use_safetensors=use_safetensors
-    )
-    return SDComponents(unet, vae, text_encoder, tokenizer, scheduler)
+    return scheduler, tokenizer, text_encoder, vae
 
 
 def _load_hub(repo_id: str, dtype: torch.dtype, allow_pickle: bool) -> SDComponents:

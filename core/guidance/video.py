@@ -39,7 +39,7 @@ from transformers import CLIPTextModel, CLIPTokenizer
 from ..devices import resolve_device, resolve_dtype
 from ..errors import Doodle4DError
 from .base import GuidanceOutput
-from .sd import REPO_ID, FrozenPrior, epsilon_from_prediction, first_line
+from .sd import REPO_ID, FrozenPrior, epsilon_from_prediction, first_line, load_common_parts
 
 DEFAULT_VIDEO_MODEL = "ali-vilab/text-to-video-ms-1.7b"
 VIDEO_UNET_CLASS = "UNet3DConditionModel"
@@ -137,18 +137,9 @@ def _from_pretrained(source: str | Path, dtype: torch.dtype, allow_pickle: bool)
             f"'{source}' is not a text-to-video model (its UNet is a {unet_class}, not a "
             f"{VIDEO_UNET_CLASS}): use a ModelScope-style model such as {DEFAULT_VIDEO_MODEL}."
         )
-    use_safetensors = None if allow_pickle else True
-    scheduler = DDPMScheduler.from_pretrained(source, subfolder="scheduler")
-    tokenizer = CLIPTokenizer.from_pretrained(source, subfolder="tokenizer")
-    # Cast after loading: transformers renamed torch_dtype to dtype in 4.56, diffusers did not.
-    text_encoder = CLIPTextModel.from_pretrained(
-        source, subfolder="text_encoder", use_safetensors=use_safetensors
-    ).to(dtype)
-    vae = AutoencoderKL.from_pretrained(
-        source, subfolder="vae", torch_dtype=dtype, use_safetensors=use_safetensors
-    )
+    scheduler, tokenizer, text_encoder, vae = load_common_parts(source, dtype, allow_pickle)
     unet = UNet3DConditionModel.from_pretrained(
-        source, subfolder="unet", torch_dtype=dtype, use_safetensors=use_safetensors
+        source, subfolder="unet", torch_dtype=dtype, use_safetensors=None if allow_pickle else True
     )
     return VideoSDComponents(unet, vae, text_encoder, tokenizer, scheduler)
 
