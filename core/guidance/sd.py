@@ -190,15 +190,22 @@ def _load_hub(repo_id: str, dtype: torch.dtype, allow_pickle: bool) -> SDCompone
         ) from err
 
 
+# What a diffusers folder of an image or a video model holds (the UNet's class differs).
+MODEL_PARTS = (
+    "unet/config.json",
+    "vae/config.json",
+    "text_encoder/config.json",
+    "tokenizer",
+    "scheduler/scheduler_config.json",
+)
+
+
+def missing_parts(folder: Path) -> list[str]:
+    return [name for name in MODEL_PARTS if not (folder / name).exists()]
+
+
 def _load_folder(folder: Path, dtype: torch.dtype, allow_pickle: bool) -> SDComponents:
-    needed = (
-        "unet/config.json",
-        "vae/config.json",
-        "text_encoder/config.json",
-        "tokenizer",
-        "scheduler/scheduler_config.json",
-    )
-    missing = [name for name in needed if not (folder / name).exists()]
+    missing = missing_parts(folder)
     if missing:
         raise Doodle4DError(
             f"'{folder}' is not a diffusers Stable Diffusion folder (missing {', '.join(missing)}): "

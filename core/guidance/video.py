@@ -39,7 +39,7 @@ from transformers import CLIPTextModel, CLIPTokenizer
 from ..devices import resolve_device, resolve_dtype
 from ..errors import Doodle4DError
 from .base import GuidanceOutput
-from .sd import REPO_ID, FrozenPrior, epsilon_from_prediction, first_line, load_common_parts
+from .sd import REPO_ID, FrozenPrior, epsilon_from_prediction, first_line, load_common_parts, missing_parts
 
 DEFAULT_VIDEO_MODEL = "ali-vilab/text-to-video-ms-1.7b"
 VIDEO_UNET_CLASS = "UNet3DConditionModel"
@@ -166,14 +166,7 @@ def _load_hub(repo_id: str, dtype: torch.dtype, allow_pickle: bool) -> VideoSDCo
 
 
 def _load_folder(folder: Path, dtype: torch.dtype, allow_pickle: bool) -> VideoSDComponents:
-    needed = (
-        "unet/config.json",
-        "vae/config.json",
-        "text_encoder/config.json",
-        "tokenizer",
-        "scheduler/scheduler_config.json",
-    )
-    missing = [name for name in needed if not (folder / name).exists()]
+    missing = missing_parts(folder)
     if missing:
         raise Doodle4DError(
             f"'{folder}' is not a diffusers text-to-video folder (missing {', '.join(missing)}): point the "
