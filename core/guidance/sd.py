@@ -23,7 +23,7 @@ import logging
 import pickle
 import re
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -384,6 +384,43 @@ class FrozenPrior:
         """CLIP hidden states of one prompt: (1, L, D)."""
         return encode_prompt(self.tokenizer, self.text_encoder, text, self.device)
 
+    def guided_epsilon(self, prediction: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """ε̂_cfg = ε̂_∅ + s (ε̂_y − ε̂_∅) from one UNet output of batch 2B (conditional first) at the
+        doubled ``x_t`` and ``t``; v-predictions are turned into ε first. Returns (B, ...)."""
+        alpha_bar = self.alphas_cumprod[t].view(-1, *([1] * (x_t.ndim - 1)))
+        eps = epsilon_from_prediction(prediction, x_t, alpha_bar, self.prediction_type)
+        eps_cond, eps_uncond = eps.chunk(2)
+        return eps_uncond + self.settings.guidance_scale * (eps_cond - eps_uncond)
+
+    @torch.no_grad()
+    def distill(
+        self,
+        latents: torch.Tensor,
+        t: torch.Tensor,
+        noise: torch.Tensor,
+        predict: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """g = w(t) (ε̂_cfg(z_t) - ε) with z_t = sqrt(ᾱ_t) z + sqrt(1-ᾱ_t) ε and w(t) = 1 - ᾱ_t.
+
+        ``latents`` (B, ...), ``t`` (B,) long, ``noise`` like latents, ``predict(x_t, t)`` gives
+        ε̂_cfg. Returns (g, ε̂_cfg), both float32; non-finite entries of g (fp16 overflow) are zeroed
+        rather than propagated.
+        """
+        latents = latents.float()
+        noise = noise.to(latents)
+        t = t.to(self.device)
+        alpha_bar = self.alphas_cumprod[t].view(-1, *([1] * (latents.ndim - 1)))  # (B, 1, ...)
+        x_t = alpha_bar.sqrt() * latents + (1 - alpha_bar).sqrt() * noise
+        eps_hat = predict(x_t, t)
+        grad = torch.nan_to_num((1 - alpha_bar) * (eps_hat - noise), nan=0.0, posinf=0.0, neginf=0.0)
+        return grad, eps_hat
+
+
+def detached_target_loss(latents: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """L = 0.5 Σ (z - sg(z - g))² / B, whose gradient w.r.t. ``latents`` (B, ...) is exactly g / B."""
+    target = (latents - grad).detach()
+    return 0.5 * F.mse_loss(latents, target, reduction="sum") / latents.shape[0]
+
 
 class StableDiffusionGuidance(FrozenPrior):
     """Multi-view image SDS on a frozen Stable Diffusion model (implements ``Guidance``).
@@ -481,36 +518,19 @@ class StableDiffusionGuidance(FrozenPrior):
         text = torch.cat([self.view_embeddings(views), self.negative_embedding.expand(n, -1, -1)])
         model_in = torch.cat([x_t, x_t]).to(self.dtype)  # (2V, 4, h, w)
         prediction = self.unet(model_in, torch.cat([t, t]), encoder_hidden_states=text).sample.float()
-        alpha_bar = self.alphas_cumprod[t].view(-1, 1, 1, 1).repeat(2, 1, 1, 1)  # (2V, 1, 1, 1)
-        eps = epsilon_from_prediction(prediction, torch.cat([x_t, x_t]), alpha_bar, self.prediction_type)
-        eps_cond, eps_uncond = eps.chunk(2)
-        return eps_uncond + self.settings.guidance_scale * (eps_cond - eps_uncond)
+        return self.guided_epsilon(prediction, torch.cat([x_t, x_t]), torch.cat([t, t]))
 
-    @torch.no_grad()
     def sds_grad(
         self, latents: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, views: Sequence[str]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """g = w(t) (ε̂_cfg(z_t) - ε) with z_t = sqrt(ᾱ_t) z + sqrt(1-ᾱ_t) ε and w(t) = 1 - ᾱ_t.
-
-        ``latents`` (V, 4, h, w), ``t`` (V,) long, ``noise`` like latents. Returns (g, ε̂_cfg),
-        both float32; non-finite entries of g (fp16 overflow) are zeroed rather than propagated.
-        """
-        latents = latents.float()
-        noise = noise.to(latents)
-        t = t.to(self.device)
-        alpha_bar = self.alphas_cumprod[t].view(-1, 1, 1, 1)  # (V, 1, 1, 1)
-        x_t = alpha_bar.sqrt() * latents + (1 - alpha_bar).sqrt() * noise  # (V, 4, h, w)
-        eps_hat = self.predict_noise(x_t, t, views)
-        grad = torch.nan_to_num((1 - alpha_bar) * (eps_hat - noise), nan=0.0, posinf=0.0, neginf=0.0)
-        return grad, eps_hat
+        """(g, ε̂_cfg) for latents (V, 4, h, w); see :meth:`FrozenPrior.distill`."""
+        return self.distill(latents, t, noise, lambda x_t, tt: self.predict_noise(x_t, tt, views))
 
     def sds_loss(
         self, latents: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, views: Sequence[str]
     ) -> torch.Tensor:
         """L = 0.5 Σ (z - sg(z - g))² / V, whose gradient w.r.t. ``latents`` is exactly g / V."""
-        grad, _ = self.sds_grad(latents.detach(), t, noise, views)
-        target = (latents - grad).detach()
-        return 0.5 * F.mse_loss(latents, target, reduction="sum") / latents.shape[0]
+        return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise, views)[0])
 
     def __call__(
         self,

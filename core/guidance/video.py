@@ -39,7 +39,7 @@ from transformers import CLIPTextModel, CLIPTokenizer
 from ..devices import resolve_device, resolve_dtype
 from ..errors import Doodle4DError
 from .base import GuidanceOutput
-from .sd import REPO_ID, FrozenPrior, epsilon_from_prediction, first_line, load_common_parts, missing_parts
+from .sd import REPO_ID, FrozenPrior, detached_target_loss, first_line, load_common_parts, missing_parts
 
 DEFAULT_VIDEO_MODEL = "ali-vilab/text-to-video-ms-1.7b"
 VIDEO_UNET_CLASS = "UNet3DConditionModel"
@@ -280,34 +280,17 @@ class VideoSDSGuidance(FrozenPrior):
         prediction = self.unet(
             x_t2.to(self.dtype), torch.cat([t, t]), encoder_hidden_states=text
         ).sample.float()
-        alpha_bar = self.alphas_cumprod[t].view(-1, 1, 1, 1, 1).repeat(2, 1, 1, 1, 1)  # (2n, 1, 1, 1, 1)
-        eps = epsilon_from_prediction(prediction, x_t2, alpha_bar, self.prediction_type)
-        eps_cond, eps_uncond = eps.chunk(2)
-        return eps_uncond + self.settings.guidance_scale * (eps_cond - eps_uncond)
+        return self.guided_epsilon(prediction, x_t2, torch.cat([t, t]))
 
-    @torch.no_grad()
     def sds_grad(
         self, latents: torch.Tensor, t: torch.Tensor, noise: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """g = w(t) (ε̂_cfg(z_t) - ε) with z_t = sqrt(ᾱ_t) z + sqrt(1-ᾱ_t) ε and w(t) = 1 - ᾱ_t.
-
-        ``latents`` (V, 4, K, h, w), ``t`` (V,) long, ``noise`` like latents. Returns (g, ε̂_cfg),
-        both float32; non-finite entries of g (fp16 overflow) are zeroed rather than propagated.
-        """
-        latents = latents.float()
-        noise = noise.to(latents)
-        t = t.to(self.device)
-        alpha_bar = self.alphas_cumprod[t].view(-1, 1, 1, 1, 1)  # (V, 1, 1, 1, 1)
-        x_t = alpha_bar.sqrt() * latents + (1 - alpha_bar).sqrt() * noise  # (V, 4, K, h, w)
-        eps_hat = self.predict_noise(x_t, t)
-        grad = torch.nan_to_num((1 - alpha_bar) * (eps_hat - noise), nan=0.0, posinf=0.0, neginf=0.0)
-        return grad, eps_hat
+        """(g, ε̂_cfg) for latents (V, 4, K, h, w); see :meth:`FrozenPrior.distill`."""
+        return self.distill(latents, t, noise, self.predict_noise)
 
     def sds_loss(self, latents: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """L = 0.5 Σ (z - sg(z - g))² / V, whose gradient w.r.t. ``latents`` is exactly g / V."""
-        grad, _ = self.sds_grad(latents.detach(), t, noise)
-        target = (latents - grad).detach()
-        return 0.5 * F.mse_loss(latents, target, reduction="sum") / latents.shape[0]
+        return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise)[0])
 
     def __call__(
         self,
