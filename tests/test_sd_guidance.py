@@ -11,6 +11,7 @@ import pytest
 import torch
 from diffusers import DDPMScheduler
 
+from core.cameras import VIEW_NAMES
 from core.errors import Doodle4DError
 from core.guidance import Guidance
 from core.guidance.sd import (
@@ -199,23 +200,24 @@ def test_timesteps_follow_the_decaying_schedule(eps_components: SDComponents):
     assert last.min() == 20 and last.max() == 600
 
 
-def test_view_prompts_are_encoded_once_each(eps_components: SDComponents):
+def test_prompts_are_encoded_at_construction_and_the_encoder_released(eps_components: SDComponents):
     encoded: list[torch.Tensor] = []
     hook = eps_components.text_encoder.register_forward_hook(lambda m, args, out: encoded.append(args[0]))
     try:
         guidance = StableDiffusionGuidance(
             tiny_settings(negative_prompt="blurry"), PROMPT, components=eps_components
         )
-        assert len(encoded) == 1  # the negative prompt, at construction
+        assert guidance.text_encoder is None  # nothing holds it for the run
         images = random_images(4)
         guidance(images, ["front", "back", "front", "left"], step=0, total=2)
-        guidance(images, ["left", "front", "back", "back"], step=1, total=2)
+        guidance(images, ["left", "top", "back", "right"], step=1, total=2)
     finally:
         hook.remove()
-    assert len(encoded) == 4
     tokenizer = eps_components.tokenizer
     texts = [tokenizer.decode(ids[0], skip_special_tokens=True) for ids in encoded]
-    assert texts == ["blurry", "a front view of a horse", "a back view of a horse", "a left view of a horse"]
+    assert texts == [guidance.view_prompt(view).lower() for view in VIEW_NAMES] + ["blurry"]  # CLIP lowercases
+    with pytest.raises(Doodle4DError, match="Unknown view 'side'"):
+        guidance.view_embeddings(["side"])
 
 
 def test_same_seed_same_loss_other_seed_other_loss(v_components: SDComponents):

@@ -222,6 +222,7 @@ def test_prompts_are_encoded_once_at_construction(eps_components: VideoSDCompone
         hook.remove()
     tokenizer = eps_components.tokenizer
     assert [tokenizer.decode(ids[0], skip_special_tokens=True) for ids in encoded] == [PROMPT, "static"]
+    assert guidance.text_encoder is None
 
 
 def test_implements_the_guidance_protocol_and_settings_are_json(eps_components: VideoSDComponents):

@@ -35,6 +35,7 @@ from huggingface_hub.utils import GatedRepoError
 from safetensors import SafetensorError, safe_open
 from transformers import CLIPTextModel, CLIPTokenizer
 
+from ..cameras import VIEW_NAMES
 from ..devices import resolve_device, resolve_dtype
 from ..errors import Doodle4DError
 from .base import GuidanceOutput
@@ -382,7 +383,13 @@ class FrozenPrior:
 
     def encode_text(self, text: str) -> torch.Tensor:
         """CLIP hidden states of one prompt: (1, L, D)."""
+        if self.text_encoder is None:
+            raise RuntimeError("the text encoder was released once the prompts were encoded")
         return encode_prompt(self.tokenizer, self.text_encoder, text, self.device)
+
+    def release_text_encoder(self) -> None:
+        """Drop the text encoder once every prompt a run needs is encoded (SDS never calls it again)."""
+        self.text_encoder = None
 
     def guided_epsilon(self, prediction: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """ε̂_cfg = ε̂_∅ + s (ε̂_y − ε̂_∅) from one UNet output of batch 2B (conditional first) at the
@@ -457,18 +464,21 @@ class StableDiffusionGuidance(FrozenPrior):
         self.prompt = prompt
         hint = "use 512 for SD 2.1-base or 768 for SD 2.1"
         self.adopt(components, settings, "SDS", "a Stable Diffusion model", hint)
-        self._view_embeddings: dict[str, torch.Tensor] = {}
+        # Every view a camera can have is encoded now, so the text encoder (340 M parameters for
+        # SD 2.x, 1.3 GB in fp32) is released before the first step instead of idling in memory.
+        self._view_embeddings = {view: self.encode_text(self.view_prompt(view)) for view in VIEW_NAMES}
         self.negative_embedding = self.encode_text(settings.negative_prompt)  # (1, L, D)
+        self.release_text_encoder()
 
     def view_prompt(self, view: str) -> str:
         """y_v, e.g. "A front view of a horse"."""
         return self.settings.view_prompt.format(view=view, prompt=self.prompt)
 
     def view_embeddings(self, views: Sequence[str]) -> torch.Tensor:
-        """Embeddings of the view prompts, each encoded once and cached: (V, L, D)."""
-        for view in views:
-            if view not in self._view_embeddings:
-                self._view_embeddings[view] = self.encode_text(self.view_prompt(view))
+        """Embeddings of the view prompts, all encoded at construction: (V, L, D)."""
+        unknown = [view for view in views if view not in self._view_embeddings]
+        if unknown:
+            raise Doodle4DError(f"Unknown view {unknown[0]!r}; the views are {', '.join(VIEW_NAMES)}.")
         return torch.cat([self._view_embeddings[view] for view in views])
 
     def t_max(self, step: int, total: int) -> float:

@@ -228,6 +228,7 @@ class VideoSDSGuidance(FrozenPrior):
         self.adopt(components, settings, "video SDS", "a text-to-video model", "use 256, ModelScope's own")
         self.motion_embedding = self.encode_text(motion_prompt)  # (1, L, D)
         self.negative_embedding = self.encode_text(settings.negative_prompt)  # (1, L, D)
+        self.release_text_encoder()
 
     def draw(
         self, latent_shape: torch.Size, generator: torch.Generator | None = None
