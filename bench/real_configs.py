@@ -109,3 +109,48 @@ SD_SCHEDULER = {
     "beta_schedule": "scaled_linear",
     "prediction_type": "epsilon",
 }
+
+
+# Miniatures of the four networks (same classes, same block kinds, a few thousand times smaller):
+# ``bench/stage_speed.py --configs tiny`` runs its whole path with them in seconds, which is how
+# the tests exercise the benchmark and its sweep. Their timings mean nothing for real models.
+TINY = {
+    "unet2d": {
+        **SD21_BASE_UNET,
+        "sample_size": 8,
+        "down_block_types": ("CrossAttnDownBlock2D", "DownBlock2D"),
+        "up_block_types": ("UpBlock2D", "CrossAttnUpBlock2D"),
+        "block_out_channels": (32, 64),
+        "layers_per_block": 1,
+        "norm_num_groups": 8,
+        "cross_attention_dim": 32,
+        "attention_head_dim": (2, 4),
+    },
+    "vae": {
+        **SD_VAE,
+        "block_out_channels": (8, 8, 16, 16),
+        "layers_per_block": 1,
+        "norm_num_groups": 4,
+        "sample_size": 64,
+    },
+    "text": {
+        **OPENCLIP_VIT_H_TEXT,
+        "hidden_size": 32,
+        "intermediate_size": 37,
+        "projection_dim": 32,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 4,
+    },
+    "unet3d": {
+        **MODELSCOPE_UNET3D,
+        "sample_size": 8,
+        "down_block_types": ("CrossAttnDownBlock3D", "DownBlock3D"),
+        "up_block_types": ("UpBlock3D", "CrossAttnUpBlock3D"),
+        "block_out_channels": (32, 64),
+        "layers_per_block": 1,
+        "norm_num_groups": 8,
+        "cross_attention_dim": 32,
+        "attention_head_dim": 4,
+    },
+}
+REAL = {"unet2d": SD21_BASE_UNET, "vae": SD_VAE, "text": OPENCLIP_VIT_H_TEXT, "unet3d": MODELSCOPE_UNET3D}

@@ -214,8 +214,8 @@ def test_prompts_are_encoded_at_construction_and_the_encoder_released(eps_compon
     finally:
         hook.remove()
     tokenizer = eps_components.tokenizer
-    texts = [tokenizer.decode(ids[0], skip_special_tokens=True) for ids in encoded]
-    assert texts == [guidance.view_prompt(view).lower() for view in VIEW_NAMES] + ["blurry"]  # CLIP lowercases
+    texts = [tokenizer.decode(ids[0], skip_special_tokens=True) for ids in encoded]  # CLIP lowercases
+    assert texts == [guidance.view_prompt(view).lower() for view in VIEW_NAMES] + ["blurry"]
     with pytest.raises(Doodle4DError, match="Unknown view 'side'"):
         guidance.view_embeddings(["side"])
 
