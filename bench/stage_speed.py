@@ -3,7 +3,8 @@
     python bench/stage_speed.py --stage 1                 # SD 2.1-base sized SDS, 4 views at 512²
     python bench/stage_speed.py --stage 2 --frames 8      # ModelScope sized video SDS, 2 views
     python bench/stage_speed.py --stage 1 --dtype bf16 --no-sdpa --sequential-views
-    python bench/stage_speed.py --stage 1 --sweep         # a few combinations, one JSON line each
+    python bench/stage_speed.py --stage 1 --dtype bf16 --sweep   # each option changed alone, then the winners
+    python bench/stage_speed.py --stage both --sweep --configs tiny --size 64 --frames 2   # the path only
 
 The networks are the real architectures (``bench/real_configs.py``: SD 2.1-base UNet, the SD VAE,
 the OpenCLIP ViT-H text encoder, ModelScope's UNet3D) with RANDOM weights: no download is needed,
@@ -25,14 +26,14 @@ piece by piece as ``bench/stage1_speed.py`` does:
 rest. Peak memory: on CUDA ``torch.cuda.max_memory_allocated`` over the iterations; on CPU the
 process's resident set, sampled every 50 ms (and ``ru_maxrss``), above what it was once the models
 were built. ``--max-rss-gb`` aborts the run (with a JSON line saying so) before it exhausts RAM.
-Prints one JSON line per run; ``--sweep`` runs each combination in a fresh process and ends with a
-line naming the fastest.
+Prints one JSON line per run; ``--sweep`` runs the given combination, then each option of
+``--sweep-options`` changed alone, then the changes that helped together, each in a fresh process,
+and ends with a line naming the fastest combination it found.
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
 import resource
@@ -109,13 +110,15 @@ def maxrss_mb() -> float:
 # ---------------------------------------------------------------- models
 
 
-def build_text_side(folder: Path, device: torch.device) -> tuple[CLIPTextModel, CLIPTokenizer]:
-    """The ViT-H text encoder (random) and a tiny-vocabulary tokenizer padding to 77 tokens."""
+def build_text_side(
+    folder: Path, device: torch.device, config: dict
+) -> tuple[CLIPTextModel, CLIPTokenizer]:
+    """The text encoder of ``config`` (random) and a tiny-vocabulary tokenizer padding to 77 tokens."""
     from tests.tiny_models import write_tiny_clip_tokenizer
 
     write_tiny_clip_tokenizer(folder)
     tokenizer = CLIPTokenizer.from_pretrained(folder, model_max_length=rc.TOKENS)
-    text_encoder = CLIPTextModel(CLIPTextConfig(**rc.OPENCLIP_VIT_H_TEXT)).to(device)
+    text_encoder = CLIPTextModel(CLIPTextConfig(**config)).to(device)
     return text_encoder, tokenizer
 
 
@@ -126,12 +129,13 @@ def build_components(args: argparse.Namespace, folder: Path):
     torch.set_default_dtype(dtype)  # no fp32 copy first: half the peak while building in bf16
     try:
         with torch.no_grad():
-            text_encoder, tokenizer = build_text_side(folder, device)
-            vae = AutoencoderKL(**rc.SD_VAE).to(device)
+            configs = rc.TINY if args.configs == "tiny" else rc.REAL
+            text_encoder, tokenizer = build_text_side(folder, device, configs["text"])
+            vae = AutoencoderKL(**configs["vae"]).to(device)
             if args.stage == 1:
-                unet = UNet2DConditionModel(**rc.SD21_BASE_UNET).to(device)
+                unet = UNet2DConditionModel(**configs["unet2d"]).to(device)
             else:
-                unet = UNet3DConditionModel(**rc.MODELSCOPE_UNET3D).to(device)
+                unet = UNet3DConditionModel(**configs["unet3d"]).to(device)
     finally:
         torch.set_default_dtype(previous)
     for module in (unet, vae, text_encoder):
@@ -139,9 +143,10 @@ def build_components(args: argparse.Namespace, folder: Path):
     processor = AttnProcessor2_0 if args.sdpa else AttnProcessor
     unet.set_attn_processor(processor())
     vae.set_attn_processor(processor())
-    if args.channels_last:
-        unet.to(memory_format=torch.channels_last)
-        vae.to(memory_format=torch.channels_last)
+    if args.channels_last:  # the 2D convolutions only: UNet3D's temporal ones are 5D
+        for module in (*unet.modules(), *vae.modules()):
+            if isinstance(module, torch.nn.Conv2d):
+                module.to(memory_format=torch.channels_last)
     scheduler = DDPMScheduler(**rc.SD_SCHEDULER)
     kind = SDComponents if args.stage == 1 else VideoSDComponents
     return kind(unet=unet, vae=vae, text_encoder=text_encoder, tokenizer=tokenizer, scheduler=scheduler)
@@ -165,9 +170,7 @@ def build_guidance(args: argparse.Namespace, folder: Path):
             batch_views=not args.sequential_views, **common,
         )  # fmt: skip
         guidance = VideoSDSGuidance(settings, "a horse galloping", components=components)
-    if args.free_text_encoder:  # the prompts are cached: a run never calls the encoder again
-        guidance.text_encoder = None
-        components.text_encoder = None
+    components.text_encoder = None  # the guidance released its own reference once prompts were encoded
     if args.compile:
         guidance.unet = torch.compile(guidance.unet)
     return guidance
@@ -294,7 +297,6 @@ def options_of(args: argparse.Namespace) -> dict:
         "sequential_views": args.sequential_views,
         "vae_slicing": args.vae_slicing,
         "vae_checkpointing": args.vae_checkpointing,
-        "free_text_encoder": args.free_text_encoder,
     }
 
 
@@ -303,7 +305,8 @@ def run_once(args: argparse.Namespace) -> dict:
     info = {
         "bench": "stage_speed",
         "stage": args.stage,
-        "models": "SD 2.1-base (random)" if args.stage == 1 else "ModelScope t2v 1.7b (random)",
+        "models": ("SD 2.1-base" if args.stage == 1 else "ModelScope t2v 1.7b")
+        + (" (random)" if args.configs == "real" else " miniature (random; timings not meaningful)"),
         "device": str(device),
         "threads": torch.get_num_threads(),
         "size": args.size,
@@ -362,43 +365,106 @@ def run_once(args: argparse.Namespace) -> dict:
 
 # ---------------------------------------------------------------- sweep
 
+SWEEPABLE = (
+    "dtype", "sdpa", "channels_last", "compile", "sequential_views", "vae_checkpointing", "vae_slicing",
+)  # fmt: skip
+
+
+def command_of(options: dict, args: argparse.Namespace) -> list[str]:
+    """The command line of one run with ``options`` (as ``options_of`` gives them)."""
+    cmd = [
+        sys.executable, __file__, "--stage", str(args.stage), "--dtype", options["dtype"],
+        "--iterations", str(args.iterations), "--warmup", str(args.warmup), "--size", str(args.size),
+        "--frames", str(args.frames), "--device", args.device, "--max-rss-gb", str(args.max_rss_gb),
+        "--configs", args.configs, "--sdpa" if options["sdpa"] else "--no-sdpa",
+    ]  # fmt: skip
+    for flag in ("channels_last", "compile", "sequential_views", "vae_checkpointing", "vae_slicing"):
+        if options[flag]:
+            cmd.append("--" + flag.replace("_", "-"))
+    return cmd
+
+
+def run_in_child(options: dict, args: argparse.Namespace) -> dict:
+    """One run in a fresh process (clean memory numbers), with a wall-clock limit."""
+    cmd = command_of(options, args)
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.run_timeout)
+    except subprocess.TimeoutExpired:
+        return {"stage": args.stage, "options": options, "error": f"over {args.run_timeout:.0f} s"}
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    if not lines:
+        last = (done.stderr.strip().splitlines() or [""])[-1]
+        return {"stage": args.stage, "options": options, "error": f"exit {done.returncode}: {last}"}
+    return json.loads(lines[-1])
+
+
+def variations(base: dict, names: list[str]) -> list[tuple[str, dict]]:
+    """The base combination with ONE option changed, for each option in ``names``."""
+    out = []
+    for name in names:
+        if name == "dtype":
+            for dtype in ("fp16", "bf16", "fp32"):
+                if dtype != base["dtype"]:
+                    out.append((f"dtype={dtype}", {**base, "dtype": dtype}))
+        else:
+            out.append((f"{name}={not base[name]}", {**base, name: not base[name]}))
+    return out
+
 
 def sweep(args: argparse.Namespace) -> None:
-    """Each combination in a fresh process (clean memory numbers); then the fastest."""
-    on_cpu = torch.device(args.device).type == "cpu"
-    dtypes = ("fp32", "bf16") if on_cpu else ("fp16", "bf16", "fp32")
-    results = []
-    for dtype, sdpa, sequential in itertools.product(dtypes, (True, False), (False, True)):
-        cmd = [
-            sys.executable, __file__, "--stage", str(args.stage), "--dtype", dtype,
-            "--sdpa" if sdpa else "--no-sdpa", "--iterations", str(args.iterations),
-            "--warmup", str(args.warmup), "--size", str(args.size), "--frames", str(args.frames),
-            "--device", args.device, "--max-rss-gb", str(args.max_rss_gb),
-        ]  # fmt: skip
-        if sequential:
-            cmd.append("--sequential-views")
-        for flag in ("channels_last", "vae_slicing", "vae_checkpointing", "free_text_encoder"):
-            if getattr(args, flag):
-                cmd.append("--" + flag.replace("_", "-"))
-        done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
-        lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
-        result = json.loads(lines[-1]) if lines else {"options": cmd, "error": f"exit {done.returncode}"}
+    """One-option-at-a-time search from the given combination, then the winners together.
+
+    A full grid of 7 options is 2^7·(dtypes) runs of minutes each at real size; instead the base is
+    run, then each option changed alone, then (when it is a new combination) every change that beat
+    the base applied together. Each run is a fresh process; one JSON line each, then the best.
+    """
+    names = [name.strip() for name in args.sweep_options.split(",") if name.strip()]
+    unknown = sorted(set(names) - set(SWEEPABLE))
+    if unknown:
+        raise SystemExit(f"--sweep-options: unknown {', '.join(unknown)}; choose from {', '.join(SWEEPABLE)}")
+    base = options_of(args)
+    runs: list[tuple[str, dict]] = []
+
+    def run(label: str, options: dict) -> dict:
+        result = {**run_in_child(options, args), "sweep": label}
         print(json.dumps(result), flush=True)
-        results.append(result)
-    ok = [r for r in results if "total_s" in r]
-    best = min(ok, key=lambda r: r["total_s"]) if ok else None
+        runs.append((label, result))
+        return result
+
+    base_result = run("base", base)
+    base_s = base_result.get("total_s")
+    winners: dict = {}
+    for label, options in variations(base, names):
+        result = run(label, options)
+        faster = "total_s" in result and (base_s is None or result["total_s"] < base_s)
+        if faster:
+            (name,) = [k for k in options if options[k] != base[k]]
+            best_so_far = winners.get(name)
+            if best_so_far is None or result["total_s"] < best_so_far[1]:
+                winners[name] = (options[name], result["total_s"])
+    combined = {**base, **{name: value for name, (value, _) in winners.items()}}
+    if len(winners) > 1:
+        run("combined", combined)
+    ok = [(label, r) for label, r in runs if "total_s" in r]
+    label, best = min(ok, key=lambda item: item[1]["total_s"]) if ok else (None, {})
     print(
         json.dumps(
             {
                 "bench": "stage_speed_sweep",
                 "stage": args.stage,
                 "device": args.device,
-                "best": best and best["options"],
-                "best_total_s": best and best["total_s"],
-                "best_peak_memory_mb": best and best.get("peak_memory_mb"),
-                "failed": len(results) - len(ok),
+                "configs": args.configs,
+                "runs": len(runs),
+                "failed": [label for label, r in runs if "total_s" not in r],
+                "best": best.get("options"),
+                "best_run": label,
+                "best_total_s": best.get("total_s"),
+                "best_peak_memory_mb": best.get("peak_memory_mb"),
+                "base_total_s": base_s,
+                "speedup_over_base": round(base_s / best["total_s"], 2) if base_s and best else None,
             }
-        )
+        ),
+        flush=True,
     )
 
 
@@ -417,10 +483,13 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=0, help="render = SDS size (512 Stage I, 256 Stage II)")
     parser.add_argument("--vae-slicing", action="store_true", help="SDSettings.enable_vae_slicing")
     parser.add_argument("--vae-checkpointing", action="store_true", help="SDSettings.gradient_checkpointing")
-    parser.add_argument("--free-text-encoder", action="store_true", help="drop it once prompts are cached")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--max-rss-gb", type=float, default=14.0, help="CPU: abort past this resident set")
-    parser.add_argument("--sweep", action="store_true", help="fp32/bf16 x sdpa on/off x batched/sequential")
+    parser.add_argument("--configs", choices=("real", "tiny"), default="real",
+                        help="real-size networks, or miniatures that test this script's path")  # fmt: skip
+    parser.add_argument("--sweep", action="store_true", help="each option changed alone, then the winners")
+    parser.add_argument("--sweep-options", default=",".join(SWEEPABLE), help="the options --sweep changes")
+    parser.add_argument("--run-timeout", type=float, default=1800, help="sweep: seconds one run may take")
     args = parser.parse_args()
     torch.set_flush_denormal(True)  # random weights must not hit slow denormal paths
     on_gpu = torch.device(args.device).type != "cpu"
