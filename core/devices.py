@@ -6,6 +6,9 @@ user error (wrong GPU index, CUDA build missing), reported with what *is* availa
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+
 import torch
 
 from .errors import Doodle4DError
@@ -50,13 +53,35 @@ def resolve_device(name: str = "auto") -> torch.device:
     return device
 
 
+@functools.cache
+def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this CPU multiplies bf16 in hardware: x86 AVX512-BF16 or AMX-BF16 in /proc/cpuinfo.
+
+    Elsewhere (macOS, Windows, ARM) it answers False, so ``auto`` stays fp32 there: bf16 without
+    hardware support is emulated and can be slower than fp32.
+    """
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return False
+    lines = [line for line in text.splitlines() if line.startswith("flags")]
+    flags = set(lines[0].split(":", 1)[1].split()) if lines else set()
+    return bool({"avx512_bf16", "amx_bf16"} & flags)
+
+
 def default_dtype(device: torch.device) -> torch.dtype:
     """The precision a frozen diffusion model runs in when the setting is ``auto``.
 
-    fp16 on CUDA halves memory and is what SD checkpoints are usually run in; fp32 on CPU (whose
-    half-precision kernels are slow or missing) and on MPS (where fp16 SD attention is fragile).
+    fp16 on CUDA halves memory and is what SD checkpoints are usually run in. On a CPU with bf16 in
+    hardware, bf16: at real size it is 2.3x faster than fp32 for Stage I and needs 40 % less memory
+    (``bench/stage_speed.py``, README "Models"); on other CPUs fp32, whose kernels are the fast
+    ones there. fp32 on MPS, where fp16 SD attention is fragile.
     """
-    return torch.float16 if device.type == "cuda" else torch.float32
+    if device.type == "cuda":
+        return torch.float16
+    if device.type == "cpu" and cpu_has_native_bf16():
+        return torch.bfloat16
+    return torch.float32
 
 
 def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
@@ -67,3 +92,23 @@ def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
     if name not in DTYPES:
         raise Doodle4DError(f"Unknown precision '{name}': choose auto, {', '.join(DTYPES)}.")
     return DTYPES[name]
+
+
+def auto_on_cpu(setting: bool | None, device: torch.device) -> bool:
+    """An on/off speed or memory knob whose ``None`` (auto) means on for the CPU only.
+
+    Used for channels-last weights, VAE slicing and VAE gradient checkpointing. On this project's
+    CPU, at real model size (bench/stage_speed.py, README "Models"), channels-last halved a Stage I
+    iteration, and slicing plus checkpointing halved its memory (9.9 → 4.6 GB) at no measurable cost
+    in time. On CUDA and MPS none of them is measured here, so auto leaves them off there.
+    """
+    return device.type == "cpu" if setting is None else bool(setting)
+
+
+def to_channels_last(*modules: torch.nn.Module) -> None:
+    """Give every 2D convolution of ``modules`` channels-last weights, in place (UNet3D's temporal
+    convolutions are 5D and stay as they are)."""
+    for module in modules:
+        for layer in module.modules():
+            if isinstance(layer, torch.nn.Conv2d):
+                layer.to(memory_format=torch.channels_last)

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from core.devices import available_devices, default_dtype, resolve_device, resolve_dtype
+from core.devices import available_devices, cpu_has_native_bf16, default_dtype, resolve_device, resolve_dtype
 from core.errors import Doodle4DError
 
 NO_ACCELERATOR = not torch.cuda.is_available() and not torch.backends.mps.is_available()
@@ -38,9 +38,23 @@ def test_missing_gpu_index_and_unknown_names_are_user_errors():
 
 def test_dtypes():
     assert default_dtype(torch.device("cuda", 0)) == torch.float16
-    assert default_dtype(torch.device("cpu")) == torch.float32
-    assert resolve_dtype("auto", torch.device("cpu")) == torch.float32
+    cpu = torch.bfloat16 if cpu_has_native_bf16() else torch.float32
+    assert default_dtype(torch.device("cpu")) == cpu
+    assert resolve_dtype("auto", torch.device("cpu")) == cpu
+    assert default_dtype(torch.device("mps")) == torch.float32
     assert resolve_dtype("bf16", torch.device("cuda", 0)) == torch.bfloat16
     assert resolve_dtype("FP16", torch.device("cpu")) == torch.float16
     with pytest.raises(Doodle4DError, match="Unknown precision"):
         resolve_dtype("fp8", torch.device("cpu"))
+
+
+def test_native_bf16_is_read_from_the_cpu_flags(tmp_path):
+    def cpu(flags: str) -> str:
+        path = tmp_path / f"cpuinfo{len(flags)}"
+        path.write_text(f"processor\t: 0\nflags\t\t: {flags}\nbugs\t\t: avx512_bf16\n")
+        return str(path)
+
+    assert cpu_has_native_bf16(cpu("fpu sse2 avx2 avx512f avx512_bf16 avx512_fp16"))
+    assert cpu_has_native_bf16(cpu("fpu sse2 avx2 amx_tile amx_bf16"))
+    assert not cpu_has_native_bf16(cpu("fpu sse2 avx2 avx512f avx512bw"))  # AVX512 alone emulates bf16
+    assert not cpu_has_native_bf16(str(tmp_path / "absent"))  # not Linux

@@ -170,8 +170,21 @@ def test_memory_knobs_do_not_change_the_gradient(tiny_sd_eps: Path):
         guidance(images, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(8)).loss.backward()
         return images.grad
 
-    plain = image_grad()
+    plain = image_grad(channels_last=False, enable_vae_slicing=False, gradient_checkpointing=False)
     torch.testing.assert_close(image_grad(enable_vae_slicing=True, gradient_checkpointing=True), plain)
+    torch.testing.assert_close(image_grad(), plain)  # all three auto: on for the CPU
+
+
+@pytest.mark.parametrize("setting, expected", [(None, True), (True, True), (False, False)])
+def test_speed_and_memory_knobs_are_auto_on_the_cpu(tiny_sd_eps: Path, setting, expected: bool):
+    c = load_sd_components(str(tiny_sd_eps), CPU, torch.float32)
+    knobs = dict(channels_last=setting, enable_vae_slicing=setting, gradient_checkpointing=setting)
+    guidance = StableDiffusionGuidance(tiny_settings(**knobs), PROMPT, components=c)
+    assert guidance.vae.use_slicing == expected and guidance.vae.is_gradient_checkpointing == expected
+    modules = (*guidance.unet.modules(), *guidance.vae.modules())
+    convs = [m.weight for m in modules if isinstance(m, torch.nn.Conv2d) and m.weight.shape[-1] > 1]
+    assert len(convs) > 10  # 1x1 kernels are both layouts at once
+    assert all(w.is_contiguous(memory_format=torch.channels_last) == expected for w in convs)
 
 
 def test_bf16_model_gives_a_float32_loss_and_image_gradients(tiny_sd_eps: Path):
@@ -273,7 +286,7 @@ def test_loading_a_single_safetensors_file(tiny_sd_v: Path, v_components: SDComp
 
     # The settings route to the same file gives the same loss as the folder.
     single = StableDiffusionGuidance(
-        tiny_settings(model=str(path), single_file_config=str(tiny_sd_v)), PROMPT
+        tiny_settings(model=str(path), single_file_config=str(tiny_sd_v), dtype="fp32"), PROMPT
     )
     folder = StableDiffusionGuidance(tiny_settings(), PROMPT, components=v_components)
     images = random_images()

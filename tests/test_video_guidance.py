@@ -11,6 +11,7 @@ import pytest
 import torch
 from diffusers import DDPMScheduler
 
+from core.devices import default_dtype
 from core.errors import Doodle4DError
 from core.guidance import Guidance
 from core.guidance.video import (
@@ -172,15 +173,16 @@ def test_views_one_at_a_time_and_memory_knobs_give_the_same_gradients(tiny_t2v_e
         # Fresh components: slicing and checkpointing are switched on the shared VAE.
         c = load_video_components(str(tiny_t2v_eps), CPU, torch.float32)
         guidance = VideoSDSGuidance(tiny_settings(**knobs), PROMPT, components=c)
-        assert c.vae.use_slicing == knobs.get("enable_vae_slicing", False)
-        assert c.vae.encoder.gradient_checkpointing == knobs.get("gradient_checkpointing", False)
+        assert c.vae.use_slicing == knobs.get("enable_vae_slicing", True)  # auto: on for the CPU
+        assert c.vae.encoder.gradient_checkpointing == knobs.get("gradient_checkpointing", True)
         videos = random_videos().requires_grad_()
         out = guidance(videos, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(8))
         out.loss.backward()
         return out.loss.detach(), videos.grad
 
-    loss, grad = run()
-    for knobs in ({"batch_views": False}, {"enable_vae_slicing": True, "gradient_checkpointing": True}):
+    loss, grad = run(channels_last=False, enable_vae_slicing=False, gradient_checkpointing=False)
+    variants = ({"batch_views": False}, {"enable_vae_slicing": True, "gradient_checkpointing": False}, {})
+    for knobs in variants:  # {}: slicing, checkpointing and channels-last all auto, on for the CPU
         other_loss, other_grad = run(**knobs)
         torch.testing.assert_close(other_loss, loss, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(other_grad, grad, atol=1e-6, rtol=1e-4)
@@ -265,9 +267,10 @@ def test_loading_a_local_diffusers_folder(request, fixture: str, prediction_type
 
 
 def test_settings_route_loads_the_folder_like_a_hub_id(tiny_t2v_eps: Path, eps_components: VideoSDComponents):
-    loaded = VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps)), PROMPT)
+    loaded = VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps), dtype="fp32"), PROMPT)
     given = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
     assert loaded.device == CPU and loaded.dtype == torch.float32
+    assert VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps)), PROMPT).dtype == default_dtype(CPU)
     videos = random_videos()
     losses = [
         g(videos, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(13)).loss

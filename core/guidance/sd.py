@@ -36,7 +36,7 @@ from safetensors import SafetensorError, safe_open
 from transformers import CLIPTextModel, CLIPTokenizer
 
 from ..cameras import VIEW_NAMES
-from ..devices import resolve_device, resolve_dtype
+from ..devices import auto_on_cpu, resolve_device, resolve_dtype, to_channels_last
 from ..errors import Doodle4DError
 from .base import GuidanceOutput
 
@@ -76,6 +76,8 @@ class SDSettings:
     ``enable_vae_slicing`` encodes the views one at a time (lower peak memory in the forward);
     ``gradient_checkpointing`` recomputes the VAE encoder in the backward instead of storing
     its activations (the UNet never needs it: it runs without gradients).
+    ``channels_last``: channels-last convolution weights for the UNet and VAE. For these three,
+    ``None`` is auto: on for the CPU, off on CUDA/MPS (``core.devices.auto_on_cpu``).
     """
 
     model: str = DEFAULT_MODEL
@@ -90,8 +92,9 @@ class SDSettings:
     allow_pickle: bool = False
     view_prompt: str = "A {view} view of {prompt}"
     negative_prompt: str = ""
-    enable_vae_slicing: bool = False
-    gradient_checkpointing: bool = False
+    enable_vae_slicing: bool | None = None
+    gradient_checkpointing: bool | None = None
+    channels_last: bool | None = None
 
 
 @dataclass
@@ -376,10 +379,12 @@ class FrozenPrior:
         self.dtype = self.unet.dtype
         self.num_train_timesteps = components.scheduler.config.num_train_timesteps
         self.alphas_cumprod = components.scheduler.alphas_cumprod.to(self.device, torch.float32)  # (T,)
-        if settings.enable_vae_slicing:
+        if auto_on_cpu(settings.enable_vae_slicing, self.device):
             self.vae.enable_slicing()
-        if settings.gradient_checkpointing:
+        if auto_on_cpu(settings.gradient_checkpointing, self.device):
             self.vae.enable_gradient_checkpointing()
+        if auto_on_cpu(settings.channels_last, self.device):
+            to_channels_last(self.unet, self.vae)
 
     def encode_text(self, text: str) -> torch.Tensor:
         """CLIP hidden states of one prompt: (1, L, D)."""

@@ -60,6 +60,8 @@ class VideoSDSettings:
     ``enable_vae_slicing`` encodes the V·K frames one at a time (lower peak memory in the forward);
     ``gradient_checkpointing`` recomputes the VAE encoder in the backward instead of storing its
     activations for all V·K frames. ``allow_pickle``: accept ``.bin`` weights in the folder.
+    ``channels_last``: channels-last weights for the 2D convolutions of the UNet3D and VAE. For
+    slicing, checkpointing and channels-last ``None`` is auto: on for the CPU, off on CUDA/MPS.
     """
 
     model: str = DEFAULT_VIDEO_MODEL
@@ -72,8 +74,9 @@ class VideoSDSettings:
     dtype: str = "auto"
     negative_prompt: str = ""
     batch_views: bool = True
-    enable_vae_slicing: bool = False
-    gradient_checkpointing: bool = False
+    enable_vae_slicing: bool | None = None
+    gradient_checkpointing: bool | None = None
+    channels_last: bool | None = None
     allow_pickle: bool = False
 
 
