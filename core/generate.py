@@ -30,11 +30,18 @@ PREVIEW_VIEWS = ("front", "left", "right", "back")
 @dataclass
 class GenerateRequest:
     """``prompt`` with ``image_model`` drives text SDS; ``mesh`` adds (or, without a prompt, is)
-    the weight-free mesh guidance, weighted by ``mesh_weight`` when both are given."""
+    the weight-free mesh guidance, weighted by ``mesh_weight`` when both are given.
+
+    ``precision`` is the diffusion model's dtype (``auto``, ``fp32``, ``fp16``, ``bf16``; see
+    ``core.devices.default_dtype``); ``low_memory`` encodes the views one at a time and recomputes
+    the VAE encoder in the backward on every device (on the CPU it is so by default: it costs no
+    time there; README "Models")."""
 
     prompt: str = ""
     seed: int = 0
     device: str = "auto"
+    precision: str = "auto"
+    low_memory: bool = False
     image_model: str = ""
     guidance_scale: float = 7.5
     sds_resolution: int = 512
@@ -53,8 +60,11 @@ def build_guidance(request: GenerateRequest, device: torch.device) -> Guidance:
         settings = SDSettings(
             model=request.image_model or DEFAULT_MODEL,
             device=str(device),
+            dtype=request.precision,
             guidance_scale=request.guidance_scale,
             resolution=request.sds_resolution,
+            enable_vae_slicing=True if request.low_memory else None,  # None: auto, on for the CPU
+            gradient_checkpointing=True if request.low_memory else None,
         )
         parts.append((StableDiffusionGuidance(settings, request.prompt), 1.0))
     if request.mesh:
@@ -98,11 +108,16 @@ def generate(
 
 @dataclass
 class AnimateRequest:
-    """Stage II for an existing sketch: ``motion_prompt`` under the ``video_model`` prior."""
+    """Stage II for an existing sketch: ``motion_prompt`` under the ``video_model`` prior.
+
+    ``precision`` as for :class:`GenerateRequest`; ``low_memory`` also runs the two views through
+    the video model one at a time."""
 
     motion_prompt: str = ""
     seed: int = 0
     device: str = "auto"
+    precision: str = "auto"
+    low_memory: bool = False
     video_model: str = ""
     guidance_scale: float = 30.0
     stage2: Stage2Settings = field(default_factory=Stage2Settings)
@@ -142,9 +157,13 @@ def build_video_guidance(request: AnimateRequest, device: torch.device) -> Guida
     settings = VideoSDSettings(
         model=request.video_model or DEFAULT_VIDEO_MODEL,
         device=str(device),
+        dtype=request.precision,
         guidance_scale=request.guidance_scale,
         num_frames=request.stage2.num_frames,
         resolution=request.stage2.camera.height,
+        batch_views=not request.low_memory,
+        enable_vae_slicing=True if request.low_memory else None,  # None: auto, on for the CPU
+        gradient_checkpointing=True if request.low_memory else None,
     )
     return VideoSDSGuidance(settings, request.motion_prompt)
 

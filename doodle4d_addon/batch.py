@@ -95,6 +95,15 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])
     parser.add_argument(
+        "--precision",
+        default="auto",
+        choices=["auto", "fp32", "fp16", "bf16"],
+        help="model dtype (auto: fp16 on CUDA, bf16 on CPUs with bf16 in hardware, else fp32)",
+    )
+    parser.add_argument(
+        "--low-memory", action="store_true", help="less memory, more time: one view at a time, VAE recomputed"
+    )
+    parser.add_argument(
         "--output", default="curve", choices=["curve", "gpencil", "both"], help="objects (curve)"
     )
     parser.add_argument("--resume", action="store_true", help="skip prompts whose folder is complete")
@@ -151,6 +160,8 @@ def requests(job: Job, args: argparse.Namespace) -> tuple[dict, dict | None]:
         "prompt": job.prompt,
         "seed": job.seed,
         "device": args.device,
+        "precision": args.precision,
+        "low_memory": args.low_memory,
         "image_model": args.image_model,
         "sds_resolution": args.sds_resolution,
         "mesh": args.mesh,
@@ -167,6 +178,8 @@ def requests(job: Job, args: argparse.Namespace) -> tuple[dict, dict | None]:
         "motion_prompt": motion,
         "seed": job.seed,
         "device": args.device,
+        "precision": args.precision,
+        "low_memory": args.low_memory,
         "video_model": args.video_model,
         "stage2": {
             "iterations": args.motion_iters,

@@ -162,6 +162,8 @@ def _stage1_request(op, context) -> dict:
             "prompt": prompt,
             "seed": op.seed if op.seed >= 0 else s.seed,
             "device": op.device or s.device,
+            "precision": s.precision,
+            "low_memory": s.low_memory,
             "image_model": op.image_model or s.image_model,
             "guidance_scale": op.guidance_scale if op.guidance_scale >= 0 else s.guidance_scale,
             "stage1": {
@@ -285,6 +287,8 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
                 "motion_prompt": motion,
                 "seed": self.seed if self.seed >= 0 else s.seed,
                 "device": self.device or s.device,
+                "precision": s.precision,
+                "low_memory": s.low_memory,
                 "video_model": self.video_model or s.video_model,
                 "guidance_scale": s.motion_guidance_scale,
                 "stage2": {

@@ -190,6 +190,7 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
         (["--prompt", "a horse", "--iters", "x"], "--iters must be a positive integer, not 'x'"),
         (["--prompt", "a horse", "--frames", "1"], "--frames must be at least 2"),
         (["--prompt", "a horse", "--frames", "0"], "--frames must be a positive"),
+        (["--prompt", "a horse", "--precision", "fp8"], "invalid choice: 'fp8'"),
     ],
 )
 def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, args, message):

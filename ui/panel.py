@@ -32,6 +32,8 @@ class VIEW3D_PT_doodle4d(bpy.types.Panel):
         col.prop(s, "image_model")
         col.prop(s, "video_model")
         col.prop(s, "device")
+        col.prop(s, "precision")
+        col.prop(s, "low_memory")
         col.prop(s, "output")
         col.prop(s, "depth_colours")
         col.separator()

@@ -11,6 +11,12 @@ DEVICES = [
     ("mps", "MPS", "Apple silicon GPU"),
     ("cpu", "CPU", "The processor (slow with real models)"),
 ]
+PRECISIONS = [
+    ("auto", "Auto", "fp16 on CUDA, bf16 on a CPU with bf16 in hardware, otherwise fp32"),
+    ("fp32", "FP32", "Full precision: most memory, slowest"),
+    ("fp16", "FP16", "Half precision: the usual choice on a GPU"),
+    ("bf16", "BF16", "Brain float: fast on recent CPUs and GPUs"),
+]
 OUTPUTS = [
     ("CURVE", "Curve", "One Bézier spline per stroke"),
     ("GPENCIL", "Grease Pencil", "One Grease Pencil stroke per Bézier stroke"),
@@ -42,6 +48,12 @@ class Doodle4DSettings(bpy.types.PropertyGroup):
         default="",
     )
     device: EnumProperty(name="Device", items=DEVICES, default="auto")
+    precision: EnumProperty(name="Precision", items=PRECISIONS, default="auto")
+    low_memory: BoolProperty(
+        name="Low Memory",
+        description="Encode views one at a time and recompute the VAE in the backward: less memory, slower",
+        default=False,
+    )
     output: EnumProperty(name="Output", items=OUTPUTS, default="CURVE")
     depth_colours: BoolProperty(name="Depth Colours", description="Colour strokes by depth", default=True)
     start_frame: IntProperty(name="Start Frame", default=1)
