@@ -54,6 +54,7 @@ from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer  # noqa: E
 
 from bench import real_configs as rc  # noqa: E402
 from core.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras  # noqa: E402
+from core.devices import auto_on_cpu  # noqa: E402
 from core.guidance.sd import SDComponents, SDSettings, StableDiffusionGuidance  # noqa: E402
 from core.guidance.video import VideoSDComponents, VideoSDSettings, VideoSDSGuidance  # noqa: E402
 from core.initialization import InitSettings, random_strokes  # noqa: E402
@@ -143,10 +144,6 @@ def build_components(args: argparse.Namespace, folder: Path):
     processor = AttnProcessor2_0 if args.sdpa else AttnProcessor
     unet.set_attn_processor(processor())
     vae.set_attn_processor(processor())
-    if args.channels_last:  # the 2D convolutions only: UNet3D's temporal ones are 5D
-        for module in (*unet.modules(), *vae.modules()):
-            if isinstance(module, torch.nn.Conv2d):
-                module.to(memory_format=torch.channels_last)
     scheduler = DDPMScheduler(**rc.SD_SCHEDULER)
     kind = SDComponents if args.stage == 1 else VideoSDComponents
     return kind(unet=unet, vae=vae, text_encoder=text_encoder, tokenizer=tokenizer, scheduler=scheduler)
@@ -159,6 +156,7 @@ def build_guidance(args: argparse.Namespace, folder: Path):
         dtype=args.dtype,
         enable_vae_slicing=args.vae_slicing,
         gradient_checkpointing=args.vae_checkpointing,
+        channels_last=args.channels_last,  # the guidance converts the 2D convolutions
     )
     if args.stage == 1:
         settings = SDSettings(model="random SD 2.1-base", resolution=args.size, **common)
@@ -378,7 +376,9 @@ def command_of(options: dict, args: argparse.Namespace) -> list[str]:
         "--frames", str(args.frames), "--device", args.device, "--max-rss-gb", str(args.max_rss_gb),
         "--configs", args.configs, "--sdpa" if options["sdpa"] else "--no-sdpa",
     ]  # fmt: skip
-    for flag in ("channels_last", "compile", "sequential_views", "vae_checkpointing", "vae_slicing"):
+    for flag in ("channels_last", "vae_checkpointing", "vae_slicing"):
+        cmd.append(("--" if options[flag] else "--no-") + flag.replace("_", "-"))
+    for flag in ("compile", "sequential_views"):
         if options[flag]:
             cmd.append("--" + flag.replace("_", "-"))
     return cmd
@@ -415,8 +415,9 @@ def sweep(args: argparse.Namespace) -> None:
     """One-option-at-a-time search from the given combination, then the winners together.
 
     A full grid of 7 options is 2^7·(dtypes) runs of minutes each at real size; instead the base is
-    run, then each option changed alone, then (when it is a new combination) every change that beat
-    the base applied together. Each run is a fresh process; one JSON line each, then the best.
+    run, then each option changed alone, then (when two or more changes beat the base by
+    ``--min-gain``) those changes together, then the base again, whose spread from the first base
+    run shows the noise of one figure. Each run is a fresh process; one JSON line each, then the best.
     """
     names = [name.strip() for name in args.sweep_options.split(",") if name.strip()]
     unknown = sorted(set(names) - set(SWEEPABLE))
@@ -436,7 +437,8 @@ def sweep(args: argparse.Namespace) -> None:
     winners: dict = {}
     for label, options in variations(base, names):
         result = run(label, options)
-        faster = "total_s" in result and (base_s is None or result["total_s"] < base_s)
+        threshold = None if base_s is None else base_s * (1 - args.min_gain)
+        faster = "total_s" in result and (threshold is None or result["total_s"] < threshold)
         if faster:
             (name,) = [k for k in options if options[k] != base[k]]
             best_so_far = winners.get(name)
@@ -445,6 +447,7 @@ def sweep(args: argparse.Namespace) -> None:
     combined = {**base, **{name: value for name, (value, _) in winners.items()}}
     if len(winners) > 1:
         run("combined", combined)
+    again = run("base again", base)  # the spread of the two base runs is the noise of one figure
     ok = [(label, r) for label, r in runs if "total_s" in r]
     label, best = min(ok, key=lambda item: item[1]["total_s"]) if ok else (None, {})
     print(
@@ -461,6 +464,8 @@ def sweep(args: argparse.Namespace) -> None:
                 "best_total_s": best.get("total_s"),
                 "best_peak_memory_mb": best.get("peak_memory_mb"),
                 "base_total_s": base_s,
+                "base_again_total_s": again.get("total_s"),
+                "min_gain": args.min_gain,
                 "speedup_over_base": round(base_s / best["total_s"], 2) if base_s and best else None,
             }
         ),
@@ -474,24 +479,32 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=0, help="measured iterations (2 on CPU, 10 on GPU)")
     parser.add_argument("--warmup", type=int, default=-1, help="left-out iterations (0 on CPU, 1 on GPU)")
     parser.add_argument("--dtype", choices=tuple(DTYPES), default="fp32")
-    parser.add_argument("--channels-last", action="store_true")
+    parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                        help="channels-last UNet/VAE weights (default: auto, on for the CPU)")  # fmt: skip
     parser.add_argument("--sdpa", action=argparse.BooleanOptionalAction, default=True,
                         help="AttnProcessor2_0 (torch SDPA) or the plain AttnProcessor")  # fmt: skip
     parser.add_argument("--compile", action="store_true", help="torch.compile the UNet (first call compiles)")
     parser.add_argument("--sequential-views", action="store_true", help="one view per UNet call")
     parser.add_argument("--frames", type=int, default=24, help="Stage II frames per view")
     parser.add_argument("--size", type=int, default=0, help="render = SDS size (512 Stage I, 256 Stage II)")
-    parser.add_argument("--vae-slicing", action="store_true", help="SDSettings.enable_vae_slicing")
-    parser.add_argument("--vae-checkpointing", action="store_true", help="SDSettings.gradient_checkpointing")
+    parser.add_argument("--vae-slicing", action=argparse.BooleanOptionalAction, default=None,
+                        help="SDSettings.enable_vae_slicing (default: auto, on for the CPU)")  # fmt: skip
+    parser.add_argument("--vae-checkpointing", action=argparse.BooleanOptionalAction, default=None,
+                        help="SDSettings.gradient_checkpointing (default: auto, on for the CPU)")  # fmt: skip
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--max-rss-gb", type=float, default=14.0, help="CPU: abort past this resident set")
     parser.add_argument("--configs", choices=("real", "tiny"), default="real",
                         help="real-size networks, or miniatures that test this script's path")  # fmt: skip
     parser.add_argument("--sweep", action="store_true", help="each option changed alone, then the winners")
     parser.add_argument("--sweep-options", default=",".join(SWEEPABLE), help="the options --sweep changes")
+    parser.add_argument("--min-gain", type=float, default=0.05,
+                        help="sweep: a change must beat the base by this fraction")  # fmt: skip
     parser.add_argument("--run-timeout", type=float, default=1800, help="sweep: seconds one run may take")
     args = parser.parse_args()
     torch.set_flush_denormal(True)  # random weights must not hit slow denormal paths
+    for knob in ("channels_last", "vae_slicing", "vae_checkpointing"):  # resolve auto: the JSON says what ran
+        if getattr(args, knob) is None:
+            setattr(args, knob, auto_on_cpu(None, torch.device(args.device)))
     on_gpu = torch.device(args.device).type != "cpu"
     args.iterations = args.iterations or (10 if on_gpu else 2)
     stages = (1, 2) if args.stage == "both" else (int(args.stage),)
