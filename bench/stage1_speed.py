@@ -29,6 +29,11 @@ from core.initialization import InitSettings, random_strokes  # noqa: E402
 from core.raster import RasterSettings, render  # noqa: E402
 from core.stage1 import geometric_loss  # noqa: E402
 
+# The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
+# bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but
+# on a model this small they only add overhead and would hide the share of the project's own code.
+PLAIN = dict(dtype="fp32", channels_last=False, enable_vae_slicing=False, gradient_checkpointing=False)
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -47,11 +52,17 @@ def main() -> None:
 
             model = str(save_tiny_sd(Path(tmp) / "tiny", "epsilon"))
         resolution = args.resolution or (512 if args.model else 64)
+        knobs = {} if args.model else PLAIN
         guidance = StableDiffusionGuidance(
-            SDSettings(model=model, resolution=resolution, device=args.device), "a horse"
+            SDSettings(model=model, resolution=resolution, device=args.device, **knobs),
+            "a horse",
         )
         result = measure(guidance, args)
-    result.update(model=args.model or "tiny (tests/tiny_models.py)", sds_resolution=resolution)
+    result.update(
+        model=args.model or "tiny (tests/tiny_models.py)",
+        sds_resolution=resolution,
+        knobs="defaults" if args.model else "fp32, knobs off",
+    )
     print(json.dumps(result))
 
 

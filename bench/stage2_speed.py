@@ -28,6 +28,11 @@ from core.guidance.video import VideoSDSettings, VideoSDSGuidance  # noqa: E402
 from core.initialization import InitSettings, random_strokes  # noqa: E402
 from core.stage2 import Stage2Settings, run_stage2  # noqa: E402
 
+# The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
+# bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but
+# on a model this small they only add overhead and would hide the share of the project's own code.
+PLAIN = dict(dtype="fp32", channels_last=False, enable_vae_slicing=False, gradient_checkpointing=False)
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -49,7 +54,7 @@ def main() -> None:
         guidance = VideoSDSGuidance(
             VideoSDSettings(
                 model=model, resolution=size, device=args.device, num_frames=args.frames,
-                batch_views=not args.sequential_views,
+                batch_views=not args.sequential_views, **({} if args.model else PLAIN),
             ),
             "a horse galloping",
         )  # fmt: skip
