@@ -73,9 +73,9 @@ def default_dtype(device: torch.device) -> torch.dtype:
     """The precision a frozen diffusion model runs in when the setting is ``auto``.
 
     fp16 on CUDA halves memory and is what SD checkpoints are usually run in. On a CPU with bf16 in
-    hardware, bf16: at real size it is 2.3x faster than fp32 for Stage I and needs 40 % less memory
-    (``bench/stage_speed.py``, README "Models"); on other CPUs fp32, whose kernels are the fast
-    ones there. fp32 on MPS, where fp16 SD attention is fragile.
+    hardware, bf16: at real size Stage I ran 2.0x (sweep) to 3.4x (tuned) faster than in fp32,
+    with half the model memory (``bench/stage_speed.py``, README "Models"); on other CPUs fp32,
+    whose kernels are the fast ones there. fp32 on MPS, where fp16 SD attention is fragile.
     """
     if device.type == "cuda":
         return torch.float16

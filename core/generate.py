@@ -6,6 +6,7 @@ builds the guidance, runs Stage I and returns a :class:`SketchDocument` that rec
 
 from __future__ import annotations
 
+import gc
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -100,8 +101,7 @@ def generate(
         cancel=cancel,
         checkpoint=checkpoint,
     )
-    settings = to_dict(request)
-    settings["device"] = str(device)
+    settings = {**to_dict(request), "device": str(device), **resolved_dtype(guidance)}
     document = result.document(request.prompt, request.seed, settings)
     return document, result.cancelled
 
@@ -147,8 +147,18 @@ def animate(
         cancel=cancel,
         checkpoint=checkpoint,
     )
-    settings = {**to_dict(request), "device": str(device)}
+    settings = {**to_dict(request), "device": str(device), **resolved_dtype(guidance)}
     return result.document(document, request.motion_prompt, settings, request.stage2.fps), result.cancelled
+
+
+def resolved_dtype(guidance: Guidance) -> dict[str, str]:
+    """``{"model_dtype": "bfloat16"}``: what ``precision="auto"`` became, for the sketch's record
+    (empty for weight-free guidance such as a mesh)."""
+    for part in [guidance, *(g for g, _ in getattr(guidance, "parts", []))]:
+        dtype = getattr(part, "dtype", None)
+        if isinstance(dtype, torch.dtype):
+            return {"model_dtype": str(dtype).removeprefix("torch.")}
+    return {}
 
 
 def build_video_guidance(request: AnimateRequest, device: torch.device) -> Guidance:
@@ -237,18 +247,32 @@ def pipeline(
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> tuple[SketchDocument, bool]:
-    """Stage I, then (with ``animate_request``) Stage II. Both guidances are built first, so a
-    missing model fails in seconds rather than after Stage I. Returns the document and whether it
-    was cancelled."""
+    """Stage I, then (with ``animate_request``) Stage II. Returns the document and whether it was
+    cancelled.
+
+    The image model is loaded and the video model checked (reference, folder, UNet class; no
+    weights) first, so a wrong model fails in seconds rather than after Stage I; the video model is
+    loaded only once Stage I's models are released, so a run needs the larger stage's memory, not
+    the sum (README "Speed and memory")."""
+    from .guidance.video import DEFAULT_VIDEO_MODEL, check_video_model
+
     device = resolve_device(generate_request.device)
     guidance = build_guidance(generate_request, device)
-    video = None if animate_request is None else build_video_guidance(animate_request, device)
+    if animate_request is not None:
+        check_video_model(animate_request.video_model or DEFAULT_VIDEO_MODEL)
     document, cancelled = generate(generate_request, guidance=guidance, progress=progress, cancel=cancel)
+    del guidance
+    release_memory(device)
     if animate_request is not None and not cancelled:
-        document, cancelled = animate(
-            document, animate_request, guidance=video, progress=progress, cancel=cancel
-        )
+        document, cancelled = animate(document, animate_request, progress=progress, cancel=cancel)
     return document, cancelled
+
+
+def release_memory(device: torch.device) -> None:
+    """Return freed model memory: collect cycles, and hand cached CUDA blocks back to the driver."""
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
 
 
 def write_outputs(document: SketchDocument, folder: str | Path) -> list[Path]:

@@ -101,7 +101,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="model dtype (auto: fp16 on CUDA, bf16 on CPUs with bf16 in hardware, else fp32)",
     )
     parser.add_argument(
-        "--low-memory", action="store_true", help="less memory, more time: one view at a time, VAE recomputed"
+        "--low-memory",
+        action="store_true",
+        help="VAE slicing + checkpointing (on for the CPU anyway), Stage II views one at a time",
     )
     parser.add_argument(
         "--output", default="curve", choices=["curve", "gpencil", "both"], help="objects (curve)"

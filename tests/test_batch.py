@@ -243,3 +243,21 @@ def test_extension_cli_command_runs_the_batch(tmp_path, blender_python):
     seen = json.loads(next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))[7:])
     assert seen == {"code": 0, "registered": True}
     check_outputs(tmp_path / "out" / "cube", 12, "")
+
+
+def test_precision_and_low_memory_reach_both_requests(monkeypatch):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("doodle4d_batch", BATCH)  # no bpy: not the package
+    batch = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "doodle4d_batch", batch)  # its dataclasses look themselves up
+    spec.loader.exec_module(batch)
+
+    args = batch.parse_args(["--prompt", "a horse", "--precision", "bf16", "--low-memory"])
+    generate, animate = batch.requests(batch.read_jobs(args)[0], args)
+    assert generate["precision"] == animate["precision"] == "bf16"
+    assert generate["low_memory"] is animate["low_memory"] is True
+    args = batch.parse_args(["--prompt", "a horse"])
+    generate, animate = batch.requests(batch.read_jobs(args)[0], args)
+    assert generate["precision"] == animate["precision"] == "auto"
+    assert generate["low_memory"] is animate["low_memory"] is False

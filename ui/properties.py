@@ -51,7 +51,7 @@ class Doodle4DSettings(bpy.types.PropertyGroup):
     precision: EnumProperty(name="Precision", items=PRECISIONS, default="auto")
     low_memory: BoolProperty(
         name="Low Memory",
-        description="Encode views one at a time and recompute the VAE in the backward: less memory, slower",
+        description="VAE slicing and checkpointing (already on for the CPU) and Stage II views one at a time",
         default=False,
     )
     output: EnumProperty(name="Output", items=OUTPUTS, default="CURVE")

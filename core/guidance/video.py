@@ -91,8 +91,18 @@ class VideoSDComponents:
     scheduler: DDPMScheduler
 
 
+def check_video_model(ref: str, allow_pickle: bool = False) -> None:
+    """Raise what :func:`load_video_components` would raise for ``ref``'s form, folder parts and
+    UNet class, reading no weights (the UNet config only: a few KB, from the hub cache offline).
+
+    A pipeline calls this before Stage I and loads the video model only after Stage I's models are
+    gone, so the two never share memory and a wrong video model still fails in seconds.
+    """
+    load_video_components(ref, torch.device("cpu"), torch.float32, allow_pickle, weights=False)
+
+
 def load_video_components(
-    ref: str, device: torch.device, dtype: torch.dtype, allow_pickle: bool = False
+    ref: str, device: torch.device, dtype: torch.dtype, allow_pickle: bool = False, weights: bool = True
 ) -> VideoSDComponents:
     """Load a text-to-video model from a hub id or a diffusers folder, frozen, on ``device``.
 
@@ -116,20 +126,24 @@ def load_video_components(
             f"`hf download {DEFAULT_VIDEO_MODEL} --local-dir <folder>`."
         )
     if path.is_dir():
-        components = _load_folder(path, dtype, allow_pickle)
+        components = _load_folder(path, dtype, allow_pickle, weights)
     elif REPO_ID.match(ref):
-        components = _load_hub(ref, dtype, allow_pickle)
+        components = _load_hub(ref, dtype, allow_pickle, weights)
     else:
         raise Doodle4DError(
             f"The model folder '{ref}' does not exist: check the path, or use a hub id such as "
             f"{DEFAULT_VIDEO_MODEL}."
         )
+    if components is None:  # weights=False: the checks passed
+        return None
     for module in (components.unet, components.vae, components.text_encoder):
         module.requires_grad_(False).eval().to(device)
     return components
 
 
-def _from_pretrained(source: str | Path, dtype: torch.dtype, allow_pickle: bool) -> VideoSDComponents:
+def _from_pretrained(
+    source: str | Path, dtype: torch.dtype, allow_pickle: bool, weights: bool = True
+) -> VideoSDComponents | None:
     """Each component through its own ``from_pretrained(..., subfolder=...)``, small files first.
 
     The UNet's config is read before any weights, so an image model is refused before a download.
@@ -140,6 +154,8 @@ def _from_pretrained(source: str | Path, dtype: torch.dtype, allow_pickle: bool)
             f"'{source}' is not a text-to-video model (its UNet is a {unet_class}, not a "
             f"{VIDEO_UNET_CLASS}): use a ModelScope-style model such as {DEFAULT_VIDEO_MODEL}."
         )
+    if not weights:
+        return None
     scheduler, tokenizer, text_encoder, vae = load_common_parts(source, dtype, allow_pickle)
     unet = UNet3DConditionModel.from_pretrained(
         source, subfolder="unet", torch_dtype=dtype, use_safetensors=None if allow_pickle else True
@@ -147,9 +163,11 @@ def _from_pretrained(source: str | Path, dtype: torch.dtype, allow_pickle: bool)
     return VideoSDComponents(unet, vae, text_encoder, tokenizer, scheduler)
 
 
-def _load_hub(repo_id: str, dtype: torch.dtype, allow_pickle: bool) -> VideoSDComponents:
+def _load_hub(
+    repo_id: str, dtype: torch.dtype, allow_pickle: bool, weights: bool
+) -> VideoSDComponents | None:
     try:
-        return _from_pretrained(repo_id, dtype, allow_pickle)
+        return _from_pretrained(repo_id, dtype, allow_pickle, weights)
     except GatedRepoError as err:
         raise Doodle4DError(
             f"Text-to-video model '{repo_id}' is gated: accept its licence on huggingface.co and log in "
@@ -168,7 +186,9 @@ def _load_hub(repo_id: str, dtype: torch.dtype, allow_pickle: bool) -> VideoSDCo
         ) from err
 
 
-def _load_folder(folder: Path, dtype: torch.dtype, allow_pickle: bool) -> VideoSDComponents:
+def _load_folder(
+    folder: Path, dtype: torch.dtype, allow_pickle: bool, weights: bool
+) -> VideoSDComponents | None:
     missing = missing_parts(folder)
     if missing:
         raise Doodle4DError(
@@ -188,7 +208,7 @@ def _load_folder(folder: Path, dtype: torch.dtype, allow_pickle: bool) -> VideoS
                 "or convert them to .safetensors."
             )
     try:
-        return _from_pretrained(folder, dtype, allow_pickle)
+        return _from_pretrained(folder, dtype, allow_pickle, weights)
     except (OSError, ValueError, RuntimeError, json.JSONDecodeError) as err:
         raise Doodle4DError(
             f"The model folder '{folder}' could not be loaded ({first_line(err)}): download it again "
