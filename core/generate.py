@@ -51,6 +51,13 @@ class GenerateRequest:
     stage1: Stage1Settings = field(default_factory=Stage1Settings)
 
 
+def model_knobs(request: GenerateRequest | AnimateRequest) -> dict:
+    """The guidance settings a request's ``precision`` and ``low_memory`` stand for: low memory
+    forces VAE slicing and checkpointing on; otherwise they stay ``None`` (auto, on for the CPU)."""
+    forced = True if request.low_memory else None
+    return {"dtype": request.precision, "enable_vae_slicing": forced, "gradient_checkpointing": forced}
+
+
 def build_guidance(request: GenerateRequest, device: torch.device) -> Guidance:
     from .guidance.combined import CombinedGuidance
 
@@ -61,11 +68,9 @@ def build_guidance(request: GenerateRequest, device: torch.device) -> Guidance:
         settings = SDSettings(
             model=request.image_model or DEFAULT_MODEL,
             device=str(device),
-            dtype=request.precision,
             guidance_scale=request.guidance_scale,
             resolution=request.sds_resolution,
-            enable_vae_slicing=True if request.low_memory else None,  # None: auto, on for the CPU
-            gradient_checkpointing=True if request.low_memory else None,
+            **model_knobs(request),
         )
         parts.append((StableDiffusionGuidance(settings, request.prompt), 1.0))
     if request.mesh:
@@ -167,13 +172,11 @@ def build_video_guidance(request: AnimateRequest, device: torch.device) -> Guida
     settings = VideoSDSettings(
         model=request.video_model or DEFAULT_VIDEO_MODEL,
         device=str(device),
-        dtype=request.precision,
         guidance_scale=request.guidance_scale,
         num_frames=request.stage2.num_frames,
         resolution=request.stage2.camera.height,
         batch_views=not request.low_memory,
-        enable_vae_slicing=True if request.low_memory else None,  # None: auto, on for the CPU
-        gradient_checkpointing=True if request.low_memory else None,
+        **model_knobs(request),
     )
     return VideoSDSGuidance(settings, request.motion_prompt)
 
