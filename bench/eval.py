@@ -1,5 +1,5 @@
 """The paper's metrics for a batch output folder: CLIP (T2I) per view, CLIP (I2I) and X-CLIP per
-motion view, and optionally the VLM rubric (see core/evaluation.py for the formulas).
+motion view, and optionally the VLM rubric (see bench/evaluation.py for the formulas).
 
 Writes ``metrics.csv`` and ``metrics.md`` (into ``--out``, default the folder itself) and prints
 one JSON line: the mean of every metric, overall and per view.
@@ -18,8 +18,10 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from core import evaluation  # noqa: E402
+import evaluation  # noqa: E402  (bench/evaluation.py, beside this script)
+
 from core.errors import Doodle4DError  # noqa: E402
 
 

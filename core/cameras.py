@@ -25,11 +25,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 
 from .errors import Doodle4DError
+from .settings import CameraSettings
 
 # Eye direction (unit, from the target) and screen-up axis of each canonical view.
 _VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -47,30 +47,6 @@ VIEW_NAMES: tuple[str, ...] = tuple(_VIEWS)
 MOTION_VIEWS: tuple[str, str] = ("front", "right")
 PLANE_AXES: dict[str, tuple[int, int]] = {"front": (0, 2), "right": (1, 2)}
 SHARED_AXIS = 2
-
-
-@dataclass
-class CameraSettings:
-    """How the views are shot. ``fov_deg`` is the vertical field of view of the perspective camera;
-    ``ortho_half_extent`` (metres, half the image height) defaults to what the perspective camera
-    sees at the target, so both projections frame the sketch alike."""
-
-    width: int = 512
-    height: int = 512
-    distance: float = 1.5
-    fov_deg: float = 40.0
-    orthographic: bool = False
-    ortho_half_extent: float | None = None
-    near: float = 1e-3
-    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-    def __post_init__(self) -> None:
-        if self.width <= 0 or self.height <= 0:
-            raise Doodle4DError(f"The image size must be positive, not {self.width}×{self.height}.")
-        if self.distance <= 0:
-            raise Doodle4DError(f"The camera distance must be positive, not {self.distance}.")
-        if not 0 < self.fov_deg < 180:
-            raise Doodle4DError(f"The field of view must be between 0° and 180°, not {self.fov_deg}.")
 
 
 class Cameras:

@@ -7,6 +7,7 @@ user error (wrong GPU index, CUDA build missing), reported with what *is* availa
 from __future__ import annotations
 
 import functools
+import gc
 from pathlib import Path
 
 import torch
@@ -112,3 +113,10 @@ def to_channels_last(*modules: torch.nn.Module) -> None:
         for layer in module.modules():
             if isinstance(layer, torch.nn.Conv2d):
                 layer.to(memory_format=torch.channels_last)
+
+
+def release_memory(device: torch.device) -> None:
+    """Return freed model memory: collect cycles, and hand cached CUDA blocks back to the driver."""
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()

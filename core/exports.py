@@ -1,5 +1,5 @@
-"""Files made from a sketch document: SVG per view and GLB tube meshes (views.png and the motion
-GIFs are in :mod:`core.generate`).
+"""Files made from a sketch document: SVG per view and GLB tube meshes views.png (the four side views,
+depth-coloured) and the motion GIFs; and ``write_outputs``, all of them into a batch folder.
 
 SVG: each stroke's control points are projected with the view's camera, which gives a 2D cubic
 Bézier (the paper's approximation), written as one ``<path d="M … C …">`` per stroke; an animated
@@ -10,15 +10,22 @@ channels, and an animated tube would need a morph target per frame.
 
 from __future__ import annotations
 
+from dataclasses import fields, replace
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 import torch
+from PIL import Image
 
-from .cameras import CameraSettings, canonical_cameras
-from .raster import bezier_basis
-from .sketch import SketchDocument, write_atomic
+from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
+from .config import from_dict
+from .errors import Doodle4DError
+from .files import atomic_path, write_atomic
+from .raster import RasterSettings, bezier_basis, depth_cue_rgb, render
+from .sketch import SketchDocument
+
+PREVIEW_VIEWS = ("front", "left", "right", "back")
 
 
 def _svg_paths(points: np.ndarray, view: str, camera: CameraSettings) -> list[str]:
@@ -117,8 +124,72 @@ def write_glb(document: SketchDocument, path: str | Path, radius: float = 0.003)
     z_up_to_y_up = trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])
     mesh.apply_transform(z_up_to_y_up)
     data = trimesh.Scene(mesh).export(file_type="glb")
+    return write_atomic(path, data)
+
+
+def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 256) -> list[Path]:
+    """``motion_front.gif`` and ``motion_side.gif``: the frames seen from the front and the right,
+    strokes depth-coloured, one GIF frame per animation frame at the document's fps."""
+    if document.frames is None:
+        raise Doodle4DError("This sketch has no motion to write as GIFs; animate it first.")
+    camera = document_camera(document, size)
+    frames = torch.tensor(document.frames, dtype=torch.float32)  # (K, N, 4, 3)
+    out = render(
+        frames, canonical_cameras(MOTION_VIEWS, camera), RasterSettings(stroke_width=3.0), with_depth=True
+    )
+    rgb = depth_cue_rgb(out).view(len(MOTION_VIEWS), len(frames), 3, size, size)
+    written = []
+    for view, name in zip(rgb, ("motion_front.gif", "motion_side.gif"), strict=True):
+        pictures = [
+            Image.fromarray((f.permute(1, 2, 0).clamp(0, 1).numpy() * 255).round().astype(np.uint8))
+            for f in view
+        ]
+        path = Path(folder) / name
+        with atomic_path(path) as tmp:
+            pictures[0].save(
+                tmp,
+                format="GIF",
+                save_all=True,
+                append_images=pictures[1:],
+                duration=round(1000 / document.fps),
+                loop=0,
+            )
+        written.append(path)
+    return written
+
+
+def write_views_png(document: SketchDocument, path: str | Path, size: int = 256) -> Path:
+    """The four side views side by side, strokes coloured by depth (near blue, far orange)."""
+    camera = document_camera(document, size)
+    cameras = canonical_cameras(PREVIEW_VIEWS, camera)
+    points = torch.tensor(document.control_points, dtype=torch.float32)
+    raster = RasterSettings(stroke_width=3.0)
+    rgb = depth_cue_rgb(render(points, cameras, raster, with_depth=True))  # (4, 3, H, W)
+    strip = torch.cat(list(rgb), dim=2).permute(1, 2, 0)  # (H, 4W, 3)
     path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(data)
-    partial.replace(path)
+    with atomic_path(path) as tmp:
+        Image.fromarray((strip.clamp(0, 1).numpy() * 255).round().astype(np.uint8)).save(tmp, format="PNG")
     return path
+
+
+def document_camera(document: SketchDocument, size: int) -> CameraSettings:
+    """The document's Stage I camera (distance, field of view, projection) at ``size``² pixels, so
+    previews and metrics see the sketch as the guidance did; the default camera when none is set."""
+    stage1 = document.settings.get("stage1", {}) if isinstance(document.settings, dict) else {}
+    stored = dict(stage1.get("camera") or {})
+    known = {f.name for f in fields(CameraSettings)}
+    camera = from_dict(CameraSettings, {k: v for k, v in stored.items() if k in known})
+    return replace(camera, width=size, height=size)
+
+
+def write_outputs(document: SketchDocument, folder: str | Path) -> list[Path]:
+    """Everything the batch writes but the .blend: sketch.json, views.png, the motion GIFs (when
+    animated), view_<name>.svg for the four side views and sketch.glb."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = [document.save(folder / "sketch.json"), write_views_png(document, folder / "views.png")]
+    if document.frames is not None:
+        written += write_motion_gifs(document, folder)
+    written += [write_svg(document, folder / f"view_{view}.svg", view) for view in PREVIEW_VIEWS]
+    written.append(write_glb(document, folder / "sketch.glb"))
+    return written

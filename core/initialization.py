@@ -8,21 +8,11 @@ keeps consecutive control points apart, so a stroke never starts degenerate.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 
 from .errors import Doodle4DError
-
-
-@dataclass
-class InitSettings:
-    num_strokes: int = 16
-    radius: float = 0.2
-    min_distance: float = 0.001
-    max_displacement: float = 0.01
-    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+from .settings import InitSettings
 
 
 def random_strokes(settings: InitSettings, seed: int) -> torch.Tensor:

@@ -19,6 +19,7 @@ from .cameras import VIEW_NAMES, CameraSettings, canonical_cameras
 from .errors import Doodle4DError
 from .guidance.targets import ImageTargetGuidance
 from .raster import RasterSettings, render
+from .settings import Schedule
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 
@@ -125,7 +126,7 @@ class MeshGuidance(ImageTargetGuidance):
         crease_deg: float = 30.0,
         views: Sequence[str] = VIEW_NAMES,
         levels: int = 5,
-        blur_start: float = 0.2,
+        blur: Schedule | None = None,
     ) -> None:
         self.mesh = normalized(mesh, fit_radius)
         strokes = edge_strokes(self.mesh, views, camera, crease_deg)
@@ -136,4 +137,4 @@ class MeshGuidance(ImageTargetGuidance):
             cams = canonical_cameras([name], camera)
             image = render(torch.tensor(view_strokes, dtype=torch.float32), cams, raster).image[0]
             targets[name] = image.detach()
-        super().__init__(targets, levels=levels, blur_start=blur_start)
+        super().__init__(targets, levels=levels, blur=blur)

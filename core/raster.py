@@ -29,22 +29,7 @@ import torch
 from torch.utils.checkpoint import checkpoint
 
 from .cameras import Cameras
-
-
-@dataclass
-class RasterSettings:
-    """``stroke_width``: the kernel radius σ in pixels at a 512-pixel-high image; it scales with
-    the image height so a sketch looks alike at every resolution (a stroke's ink falls to half at
-    about 0.49σ from its centre line). ``spacing``: the largest arc-length gap between curve
-    samples, as a fraction of σ."""
-
-    stroke_width: float = 2.0
-    spacing: float = 0.5
-    max_samples_per_stroke: int = 4096
-    saturate: bool = True
-
-    def sigma(self, height: int) -> float:
-        return self.stroke_width * height / 512
+from .settings import RasterSettings
 
 
 @dataclass

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from .errors import Doodle4DError
+from .files import write_atomic
 
 FORMAT = "doodle4d.sketch"
 VERSION = 1
@@ -125,8 +125,7 @@ class SketchDocument:
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the document as JSON; atomically, so a crash never leaves a half-written file."""
         path = Path(path)
-        write_atomic(path, self.to_json())
-        return path
+        return write_atomic(path, self.to_json())
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> SketchDocument:
@@ -138,21 +137,6 @@ class SketchDocument:
         except (OSError, UnicodeDecodeError) as exc:
             raise Doodle4DError(f"The sketch file {path} cannot be read: {exc}.") from exc
         return cls.from_json(text)
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _reject_constant(name: str) -> None:

@@ -19,58 +19,22 @@ run done, so motion starts small and grows. L_motion = L_video^front + L_video^s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from .cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, CameraSettings, canonical_cameras
+from .cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, canonical_cameras
 from .errors import Doodle4DError
 from .guidance.base import Guidance
-from .job import CancelToken, Progress, ProgressCallback, restore_run, store_run
-from .raster import RasterSettings, render
+from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
+from .raster import render
+from .settings import Stage2Settings
 from .sketch import SketchDocument
 
 STAGE = "stage2"
-
-
-@dataclass
-class Stage2Settings:
-    """The paper's Stage II defaults (§4.1: Adam lr 1e-4, 1000 iterations; 24 frames as in
-    LiveSketch). ``lambda_smooth``, ``beta`` and ``local_start`` are not given in the paper: β = 5
-    lets motion reach full amplitude after about half the run; λ_s = 0.1 is untuned (no real video
-    model could be run here) and worth adjusting per prompt. ``loop`` makes the
-    time encoding periodic, so the last frame flows into the first."""
-
-    iterations: int = 1000
-    lr: float = 1e-4
-    num_frames: int = 24
-    fps: float = 8.0
-    lambda_smooth: float = 0.1
-    beta: float = 5.0
-    loop: bool = False
-    hidden: int = 128
-    time_frequencies: int = 4
-    global_motion: bool = True
-    local_motion: bool = True
-    local_weight: float = 1.0
-    local_start: float = 0.5
-    preview_every: int = 10
-    checkpoint_every: int = 100
-    camera: CameraSettings = field(default_factory=lambda: CameraSettings(width=256, height=256))
-    raster: RasterSettings = field(default_factory=RasterSettings)
-
-    def validate(self) -> None:
-        if not isinstance(self.iterations, int) or self.iterations <= 0:
-            raise Doodle4DError(f"Stage II needs a positive number of iterations, not {self.iterations!r}.")
-        if not isinstance(self.num_frames, int) or self.num_frames < 2:
-            raise Doodle4DError(f"An animation needs at least 2 frames, not {self.num_frames!r}.")
-        if self.lr <= 0:
-            raise Doodle4DError(f"The learning rate must be positive, not {self.lr}.")
-        if not (self.global_motion or self.local_motion):
-            raise Doodle4DError("Turn on global motion, local motion or both.")
 
 
 def recombine(front: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
@@ -180,19 +144,6 @@ def smoothness_loss(displacement: torch.Tensor, loop: bool = False) -> torch.Ten
     return loss
 
 
-def local_schedule(iteration: int, total: int, start: float) -> float:
-    """Weight of the local part: 0 before ``start`` × the run, then linear up to 1 at its end."""
-    done = (iteration + 1) / total
-    if done <= start:
-        return 0.0
-    return 1.0 if start >= 1 else min(1.0, (done - start) / (1 - start))
-
-
-def alpha_schedule(iteration: int, total: int, beta: float) -> float:
-    """α(s) = 1 − exp(−β s) with s = (iteration + 1) / total, so the first step already moves."""
-    return 1.0 - math.exp(-beta * (iteration + 1) / total)
-
-
 @dataclass
 class Stage2Result:
     frames: np.ndarray  # (K, N, 4, 3)
@@ -224,12 +175,15 @@ def run_stage2(
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
     checkpoint: str | Path | None = None,
+    hook: Hook | None = None,
 ) -> Stage2Result:
     """Animate the static strokes ``control_points`` (N, 4, 3) under a video ``guidance``.
 
     Each iteration renders the K frames from the front and side views, asks the guidance for a
     loss on the two (2, K, 3, H, W) videos, adds λ_s·L_smooth and steps Adam on the motion field.
-    Checkpoints, cancel and seeds behave as in Stage I.
+    The magnitude α and the local part's weight follow ``settings.alpha`` and
+    ``settings.local_ramp`` over s = (iteration + 1) / iterations. Checkpoints, cancel and seeds
+    behave as in Stage I (:func:`core.loop.optimise`).
     """
     settings = settings or Stage2Settings()
     settings.validate()
@@ -243,71 +197,44 @@ def run_stage2(
     optimizer = torch.optim.Adam(field_.parameters(), lr=settings.lr)
     generator = torch.Generator().manual_seed(int(seed))
     cameras = canonical_cameras(MOTION_VIEWS, settings.camera).to(device)
-    k = settings.num_frames
-    s = settings.camera
+    k, s, total = settings.num_frames, settings.camera, settings.iterations
 
-    fingerprint = tuple(static.shape)
-    state = restore_run(checkpoint, STAGE, seed, fingerprint, optimizer, generator)
-    first = 0
-    if state is not None:
-        field_.load_state_dict(state["field"])
-        first = int(state["iteration"])
+    def schedules(iteration: int) -> tuple[float, float]:
+        done = (iteration + 1) / total
+        return settings.alpha(done), settings.local_ramp(done)
 
-    def save(iteration: int) -> None:
-        store_run(
-            checkpoint, STAGE, iteration, seed, fingerprint, optimizer, generator, field=field_.state_dict()
-        )
-
-    total = settings.iterations
-    last_loss = float("nan")
-    for iteration in range(first, total):
-        if cancel is not None and cancel.cancelled:
-            save(iteration)
-            frames = field_.frames(
-                k,
-                alpha_schedule(iteration - 1, total, settings.beta),
-                local_schedule(iteration - 1, total, settings.local_start),
-            )
-            return Stage2Result(frames.detach().cpu().numpy(), iteration, True, last_loss)
-        alpha = alpha_schedule(iteration, total, settings.beta)
-        local = local_schedule(iteration, total, settings.local_start)
+    def step(iteration: int, hook: Hook | None) -> StepOutput:
+        alpha, local = schedules(iteration)
         displacement = field_.displacement(k, alpha, local)  # (K, N, 4, 3)
         frames = static + displacement
         images = render(frames, cameras, settings.raster).rgb()  # (2·K, 3, H, W), view-major
+        if hook is not None:
+            hook("render", images)
         videos = images.view(len(MOTION_VIEWS), k, 3, s.height, s.width)
         guided = guidance(videos, list(MOTION_VIEWS), step=iteration, total=total, generator=generator)
+        if hook is not None:
+            hook("guidance", guided.loss)
         smooth = smoothness_loss(displacement, settings.loop)
-        loss = guided.loss + settings.lambda_smooth * smooth
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        last_loss = float(loss.detach())
-        done = iteration + 1
-        if progress is not None:
-            preview = done % settings.preview_every == 0 or done == total
-            progress(
-                Progress(
-                    stage=STAGE,
-                    iteration=done,
-                    total=total,
-                    loss=last_loss,
-                    terms={
-                        **guided.terms,
-                        "smooth": float(smooth.detach()),
-                        "alpha": alpha,
-                        "local": local,
-                    },
-                    control_points=frames.detach().cpu().numpy() if preview else None,
-                )
-            )
-        if done % settings.checkpoint_every == 0 and done < total:
-            save(done)
-    with torch.no_grad():
-        final = field_.frames(
-            k,
-            alpha_schedule(total - 1, total, settings.beta),
-            local_schedule(total - 1, total, settings.local_start),
+        return StepOutput(
+            loss=guided.loss + settings.lambda_smooth * smooth,
+            terms={**guided.terms, "smooth": float(smooth.detach()), "alpha": alpha, "local": local},
+            preview=lambda: frames.detach().cpu().numpy(),
         )
-    if checkpoint is not None:
-        Path(checkpoint).unlink(missing_ok=True)
-    return Stage2Result(final.cpu().numpy(), total, False, last_loss)
+
+    run = Run(
+        stage=STAGE,
+        total=total,
+        step=step,
+        optimizer=optimizer,
+        generator=generator,
+        seed=seed,
+        fingerprint=tuple(static.shape),
+        state=lambda: {"field": field_.state_dict()},
+        load=lambda state: field_.load_state_dict(state["field"]),
+        preview_every=settings.preview_every,
+        checkpoint_every=settings.checkpoint_every,
+    )
+    outcome = optimise(run, progress=progress, cancel=cancel, checkpoint=checkpoint, hook=hook)
+    with torch.no_grad():  # the frames as the last step taken left them
+        final = field_.frames(k, *schedules(outcome.iterations_done - 1))
+    return Stage2Result(final.cpu().numpy(), outcome.iterations_done, outcome.cancelled, outcome.last_loss)

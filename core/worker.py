@@ -36,7 +36,7 @@ from typing import IO, Any
 from .config import from_dict
 from .errors import Doodle4DError
 from .hub import quiet_model_libraries
-from .job import CancelToken, Progress
+from .loop import CancelToken, Progress
 
 
 def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
@@ -74,7 +74,9 @@ def probe() -> dict[str, Any]:
 
 def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
     """Carry out one request, emitting protocol messages."""
-    from .generate import AnimateRequest, GenerateRequest, animate, generate, pipeline, write_outputs
+    from .exports import write_outputs
+    from .pipeline import animate, generate, pipeline
+    from .settings import AnimateRequest, GenerateRequest
     from .sketch import SketchDocument
 
     def progress(event: Progress) -> None:

@@ -1,5 +1,6 @@
 """Objects ↔ sketch documents: read the strokes of any sketch object (generated, or drawn by an
-artist as a Curve or Grease Pencil), and bake a document's frames onto it."""
+artist as a Curve or Grease Pencil, whose polylines :func:`strokes.fit_cubic` turns into cubics),
+and bake a document's frames onto it."""
 
 from __future__ import annotations
 
@@ -8,21 +9,7 @@ import numpy as np
 from ..core.errors import Doodle4DError
 from ..core.sketch import SketchDocument
 from . import objects
-
-
-def fit_cubic(points: np.ndarray) -> np.ndarray:
-    """Least-squares cubic Bézier (4, 3) through a polyline (M, 3), ends fixed, with chord-length
-    parameters; a stroke of fewer than 4 points becomes a straight cubic."""
-    points = np.asarray(points, dtype=np.float64)
-    p0, p3 = points[0], points[-1]
-    chords = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    if len(points) < 4 or chords.sum() <= 0:
-        return np.stack([p0, p0 + (p3 - p0) / 3, p0 + 2 * (p3 - p0) / 3, p3])
-    t = np.concatenate([[0.0], np.cumsum(chords)]) / chords.sum()
-    b0, b1, b2, b3 = (1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t**2 * (1 - t), t**3
-    rhs = points - np.outer(b0, p0) - np.outer(b3, p3)  # (M, 3)
-    inner, *_ = np.linalg.lstsq(np.stack([b1, b2], axis=1), rhs, rcond=None)  # (2, 3)
-    return np.stack([p0, inner[0], inner[1], p3])
+from .strokes import fit_cubic
 
 
 def is_stroke_curve(obj) -> bool:
@@ -38,7 +25,7 @@ def curve_strokes(obj) -> list:
     for spline in obj.data.splines:
         if spline.type != "BEZIER" and len(spline.points) >= 2:
             line = [list(matrix @ p.co.to_3d()) for p in spline.points]
-            strokes.append(fit_cubic(line).tolist())
+            strokes.append(fit_cubic(line))
     return strokes
 
 
@@ -49,7 +36,7 @@ def document_of(obj) -> SketchDocument:
     if obj.type == "CURVE":
         strokes = curve_strokes(obj)
     elif obj.type == "GREASEPENCIL":
-        strokes = [fit_cubic(line).tolist() for line in objects.grease_pencil_polylines(obj) if line]
+        strokes = [fit_cubic(line) for line in objects.grease_pencil_polylines(obj) if line]
         if stored:
             return SketchDocument.from_dict(stored)
     else:

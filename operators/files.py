@@ -83,15 +83,16 @@ class DOODLE4D_OT_import_sketch(bpy.types.Operator, ImportHelper):
         except Doodle4DError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        name = document.prompt or bpy.path.display_name_from_filepath(self.filepath)
-        obj = objects.build_curve_object(name, document.control_points.tolist(), document.to_json())
-        if document.frames is not None:
-            settings = context.scene.doodle4d
-            documents.bake_document(obj, document, settings.start_frame, settings.frame_step)
-        for other in context.view_layer.objects:
-            other.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
+        settings = context.scene.doodle4d
+        objects.build_sketch_objects(
+            document.prompt or bpy.path.display_name_from_filepath(self.filepath),
+            document.control_points,
+            document.to_json(),
+            output="CURVE",
+            frames=document.frames,
+            start_frame=settings.start_frame,
+            frame_step=settings.frame_step,
+        )
         return {"FINISHED"}
 
 

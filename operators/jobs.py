@@ -11,10 +11,13 @@ from __future__ import annotations
 import time
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, StringProperty
 
+from ..core.config import to_dict
 from ..core.errors import Doodle4DError
+from ..core.settings import OPTION, OPTIONS, build_requests
 from ..core.sketch import SketchDocument
+from ..ui.properties import option_property
 from . import documents, objects
 from .worker_client import WorkerJob
 
@@ -151,30 +154,48 @@ class _WorkerOperator:
         return {"PASS_THROUGH"}
 
 
-def _stage1_request(op, context) -> dict:
+def _option_values(op, context, keywords: dict[str, str]) -> dict:
+    """The panel's values of core.settings.OPTIONS, with the operator's keyword arguments (those
+    set by the caller, ``is_property_set``) in place of the panel's: ``keywords`` maps the
+    operator's property names to option names."""
     s = _settings(context)
-    prompt = op.prompt if op.prompt else s.prompt
+    values = {option.name: getattr(s, option.name) for option in OPTIONS}
+    for prop, name in keywords.items():
+        if op.properties.is_property_set(prop):
+            values[name] = getattr(op, prop)
+    return values
+
+
+GENERATE_KEYWORDS = {
+    name: name
+    for name in (
+        "strokes",
+        "iterations",
+        "seed",
+        "guidance_scale",
+        "image_model",
+        "device",
+        "size",
+        "sds_resolution",
+    )
+}
+ANIMATE_KEYWORDS = {
+    "iterations": "motion_iterations",
+    "frames": "frames",
+    "seed": "seed",
+    "video_model": "video_model",
+    "device": "device",
+    "size": "motion_size",
+}
+
+
+def _stage1_request(op, context) -> dict:
+    prompt = op.prompt if op.properties.is_property_set("prompt") else _settings(context).prompt
     if not prompt.strip():
         raise Doodle4DError("The prompt is empty: describe what to draw, for example 'a horse'.")
-    return {
-        "type": "generate",
-        "request": {
-            "prompt": prompt,
-            "seed": op.seed if op.seed >= 0 else s.seed,
-            "device": op.device or s.device,
-            "precision": s.precision,
-            "low_memory": s.low_memory,
-            "image_model": op.image_model or s.image_model,
-            "guidance_scale": op.guidance_scale if op.guidance_scale >= 0 else s.guidance_scale,
-            "stage1": {
-                "iterations": op.iterations or s.iterations,
-                "preview_every": PREVIEW_EVERY,
-                "init": {"num_strokes": op.strokes or s.strokes},
-                "camera": {"width": op.size, "height": op.size},
-            },
-            "sds_resolution": op.sds_resolution,
-        },
-    }
+    generate, _ = build_requests(_option_values(op, context, GENERATE_KEYWORDS), prompt=prompt)
+    generate.stage1.preview_every = PREVIEW_EVERY
+    return {"type": "generate", "request": to_dict(generate)}
 
 
 class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
@@ -184,13 +205,14 @@ class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
     bl_label = "Generate 3D Sketch"
     bl_options = {"REGISTER", "UNDO"}
 
-    prompt: StringProperty(name="Prompt", description="Empty: the panel's prompt", default="")
-    strokes: IntProperty(name="Strokes", description="0: the panel's", default=0, min=0)
-    iterations: IntProperty(name="Iterations", description="0: the panel's", default=0, min=0)
-    seed: IntProperty(name="Seed", description="-1: the panel's", default=-1, min=-1)
-    guidance_scale: FloatProperty(name="Guidance", description="-1: the panel's", default=-1.0)
-    image_model: StringProperty(name="Image Model", description="Empty: the panel's", default="")
-    device: StringProperty(name="Device", description="Empty: the panel's", default="")
+    # Unset keyword arguments take the panel's values (``is_property_set``).
+    prompt: StringProperty(name="Prompt", description="What to draw (unset: the panel's prompt)", default="")
+    strokes: option_property(OPTION["strokes"])
+    iterations: option_property(OPTION["iterations"])
+    seed: option_property(OPTION["seed"])
+    guidance_scale: option_property(OPTION["guidance_scale"])
+    image_model: option_property(OPTION["image_model"])
+    device: option_property(OPTION["device"])
     output: EnumProperty(
         name="Output",
         items=[
@@ -201,8 +223,8 @@ class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
         ],
         default="PANEL",
     )
-    size: IntProperty(name="Render Size", default=512, min=16)
-    sds_resolution: IntProperty(name="Model Resolution", default=512, min=16)
+    size: option_property(OPTION["size"])
+    sds_resolution: option_property(OPTION["sds_resolution"])
 
     def request(self, context) -> dict:
         self._preview_obj = None
@@ -215,28 +237,15 @@ class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
             objects.set_curve_points(self._preview_obj, points)
 
     def finish(self, context, document: SketchDocument, cancelled: bool) -> None:
-        output = _settings(context).output if self.output == "PANEL" else self.output
-        name = document.prompt or "4-Doodle Sketch"
-        points = document.control_points.tolist()
-        made = []
-        if output in ("CURVE", "BOTH"):
-            if self._preview_obj is not None:
-                objects.set_curve_points(self._preview_obj, points)
-                self._preview_obj[objects.DOCUMENT_PROPERTY] = document.to_json()
-                self._preview_obj.name = name
-                made.append(self._preview_obj)
-            else:
-                made.append(objects.build_curve_object(name, points, document.to_json()))
-        elif self._preview_obj is not None:
-            bpy.data.objects.remove(self._preview_obj)
-        if output in ("GPENCIL", "BOTH"):
-            colours = "depth" if _settings(context).depth_colours else None
-            made.append(objects.build_grease_pencil_object(name, points, document.to_json(), colours=colours))
-        for obj in context.view_layer.objects:
-            obj.select_set(False)
-        for obj in made:
-            obj.select_set(True)
-        context.view_layer.objects.active = made[0]
+        s = _settings(context)
+        objects.build_sketch_objects(
+            document.prompt or "4-Doodle Sketch",
+            document.control_points,
+            document.to_json(),
+            output=s.output if self.output == "PANEL" else self.output,
+            depth_colours=s.depth_colours,
+            preview=self._preview_obj,
+        )
 
     def discard(self, context) -> None:
         if self._preview_obj is not None:
@@ -251,13 +260,14 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
     bl_label = "Animate Sketch"
     bl_options = {"REGISTER", "UNDO"}
 
-    motion_prompt: StringProperty(name="Motion", description="Empty: the panel's", default="")
-    iterations: IntProperty(name="Iterations", description="0: the panel's", default=0, min=0)
-    frames: IntProperty(name="Frames", description="0: the panel's", default=0, min=0)
-    seed: IntProperty(name="Seed", description="-1: the panel's", default=-1, min=-1)
-    video_model: StringProperty(name="Video Model", description="Empty: the panel's", default="")
-    device: StringProperty(name="Device", description="Empty: the panel's", default="")
-    size: IntProperty(name="Video Size", default=256, min=16)
+    # Unset keyword arguments take the panel's values (``is_property_set``).
+    motion_prompt: StringProperty(name="Motion", description="How it moves (unset: the panel's)", default="")
+    iterations: option_property(OPTION["motion_iterations"])
+    frames: option_property(OPTION["frames"])
+    seed: option_property(OPTION["seed"])
+    video_model: option_property(OPTION["video_model"])
+    device: option_property(OPTION["device"])
+    size: option_property(OPTION["motion_size"])
     bake: BoolProperty(name="Bake", description="Bake the motion into keyframes when done", default=True)
 
     @classmethod
@@ -280,25 +290,9 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
         if not motion.strip():
             raise Doodle4DError("The motion prompt is empty: describe the motion, e.g. 'a horse galloping'.")
         self._static = document
-        return {
-            "type": "animate",
-            "document": document.to_dict(),
-            "request": {
-                "motion_prompt": motion,
-                "seed": self.seed if self.seed >= 0 else s.seed,
-                "device": self.device or s.device,
-                "precision": s.precision,
-                "low_memory": s.low_memory,
-                "video_model": self.video_model or s.video_model,
-                "guidance_scale": s.motion_guidance_scale,
-                "stage2": {
-                    "iterations": self.iterations or s.motion_iterations,
-                    "num_frames": self.frames or s.frames,
-                    "preview_every": PREVIEW_EVERY,
-                    "camera": {"width": self.size, "height": self.size},
-                },
-            },
-        }
+        _, animate = build_requests(_option_values(self, context, ANIMATE_KEYWORDS), motion_prompt=motion)
+        animate.stage2.preview_every = PREVIEW_EVERY
+        return {"type": "animate", "document": document.to_dict(), "request": to_dict(animate)}
 
     def preview(self, context, frames) -> None:
         if self._target.type == "CURVE":

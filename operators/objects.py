@@ -1,5 +1,6 @@
 """Sketch documents → Blender objects. bpy only, plain data in: no torch, no numpy, no ``core``
-import, so this module works inside a stock Blender and from the headless batch entry alike.
+import, so this module works inside a stock Blender and from the headless batch entry alike. The
+geometry and colour it writes come from ``strokes`` (no bpy, tested without Blender).
 
 Two kinds of object hold a sketch:
 
@@ -18,19 +19,26 @@ from collections.abc import Sequence
 
 import bpy
 
+from .strokes import (
+    RGBA,
+    Colours,
+    Strokes,
+    as_strokes,
+    colour_hex,
+    colours_from_flat,
+    frame_numbers,
+    rgba,
+    sampled_positions,
+    spline_point_values,
+    stroke_colours,
+)
+
 DOCUMENT_PROPERTY = "doodle4d_sketch"
 SKETCH_TYPES = ("CURVE", "GREASEPENCIL")  # the object types a sketch can be read from
+OUTPUTS = ("CURVE", "GPENCIL", "BOTH")  # which objects a sketch is made as
 GP_RADIUS_PROPERTY = "doodle4d_gp_radius"
 GP_COLOURS_PROPERTY = "doodle4d_gp_colours"
 GP_LAYER_NAME = "Strokes"
-
-Vector3 = Sequence[float]
-Stroke = Sequence[Vector3]  # (4, 3): P0, P1, P2, P3
-Strokes = Sequence[Stroke]  # (N, 4, 3)
-Colours = Sequence[Sequence[float]]  # (N, 3) or (N, 4)
-
-DEPTH_NEAR = (0.05, 0.1, 0.45)
-DEPTH_FAR = (0.95, 0.55, 0.2)
 
 
 # --- materials ------------------------------------------------------------------------------------
@@ -55,15 +63,13 @@ def ink_material(name: str = "4-Doodle Ink", colour: Sequence[float] = (0.0, 0.0
     material = bpy.data.materials.get(name)
     if material is None:
         material = bpy.data.materials.new(name)
-        _set_surface_colour(material, _rgba(colour))
+        _set_surface_colour(material, rgba(colour))
     return material
 
 
 def _colour_material(colour: Sequence[float]) -> bpy.types.Material:
     """A Curve-stroke material of one colour, named by its hex code so equal colours share it."""
-    r, g, b, _ = _rgba(colour)
-    code = "".join(f"{round(max(0.0, min(1.0, c)) * 255):02x}" for c in (r, g, b))
-    return ink_material(f"4-Doodle Ink #{code}", (r, g, b))
+    return ink_material(f"4-Doodle Ink #{colour_hex(colour)}", rgba(colour)[:3])
 
 
 def gp_ink_material(name: str = "4-Doodle GP Ink") -> bpy.types.Material:
@@ -84,65 +90,6 @@ def gp_ink_material(name: str = "4-Doodle GP Ink") -> bpy.types.Material:
     return material
 
 
-def _rgba(colour: Sequence[float]) -> tuple[float, float, float, float]:
-    """An (r, g, b) or (r, g, b, a) colour as four floats, alpha 1 when not given."""
-    values = [float(c) for c in colour]
-    if len(values) == 3:
-        values.append(1.0)
-    if len(values) != 4:
-        raise ValueError(f"a colour has 3 or 4 components, not {len(values)}")
-    return values[0], values[1], values[2], values[3]
-
-
-# --- depth cue ------------------------------------------------------------------------------------
-
-
-def depth_cue_colours(
-    control_points: Strokes,
-    view_direction: Vector3 = (0.0, 1.0, 0.0),
-    near: Sequence[float] = DEPTH_NEAR,
-    far: Sequence[float] = DEPTH_FAR,
-) -> list[tuple[float, float, float]]:
-    """One (r, g, b) per stroke, ramping linearly from ``near`` to ``far`` with the stroke's depth.
-
-    A 3D sketch seen from the front is flat: colouring each stroke by how far it lies along the view
-    direction (the mean of its four control points; the front view looks along +Y) shows its depth.
-    The ramp spans this sketch's own depth range, so the nearest stroke gets ``near`` and the farthest
-    ``far``; a sketch with no depth extent is all ``near``.
-    """
-    length = sum(c * c for c in view_direction) ** 0.5
-    if length == 0:
-        raise ValueError("the view direction must not be zero")
-    axis = [c / length for c in view_direction]
-    depths = []
-    for stroke in control_points:
-        mean = [sum(float(p[a]) for p in stroke) / len(stroke) for a in range(3)]
-        depths.append(sum(m * d for m, d in zip(mean, axis, strict=True)))
-    if not depths:
-        return []
-    low, high = min(depths), max(depths)
-    span = high - low
-    colours = []
-    for depth in depths:
-        t = (depth - low) / span if span > 1e-12 else 0.0
-        r, g, b = (float(n) + t * (float(f) - float(n)) for n, f in zip(near[:3], far[:3], strict=True))
-        colours.append((r, g, b))
-    return colours
-
-
-def _resolve_colours(colours: Colours | str | None, control_points: Strokes) -> list[tuple] | None:
-    """``None``, explicit per-stroke colours, or ``"depth"`` → per-stroke RGBA (or None)."""
-    if colours is None:
-        return None
-    if isinstance(colours, str):
-        if colours != "depth":
-            raise ValueError(f'colours must be None, "depth" or one colour per stroke, not {colours!r}')
-        colours = depth_cue_colours(control_points)
-    if len(colours) != len(control_points):
-        raise ValueError(f"{len(colours)} colours for {len(control_points)} strokes")
-    return [_rgba(c) for c in colours]
-
-
 # --- Curve objects --------------------------------------------------------------------------------
 
 
@@ -156,16 +103,16 @@ def build_curve_object(
 ) -> bpy.types.Object:
     """A Curve object with one Bézier spline per stroke.
 
-    A cubic stroke (P0, P1, P2, P3) is a two-point Bézier spline: P0 and P3 are the points'
-    ``co``, P1 is the first point's right handle and P2 the second's left handle, all FREE; the
-    outer handles mirror the inner ones. The bevel makes the lines render; the document JSON is
+    A cubic stroke (P0, P1, P2, P3) is a two-point Bézier spline, its handles all FREE and placed by
+    :func:`strokes.spline_point_values`. The bevel makes the lines render; the document JSON is
     stored on the object so the sketch survives save and reload.
 
-    ``colours`` (one (r, g, b[, a]) per stroke, or ``"depth"`` for :func:`depth_cue_colours`) gives
-    each spline a material of its colour; materials are shared by colour, so re-building a sketch adds
-    none. By default every stroke uses the one black ink.
+    ``colours`` (one (r, g, b[, a]) per stroke, or ``"depth"`` for :func:`strokes.depth_cue_colours`)
+    gives each spline a material of its colour; materials are shared by colour, so re-building a
+    sketch adds none. By default every stroke uses the one black ink.
     """
-    per_stroke = _resolve_colours(colours, control_points)
+    control_points = as_strokes(control_points)
+    per_stroke = stroke_colours(colours, control_points)
     curve = bpy.data.curves.new(name, type="CURVE")
     curve.dimensions = "3D"
     curve.bevel_depth = bevel_depth
@@ -173,7 +120,7 @@ def build_curve_object(
     slots: dict[str, int] = {}
     if per_stroke is None:
         curve.materials.append(ink_material())
-    for i, (p0, p1, p2, p3) in enumerate(control_points):
+    for i, stroke in enumerate(control_points):
         spline = curve.splines.new("BEZIER")
         if per_stroke is not None:
             material = _colour_material(per_stroke[i])
@@ -186,8 +133,7 @@ def build_curve_object(
         for point in (first, last):
             point.handle_left_type = "FREE"
             point.handle_right_type = "FREE"
-        values = _point_values((p0, p1, p2, p3))
-        for point, value in zip((first, last), values, strict=True):
+        for point, value in zip((first, last), spline_point_values(stroke), strict=True):
             point.co = value["co"]
             point.handle_left, point.handle_right = value["handle_left"], value["handle_right"]
     obj = bpy.data.objects.new(name, curve)
@@ -198,8 +144,8 @@ def build_curve_object(
 
 def set_curve_points(obj: bpy.types.Object, control_points: Strokes) -> None:
     """Move a sketch Curve's spline points to new (N, 4, 3) control points (the live preview)."""
-    for spline, stroke in zip(obj.data.splines, control_points, strict=True):
-        for point, value in zip(spline.bezier_points, _point_values(stroke), strict=True):
+    for spline, stroke in zip(obj.data.splines, as_strokes(control_points), strict=True):
+        for point, value in zip(spline.bezier_points, spline_point_values(stroke), strict=True):
             point.co = value["co"]
             point.handle_left, point.handle_right = value["handle_left"], value["handle_right"]
     obj.data.update_tag()
@@ -235,15 +181,6 @@ def stored_document(obj: bpy.types.Object) -> dict | None:
     return json.loads(text) if text else None
 
 
-def _point_values(stroke: Stroke) -> list[dict[str, list[float]]]:
-    """co and handles of a stroke's two spline points: the one mapping both building and baking use."""
-    p0, p1, p2, p3 = ([float(c) for c in p] for p in stroke)
-    return [
-        {"co": p0, "handle_left": [2 * a - b for a, b in zip(p0, p1, strict=True)], "handle_right": p1},
-        {"co": p3, "handle_left": p2, "handle_right": [2 * a - b for a, b in zip(p3, p2, strict=True)]},
-    ]
-
-
 def _ensure_channelbag(action: bpy.types.Action, slot: bpy.types.ActionSlot) -> bpy.types.ActionChannelbag:
     """The action's channelbag for ``slot``, made (with a layer and a keyframe strip) when missing.
 
@@ -277,7 +214,8 @@ def bake_curve_frames(
     range is set to the baked span.
     """
     curve = obj.data
-    if len(frames) == 0 or len(frames[0]) != len(curve.splines):
+    frames = [as_strokes(frame) for frame in frames]
+    if len(frames) == 0 or any(len(frame) != len(curve.splines) for frame in frames):
         raise ValueError("the frames must hold one stroke per spline of the curve")
     anim = curve.animation_data or curve.animation_data_create()
     if anim.action is None:
@@ -286,8 +224,8 @@ def bake_curve_frames(
     if anim.action_slot is None:
         anim.action_slot = action.slots.new(id_type="CURVE", name=curve.name)
     channelbag = _ensure_channelbag(action, anim.action_slot)
-    times = [float(start_frame + k * frame_step) for k in range(len(frames))]
-    values = [[_point_values(stroke) for stroke in frame] for frame in frames]  # [K][N][2]{prop}
+    times = [float(number) for number in frame_numbers(len(frames), start_frame, frame_step)]
+    values = [[spline_point_values(stroke) for stroke in frame] for frame in frames]  # [K][N][2]{prop}
     for i in range(len(curve.splines)):
         for b in range(2):
             for prop in ("co", "handle_left", "handle_right"):
@@ -314,26 +252,6 @@ def bake_curve_frames(
 # --- Grease Pencil v3 objects ---------------------------------------------------------------------
 
 
-def sample_bezier(stroke: Stroke, samples: int) -> list[tuple[float, float, float]]:
-    """``samples`` points of the cubic Bézier (P0, P1, P2, P3) at uniform t in [0, 1].
-
-    Grease Pencil strokes are polylines, so each Bézier stroke is flattened; uniform t keeps the ends
-    exactly at P0 and P3, which is what matters for a line drawing (arc-length spacing would not change
-    the look at the densities used).
-    """
-    if samples < 2:
-        raise ValueError("a stroke needs at least 2 samples")
-    p0, p1, p2, p3 = ([float(c) for c in p] for p in stroke)
-    points = []
-    for j in range(samples):
-        t = j / (samples - 1)
-        s = 1.0 - t
-        w0, w1, w2, w3 = s * s * s, 3 * s * s * t, 3 * s * t * t, t * t * t
-        coords = zip(p0, p1, p2, p3, strict=True)
-        points.append(tuple(w0 * a + w1 * b + w2 * c + w3 * d for a, b, c, d in coords))
-    return points
-
-
 def _grease_pencil_datablocks() -> bpy.types.BlendDataGreasePencils:
     """Where Grease Pencil v3 data lives: ``bpy.data.grease_pencils_v3`` in 4.3–4.5 (where
     ``grease_pencils`` still holds the legacy v2 type, which has no drawings), ``bpy.data.grease_pencils``
@@ -356,7 +274,7 @@ def _fill_drawing(
     control_points: Strokes,
     samples: int,
     radius: float,
-    colours: list[tuple] | None,
+    colours: list[RGBA] | None,
 ) -> None:
     """Replace a drawing's strokes with one ``samples``-point stroke per Bézier stroke.
 
@@ -368,7 +286,7 @@ def _fill_drawing(
     if not control_points:
         return
     drawing.add_strokes([samples] * len(control_points))
-    positions = [c for stroke in control_points for point in sample_bezier(stroke, samples) for c in point]
+    positions = sampled_positions(control_points, samples)
     _attribute(drawing, "position", "FLOAT_VECTOR").data.foreach_set("vector", positions)
     radii = [float(radius)] * (samples * len(control_points))
     _attribute(drawing, "radius", "FLOAT").data.foreach_set("value", radii)
@@ -407,11 +325,12 @@ def build_grease_pencil_object(
     Grease Pencil is how Blender users draw and animate line art, with per-point radius and vertex
     colour; a Curve object is the better source for editing the Béziers. ``radius`` is the stroke
     radius in scene units. ``colours`` (one (r, g, b[, a]) per stroke, or ``"depth"`` for
-    :func:`depth_cue_colours`) become the points' vertex colours over the black GP ink. The radius and
-    the colours are stored on the object, so :func:`bake_grease_pencil_frames` draws every frame alike;
-    the document JSON is stored as on the Curve object.
+    :func:`strokes.depth_cue_colours`) become the points' vertex colours over the black GP ink. The
+    radius and the colours are stored on the object, so :func:`bake_grease_pencil_frames` draws every
+    frame alike; the document JSON is stored as on the Curve object.
     """
-    per_stroke = _resolve_colours(colours, control_points)
+    control_points = as_strokes(control_points)
+    per_stroke = stroke_colours(colours, control_points)
     data = _grease_pencil_datablocks().new(name)
     data.materials.append(gp_ink_material())
     obj = bpy.data.objects.new(name, data)
@@ -425,15 +344,6 @@ def build_grease_pencil_object(
     _fill_drawing(frame.drawing, control_points, samples_per_stroke, radius, per_stroke)
     (collection or scene.collection).objects.link(obj)
     return obj
-
-
-def _stored_gp_colours(obj: bpy.types.Object, strokes: int) -> list[tuple] | None:
-    """The per-stroke RGBA colours :func:`build_grease_pencil_object` stored, when they fit ``strokes``."""
-    flat = obj.get(GP_COLOURS_PROPERTY)
-    if flat is None or len(flat) != 4 * strokes:
-        return None
-    flat = [float(c) for c in flat]
-    return [tuple(flat[4 * i : 4 * i + 4]) for i in range(strokes)]
 
 
 def bake_grease_pencil_frames(
@@ -457,14 +367,77 @@ def bake_grease_pencil_frames(
         raise ValueError("no frames to bake")
     layer = _gp_layer(obj)
     radius = float(obj.get(GP_RADIUS_PROPERTY, 0.005))
-    numbers = [start_frame + k * frame_step for k in range(len(frames))]
+    frames = [as_strokes(frame) for frame in frames]
+    numbers = frame_numbers(len(frames), start_frame, frame_step)
     for number, strokes in zip(numbers, frames, strict=True):
         if colours is None:
-            per_stroke = _stored_gp_colours(obj, len(strokes))
+            per_stroke = colours_from_flat(obj.get(GP_COLOURS_PROPERTY), len(strokes))
         else:
-            per_stroke = _resolve_colours(colours, strokes)
+            per_stroke = stroke_colours(colours, strokes)
         _fill_drawing(_replace_frame(layer, number).drawing, strokes, samples_per_stroke, radius, per_stroke)
     scene = bpy.context.scene
     scene.frame_start = start_frame
     scene.frame_end = numbers[-1]
     return numbers
+
+
+# --- one sketch, its objects ----------------------------------------------------------------------
+
+
+def build_sketch_objects(
+    name: str,
+    control_points: Strokes,
+    document_json: str,
+    output: str = "CURVE",
+    frames: Sequence[Strokes] | None = None,
+    start_frame: int = 1,
+    frame_step: int = 1,
+    depth_colours: bool = False,
+    pencil_name: str | None = None,
+    preview: bpy.types.Object | None = None,
+    select: bool = True,
+) -> list[bpy.types.Object]:
+    """The objects of one sketch document, as Generate, Import and the batch make them.
+
+    ``output`` (one of :data:`OUTPUTS`, any case) asks for a Curve object named ``name``, a Grease
+    Pencil object named ``pencil_name`` (default ``name``), or both; each holds the document JSON.
+    ``depth_colours`` colours the Grease Pencil strokes by depth; the Curve keeps the black ink.
+    ``frames`` (K, N, 4, 3), when given, are baked onto every object made, at
+    ``start_frame + k * frame_step``. ``preview``, the Curve a live preview drew, becomes the sketch's
+    Curve (moved to the document's points and renamed) or, when no Curve is asked for, is removed.
+    With ``select`` the objects made are the selection and the first is active, as after any "Add".
+    Returns the objects made, the Curve first.
+    """
+    output = output.upper()
+    if output not in OUTPUTS:
+        raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, not {output!r}")
+    made = []
+    if output in ("CURVE", "BOTH"):
+        if preview is not None:
+            set_curve_points(preview, control_points)
+            preview[DOCUMENT_PROPERTY] = document_json
+            preview.name = name
+            curve = preview
+        else:
+            curve = build_curve_object(name, control_points, document_json)
+        if frames is not None:
+            bake_curve_frames(curve, frames, start_frame=start_frame, frame_step=frame_step)
+        made.append(curve)
+    elif preview is not None:
+        bpy.data.objects.remove(preview)
+    if output in ("GPENCIL", "BOTH"):
+        colours = "depth" if depth_colours else None
+        pencil = build_grease_pencil_object(
+            pencil_name or name, control_points, document_json, colours=colours
+        )
+        if frames is not None:
+            bake_grease_pencil_frames(pencil, frames, start_frame=start_frame, frame_step=frame_step)
+        made.append(pencil)
+    if select:
+        view_layer = bpy.context.view_layer
+        for obj in view_layer.objects:
+            obj.select_set(False)
+        for obj in made:
+            obj.select_set(True)
+        view_layer.objects.active = made[0]
+    return made

@@ -16,6 +16,7 @@ import trimesh
 from PIL import Image
 
 from core.sketch import SketchDocument
+from tests.conftest import run_blender_script
 
 ROOT = Path(__file__).resolve().parents[1]
 BATCH = ROOT / "doodle4d_addon" / "batch.py"
@@ -28,14 +29,12 @@ def run_batch(*args: str, cwd: Path, python: Path | str = sys.executable) -> sub
     )
 
 
-def inspect_blend(path: Path) -> dict:
+def check_blend(folder: Path, objects: tuple[str, ...], step: int) -> None:
+    """scene.blend holds ``objects``, the Curve showing sketch.json on frame 1 and, when animated,
+    keyed with its frames at 1, 1 + step, ... (tests/blender_scripts/inspect_blend.py checks it)."""
     script = ROOT / "tests" / "blender_scripts" / "inspect_blend.py"
-    result = subprocess.run(
-        [sys.executable, str(script), str(path)], env=ENV, capture_output=True, text=True, timeout=300
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
-    line = next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))
-    return json.loads(line[len("RESULT ") :])
+    args = [folder / "scene.blend", folder / "sketch.json", ",".join(objects), step]
+    run_blender_script(sys.executable, script, *args, env=ENV)
 
 
 def check_outputs(
@@ -48,14 +47,7 @@ def check_outputs(
     with Image.open(folder / "views.png") as image:
         assert image.size == (4 * 256, 256) and image.mode == "RGB"
         assert np.asarray(image).min() < 200  # there are strokes on the white
-    blend = inspect_blend(folder / "scene.blend")
-    assert blend["types"] == sorted(objects)
-    (curve,) = blend["curves"]
-    # The scene opens on frame 1: the static sketch, or the animation's first frame.
-    shown = document.control_points if not frames else document.frames[0]
-    assert np.allclose(curve["strokes"], shown, atol=1e-5)
-    assert curve["handle_types"] == ["FREE"] and curve["bevel_depth"] > 0
-    assert SketchDocument.from_json(curve["document"]).control_points.shape == (strokes, 4, 3)
+    check_blend(folder, objects, step=3)  # keys every 3 frames: 8 fps on a 24 fps scene
     assert not list(folder.glob("*.partial*")) and not list(folder.parent.glob(".*.partial"))
     expected = {"sketch.json", "views.png", "scene.blend", "sketch.glb"}
     expected |= {f"view_{v}.svg" for v in ("front", "left", "right", "back")}
@@ -76,20 +68,11 @@ def check_outputs(
         for name in ("motion_front.gif", "motion_side.gif"):
             with Image.open(folder / name) as gif:
                 assert gif.n_frames == frames and gif.size == (256, 256)
-        # Keyframes at 1, 4, 7, ... (8 fps on a 24 fps scene) whose values are the frames.
-        step = 3
-        assert curve["frame_range"] == [1, 1 + (frames - 1) * step]
-        assert len(curve["keys"]) == strokes * 2 * 3 * 3  # 2 points × (co, 2 handles) × xyz
-        co_x = curve["keys"]["splines[1].bezier_points[1].co[0]"]
-        assert [t for t, _ in co_x] == [1 + k * step for k in range(frames)]
-        assert np.allclose([v for _, v in co_x], document.frames[:, 1, 3, 0], atol=1e-5)
-        handle = curve["keys"]["splines[0].bezier_points[0].handle_right[2]"]
-        assert np.allclose([v for _, v in handle], document.frames[:, 0, 1, 2], atol=1e-5)
-    else:
-        assert curve["keys"] == {}
     return document
 
 
+@pytest.mark.blender
+@pytest.mark.models
 def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_t2v_eps):
     prompts = tmp_path / "prompts.jsonl"
     prompts.write_text(
@@ -105,7 +88,7 @@ def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a-cat", "a-horse", "summary.json"]
     horse = check_outputs(tmp_path / "out" / "a-horse", 6, "a horse", frames=5)
     cat = check_outputs(tmp_path / "out" / "a-cat", 6, "a cat", frames=5)
-    assert horse.settings["image_model"] == str(tiny_sd_eps)
+    assert horse.settings["image"]["model"] == str(tiny_sd_eps)
     assert horse.settings["stage1"]["iterations"] == 3
     assert (horse.seed, horse.motion_prompt) == (3, "a horse galloping")
     assert (cat.seed, cat.motion_prompt) == (0, "a cat")
@@ -134,6 +117,7 @@ def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_
     check_outputs(tmp_path / "out" / "a-cat", 6, "a cat", frames=5)
 
 
+@pytest.mark.blender
 def test_blender_without_torch_runs_the_batch_through_the_worker(tmp_path, blender_python):
     """Blender's own Python has no torch: the batch hands the job to a backend Python."""
     mesh = tmp_path / "cube.obj"
@@ -148,6 +132,8 @@ def test_blender_without_torch_runs_the_batch_through_the_worker(tmp_path, blend
     check_outputs(tmp_path / "out" / "cube", 12, "", objects=("CURVE", "GREASEPENCIL"))
 
 
+@pytest.mark.blender
+@pytest.mark.models
 def test_no_motion_gives_a_static_sketch(tmp_path, tiny_sd_eps):
     result = run_batch(
         "--prompt", "a horse", "--no-motion", "--out", str(tmp_path / "out"),
@@ -158,6 +144,7 @@ def test_no_motion_gives_a_static_sketch(tmp_path, tiny_sd_eps):
     check_outputs(tmp_path / "out" / "a-horse", 4, "a horse")
 
 
+@pytest.mark.blender
 def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
     mesh = tmp_path / "cube.obj"
     trimesh.creation.box().export(mesh)
@@ -202,6 +189,7 @@ def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, args, message):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_failing_prompt_is_reported_and_nothing_is_written(tmp_path):
     result = run_batch(
         "--prompt", "a horse", "--image-model", str(tmp_path / "nowhere.safetensors"),
@@ -213,6 +201,7 @@ def test_failing_prompt_is_reported_and_nothing_is_written(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.blender
 def test_extension_cli_command_runs_the_batch(tmp_path, blender_python):
     """`blender -c doodle4d ARGS`: the handler the extension registers, with the backend Python
     from its preferences. (The Blender binary is not available here; the bpy module is.)"""
@@ -235,13 +224,7 @@ def test_extension_cli_command_runs_the_batch(tmp_path, blender_python):
         "--size",
         "64",
     ]
-    result = subprocess.run(
-        [str(blender_python), str(script), str(archive), sys.executable, *args],
-        env=env, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr[-3000:]
-    seen = json.loads(next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))[7:])
-    assert seen == {"code": 0, "registered": True}
+    run_blender_script(blender_python, script, archive, sys.executable, *args, env=env, timeout=600)
     check_outputs(tmp_path / "out" / "cube", 12, "")
 
 
@@ -254,10 +237,10 @@ def test_precision_and_low_memory_reach_both_requests(monkeypatch):
     spec.loader.exec_module(batch)
 
     args = batch.parse_args(["--prompt", "a horse", "--precision", "bf16", "--low-memory"])
-    generate, animate = batch.requests(batch.read_jobs(args)[0], args)
+    generate, animate = batch.requests(batch.read_entries(args)[0], args)
     assert generate["precision"] == animate["precision"] == "bf16"
     assert generate["low_memory"] is animate["low_memory"] is True
     args = batch.parse_args(["--prompt", "a horse"])
-    generate, animate = batch.requests(batch.read_jobs(args)[0], args)
+    generate, animate = batch.requests(batch.read_entries(args)[0], args)
     assert generate["precision"] == animate["precision"] == "auto"
     assert generate["low_memory"] is animate["low_memory"] is False

@@ -9,6 +9,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = [pytest.mark.models]
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "stage_speed.py"
 PIECES_1 = ("render", "encode", "unet", "vae_backward", "render_backward", "step")

@@ -1,4 +1,4 @@
-"""core/evaluation.py with tiny random CLIP, X-CLIP and LLaVA models (real transformers classes,
+"""bench/evaluation.py with tiny random CLIP, X-CLIP and LLaVA models (real transformers classes,
 saved with save_pretrained and loaded back through the loaders, the path a hub id takes).
 
 The tiny models' scores mean nothing; the tests check the formulas against hand computations,
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from core import evaluation
+from bench import evaluation
 from core.errors import Doodle4DError
 from core.sketch import SketchDocument
 
@@ -196,6 +196,7 @@ def batch_folder(tmp_path) -> Path:
 # --------------------------------------------------------------------------------------- formulas
 
 
+@pytest.mark.models
 def test_clip_t2i_is_the_cosine_of_the_models_own_embeddings(clip):
     model, processor = clip
     images = torch.rand(3, 3, 40, 48, generator=torch.Generator().manual_seed(0))
@@ -219,6 +220,7 @@ def test_clip_t2i_is_the_cosine_of_the_models_own_embeddings(clip):
         evaluation.clip_text_image_scores(images, ["a", "b"], model, processor)
 
 
+@pytest.mark.models
 def test_clip_i2i_is_the_mean_cosine_to_the_reference(clip):
     model, processor = clip
     gen = torch.Generator().manual_seed(1)
@@ -233,6 +235,7 @@ def test_clip_i2i_is_the_mean_cosine_to_the_reference(clip):
     )
 
 
+@pytest.mark.models
 def test_xclip_score_is_the_unscaled_video_text_cosine(tiny_xclip):
     model, processor = evaluation.load_xclip(str(tiny_xclip))
     frames = torch.rand(7, 3, 40, 40, generator=torch.Generator().manual_seed(2))
@@ -274,6 +277,7 @@ def test_rubric_parser(text, expected):
         assert (math.isnan(got[key]) and math.isnan(value)) or got[key] == pytest.approx(value), (key, got)
 
 
+@pytest.mark.models
 def test_vlm_rubric_through_a_tiny_llava_and_its_chat_template(tiny_vlm, monkeypatch):
     model, processor = evaluation.load_vlm(str(tiny_vlm))
     template = {**evaluation.RUBRIC_TEMPLATE, "max_new_tokens": 4}
@@ -309,6 +313,7 @@ def test_vlm_rubric_through_a_tiny_llava_and_its_chat_template(tiny_vlm, monkeyp
 # ---------------------------------------------------------------------------------------- folders
 
 
+@pytest.mark.models
 def test_evaluate_folder_writes_one_row_per_prompt_and_view(batch_folder, clip, tiny_xclip, tmp_path):
     xclip = evaluation.load_xclip(str(tiny_xclip))
     rows = evaluation.evaluate_folder(batch_folder, clip=clip, xclip=xclip, size=64)
@@ -339,6 +344,7 @@ def test_evaluate_folder_writes_one_row_per_prompt_and_view(batch_folder, clip, 
     assert mean == pytest.approx(np.mean([r["clip_t2i"] for r in rows]), abs=1e-4)
 
 
+@pytest.mark.models
 def test_cli_writes_tables_and_prints_one_json_line(batch_folder, tiny_clip, tmp_path):
     result = subprocess.run(
         [
@@ -367,6 +373,7 @@ def test_cli_writes_tables_and_prints_one_json_line(batch_folder, tiny_clip, tmp
 # ----------------------------------------------------------------------------------------- errors
 
 
+@pytest.mark.models
 def test_missing_folder_and_folder_without_sketches(tmp_path, clip):
     with pytest.raises(Doodle4DError, match="There is no folder"):
         evaluation.evaluate_folder(tmp_path / "nowhere", clip=clip)
@@ -399,6 +406,7 @@ def test_bad_references(tmp_path, quiet):
         evaluation.load_xclip(str(tmp_path))
 
 
+@pytest.mark.models
 def test_evaluate_folder_with_a_vlm_fills_the_rubric_columns(batch_folder, clip, tiny_vlm):
     vlm = evaluation.load_vlm(str(tiny_vlm))
     rubric = {**evaluation.RUBRIC_TEMPLATE, "max_new_tokens": 2}

@@ -8,25 +8,35 @@ from pathlib import Path
 import pytest
 import torch
 
-import core.generate as generate_module
-from core.cameras import CameraSettings
+import core.pipeline as pipeline_module
 from core.devices import default_dtype
 from core.errors import Doodle4DError
-from core.generate import AnimateRequest, GenerateRequest, build_guidance, build_video_guidance, pipeline
-from core.initialization import InitSettings
-from core.stage1 import Stage1Settings
-from core.stage2 import Stage2Settings
+from core.guidance.registry import build_guidance
+from core.pipeline import pipeline
+from core.settings import (
+    AnimateRequest,
+    CameraSettings,
+    GenerateRequest,
+    InitSettings,
+    SDSettings,
+    Stage1Settings,
+    Stage2Settings,
+    VideoSDSettings,
+)
+
+pytestmark = [pytest.mark.models]
 
 CPU = torch.device("cpu")
 
 
 def image_request(model: Path, **changes) -> GenerateRequest:
-    return GenerateRequest(prompt="a horse", image_model=str(model), sds_resolution=64, **changes)
+    return GenerateRequest(prompt="a horse", image=SDSettings(model=str(model), resolution=64), **changes)
 
 
 def video_request(model: Path, **changes) -> AnimateRequest:
     stage2 = Stage2Settings(num_frames=2, camera=CameraSettings(width=64, height=64))
-    return AnimateRequest(motion_prompt="a horse galloping", video_model=str(model), stage2=stage2, **changes)
+    video = VideoSDSettings(model=str(model))
+    return AnimateRequest(motion_prompt="a horse galloping", video=video, stage2=stage2, **changes)
 
 
 def test_image_request_defaults_and_overrides(tiny_sd_eps: Path):
@@ -43,10 +53,10 @@ def test_image_request_defaults_and_overrides(tiny_sd_eps: Path):
 
 
 def test_video_request_low_memory_runs_the_views_one_at_a_time(tiny_t2v_eps: Path):
-    default = build_video_guidance(video_request(tiny_t2v_eps), CPU)
+    default = build_guidance(video_request(tiny_t2v_eps), CPU)
     assert default.settings.batch_views and default.dtype == default_dtype(CPU)
     assert default.settings.enable_vae_slicing is None and default.settings.gradient_checkpointing is None
-    low = build_video_guidance(video_request(tiny_t2v_eps, precision="fp32", low_memory=True), CPU)
+    low = build_guidance(video_request(tiny_t2v_eps, precision="fp32", low_memory=True), CPU)
     assert not low.settings.batch_views and low.dtype == torch.float32
     assert low.vae.is_gradient_checkpointing and low.vae.use_slicing
     assert low.settings.enable_vae_slicing is True and low.settings.gradient_checkpointing is True
@@ -69,19 +79,17 @@ def test_pipeline_loads_the_video_model_only_after_stage1_released_its_models(
 ):
     image_unets: list[weakref.ref] = []
     seen_alive: list[bool] = []
-    real_build, real_video = generate_module.build_guidance, generate_module.build_video_guidance
+    real_build = pipeline_module.build_guidance
 
     def build(request, device):
+        if isinstance(request, AnimateRequest):
+            seen_alive.append(image_unets[0]() is not None)
         guidance = real_build(request, device)
-        image_unets.append(weakref.ref(guidance.unet))
+        if isinstance(request, GenerateRequest):
+            image_unets.append(weakref.ref(guidance.unet))
         return guidance
 
-    def build_video(request, device):
-        seen_alive.append(image_unets[0]() is not None)
-        return real_video(request, device)
-
-    monkeypatch.setattr(generate_module, "build_guidance", build)
-    monkeypatch.setattr(generate_module, "build_video_guidance", build_video)
+    monkeypatch.setattr(pipeline_module, "build_guidance", build)
     animate = video_request(tiny_t2v_eps)
     animate.stage2.iterations = 2
     document, cancelled = pipeline(small_stage1(image_request(tiny_sd_eps)), animate)

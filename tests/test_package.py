@@ -2,18 +2,21 @@
 and the layout's promise that core/ never imports bpy and imports itself only relatively."""
 
 import ast
-import json
 import os
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 import build
+from tests.conftest import run_blender_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.blender
 def test_zip_layout_and_validator(tmp_path):
     archive = build.build(tmp_path)
     assert archive.name == f"doodle4d-{build.manifest()['version']}.zip"
@@ -28,19 +31,12 @@ def test_zip_layout_and_validator(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
 
 
+@pytest.mark.blender
 def test_install_enable_disable_in_blender(tmp_path, blender_python):
     archive = build.build(tmp_path / "dist")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
     script = ROOT / "tests" / "blender_scripts" / "install_extension.py"
-    result = subprocess.run(
-        [str(blender_python), str(script), str(archive)], env=env, capture_output=True, text=True, timeout=300
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
-    line = next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))
-    seen = json.loads(line[len("RESULT ") :])
-    assert seen["install"] == ["FINISHED"]
-    assert seen["enabled_after_install"] and not seen["enabled_after_disable"]
-    assert seen["enabled_after_enable"]
+    result = run_blender_script(blender_python, script, archive, env=env)
     assert "Traceback" not in result.stderr
     assert (tmp_path / "user" / "extensions" / "user_default" / "doodle4d" / "core" / "raster.py").exists()
 

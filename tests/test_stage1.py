@@ -11,7 +11,7 @@ from core.errors import Doodle4DError
 from core.guidance.base import GuidanceOutput
 from core.guidance.sd import SDSettings, StableDiffusionGuidance
 from core.initialization import InitSettings
-from core.job import CancelToken, Progress
+from core.loop import CancelToken, Progress
 from core.mesh import mesh_from_arrays
 from core.stage1 import Stage1Settings, geometric_loss, run_stage1
 
@@ -34,6 +34,7 @@ def settings(**changes) -> Stage1Settings:
     return Stage1Settings(**base)
 
 
+@pytest.mark.models
 def test_end_to_end_with_tiny_sd(sd_guidance):
     events: list[Progress] = []
     result = run_stage1(sd_guidance, settings(), seed=3, progress=events.append)
@@ -55,6 +56,7 @@ def test_end_to_end_with_tiny_sd(sd_guidance):
     assert events[0].to_dict()["type"] == "progress"
 
 
+@pytest.mark.models
 def test_same_seed_same_result(sd_guidance):
     a = run_stage1(sd_guidance, settings(), seed=11)
     b = run_stage1(sd_guidance, settings(), seed=11)
@@ -63,6 +65,7 @@ def test_same_seed_same_result(sd_guidance):
     assert not np.allclose(a.control_points, c.control_points)
 
 
+@pytest.mark.models
 def test_cancel_stops_within_one_iteration_and_resume_equals_uninterrupted(sd_guidance, tmp_path):
     full = run_stage1(sd_guidance, settings(), seed=5)
     token = CancelToken()
@@ -88,6 +91,7 @@ def test_cancel_stops_within_one_iteration_and_resume_equals_uninterrupted(sd_gu
     assert not ckpt.exists()  # a finished run leaves no checkpoint behind
 
 
+@pytest.mark.models
 def test_resume_after_a_crash_from_the_periodic_checkpoint(sd_guidance, tmp_path):
     full = run_stage1(sd_guidance, settings(), seed=6)
     ckpt = tmp_path / "stage1.ckpt"
@@ -103,6 +107,7 @@ def test_resume_after_a_crash_from_the_periodic_checkpoint(sd_guidance, tmp_path
     assert np.array_equal(resumed.control_points, full.control_points)
 
 
+@pytest.mark.models
 def test_checkpoint_of_another_run_is_refused(sd_guidance, tmp_path):
     ckpt = tmp_path / "stage1.ckpt"
     token = CancelToken()
@@ -182,6 +187,7 @@ def test_bad_settings(change, message):
         run_stage1(RecordingGuidance(), settings(**change))
 
 
+@pytest.mark.models
 def test_bad_inputs_give_one_clear_error(tiny_sd_eps, tmp_path, monkeypatch):
     with pytest.raises(Doodle4DError, match="prompt is empty"):
         StableDiffusionGuidance(SDSettings(model=str(tiny_sd_eps), resolution=64), "   ")

@@ -19,7 +19,8 @@ from core.guidance.targets import ImageTargetGuidance
 from core.initialization import InitSettings
 from core.mesh import MeshGuidance, feature_edges, load_mesh, mesh_from_arrays
 from core.raster import RasterSettings, render
-from core.stage1 import ReseedSettings, Stage1Settings, run_stage1
+from core.settings import ReseedSettings, Schedule, Stage1Settings
+from core.stage1 import run_stage1
 
 VIEWS5 = ["front", "left", "right", "back", "top"]
 
@@ -127,6 +128,7 @@ def test_load_mesh_reads_written_files(tmp_path, suffix):
 # --- The issue's two results ----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_stage1_recovers_known_strokes_in_3d():
     """16 arcs on a sphere, seen from the four side views, recovered from the random init."""
     camera = CameraSettings(width=96, height=96)
@@ -134,7 +136,7 @@ def test_stage1_recovers_known_strokes_in_3d():
     known = sphere_arcs()
     cams = canonical_cameras(VIEWS5, camera)
     images = render(known, cams, raster).image
-    guidance = ImageTargetGuidance({v: images[i] for i, v in enumerate(VIEWS5)}, blur_start=0.2)
+    guidance = ImageTargetGuidance({v: images[i] for i, v in enumerate(VIEWS5)}, blur=Schedule(0.2, 0.0))
     settings = Stage1Settings(
         iterations=2000,
         lr=5e-3,
@@ -162,6 +164,7 @@ def octahedron():
 
 
 @pytest.mark.parametrize("primitive", ["cube", "octahedron"])
+@pytest.mark.slow
 def test_stage1_abstracts_a_mesh_into_its_edges(primitive):
     """12 strokes for the 12 edges of a cube, and of an octahedron."""
     import trimesh

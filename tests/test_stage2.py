@@ -13,13 +13,13 @@ from core.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
 from core.errors import Doodle4DError
 from core.guidance.video import VideoSDSettings, VideoSDSGuidance
 from core.guidance.video_targets import VideoTargetGuidance
-from core.job import CancelToken, Progress
+from core.loop import CancelToken, Progress
 from core.raster import RasterSettings, render
+from core.settings import Schedule
 from core.sketch import SketchDocument
 from core.stage2 import (
     MotionField,
     Stage2Settings,
-    alpha_schedule,
     axis_angle_matrix,
     recombine,
     run_stage2,
@@ -60,7 +60,9 @@ def test_smoothness_and_alpha():
     ramp = torch.arange(6.0).view(6, 1, 1, 1).expand(6, 2, 4, 3)
     assert float(smoothness_loss(ramp)) == 5 * 2 * 4 * 3  # five unit steps per coordinate
     assert float(smoothness_loss(ramp, loop=True)) == (5 + 25) * 2 * 4 * 3
-    assert 0 < alpha_schedule(0, 100, 5.0) < alpha_schedule(50, 100, 5.0) < alpha_schedule(99, 100, 5.0) < 1
+    alpha = Stage2Settings().alpha  # α(s) = 1 − exp(−5 s)
+    assert 0 < alpha(0.01) < alpha(0.5) < alpha(1.0) < 1
+    assert abs(alpha(0.5) - (1 - math.exp(-2.5))) < 1e-12
 
 
 def sketch(n: int = 8, seed: int = 0) -> torch.Tensor:
@@ -75,6 +77,7 @@ def sketch(n: int = 8, seed: int = 0) -> torch.Tensor:
     [((0.0, 0.0, 1.0), math.pi / 2), ((1.0, 0.0, 0.0), math.pi)],
     ids=["turn-90-about-vertical", "flip-180-about-horizontal"],
 )
+@pytest.mark.slow
 def test_motion_recovery_through_front_and_side_videos(axis, angle):
     """A known 3D motion, seen only as front and side videos, is recovered in 3D."""
     frames, size = 24, 64
@@ -85,13 +88,13 @@ def test_motion_recovery_through_front_and_side_videos(axis, angle):
     camera = CameraSettings(width=size, height=size)
     raster = RasterSettings(stroke_width=8.0)
     videos = render(truth, canonical_cameras(MOTION_VIEWS, camera), raster).image.view(2, frames, size, size)
-    guidance = VideoTargetGuidance({"front": videos[0], "right": videos[1]}, blur_start=0.1)
+    guidance = VideoTargetGuidance({"front": videos[0], "right": videos[1]}, blur=Schedule(0.1, 0.0))
     settings = Stage2Settings(
         iterations=1000,
         lr=3e-3,
         num_frames=frames,
         lambda_smooth=0.0,
-        local_start=0.75,
+        local_ramp=Schedule(0.0, 1.0, start_at=0.75),
         camera=camera,
         raster=raster,
         preview_every=1000,
@@ -109,7 +112,7 @@ ITERATIONS = 6
 @pytest.fixture(scope="module")
 def video_guidance(tiny_t2v_eps):
     return VideoSDSGuidance(
-        VideoSDSettings(model=str(tiny_t2v_eps), resolution=64, device="cpu", num_frames=8),
+        VideoSDSettings(model=str(tiny_t2v_eps), resolution=64, device="cpu"),
         "a horse galloping",
     )
 
@@ -121,13 +124,14 @@ def tiny_settings(**changes) -> Stage2Settings:
         num_frames=8,
         preview_every=2,
         checkpoint_every=3,
-        local_start=0.0,
+        local_ramp=Schedule(0.0, 1.0, start_at=0.0),
         camera=CameraSettings(width=64, height=64),
     )
     base.update(changes)
     return Stage2Settings(**base)
 
 
+@pytest.mark.models
 def test_end_to_end_with_tiny_video_model(video_guidance):
     static = sketch(6)
     events: list[Progress] = []
@@ -142,6 +146,7 @@ def test_end_to_end_with_tiny_video_model(video_guidance):
     assert doc.num_frames == 8 and doc.motion_prompt == "galloping"
 
 
+@pytest.mark.models
 def test_smoothness_term_lowers_frame_to_frame_change(video_guidance):
     static = sketch(6)
     rough = run_stage2(video_guidance, static, tiny_settings(lambda_smooth=0.0), seed=2)
@@ -153,6 +158,7 @@ def test_smoothness_term_lowers_frame_to_frame_change(video_guidance):
     assert jitter(smooth.frames) < jitter(rough.frames)
 
 
+@pytest.mark.models
 def test_seeds_cancel_and_resume(video_guidance, tmp_path):
     static = sketch(6)
     full = run_stage2(video_guidance, static, tiny_settings(), seed=3)

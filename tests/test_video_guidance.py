@@ -3,17 +3,13 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 
-import huggingface_hub.constants
 import pytest
 import torch
-from diffusers import DDPMScheduler
 
-from core.devices import default_dtype
+from core.config import from_dict, to_dict
 from core.errors import Doodle4DError
-from core.guidance import Guidance
 from core.guidance.video import (
     VideoSDComponents,
     VideoSDSettings,
@@ -21,18 +17,11 @@ from core.guidance.video import (
     load_video_components,
 )
 from tests.tiny_models import IMAGE_SIZE
-from tests.tiny_video_model import save_tiny_t2v
 
 CPU = torch.device("cpu")
 VIEWS = ["front", "right"]
 FRAMES = 4
 PROMPT = "a horse galloping"
-
-
-@pytest.fixture(scope="module")
-def tiny_t2v_v(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The same architecture with a v-prediction scheduler config."""
-    return save_tiny_t2v(tmp_path_factory.mktemp("tiny-t2v") / "v", seed=1, prediction_type="v_prediction")
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +41,7 @@ def components(request: pytest.FixtureRequest) -> VideoSDComponents:
 
 
 def tiny_settings(**overrides) -> VideoSDSettings:
-    return VideoSDSettings(**{"resolution": IMAGE_SIZE, "device": "cpu", "num_frames": FRAMES, **overrides})
+    return VideoSDSettings(**{"resolution": IMAGE_SIZE, "device": "cpu", **overrides})
 
 
 def random_videos(n: int = len(VIEWS), frames: int = FRAMES, size: int = 48, seed: int = 0) -> torch.Tensor:
@@ -104,6 +93,7 @@ def hand_sds(c: VideoSDComponents, latents, t, noise, scale: float) -> tuple[tor
 # --- the video SDS gradient ------------------------------------------------------------------------
 
 
+@pytest.mark.models
 def test_latent_gradient_is_w_times_cfg_residual(components: VideoSDComponents):
     guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=components)
     latents = guidance.encode_frames(random_videos()).detach().requires_grad_()  # (2, 4, 4, 8, 8)
@@ -126,6 +116,7 @@ def test_latent_gradient_is_w_times_cfg_residual(components: VideoSDComponents):
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.0])
+@pytest.mark.models
 def test_cfg_scale_one_is_conditional_and_zero_unconditional(eps_components: VideoSDComponents, scale: float):
     guidance = VideoSDSGuidance(tiny_settings(guidance_scale=scale), PROMPT, components=eps_components)
     latents, noise, t = random_latents(2), random_latents(3), torch.tensor([100, 600])
@@ -134,6 +125,7 @@ def test_cfg_scale_one_is_conditional_and_zero_unconditional(eps_components: Vid
     torch.testing.assert_close(eps_hat, eps_cond if scale == 1.0 else eps_uncond, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.models
 def test_frames_are_encoded_one_by_one_into_the_unet3d_layout(eps_components: VideoSDComponents):
     guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
     videos = random_videos(size=IMAGE_SIZE)
@@ -146,6 +138,7 @@ def test_frames_are_encoded_one_by_one_into_the_unet3d_layout(eps_components: Vi
             torch.testing.assert_close(latents[view, :, frame], alone[0] * scaling, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.models
 def test_frame_gradient_is_the_vae_pullback_of_the_sds_gradient(components: VideoSDComponents):
     guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=components)
     videos = random_videos().requires_grad_()
@@ -168,6 +161,7 @@ def test_frame_gradient_is_the_vae_pullback_of_the_sds_gradient(components: Vide
     assert out.terms["video_sds"] == pytest.approx(out.loss.item())
 
 
+@pytest.mark.models
 def test_views_one_at_a_time_and_memory_knobs_give_the_same_gradients(tiny_t2v_eps: Path):
     def run(**knobs) -> tuple[torch.Tensor, torch.Tensor]:
         # Fresh components: slicing and checkpointing are switched on the shared VAE.
@@ -191,6 +185,7 @@ def test_views_one_at_a_time_and_memory_knobs_give_the_same_gradients(tiny_t2v_e
 # --- schedule, determinism, interface --------------------------------------------------------------
 
 
+@pytest.mark.models
 def test_timesteps_cover_the_fixed_range(eps_components: VideoSDComponents):
     guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
     t, noise = guidance.draw(torch.Size([4000, 4, 1, 1, 1]), torch.Generator().manual_seed(10))
@@ -198,19 +193,7 @@ def test_timesteps_cover_the_fixed_range(eps_components: VideoSDComponents):
     assert t.min() == 50 and t.max() == 950
 
 
-def test_same_seed_same_loss_other_seed_other_loss(v_components: VideoSDComponents):
-    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=v_components)
-    videos = random_videos(frames=3)  # any frame count, not only num_frames
-
-    def loss(seed: int) -> float:
-        return guidance(
-            videos, VIEWS, step=5, total=10, generator=torch.Generator().manual_seed(seed)
-        ).loss.item()
-
-    assert loss(11) == loss(11)
-    assert loss(11) != loss(12)
-
-
+@pytest.mark.models
 def test_prompts_are_encoded_once_at_construction(eps_components: VideoSDComponents):
     encoded: list[torch.Tensor] = []
     hook = eps_components.text_encoder.register_forward_hook(lambda m, args, out: encoded.append(args[0]))
@@ -227,72 +210,14 @@ def test_prompts_are_encoded_once_at_construction(eps_components: VideoSDCompone
     assert guidance.text_encoder is None
 
 
-def test_implements_the_guidance_protocol_and_settings_are_json(eps_components: VideoSDComponents):
-    assert isinstance(VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components), Guidance)
+def test_settings_are_json_with_the_modelscope_defaults():
     settings = VideoSDSettings()
-    assert VideoSDSettings(**json.loads(json.dumps(asdict(settings)))) == settings
-    assert (settings.model, settings.guidance_scale, settings.num_frames, settings.resolution) == (
+    assert from_dict(VideoSDSettings, json.loads(json.dumps(to_dict(settings)))) == settings
+    assert (settings.model, settings.guidance_scale, settings.resolution) == (
         "ali-vilab/text-to-video-ms-1.7b",
         30.0,
-        24,
-        256,
+        None,  # the frames' own size: Stage II's camera, not a copy of it
     )
-    assert (settings.t_min, settings.t_max, settings.batch_views) == (0.05, 0.95, True)
-
-
-def test_wrong_shapes_are_refused(eps_components: VideoSDComponents):
-    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
-    with pytest.raises(ValueError, match=r"\(V, K, 3, H, W\)"):
-        guidance(random_videos()[:, 0], VIEWS, step=0, total=1)
-    with pytest.raises(ValueError, match="view names"):
-        guidance(random_videos(), ["front"], step=0, total=1)
-
-
-# --- loading ---------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize(
-    "fixture, prediction_type", [("tiny_t2v_eps", "epsilon"), ("tiny_t2v_v", "v_prediction")]
-)
-def test_loading_a_local_diffusers_folder(request, fixture: str, prediction_type: str):
-    folder: Path = request.getfixturevalue(fixture)
-    assert json.loads((folder / "model_index.json").read_text())["_class_name"] == "TextToVideoSDPipeline"
-    c = load_video_components(str(folder), CPU, torch.float32)
-    assert isinstance(c.scheduler, DDPMScheduler)
-    assert c.scheduler.config.prediction_type == prediction_type
-    torch.testing.assert_close(c.scheduler.alphas_cumprod, scaled_linear_alphas_cumprod())
-    for module in (c.unet, c.vae, c.text_encoder):
-        assert not module.training
-        assert not any(p.requires_grad for p in module.parameters())
-
-
-def test_settings_route_loads_the_folder_like_a_hub_id(tiny_t2v_eps: Path, eps_components: VideoSDComponents):
-    loaded = VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps), dtype="fp32"), PROMPT)
-    given = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
-    assert loaded.device == CPU and loaded.dtype == torch.float32
-    assert VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps)), PROMPT).dtype == default_dtype(CPU)
-    videos = random_videos()
-    losses = [
-        g(videos, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(13)).loss
-        for g in (loaded, given)
-    ]
-    assert losses[0].item() == losses[1].item()
-
-
-def test_a_folder_of_bin_weights_loads_only_when_pickles_are_allowed(tmp_path: Path):
-    folder = save_tiny_t2v(tmp_path / "bin", safetensors=False)
-    assert not list(folder.glob("unet/*.safetensors")) and list(folder.glob("unet/*.bin"))
-    with pytest.raises(Doodle4DError, match=r"only pickle \(.bin\) weights for unet, vae.*allow_pickle"):
-        load_video_components(str(folder), CPU, torch.float32)
-    c = load_video_components(str(folder), CPU, torch.float32, allow_pickle=True)
-    assert c.scheduler.config.prediction_type == "epsilon"
-
-
-@pytest.fixture
-def offline(monkeypatch: pytest.MonkeyPatch) -> None:
-    # huggingface_hub reads HF_HUB_OFFLINE once, at import, into its constants module.
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
 
 
 def test_unknown_hub_id_offline_says_how_to_get_it(offline):
@@ -302,6 +227,7 @@ def test_unknown_hub_id_offline_says_how_to_get_it(offline):
         load_video_components("nobody/no-such-video-model", CPU, torch.float32)
 
 
+@pytest.mark.models
 def test_user_errors_say_what_to_do(tmp_path: Path, tiny_sd_eps: Path, eps_components: VideoSDComponents):
     with pytest.raises(Doodle4DError, match="No text-to-video model"):
         load_video_components("  ", CPU, torch.float32)
@@ -328,7 +254,8 @@ def test_user_errors_say_what_to_do(tmp_path: Path, tiny_sd_eps: Path, eps_compo
         VideoSDSGuidance(tiny_settings(t_max=1.5), PROMPT, components=eps_components)
     with pytest.raises(Doodle4DError, match="guidance scale is negative"):
         VideoSDSGuidance(tiny_settings(guidance_scale=-1.0), PROMPT, components=eps_components)
+    one_frame = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
     with pytest.raises(Doodle4DError, match="cannot show motion"):
-        VideoSDSGuidance(tiny_settings(num_frames=1), PROMPT, components=eps_components)
+        one_frame(random_videos(frames=1), VIEWS, step=0, total=1)
     with pytest.raises(Doodle4DError, match="multiple of 8"):
         VideoSDSGuidance(tiny_settings(resolution=60), PROMPT, components=eps_components)

@@ -7,13 +7,19 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from core.config import to_dict
-from core.generate import AnimateRequest, GenerateRequest
-from core.initialization import InitSettings
+from core.settings import (
+    AnimateRequest,
+    GenerateRequest,
+    InitSettings,
+    SDSettings,
+    Stage1Settings,
+    Stage2Settings,
+    VideoSDSettings,
+)
 from core.sketch import SketchDocument
-from core.stage1 import Stage1Settings
-from core.stage2 import Stage2Settings
 from operators.worker_client import WorkerJob, probe_backend
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,8 +32,7 @@ def generate_request(model: Path, iterations: int = 3, strokes: int = 5) -> dict
         prompt="a horse",
         seed=2,
         device="cpu",
-        image_model=str(model),
-        sds_resolution=64,
+        image=SDSettings(model=str(model), resolution=64),
         stage1=Stage1Settings(
             iterations=iterations,
             preview_every=1,
@@ -53,11 +58,13 @@ def run_to_end(job: WorkerJob, timeout: float = 300, on_message=None) -> list[di
     raise AssertionError(f"the worker did not finish: {seen[-3:]}")
 
 
+@pytest.mark.slow
 def test_probe():
     info = probe_backend(sys.executable, ROOT)
     assert info["torch"] and info["devices"][-1] == "cpu" and info["cuda"] in (False, True)
 
 
+@pytest.mark.models
 def test_generate_streams_progress_then_a_result(tiny_sd_eps):
     job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps))
     seen = run_to_end(job)
@@ -70,6 +77,7 @@ def test_generate_streams_progress_then_a_result(tiny_sd_eps):
     assert not seen[-2]["cancelled"] and seen[-1]["code"] == 0
 
 
+@pytest.mark.models
 def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
     from core.cameras import CameraSettings
 
@@ -77,7 +85,7 @@ def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
     request = AnimateRequest(
         motion_prompt="a cat jumping",
         device="cpu",
-        video_model=str(tiny_t2v_eps),
+        video=VideoSDSettings(model=str(tiny_t2v_eps)),
         stage2=Stage2Settings(iterations=2, num_frames=4, camera=CameraSettings(width=64, height=64)),
     )
     message = {"type": "animate", "document": static.to_dict(), "request": to_dict(request)}
@@ -88,6 +96,7 @@ def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
     assert np.array_equal(document.control_points, static.control_points)
 
 
+@pytest.mark.models
 def test_cancel_mid_run_returns_a_consistent_result(tiny_sd_eps):
     job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps, iterations=500))
 
@@ -103,6 +112,7 @@ def test_cancel_mid_run_returns_a_consistent_result(tiny_sd_eps):
     assert SketchDocument.from_dict(result["document"]).num_strokes == 5
 
 
+@pytest.mark.models
 def test_killed_worker_is_reported(tiny_sd_eps):
     job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps, iterations=500))
 
@@ -116,6 +126,7 @@ def test_killed_worker_is_reported(tiny_sd_eps):
     assert "stopped unexpectedly" in job.crash_message(seen[-1]["code"])
 
 
+@pytest.mark.slow
 def test_errors_come_back_as_one_sentence(tmp_path):
     request = generate_request(tmp_path / "missing-model")
     seen = run_to_end(WorkerJob(sys.executable, ROOT, request))

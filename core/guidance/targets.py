@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import Doodle4DError
+from ..settings import Schedule
 from .base import GuidanceOutput
 
 
@@ -22,9 +23,9 @@ class ImageTargetGuidance:
     ``targets``: view name → (H, W) or (3, H, W) image in [0, 1] (black strokes on white).
     ``levels``: pyramid depth; level l pools by 2^l and weighs ``level_gain``^l, so the coarse
     levels, whose pooled differences are small, still pull. ``weight`` scales the whole loss.
-    ``blur_start``: coarse to fine, both images are first blurred by a Gaussian whose standard
-    deviation (as a fraction of the image height) falls linearly from ``blur_start`` to 0 over the
-    run, so strokes first find where the ink is and then settle on it.
+    ``blur``: coarse to fine, both images are first blurred by a Gaussian whose standard
+    deviation (as a fraction of the image height) follows this schedule over step / total
+    (default: linear from 0.2 to 0), so strokes first find where the ink is and then settle on it.
     """
 
     def __init__(
@@ -32,7 +33,7 @@ class ImageTargetGuidance:
         targets: dict[str, torch.Tensor],
         levels: int = 5,
         weight: float = 1.0,
-        blur_start: float = 0.2,
+        blur: Schedule | None = None,
         level_gain: float = 2.0,
     ) -> None:
         if not targets:
@@ -40,7 +41,7 @@ class ImageTargetGuidance:
         self.targets = {name: _as_grey(image) for name, image in targets.items()}
         self.levels = levels
         self.weight = weight
-        self.blur_start = blur_start
+        self.blur = blur or Schedule(0.2, 0.0)
         self.level_gain = level_gain
 
     def __call__(
@@ -59,7 +60,7 @@ class ImageTargetGuidance:
         target = torch.stack([self.targets[v] for v in views]).to(rendered)  # (V, 1, H, W)
         if target.shape[-2:] != rendered.shape[-2:]:
             target = F.interpolate(target, size=rendered.shape[-2:], mode="area")
-        blur = self.blur_start * rendered.shape[-2] * (1 - step / max(total, 1))
+        blur = self.blur(step / max(total, 1)) * rendered.shape[-2]
         # The blur is linear, so mean((G∗a − G∗b)²) = mean((G∗(a − b))²): one blur, of the
         # difference of the inks a = 1 − rendered and b = 1 − target.
         diff = gaussian_blur(target - rendered, blur)

@@ -25,59 +25,23 @@ through the VAE encoder to the frames and on to the motion field. The UNet is ne
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from diffusers import AutoencoderKL, DDPMScheduler, UNet3DConditionModel
-from huggingface_hub.utils import GatedRepoError
 from transformers import CLIPTextModel, CLIPTokenizer
 
 from ..devices import resolve_device, resolve_dtype
 from ..errors import Doodle4DError
+from ..models import freeze, load_model, locate, pickled_only, use_safetensors
+from ..settings import DEFAULT_VIDEO_MODEL, VideoSDSettings
 from .base import GuidanceOutput
-from .sd import REPO_ID, FrozenPrior, detached_target_loss, first_line, load_common_parts, missing_parts
+from .sd import MODEL_PARTS, FrozenPrior, detached_target_loss, load_common_parts
 
-DEFAULT_VIDEO_MODEL = "ali-vilab/text-to-video-ms-1.7b"
+WHAT = "text-to-video"
 VIDEO_UNET_CLASS = "UNet3DConditionModel"
 _COMPONENT_FOLDERS = ("unet", "vae", "text_encoder")
-
-
-@dataclass
-class VideoSDSettings:
-    """Stage II video-SDS settings, with the paper's / LiveSketch's defaults (JSON via ``asdict``).
-
-    ``model``: a hub id or a local diffusers folder of a text-to-video model with a
-    UNet3DConditionModel (ModelScope); it is not published as a single file, so files are refused.
-    ``t_min``, ``t_max``: t ~ U[t_min, t_max] as fractions of ``num_train_timesteps``, no decay.
-    ``num_frames``: how many frames Stage II renders per view (the guidance itself takes any K).
-    ``resolution``: frames are resized (bilinear) to this square size before the VAE.
-    ``batch_views``: all views and both CFG branches in ONE UNet call of batch 2V; False runs
-    one view at a time (batch 2), the same result with a lower peak memory.
-    ``enable_vae_slicing`` encodes the V·K frames one at a time (lower peak memory in the forward);
-    ``gradient_checkpointing`` recomputes the VAE encoder in the backward instead of storing its
-    activations for all V·K frames. ``allow_pickle``: accept ``.bin`` weights in the folder.
-    ``channels_last``: channels-last weights for the 2D convolutions of the UNet3D and VAE. For
-    slicing, checkpointing and channels-last ``None`` is auto: on for the CPU, off on CUDA/MPS.
-    """
-
-    model: str = DEFAULT_VIDEO_MODEL
-    guidance_scale: float = 30.0
-    t_min: float = 0.05
-    t_max: float = 0.95
-    num_frames: int = 24
-    resolution: int = 256
-    device: str = "auto"
-    dtype: str = "auto"
-    negative_prompt: str = ""
-    batch_views: bool = True
-    enable_vae_slicing: bool | None = None
-    gradient_checkpointing: bool | None = None
-    channels_last: bool | None = None
-    allow_pickle: bool = False
 
 
 @dataclass
@@ -103,46 +67,45 @@ def check_video_model(ref: str, allow_pickle: bool = False) -> None:
 
 def load_video_components(
     ref: str, device: torch.device, dtype: torch.dtype, allow_pickle: bool = False, weights: bool = True
-) -> VideoSDComponents:
+) -> VideoSDComponents | None:
     """Load a text-to-video model from a hub id or a diffusers folder, frozen, on ``device``.
 
     The components are loaded one by one (``TextToVideoSDPipeline`` is deprecated in diffusers):
     UNet3DConditionModel, AutoencoderKL, CLIPTextModel, CLIPTokenizer, and a ``DDPMScheduler``
     built from the model's scheduler config, so ``prediction_type`` and ``alphas_cumprod`` are the
-    model's own. Hub ids go through huggingface_hub, which honours ``HF_HUB_OFFLINE`` and
-    ``HF_HOME``. Only ``.safetensors`` weights are read unless ``allow_pickle``.
+    model's own. References, the pickle policy and the error sentences are :mod:`core.models`'.
+    With ``weights=False`` only the checks run and None is returned.
     """
-    ref = ref.strip()
-    if not ref:
-        raise Doodle4DError(
-            f"No text-to-video model is set: enter a hub id such as {DEFAULT_VIDEO_MODEL} or a local "
-            "diffusers folder."
-        )
-    path = Path(ref).expanduser()
-    if path.is_file():
-        raise Doodle4DError(
-            f"'{path.name}' is a single file, but text-to-video models are only published as diffusers "
-            f"folders: set the model to a hub id such as {DEFAULT_VIDEO_MODEL} or to a folder made with "
-            f"`hf download {DEFAULT_VIDEO_MODEL} --local-dir <folder>`."
-        )
-    if path.is_dir():
-        components = _load_folder(path, dtype, allow_pickle, weights)
-    elif REPO_ID.match(ref):
-        components = _load_hub(ref, dtype, allow_pickle, weights)
-    else:
-        raise Doodle4DError(
-            f"The model folder '{ref}' does not exist: check the path, or use a hub id such as "
-            f"{DEFAULT_VIDEO_MODEL}."
-        )
-    if components is None:  # weights=False: the checks passed
-        return None
-    for module in (components.unet, components.vae, components.text_encoder):
-        module.requires_grad_(False).eval().to(device)
+    download = f"`hf download {DEFAULT_VIDEO_MODEL} --local-dir <folder>`"
+    source = locate(
+        ref,
+        WHAT,
+        DEFAULT_VIDEO_MODEL,
+        parts=MODEL_PARTS,
+        folder_hint=f"point the model to a folder made with {download}.",
+    )
+    if source.kind == "folder" and not allow_pickle:
+        pickled = pickled_only(source.path, _COMPONENT_FOLDERS)
+        if pickled:
+            raise Doodle4DError(
+                f"The model folder '{source.path}' has only pickle (.bin) weights for {', '.join(pickled)}, "
+                "which can run code when loaded: turn on allow_pickle if you trust where it came from, "
+                "or convert them to .safetensors."
+            )
+    components = load_model(
+        source,
+        WHAT,
+        lambda s: _from_pretrained(s.ref, dtype, allow_pickle, weights),
+        allow_pickle=allow_pickle,
+        folder_hint=f"download it again with {download}.",
+    )
+    if components is not None:
+        freeze(components.unet, components.vae, components.text_encoder, device=device)
     return components
 
 
 def _from_pretrained(
-    source: str | Path, dtype: torch.dtype, allow_pickle: bool, weights: bool = True
+    source: str, dtype: torch.dtype, allow_pickle: bool, weights: bool = True
 ) -> VideoSDComponents | None:
     """Each component through its own ``from_pretrained(..., subfolder=...)``, small files first.
 
@@ -158,62 +121,9 @@ def _from_pretrained(
         return None
     scheduler, tokenizer, text_encoder, vae = load_common_parts(source, dtype, allow_pickle)
     unet = UNet3DConditionModel.from_pretrained(
-        source, subfolder="unet", torch_dtype=dtype, use_safetensors=None if allow_pickle else True
+        source, subfolder="unet", torch_dtype=dtype, use_safetensors=use_safetensors(allow_pickle)
     )
     return VideoSDComponents(unet, vae, text_encoder, tokenizer, scheduler)
-
-
-def _load_hub(
-    repo_id: str, dtype: torch.dtype, allow_pickle: bool, weights: bool
-) -> VideoSDComponents | None:
-    try:
-        return _from_pretrained(repo_id, dtype, allow_pickle, weights)
-    except GatedRepoError as err:
-        raise Doodle4DError(
-            f"Text-to-video model '{repo_id}' is gated: accept its licence on huggingface.co and log in "
-            "with `hf auth login`, or set the model to a local folder."
-        ) from err
-    except (OSError, ValueError) as err:
-        if not allow_pickle and ".safetensors" in str(err):
-            raise Doodle4DError(
-                f"Text-to-video model '{repo_id}' has no .safetensors weights ({first_line(err)}): turn "
-                "on allow_pickle if you trust where it came from, or use a copy with .safetensors weights."
-            ) from err
-        raise Doodle4DError(
-            f"Text-to-video model '{repo_id}' could not be fetched (offline, not cached, or not a "
-            f"diffusers repo?): download it with `hf download {repo_id}` or set the model to a local "
-            "diffusers folder."
-        ) from err
-
-
-def _load_folder(
-    folder: Path, dtype: torch.dtype, allow_pickle: bool, weights: bool
-) -> VideoSDComponents | None:
-    missing = missing_parts(folder)
-    if missing:
-        raise Doodle4DError(
-            f"'{folder}' is not a diffusers text-to-video folder (missing {', '.join(missing)}): point the "
-            f"model to a folder made with `hf download {DEFAULT_VIDEO_MODEL} --local-dir <folder>`."
-        )
-    if not allow_pickle:
-        pickled = [
-            name
-            for name in _COMPONENT_FOLDERS
-            if not list((folder / name).glob("*.safetensors")) and list((folder / name).glob("*.bin"))
-        ]
-        if pickled:
-            raise Doodle4DError(
-                f"The model folder '{folder}' has only pickle (.bin) weights for {', '.join(pickled)}, "
-                "which can run code when loaded: turn on allow_pickle if you trust where it came from, "
-                "or convert them to .safetensors."
-            )
-    try:
-        return _from_pretrained(folder, dtype, allow_pickle, weights)
-    except (OSError, ValueError, RuntimeError, json.JSONDecodeError) as err:
-        raise Doodle4DError(
-            f"The model folder '{folder}' could not be loaded ({first_line(err)}): download it again "
-            f"with `hf download {DEFAULT_VIDEO_MODEL} --local-dir <folder>`."
-        ) from err
 
 
 class VideoSDSGuidance(FrozenPrior):
@@ -278,10 +188,8 @@ class VideoSDSGuidance(FrozenPrior):
         The posterior mean, not a sample, as in Stage I.
         """
         n_views, n_frames = images.shape[:2]
-        size = self.settings.resolution
         x = images.to(self.device, torch.float32).flatten(0, 1)  # (V·K, 3, H, W)
-        if x.shape[-2:] != (size, size):
-            x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
+        x = self.to_model_size(x, self.settings.resolution, "use a video size that is")
         x = (2 * x - 1).to(self.dtype)  # (V·K, 3, size, size)
         latents = self.vae.encode(x).latent_dist.mean.float()  # (V·K, 4, h, w)
         latents = latents * self.vae.config.scaling_factor
@@ -334,6 +242,10 @@ class VideoSDSGuidance(FrozenPrior):
             raise ValueError(f"expected videos of shape (V, K, 3, H, W), got {tuple(images.shape)}")
         if len(views) != images.shape[0]:
             raise ValueError(f"got {images.shape[0]} videos but {len(views)} view names")
+        if images.shape[1] < 2:
+            raise Doodle4DError(
+                f"{images.shape[1]} frame(s) cannot show motion: use at least 2 (the paper uses 24)."
+            )
         latents = self.encode_frames(images)  # (V, 4, K, h, w)
         t, noise = self.draw(latents.shape, generator)
         loss = self.sds_loss(latents, t, noise)
@@ -350,8 +262,4 @@ def _check_settings(settings: VideoSDSettings) -> None:
     if settings.guidance_scale < 0:
         raise Doodle4DError(
             "The video guidance scale is negative: use 30 (the paper's) or another value >= 0."
-        )
-    if settings.num_frames < 2:
-        raise Doodle4DError(
-            f"{settings.num_frames} frame(s) cannot show motion: use at least 2 (the paper uses 24)."
         )

@@ -1,6 +1,7 @@
 """In a fresh Blender: start a long Generate, then cancel it (and, in a second run, kill its
-worker) from another thread, as Esc or a crash would. Also times every message pump, the work
-the modal operator's timer does on the UI thread per tick. Prints one RESULT JSON line.
+worker) from another thread, as Esc or a crash would, and check that the scene is consistent
+after each. Also counts the message pumps (the work the modal operator's timer does on the UI
+thread per tick). Each check asserts with a message; the script prints ``OK`` once all have passed.
 
 argv: zip, backend python, tiny SD folder
 """
@@ -11,25 +12,23 @@ import threading
 import time
 
 import bpy
+import numpy as np
 
 zip_path, python, sd_model = sys.argv[1:4]
 MODULE = "bl_ext.user_default.doodle4d"
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
 bpy.context.preferences.addons[MODULE].preferences.backend_python = python
 jobs = sys.modules[MODULE + ".operators.jobs"]
-ticks: list[float] = []
+pumps = [0]
 original_pump = jobs._WorkerOperator.pump
 
 
-def timed_pump(self, context):
-    start = time.perf_counter()
-    try:
-        return original_pump(self, context)
-    finally:
-        ticks.append(time.perf_counter() - start)
+def counted_pump(self, context):
+    pumps[0] += 1
+    return original_pump(self, context)
 
 
-jobs._WorkerOperator.pump = timed_pump
+jobs._WorkerOperator.pump = counted_pump
 
 
 def interfere(action: str) -> None:
@@ -50,7 +49,6 @@ def run(action: str) -> dict:
     bpy.ops.wm.read_homefile(use_empty=True)
     thread = threading.Thread(target=interfere, args=(action,))
     thread.start()
-    started = time.perf_counter()
     error = ""
     try:
         bpy.ops.doodle4d.generate(
@@ -61,7 +59,7 @@ def run(action: str) -> dict:
         error = str(exc)
     thread.join()
     curves = [o for o in bpy.data.objects if o.type == "CURVE"]
-    out = {"seconds": time.perf_counter() - started, "error": error, "curves": len(curves)}
+    out = {"error": error, "curves": len(curves)}
     out["message"] = bpy.context.scene.doodle4d.message
     out["running"] = bpy.context.scene.doodle4d.running
     if curves:
@@ -75,8 +73,15 @@ def run(action: str) -> dict:
     return out
 
 
-seen = {"cancel": run("cancel"), "kill": run("kill")}
-seen["max_tick_ms"] = 1000 * max(ticks)
-seen["median_tick_ms"] = 1000 * sorted(ticks)[len(ticks) // 2]
-seen["ticks"] = len(ticks)
-print("RESULT " + json.dumps(seen))
+# Cancel: the operator finishes, keeps the sketch so far, and the curve matches its document.
+cancel = run("cancel")
+assert cancel["error"] == "", f"cancelling reported {cancel['error']!r}"
+assert not cancel["running"] and "Cancelled" in cancel["message"], f"after cancel: {cancel['message']!r}"
+assert cancel["curves"] == 1, f"{cancel['curves']} curves after cancel"
+assert np.allclose(cancel["points"], cancel["document_points"], atol=1e-5), "cancelled curve != document"
+# Killed worker: Blender carries on, the operator reports it, the half-made preview is removed.
+kill = run("kill")
+assert "stopped unexpectedly" in kill["error"], f"after the kill: {kill['error']!r}"
+assert not kill["running"] and kill["curves"] == 0, f"after the kill: {kill['curves']} curves"
+assert pumps[0] > 10, f"only {pumps[0]} message pumps"
+print("OK")

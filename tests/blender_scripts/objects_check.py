@@ -1,169 +1,347 @@
-"""Build, bake, save and reopen sketch objects with operators.objects; print what the .blend holds.
+"""Build, bake, save and reopen sketch objects with operators.objects, and check what the .blend holds.
 
-Run as ``python objects_check.py INPUT.json OUT_DIR`` with a Python that has ``bpy`` (any Blender
-version under test). INPUT holds ``control_points`` (N, 4, 3), ``frames`` (K, N, 4, 3), ``start``,
-``step``, ``samples``, ``gp_build_frame`` and ``document``. The script prints one ``RESULT {json}``
-line with what it read back *after* reopening the saved file, so the test asserts on saved data, not
-on the session that wrote it. It does no checking itself: the assertions live in tests/test_objects.py.
+Run as ``python objects_check.py OUT_DIR [VERSION_PREFIX]`` with a Python that has ``bpy`` (any
+Blender version under test). The checks run *after* the saved file is reopened, so they are on saved
+data, not on the session that wrote it; each asserts with a message, and the script ends by printing
+``OK``. VERSION_PREFIX (e.g. ``4.5``), when given, must start ``bpy.app.version_string``.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import bpy
+import numpy as np
 from bpy_extras import anim_utils
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))  # the ``operators`` package: its __init__ imports only bpy
+
+from operators import objects, strokes  # noqa: E402
+
+N, K, START, STEP, SAMPLES = 5, 6, 1, 3, 16
+GP_BUILD_FRAME = 50  # the animated Grease Pencil object is built here, outside the baked span
+NEAR, FAR = np.array(strokes.DEPTH_NEAR), np.array(strokes.DEPTH_FAR)
+BAKED = [START + k * STEP for k in range(K)]
+DOCUMENT = {"prompt": "a cat", "strokes": N, "note": "üñíçødé survives"}
+KEYED_CHANNELS = N * 2 * 3 * 3  # splines × 2 points × (co, 2 handles) × xyz
 
 
-def load_objects_module():
-    """operators/objects.py by its path, on its own: it needs only bpy, and importing the ``operators``
-    package would pull in the add-on's other modules (relative imports into ``core``, UI classes)."""
-    spec = importlib.util.spec_from_file_location("doodle4d_objects", ROOT / "operators" / "objects.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def make_sketch() -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 3) strokes at distinct depths (y) and K frames: the sketch turning about Z and rising."""
+    rng = np.random.default_rng(7)
+    control = rng.uniform(-0.3, 0.3, size=(N, 4, 3))
+    control[:, :, 1] += np.array([0.4, -0.2, 0.8, 0.0, 0.2])[:, None]  # stroke depths, not sorted
+    frames = []
+    for k in range(K):
+        angle = 0.15 * (k + 1)
+        c, s = np.cos(angle), np.sin(angle)
+        rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        frames.append(control @ rotation.T + np.array([0.0, 0.0, 0.02 * (k + 1)]))
+    return control, np.stack(frames)
 
 
-objects = load_objects_module()
+CONTROL, FRAMES = make_sketch()
+DEPTH = CONTROL[:, :, 1].mean(axis=1)  # front view looks along +Y
+DEPTH_COLOURS = NEAR + ((DEPTH - DEPTH.min()) / (DEPTH.max() - DEPTH.min()))[:, None] * (FAR - NEAR)
 
 
-def curve_channel_counts(obj: bpy.types.Object) -> tuple[int, int]:
+def bezier(stroke: np.ndarray, samples: int) -> np.ndarray:
+    """The cubic Bézier at uniform t, (samples, 3): what a sampled Grease Pencil stroke must hold."""
+    t = np.linspace(0.0, 1.0, samples)[:, None]
+    p0, p1, p2, p3 = stroke
+    return (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * p1 + 3 * (1 - t) * t**2 * p2 + t**3 * p3
+
+
+def point_values(stroke: np.ndarray) -> dict[str, np.ndarray]:
+    """co / handle_left / handle_right of a stroke's two spline points, shape (2, 3) each."""
+    p0, p1, p2, p3 = stroke
+    return {
+        "co": np.stack([p0, p3]),
+        "handle_left": np.stack([2 * p0 - p1, p2]),
+        "handle_right": np.stack([p1, 2 * p3 - p2]),
+    }
+
+
+def close(actual, expected, atol: float = 1e-5) -> bool:
+    return np.allclose(np.asarray(actual, dtype=np.float64), expected, atol=atol, rtol=0.0)
+
+
+# --- reading the saved objects --------------------------------------------------------------------
+
+
+def channelbag(obj: bpy.types.Object):
+    anim = obj.data.animation_data
+    if anim is None or anim.action is None:
+        return None
+    return anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
+
+
+def channel_counts(obj: bpy.types.Object) -> tuple[int, int]:
     """(F-curves, keyframes) in the curve data's channelbag: what a re-bake must not grow."""
-    anim = obj.data.animation_data
-    channelbag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
-    return len(channelbag.fcurves), sum(len(f.keyframe_points) for f in channelbag.fcurves)
+    bag = channelbag(obj)
+    return len(bag.fcurves), sum(len(f.keyframe_points) for f in bag.fcurves)
 
 
-def spline_strokes(obj: bpy.types.Object) -> list[dict[str, list[list[float]]]]:
-    """Each spline's two points as co / handle_left / handle_right, as the scene shows them now."""
-    return [
-        {
-            "co": [list(p.co) for p in spline.bezier_points],
-            "handle_left": [list(p.handle_left) for p in spline.bezier_points],
-            "handle_right": [list(p.handle_right) for p in spline.bezier_points],
-        }
-        for spline in obj.data.splines
-    ]
+def keys_of(obj: bpy.types.Object) -> dict[str, np.ndarray]:
+    bag = channelbag(obj)
+    if bag is None:
+        return {}
+    return {
+        f"{f.data_path}[{f.array_index}]": np.array([list(k.co) for k in f.keyframe_points])
+        for f in bag.fcurves
+    }
 
 
-def read_curve(obj: bpy.types.Object, frames: list[int]) -> dict:
-    """Spline points at each baked frame (through frame_set), the keyframes and the materials."""
+def check_splines_show(obj: bpy.types.Object, control: np.ndarray, when: str) -> None:
+    """Each spline's two points hold the stroke's co / handles (as the scene shows them now)."""
+    assert len(obj.data.splines) == len(control), f"{obj.name}: {len(obj.data.splines)} splines {when}"
+    for i, spline in enumerate(obj.data.splines):
+        for prop, expected in point_values(control[i]).items():
+            shown = [list(getattr(p, prop)) for p in spline.bezier_points]
+            assert close(shown, expected), (
+                f"{obj.name} spline {i} {prop} {when}: {shown} != {expected.tolist()}"
+            )
+
+
+def stroke_colours(obj: bpy.types.Object) -> np.ndarray:
+    """Each spline's material colour, (N, 3)."""
+    materials = [list(m.diffuse_color)[:3] for m in obj.data.materials]
+    return np.array([materials[s.material_index] for s in obj.data.splines])
+
+
+def drawings(obj: bpy.types.Object) -> dict[int, list[dict[str, np.ndarray | None]]]:
+    """The "Strokes" layer (the only one) as {frame number: strokes}; each stroke's positions,
+    radii and vertex colours (None when the drawing has none)."""
+    layers = list(obj.data.layers)
+    assert [layer.name for layer in layers] == ["Strokes"], f"{obj.name} layers: {[x.name for x in layers]}"
+    out = {}
+    for frame in layers[0].frames:
+        attributes = frame.drawing.attributes
+        count = len(attributes["position"].data)
+        flat = [0.0] * (3 * count)
+        attributes["position"].data.foreach_get("vector", flat)
+        positions = np.array(flat).reshape(count, 3)
+        colours = None
+        if attributes.get("vertex_color") is not None:
+            flat = [0.0] * (4 * count)
+            attributes["vertex_color"].data.foreach_get("color", flat)
+            colours = np.array(flat).reshape(count, 4)
+        found, start = [], 0
+        for stroke in frame.drawing.strokes:
+            size = len(stroke.points)
+            found.append(
+                {
+                    "positions": positions[start : start + size],
+                    "radius": np.array([p.radius for p in stroke.points]),
+                    "colours": None if colours is None else colours[start : start + size],
+                }
+            )
+            start += size
+        out[frame.frame_number] = found
+    return out
+
+
+def check_drawing(name: str, number: int, drawn: list, control: np.ndarray) -> None:
+    """A drawing holds one SAMPLES-point stroke per Bézier, on the curve, ends at P0 and P3."""
+    assert len(drawn) == len(control), f"{name} frame {number}: {len(drawn)} strokes, not {len(control)}"
+    for i, (stroke, cubic) in enumerate(zip(drawn, control, strict=True)):
+        where = f"{name} frame {number} stroke {i}"
+        positions = stroke["positions"]
+        assert positions.shape == (SAMPLES, 3), f"{where}: positions of shape {positions.shape}"
+        assert close(positions[0], cubic[0]) and close(positions[-1], cubic[3]), f"{where}: ends off P0/P3"
+        error = np.abs(positions - bezier(cubic, SAMPLES)).max()
+        assert error < 1e-5, f"{where}: {error} off the Bézier"
+        assert close(stroke["radius"], 0.005, atol=1e-7), f"{where}: radii {stroke['radius']}"
+
+
+def check_depth_colours(name: str, drawn: list) -> None:
+    for i, stroke in enumerate(drawn):
+        expected = [[*DEPTH_COLOURS[i], 1.0]] * SAMPLES
+        assert stroke["colours"] is not None, f"{name} stroke {i} has no vertex colours"
+        assert close(stroke["colours"], expected, atol=1e-6), f"{name} stroke {i}: {stroke['colours'][0]}"
+
+
+def check_stored_document(obj: bpy.types.Object) -> None:
+    stored = obj.get(objects.DOCUMENT_PROPERTY)
+    assert stored is not None and json.loads(stored) == DOCUMENT, f"{obj.name} holds {stored!r}"
+
+
+# --- the checks, on the reopened file -------------------------------------------------------------
+
+
+def check_static_curve_holds_the_control_points(obj: bpy.types.Object) -> None:
+    assert obj.type == "CURVE", f"Static Curve is a {obj.type}"
+    handle_types = {p.handle_left_type for s in obj.data.splines for p in s.bezier_points}
+    handle_types |= {p.handle_right_type for s in obj.data.splines for p in s.bezier_points}
+    assert handle_types == {"FREE"}, f"handle types {handle_types}"
+    assert channelbag(obj) is None, "a curve that was never baked has an action"
+    bpy.context.scene.frame_set(BAKED[0])
+    check_splines_show(obj, CONTROL, "unbaked")
+    assert close(stroke_colours(obj), 0.0, atol=0.0), f"not black ink: {stroke_colours(obj).tolist()}"
+    check_stored_document(obj)
+
+
+def check_curve_keyframes_hold_the_frames(obj: bpy.types.Object) -> None:
     scene = bpy.context.scene
-    at_frames = {}
-    for number in frames:
+    assert [scene.frame_start, scene.frame_end] == [START, BAKED[-1]], (
+        f"frame range {[scene.frame_start, scene.frame_end]}, not {[START, BAKED[-1]]}"
+    )
+    keys = keys_of(obj)
+    assert len(keys) == KEYED_CHANNELS, f"{len(keys)} F-curves, not {KEYED_CHANNELS}"
+    for i in range(N):
+        expected = [point_values(FRAMES[k, i]) for k in range(K)]
+        for b in range(2):
+            for prop in ("co", "handle_left", "handle_right"):
+                for axis in range(3):
+                    path = f"splines[{i}].bezier_points[{b}].{prop}[{axis}]"
+                    assert close(keys[path][:, 0], BAKED, atol=0.0), f"{path} keyed at {keys[path][:, 0]}"
+                    values = [e[prop][b, axis] for e in expected]
+                    assert close(keys[path][:, 1], values), f"{path}: {keys[path][:, 1]} != {values}"
+    # Evaluated: at each keyed frame the scene shows that frame (frame 1 is the first frame).
+    for k, number in enumerate(BAKED):
         scene.frame_set(number)
-        at_frames[str(number)] = spline_strokes(obj)
-    keys, counts = {}, None
-    anim = obj.data.animation_data
-    if anim is not None and anim.action is not None:
-        channelbag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
-        keys = {
-            f"{fcurve.data_path}[{fcurve.array_index}]": [list(k.co) for k in fcurve.keyframe_points]
-            for fcurve in channelbag.fcurves
-        }
-        counts = list(curve_channel_counts(obj))
-    materials = [list(m.diffuse_color) for m in obj.data.materials]
-    return {
-        "type": obj.type,
-        "at_frames": at_frames,
-        "keys": keys,
-        "counts": counts,
-        "handle_types": sorted(
-            {p.handle_left_type for s in obj.data.splines for p in s.bezier_points}
-            | {p.handle_right_type for s in obj.data.splines for p in s.bezier_points}
-        ),
-        "stroke_colours": [materials[s.material_index][:3] for s in obj.data.splines],
-        "document": obj.get(objects.DOCUMENT_PROPERTY),
-    }
+        check_splines_show(obj, FRAMES[k], f"at frame {number}")
+    assert close(stroke_colours(obj), DEPTH_COLOURS, atol=1e-6), f"curve colours {stroke_colours(obj)}"
+    check_stored_document(obj)
 
 
-def read_grease_pencil(obj: bpy.types.Object) -> dict:
-    """Layers, frame numbers, and each drawing's strokes (all point positions, radii, colours)."""
-    layers = []
-    for layer in obj.data.layers:
-        frames = []
-        for frame in sorted(layer.frames, key=lambda f: f.frame_number):
-            drawing = frame.drawing
-            attributes = drawing.attributes
-            count = len(attributes["position"].data)
-            flat = [0.0] * (3 * count)
-            attributes["position"].data.foreach_get("vector", flat)
-            positions = [flat[3 * i : 3 * i + 3] for i in range(count)]
-            colours = None
-            if attributes.get("vertex_color") is not None:
-                flat = [0.0] * (4 * count)
-                attributes["vertex_color"].data.foreach_get("color", flat)
-                colours = [flat[4 * i : 4 * i + 4] for i in range(count)]
-            strokes, start = [], 0
-            for stroke in drawing.strokes:
-                size = len(stroke.points)
-                strokes.append(
-                    {
-                        "positions": positions[start : start + size],
-                        "radius": [p.radius for p in stroke.points],
-                        "colours": None if colours is None else colours[start : start + size],
-                    }
-                )
-                start += size
-            frames.append({"number": frame.frame_number, "strokes": strokes})
-        layers.append({"name": layer.name, "frames": frames})
+def check_curve_rebake_does_not_duplicate_keys(obj: bpy.types.Object, first_bake: tuple[int, int]) -> None:
+    expected = (KEYED_CHANNELS, KEYED_CHANNELS * K)
+    assert first_bake == expected, f"first bake made {first_bake} (F-curves, keys), not {expected}"
+    assert channel_counts(obj) == expected, f"baked twice, saved, reopened: {channel_counts(obj)}"
+
+
+def check_static_grease_pencil(obj: bpy.types.Object) -> None:
+    assert obj.type == "GREASEPENCIL", f"Static Pencil is a {obj.type}"
+    drawn = drawings(obj)
+    assert list(drawn) == [1], f"frames {list(drawn)}, not [1]"
+    check_drawing(obj.name, 1, drawn[1], CONTROL)
+    assert all(s["colours"] is None for s in drawn[1]), "vertex colours on a plain build"
     materials = [m.grease_pencil is not None and list(m.grease_pencil.color) for m in obj.data.materials]
-    return {
-        "type": obj.type,
-        "layers": layers,
-        "materials": materials,
-        "document": obj.get(objects.DOCUMENT_PROPERTY),
-    }
+    assert materials == [[0.0, 0.0, 0.0, 1.0]], f"materials {materials}, not one black GP material"
+    check_stored_document(obj)
+
+
+def check_grease_pencil_frames(obj: bpy.types.Object, first_bake: list[int]) -> None:
+    drawn = drawings(obj)
+    # One drawing per baked frame; the build's own frame, outside the baked span, is kept.
+    expected = sorted([*BAKED, GP_BUILD_FRAME])
+    assert first_bake == expected, f"first bake left frames {first_bake}, not {expected}"
+    assert sorted(drawn) == expected, f"re-baked, saved, reopened: frames {sorted(drawn)}"
+    for k, number in enumerate(BAKED):
+        check_drawing(obj.name, number, drawn[number], FRAMES[k])
+    check_drawing(obj.name, GP_BUILD_FRAME, drawn[GP_BUILD_FRAME], CONTROL)
+    # Vertex colours, alpha 1 = fully over the ink, on every frame (stored at build time).
+    for number in expected:
+        check_depth_colours(f"{obj.name} frame {number}", drawn[number])
+    check_stored_document(obj)
+
+
+def check_sketch_objects(made: dict[str, bpy.types.Object]) -> None:
+    """What build_sketch_objects made, reopened: a Curve and a Grease Pencil with the frames baked."""
+    curve, pencil = made["Both Sketch"], made["Both Sketch (pencil)"]
+    assert (curve.type, pencil.type) == ("CURVE", "GREASEPENCIL"), f"{curve.type}, {pencil.type}"
+    for k, number in enumerate(BAKED):
+        bpy.context.scene.frame_set(number)
+        check_splines_show(curve, FRAMES[k], f"at frame {number}")
+    assert channel_counts(curve) == (KEYED_CHANNELS, KEYED_CHANNELS * K), f"{channel_counts(curve)}"
+    assert close(stroke_colours(curve), 0.0, atol=0.0), "depth colours are for the Grease Pencil only"
+    drawn = drawings(pencil)
+    assert sorted(drawn) == sorted([*BAKED, GP_BUILD_FRAME]), f"pencil frames {sorted(drawn)}"
+    for k, number in enumerate(BAKED):
+        check_drawing(pencil.name, number, drawn[number], FRAMES[k])
+        check_depth_colours(f"{pencil.name} frame {number}", drawn[number])
+    for obj in (curve, pencil):
+        check_stored_document(obj)
+
+
+# --- building ---------------------------------------------------------------------------------------
+
+
+def selected() -> list[str]:
+    return sorted(o.name for o in bpy.context.view_layer.objects if o.select_get())
+
+
+def build_with_build_sketch_objects(document: str) -> None:
+    """The one function Generate, Import and the batch make a sketch's objects with."""
+    view_layer = bpy.context.view_layer
+    made = objects.build_sketch_objects(
+        "Both Sketch", CONTROL, document, output="both", frames=FRAMES, start_frame=START,
+        frame_step=STEP, depth_colours=True, pencil_name="Both Sketch (pencil)",
+    )  # fmt: skip
+    names = [o.name for o in made]
+    assert names == ["Both Sketch", "Both Sketch (pencil)"], f"made {names}"
+    assert selected() == sorted(names), f"selected after building: {selected()}"
+    assert view_layer.objects.active == made[0], f"active: {view_layer.objects.active}"
+
+    # The live preview becomes the sketch's Curve: moved, renamed, holding the document.
+    preview = objects.build_curve_object("4-Doodle Sketch", (CONTROL * 0.5).tolist(), "")
+    (reused,) = objects.build_sketch_objects("Reused Sketch", CONTROL, document, preview=preview)
+    assert reused == preview and reused.name == "Reused Sketch", f"reused {reused.name}"
+    check_splines_show(reused, CONTROL, "after reusing the preview")
+    check_stored_document(reused)
+    assert selected() == ["Reused Sketch"] and view_layer.objects.active == reused, f"selected {selected()}"
+
+    # No Curve asked for: the preview is removed; without ``select`` the selection stays.
+    preview = objects.build_curve_object("4-Doodle Sketch", CONTROL, "")
+    (pencil,) = objects.build_sketch_objects(
+        "Pencil Only", CONTROL, document, output="GPENCIL", preview=preview, select=False
+    )
+    assert pencil.type == "GREASEPENCIL" and pencil.name == "Pencil Only", f"{pencil.type} {pencil.name}"
+    assert "4-Doodle Sketch" not in bpy.data.objects, "the unused preview curve was kept"
+    assert selected() == ["Reused Sketch"], f"select=False changed the selection: {selected()}"
+    try:
+        objects.build_sketch_objects("Nothing", CONTROL, document, output="mesh")
+    except ValueError as exc:
+        assert "CURVE, GPENCIL, BOTH" in str(exc), str(exc)
+    else:
+        raise AssertionError("output='mesh' was accepted")
+    for name in ("Reused Sketch", "Pencil Only"):
+        bpy.data.objects.remove(bpy.data.objects[name])
 
 
 def main() -> None:
-    spec = json.loads(Path(sys.argv[1]).read_text())
-    out = Path(sys.argv[2])
+    out = Path(sys.argv[1])
+    version = sys.argv[2] if len(sys.argv) > 2 else ""
+    assert bpy.app.version_string.startswith(version), f"Blender {bpy.app.version_string}, not {version}"
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    control_points, frames = spec["control_points"], spec["frames"]
-    start, step, samples = spec["start"], spec["step"], spec["samples"]
-    baked = [start + k * step for k in range(len(frames))]
-    document = json.dumps(spec["document"])
-    result: dict = {"version": bpy.app.version_string, "baked": baked}
+    control, frames = CONTROL.tolist(), FRAMES.tolist()
+    document = json.dumps(DOCUMENT)
 
     # Never baked: the plain builds, black ink, the GP frame on frame 1 of the fresh scene.
-    objects.build_curve_object("Static Curve", control_points, document)
-    objects.build_grease_pencil_object("Static Pencil", control_points, document, samples_per_stroke=samples)
+    objects.build_curve_object("Static Curve", control, document)
+    objects.build_grease_pencil_object("Static Pencil", control, document, samples_per_stroke=SAMPLES)
 
-    curve = objects.build_curve_object("Sketch Curve", control_points, document, colours="depth")
-    objects.bake_curve_frames(curve, frames, start_frame=start, frame_step=step)
-    first = curve_channel_counts(curve)
-    objects.bake_curve_frames(curve, frames, start_frame=start, frame_step=step)
-    result["curve_counts_first_bake"] = list(first)
+    curve = objects.build_curve_object("Sketch Curve", control, document, colours="depth")
+    objects.bake_curve_frames(curve, frames, start_frame=START, frame_step=STEP)
+    curve_first_bake = channel_counts(curve)
+    objects.bake_curve_frames(curve, frames, start_frame=START, frame_step=STEP)
 
-    scene = bpy.context.scene
-    scene.frame_set(spec["gp_build_frame"])
+    bpy.context.scene.frame_set(GP_BUILD_FRAME)
     pencil = objects.build_grease_pencil_object(
-        "Sketch Pencil", control_points, document, samples_per_stroke=samples, colours="depth"
+        "Sketch Pencil", control, document, samples_per_stroke=SAMPLES, colours="depth"
     )
-    timing = {"start_frame": start, "frame_step": step, "samples_per_stroke": samples}
+    timing = {"start_frame": START, "frame_step": STEP, "samples_per_stroke": SAMPLES}
     objects.bake_grease_pencil_frames(pencil, frames, **timing)
-    result["gp_frames_first_bake"] = sorted(f.frame_number for f in pencil.data.layers[0].frames)
+    pencil_first_bake = sorted(f.frame_number for f in pencil.data.layers[0].frames)
     objects.bake_grease_pencil_frames(pencil, frames, **timing)
-    result["depth_colours"] = objects.depth_cue_colours(control_points)
-    result["samples"] = [list(p) for p in objects.sample_bezier(control_points[0], samples)]
+    build_with_build_sketch_objects(document)
 
     path = out / "objects.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_factory_settings(use_empty=True)  # nothing of the writing session survives
     bpy.ops.wm.open_mainfile(filepath=str(path))
-    scene = bpy.context.scene
-    result["frame_range"] = [scene.frame_start, scene.frame_end]
-    result["curve"] = read_curve(bpy.data.objects["Sketch Curve"], baked)
-    result["static_curve"] = read_curve(bpy.data.objects["Static Curve"], [baked[0]])
-    result["grease_pencil"] = read_grease_pencil(bpy.data.objects["Sketch Pencil"])
-    result["static_grease_pencil"] = read_grease_pencil(bpy.data.objects["Static Pencil"])
-    print("RESULT " + json.dumps(result))
+    found = bpy.data.objects
+    check_static_curve_holds_the_control_points(found["Static Curve"])
+    check_curve_keyframes_hold_the_frames(found["Sketch Curve"])
+    check_curve_rebake_does_not_duplicate_keys(found["Sketch Curve"], curve_first_bake)
+    check_static_grease_pencil(found["Static Pencil"])
+    check_grease_pencil_frames(found["Sketch Pencil"], pencil_first_bake)
+    check_sketch_objects(found)
+    print("OK")
 
 
 if __name__ == "__main__":

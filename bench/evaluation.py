@@ -39,10 +39,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
-from .errors import Doodle4DError
-from .raster import RasterSettings, render
-from .sketch import SketchDocument
+from core.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
+from core.errors import Doodle4DError
+from core.models import load_model, locate
+from core.raster import RasterSettings, render
+from core.sketch import SketchDocument
 
 DEFAULT_CLIP = "openai/clip-vit-base-patch32"
 DEFAULT_XCLIP = "microsoft/xclip-base-patch32"
@@ -95,7 +96,6 @@ COLUMNS: tuple[str, ...] = (
 )
 METRIC_COLUMNS: tuple[str, ...] = COLUMNS[3:]
 
-_REPO_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*/[\w.\-]+$")
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -319,29 +319,10 @@ def _transformers() -> Any:
 
 
 def _load(ref: str, what: str, default: str, load: Any) -> Any:
-    ref = (ref or "").strip()
-    if not ref:
-        raise Doodle4DError(f"No {what} model is set: use a hub id such as {default} or a local folder.")
-    path = Path(ref).expanduser()
-    if path.is_dir():
-        try:
-            return load(str(path))
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            raise Doodle4DError(
-                f"The folder {path} does not hold a {what} model and its processor ({err})."
-            ) from err
-    if not _REPO_ID.match(ref):
-        raise Doodle4DError(
-            f"The {what} model folder '{ref}' does not exist: check the path, or use a hub id "
-            f"such as {default}."
-        )
-    try:
-        return load(ref)
-    except (OSError, ValueError) as err:
-        raise Doodle4DError(
-            f"{what} model '{ref}' could not be fetched (offline, not cached, or not a {what} repo?): "
-            f"download it with `hf download {ref}` or point at a local folder."
-        ) from err
+    """A transformers model and its processor through the project's one loader (core.models)."""
+    source = locate(ref, what, default)
+    hint = "point at a save_pretrained folder."
+    return load_model(source, what, lambda found: load(found.ref), folder_hint=hint)
 
 
 def load_clip(ref: str = DEFAULT_CLIP, device: str | torch.device = "cpu") -> tuple[Any, Any]:
@@ -401,7 +382,7 @@ def sketch_files(folder: str | Path) -> list[Path]:
 
 def _settings_of(document: SketchDocument, size: int, stroke_width: float | None) -> tuple:
     """The document's Stage I camera (at ``size``²) and stroke width, so views look as SDS saw them."""
-    from .generate import document_camera
+    from core.exports import document_camera
 
     stage1 = document.settings.get("stage1", {}) if isinstance(document.settings, dict) else {}
     camera = document_camera(document, size)

@@ -1,4 +1,5 @@
-"""What a long optimisation offers whoever drives it: progress, cancellation, checkpoints.
+"""The optimisation loop both stages share, and what it offers whoever drives it: progress,
+cancellation, checkpoints.
 
 Stage I and Stage II take a ``progress`` callback and a :class:`CancelToken`; the worker process
 turns each :class:`Progress` into a JSON line, the Blender add-on into a progress bar and a live
@@ -10,7 +11,6 @@ where an uninterrupted one would.
 from __future__ import annotations
 
 import os
-import tempfile
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .errors import Doodle4DError
+from .files import atomic_path
 
 
 @dataclass
@@ -67,16 +68,8 @@ class CancelToken:
 def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> None:
     """Write a checkpoint atomically (temporary file + rename). Only tensors, numbers, strings,
     lists and dicts, so it loads back with ``weights_only=True`` and runs no code."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(state, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def load_checkpoint(path: str | os.PathLike[str], stage: str) -> dict[str, Any]:
@@ -142,3 +135,107 @@ def store_run(
             **payload,
         },
     )
+
+
+Hook = Callable[[str, "torch.Tensor | None"], None]
+"""Told of each phase of an iteration as it ends: ``("render", images)``, ``("guidance", loss)``,
+``("backward", None)``, ``("step", None)``; the benchmarks time the real step with it."""
+
+
+@dataclass
+class StepOutput:
+    """What a stage's step gives the loop: the loss to minimise, its terms for the progress
+    report, and the live preview's control points (called only when a preview is due)."""
+
+    loss: torch.Tensor
+    terms: dict[str, float]
+    preview: Callable[[], np.ndarray]
+
+
+@dataclass
+class Run:
+    """One optimisation as :func:`optimise` drives it. ``step(iteration, hook)`` builds the loss;
+    ``after_step`` runs after Adam's step (re-seeding); ``state()``/``load(state)`` are the
+    stage's own checkpoint entries (its parameters); ``fingerprint`` and ``seed`` identify the
+    run a checkpoint belongs to."""
+
+    stage: str
+    total: int
+    step: Callable[[int, Hook | None], StepOutput]
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    seed: int
+    fingerprint: tuple[int, ...]
+    state: Callable[[], dict[str, Any]]
+    load: Callable[[dict[str, Any]], None]
+    after_step: Callable[[int], None] | None = None
+    preview_every: int = 10
+    checkpoint_every: int = 100
+
+
+@dataclass
+class Outcome:
+    iterations_done: int
+    cancelled: bool
+    last_loss: float
+
+
+def optimise(
+    run: Run,
+    *,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    hook: Hook | None = None,
+) -> Outcome:
+    """The loop both stages share: resume from ``checkpoint`` if one is there, then per
+    iteration check ``cancel``, take the step, back-propagate, step Adam, report ``progress``
+    and save a checkpoint every ``checkpoint_every`` iterations. On cancel the state is saved
+    (so the run can go on later, bit-identical to an uninterrupted one); once done the
+    checkpoint is removed."""
+    state = restore_run(checkpoint, run.stage, run.seed, run.fingerprint, run.optimizer, run.generator)
+    first = 0
+    if state is not None:
+        run.load(state)
+        first = int(state["iteration"])
+
+    def save(iteration: int) -> None:
+        store_run(
+            checkpoint, run.stage, iteration, run.seed, run.fingerprint, run.optimizer, run.generator,
+            **run.state(),
+        )  # fmt: skip
+
+    last_loss = float("nan")
+    for iteration in range(first, run.total):
+        if cancel is not None and cancel.cancelled:
+            save(iteration)
+            return Outcome(iteration, True, last_loss)
+        out = run.step(iteration, hook)
+        run.optimizer.zero_grad(set_to_none=True)
+        out.loss.backward()
+        if hook is not None:
+            hook("backward", None)
+        run.optimizer.step()
+        if hook is not None:
+            hook("step", None)
+        if run.after_step is not None:
+            run.after_step(iteration)
+        last_loss = float(out.loss.detach())
+        done = iteration + 1
+        if progress is not None:
+            preview = done % run.preview_every == 0 or done == run.total
+            progress(
+                Progress(
+                    stage=run.stage,
+                    iteration=done,
+                    total=run.total,
+                    loss=last_loss,
+                    terms=out.terms,
+                    control_points=out.preview() if preview else None,
+                )
+            )
+        if done % run.checkpoint_every == 0 and done < run.total:
+            save(done)
+    if checkpoint is not None:
+        Path(checkpoint).unlink(missing_ok=True)
+    return Outcome(run.total, False, last_loss)

@@ -1,0 +1,95 @@
+"""Guidance by name: what a request asks for becomes a guidance through this registry, so the stage
+runners never hold an if-chain of priors, and a new prior is one registered factory.
+
+Each factory takes the request and the resolved device and returns ``(guidance, weight)``, or None
+when the request does not ask for it (no prompt, no mesh). Stage I's factories that apply are
+summed (:class:`CombinedGuidance`), in the order they were registered. Factories import their
+models lazily, so looking up the registry loads no model library.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from ..errors import Doodle4DError
+from ..settings import AnimateRequest, GenerateRequest
+from .base import Guidance
+
+Factory = Callable[[Any, torch.device], "tuple[Guidance, float] | None"]
+GUIDANCES: dict[str, tuple[str, Factory]] = {}
+
+
+def register(name: str, stage: str) -> Callable[[Factory], Factory]:
+    """``@register("sd", "stage1")`` adds a factory for a stage's requests under ``name``."""
+
+    def add(factory: Factory) -> Factory:
+        GUIDANCES[name] = (stage, factory)
+        return factory
+
+    return add
+
+
+def build_guidance(request: GenerateRequest | AnimateRequest, device: torch.device) -> Guidance:
+    """The guidance ``request`` asks for: every registered factory of its stage that applies."""
+    from .combined import CombinedGuidance
+
+    stage = "stage1" if isinstance(request, GenerateRequest) else "stage2"
+    parts = [
+        part
+        for kind, factory in GUIDANCES.values()
+        if kind == stage and (part := factory(request, device)) is not None
+    ]
+    if not parts:
+        raise Doodle4DError(
+            "Nothing to draw: give a prompt, a mesh, or both."
+            if stage == "stage1"
+            else "The motion prompt is empty: describe the motion, e.g. 'a horse galloping'."
+        )
+    return parts[0][0] if len(parts) == 1 else CombinedGuidance(parts)
+
+
+@register("sd", "stage1")
+def _image_sds(request: GenerateRequest, device: torch.device) -> tuple[Guidance, float] | None:
+    if not request.prompt.strip():
+        return None
+    from .sd import StableDiffusionGuidance
+
+    settings = dataclasses.replace(request.image, **prior_knobs(request, device))
+    return StableDiffusionGuidance(settings, request.prompt), 1.0
+
+
+@register("mesh", "stage1")
+def _mesh(request: GenerateRequest, device: torch.device) -> tuple[Guidance, float] | None:
+    if not request.mesh:
+        return None
+    from ..mesh import MeshGuidance, load_mesh
+
+    return MeshGuidance(
+        load_mesh(request.mesh), request.stage1.camera, request.stage1.raster
+    ), request.mesh_weight
+
+
+@register("video_sd", "stage2")
+def _video_sds(request: AnimateRequest, device: torch.device) -> tuple[Guidance, float] | None:
+    if not request.motion_prompt.strip():
+        return None
+    from .video import VideoSDSGuidance
+
+    settings = dataclasses.replace(request.video, **prior_knobs(request, device))
+    if request.low_memory:
+        settings.batch_views = False
+    return VideoSDSGuidance(settings, request.motion_prompt), 1.0
+
+
+def prior_knobs(request: GenerateRequest | AnimateRequest, device: torch.device) -> dict[str, Any]:
+    """The prior settings a request's ``device``, ``precision`` and ``low_memory`` stand for: low
+    memory forces VAE slicing and checkpointing on; otherwise the prior's own values stay (None:
+    auto, on for the CPU)."""
+    knobs: dict[str, Any] = {"device": str(device), "dtype": request.precision}
+    if request.low_memory:
+        knobs.update(enable_vae_slicing=True, gradient_checkpointing=True)
+    return knobs

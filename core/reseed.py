@@ -1,0 +1,117 @@
+"""Re-seeding of useless strokes during Stage I (opt-in: ``ReseedSettings.every`` = 0 is off).
+
+An image loss lets a stroke with no target ink under it shrink until it has no length, and a
+stroke with no length has no ink, so no gradient: it never comes back. Two strokes can also
+settle on one target line, or one stroke on lines that agree in some views only, leaving other
+lines undrawn. A stroke is *useless* when taking it out of the images raises the guidance loss by
+less than ``min_gain`` × the median stroke's rise (a collapsed stroke raises it by nothing, one of
+two twins by little). Useless strokes are put back as short init strokes (the init's chained
+steps) at the 3D point whose projections get the most *ink demand* (:func:`ink_demand`) in every
+view, out of ``candidates`` points drawn uniformly in a ball of ``radius`` around the init centre;
+``floor`` (the demand's fraction of its peak that counts as none) keeps the per-view product
+finite. Their Adam moments are reset. Both tests only ask the guidance for losses and gradients of
+images, so the loop still does not know which guidance it holds.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .guidance.base import Guidance
+from .raster import render
+from .settings import Stage1Settings
+
+
+def _probe(guidance: Guidance, images: torch.Tensor, views: list[str], total: int, generator):
+    """The guidance's loss at the last step of its schedule, where a coarse-to-fine guidance is
+    sharpest. ``images``: (V, H, W)."""
+    rgb = images.unsqueeze(1).expand(-1, 3, -1, -1)
+    return guidance(rgb, views, step=total - 1, total=total, generator=generator).loss
+
+
+def ink_demand(
+    guidance: Guidance, images: torch.Tensor, views: list[str], total: int, generator
+) -> torch.Tensor:
+    """(V, H, W) where the guidance wants ink: the positive part of ∂L/∂image (the loss falls as
+    the image darkens there), at the sharp end of the schedule, so the demand sits on the missing
+    lines rather than on a blur of them. ``images``: (V, H, W)."""
+    probe = images.detach().clone().requires_grad_()
+    with torch.enable_grad():
+        (grad,) = torch.autograd.grad(_probe(guidance, probe, views, total, generator), probe)
+    return grad.clamp_min(0)
+
+
+@torch.no_grad()
+def reseed_strokes(
+    points: torch.Tensor,
+    optimizer: torch.optim.Optimizer,
+    guidance: Guidance,
+    cameras,
+    settings: Stage1Settings,
+    total: int,
+    generator: torch.Generator,
+) -> list[int]:
+    """Move the useless strokes (see :class:`ReseedSettings`) to the points of largest ink demand.
+    Returns their indices."""
+    reseed, init, raster = settings.reseed, settings.init, settings.raster
+    n, views = points.shape[0], cameras.names
+    height, width = cameras.settings.height, cameras.settings.width
+    # Ink adds up before it saturates, so the images without some strokes are sums of the others'.
+    ink = render(points[:, None], cameras, raster).ink.view(len(cameras), n, height, width)
+    full = ink.sum(1)
+
+    def image(without: torch.Tensor) -> torch.Tensor:
+        rest = full - without
+        return 1 - (rest.clamp(0, 1) if raster.saturate else rest)
+
+    def loss(without: torch.Tensor) -> float:
+        return float(_probe(guidance, image(without), views, total, generator))
+
+    base = loss(torch.zeros_like(full))
+    gains = torch.tensor([loss(ink[:, i]) - base for i in range(n)])
+    bar = reseed.min_gain * float(gains.median())
+    useless: list[int] = []
+    removed = torch.zeros_like(full)
+    for i in (int(k) for k in gains.argsort()):
+        if gains[i] >= bar:
+            break
+        # Once one twin is out, the other is no longer useless: ask again without the ones taken.
+        if useless and loss(removed + ink[:, i]) - loss(removed) >= bar:
+            continue
+        useless.append(i)
+        removed = removed + ink[:, i]
+    if not useless:
+        return []
+    demand = ink_demand(guidance, image(removed), views, total, generator)[:, None]  # (V, 1, H, W)
+    demand = demand / demand.flatten(1).amax(1).clamp_min(1e-30).view(-1, 1, 1, 1)
+    centre = torch.tensor(init.center, dtype=points.dtype, device=points.device)
+    direction = torch.randn(reseed.candidates, 3, generator=generator).to(points)
+    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    radius = reseed.radius * torch.rand(reseed.candidates, 1, generator=generator).to(points) ** (1 / 3)
+    candidates = centre + direction * radius  # (C, 3)
+    pixels, depth = cameras.project(candidates)  # (V, C, 2), (V, C)
+    grid = torch.stack([pixels[..., 0] / width * 2 - 1, pixels[..., 1] / height * 2 - 1], dim=-1)
+    ys = torch.arange(height, device=points.device, dtype=points.dtype).view(1, -1, 1) + 0.5
+    xs = torch.arange(width, device=points.device, dtype=points.dtype).view(1, 1, -1) + 0.5
+    clear = (4 * raster.sigma(height)) ** 2
+    state = optimizer.state.get(points, {})
+    for i in useless:
+        score = F.grid_sample(demand, grid[:, None], align_corners=False)[:, 0, 0]  # (V, C)
+        score = torch.where(depth > cameras.settings.near, score, torch.zeros_like(score))
+        # A product over the views: a 3D point must be wanted by every view, not by three views a
+        # lot (the poles, which all the side views see, would win a plain sum).
+        best = int(torch.log(score + reseed.floor).sum(0).argmax())
+        steps = torch.randn(3, 3, generator=generator).to(points)
+        steps = steps / steps.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        lengths = init.min_distance + (init.max_displacement - init.min_distance) * torch.rand(
+            3, 1, generator=generator
+        ).to(points)
+        points[i] = torch.cat([candidates[best][None], candidates[best] + (steps * lengths).cumsum(0)])
+        for key in ("exp_avg", "exp_avg_sq"):
+            if key in state:
+                state[key][i] = 0
+        # That demand is answered now: clear it around the chosen point's projections.
+        u, v = pixels[:, best, 0].view(-1, 1, 1), pixels[:, best, 1].view(-1, 1, 1)
+        demand = demand * (((ys - v) ** 2 + (xs - u) ** 2) >= clear)[:, None].to(demand)
+    return useless

@@ -1,0 +1,134 @@
+"""Settings and requests are declared once (core/settings.py): the panel, the operators and the
+batch take their defaults, descriptions and bounds from the dataclasses, and the module imports
+nothing but the standard library, so Blender's own Python can build requests."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+from core.config import from_dict, to_dict
+from core.errors import Doodle4DError
+from core.settings import (
+    OPTIONS,
+    AnimateRequest,
+    GenerateRequest,
+    Schedule,
+    Stage2Settings,
+    build_requests,
+    default_of,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "doodle4d_addon"))
+import batch  # noqa: E402  (doodle4d_addon/batch.py)
+
+KEYWORDS = {  # the operators' keyword arguments for each option: operator → property
+    "strokes": {"generate": "strokes"},
+    "iterations": {"generate": "iterations"},
+    "motion_iterations": {"animate": "iterations"},
+    "frames": {"animate": "frames"},
+    "seed": {"generate": "seed", "animate": "seed"},
+    "guidance_scale": {"generate": "guidance_scale"},
+    "image_model": {"generate": "image_model"},
+    "video_model": {"animate": "video_model"},
+    "size": {"generate": "size"},
+    "sds_resolution": {"generate": "sds_resolution"},
+    "motion_size": {"animate": "size"},
+    "device": {"generate": "device", "animate": "device"},
+}
+
+
+def test_the_settings_module_imports_only_the_standard_library():
+    code = (
+        "import sys; import core.settings, core.config, core.files, core.models; "
+        "bad = {'torch', 'numpy', 'diffusers', 'transformers', 'bpy'} & set(sys.modules); "
+        "sys.exit(f'imported {sorted(bad)}' if bad else 0)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr or result.stdout
+
+
+def test_the_batch_takes_every_default_from_the_dataclasses():
+    args = batch.parse_args(["--prompt", "a horse"])
+    help_text = " ".join(subprocess.run(
+        [sys.executable, str(ROOT / "doodle4d_addon" / "batch.py"), "--help"], capture_output=True, text=True
+    ).stdout.split())  # fmt: skip
+    for option in OPTIONS:
+        assert getattr(args, option.name) == option.default, option.name
+        assert option.cli in help_text, option.cli
+        if not isinstance(option.default, bool):
+            assert f"(default: {option.default})" in help_text.replace("- ", "-"), option.name
+
+
+def test_the_paper_defaults_are_declared_once():
+    """The values the README and the paper give, read from the one place they live."""
+    assert default_of("generate.stage1.init.num_strokes") == 16
+    assert default_of("generate.stage1.iterations") == 4000
+    assert default_of("generate.image.guidance_scale") == 7.5
+    assert default_of("animate.video.guidance_scale") == 30.0
+    assert default_of("animate.stage2.iterations") == 1000
+    assert default_of("generate.image.t_max") == Schedule(0.8, 0.6)
+
+
+def test_requests_from_options_equal_the_dataclass_defaults():
+    generate, animate = build_requests({})
+    assert generate == GenerateRequest() and animate == AnimateRequest()
+    values = {"strokes": 8, "size": 128, "frames": 4, "seed": 3, "precision": "bf16"}
+    generate, animate = build_requests(values, prompt="a cat", motion_prompt="a cat jumping")
+    assert generate.stage1.init.num_strokes == 8
+    assert (generate.stage1.camera.width, generate.stage1.camera.height) == (128, 128)
+    assert animate.stage2.num_frames == 4 and generate.seed == animate.seed == 3
+    assert generate.precision == animate.precision == "bf16" and animate.motion_prompt == "a cat jumping"
+    with pytest.raises(Doodle4DError, match="Unknown option 'strokez'"):
+        build_requests({"strokez": 3})
+    with pytest.raises(Doodle4DError, match="at least 2 frames"):
+        build_requests({"frames": 1})
+
+
+def test_requests_round_trip_through_json():
+    generate, animate = build_requests({"strokes": 5}, prompt="a horse", motion_prompt="galloping")
+    for request in (generate, animate):
+        text = json.dumps(to_dict(request))
+        assert from_dict(type(request), json.loads(text)) == request
+    with pytest.raises(Doodle4DError, match="Unknown setting 'image_model'"):
+        from_dict(GenerateRequest, {"image_model": "x"})  # the old flat key: nested now
+
+
+@pytest.mark.parametrize(
+    "schedule, points",
+    [
+        (Schedule(0.8, 0.6), {0.0: 0.8, 0.5: 0.7, 1.0: 0.6}),
+        (Schedule(0.0, 1.0, start_at=0.5), {0.25: 0.0, 0.5: 0.0, 0.75: 0.5, 1.0: 1.0}),
+        (Schedule(0.0, 1.0, start_at=1.0), {0.5: 0.0, 1.0: 0.0}),
+        (Stage2Settings().alpha, {0.0: 0.0, 0.2: 1 - math.exp(-1.0), 1.0: 1 - math.exp(-5.0)}),
+    ],
+)
+def test_schedules_are_values(schedule: Schedule, points: dict[float, float]):
+    for fraction, value in points.items():
+        assert abs(schedule(fraction) - value) < 1e-9, (fraction, schedule(fraction), value)
+    assert asdict(from_dict(Schedule, to_dict(schedule))) == asdict(schedule)
+
+
+@pytest.mark.blender
+def test_the_panel_and_operators_take_every_default_from_the_dataclasses(tmp_path, blender_python):
+    import build
+    from tests.conftest import run_blender_script
+
+    expected = {}
+    for option in OPTIONS:
+        want = {"default": option.default, "doc": option.doc, "keywords": KEYWORDS.get(option.name, {})}
+        want.update({key: option.meta[key] for key in ("min", "soft_max") if key in option.meta})
+        expected[option.name] = want
+    archive = build.build(tmp_path / "dist")
+    env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin"}
+    run_blender_script(
+        blender_python, ROOT / "tests" / "blender_scripts" / "settings_defaults.py", archive,
+        json.dumps(expected), env=env, timeout=300,
+    )  # fmt: skip
