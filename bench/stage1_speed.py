@@ -3,31 +3,29 @@
     python bench/stage1_speed.py                         # the tests' tiny SD, built on the fly
     python bench/stage1_speed.py --model PATH_OR_ID      # any SD model the guidance loads
 
-The iteration is the one ``core.stage1.run_stage1`` runs (same calls, same order), timed piece by
-piece, with the backward split at the images: "own code" is the rasterizer forward and backward,
-the geometric loss and the Adam step; the networks are the VAE encoder (forward and backward) and
-the UNet. Prints one JSON line.
+The iterations are ``core.stage1.run_stage1``'s own (the 4 views, the top view turned off so every
+iteration renders the same 4), timed piece by piece through its ``hook`` by ``bench/laps.py``,
+with the backward split at the images: "own code" is the rasterizer forward and backward and the
+Adam step; the networks are the VAE encoder (forward and backward) and the UNet. The small
+geometric loss falls in ``vae_backward`` (autograd takes its branch first). The first
+``--warmup`` iterations are left out. Prints one JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from core.cameras import CameraSettings, canonical_cameras  # noqa: E402
-from core.guidance.sd import SDSettings, StableDiffusionGuidance  # noqa: E402
-from core.initialization import InitSettings, random_strokes  # noqa: E402
-from core.raster import RasterSettings, render  # noqa: E402
-from core.stage1 import geometric_loss  # noqa: E402
+from bench.laps import medians, own_seconds, time_stage1  # noqa: E402
+from core.guidance.sd import StableDiffusionGuidance  # noqa: E402
+from core.settings import CameraSettings, SDSettings, Stage1Settings  # noqa: E402
 
 # The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
 # bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but
@@ -68,43 +66,14 @@ def main() -> None:
 
 def measure(guidance: StableDiffusionGuidance, args: argparse.Namespace) -> dict:
     device = guidance.device
-    camera = CameraSettings(width=args.render_size, height=args.render_size)
-    cameras = canonical_cameras(["front", "left", "right", "back"], camera).to(device)
-    points = random_strokes(InitSettings(), 0).to(device).requires_grad_()
-    optimizer = torch.optim.Adam([points], lr=1.5e-3)
-    generator = torch.Generator().manual_seed(0)
-    names = ("render", "encode", "unet", "vae_backward", "render_backward", "step", "total")
-    parts: dict[str, list[float]] = {k: [] for k in names}
-
-    def tick() -> float:
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        return time.perf_counter()
-
-    total = args.warmup + args.iterations
-    for i in range(total):
-        t0 = tick()
-        images = render(points, cameras, RasterSettings()).rgb()
-        t1 = tick()
-        latents = guidance.encode_images(images)
-        t2 = tick()
-        t, noise = guidance.draw(latents.shape, i, total, generator)
-        sds = guidance.sds_loss(latents, t, noise, cameras.names)
-        t3 = tick()
-        optimizer.zero_grad(set_to_none=True)
-        (image_grad,) = torch.autograd.grad(sds, images)  # through the VAE encoder
-        t4 = tick()
-        images.backward(image_grad)  # through the rasterizer to the control points
-        (0.1 * geometric_loss(points)).backward()
-        t5 = tick()
-        optimizer.step()
-        t6 = tick()
-        if i >= args.warmup:
-            spans = (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t6 - t0)
-            for key, value in zip(parts, spans, strict=True):
-                parts[key].append(value)
-    median = {k: statistics.median(v) for k, v in parts.items()}
-    own = median["render"] + median["render_backward"] + median["step"]
+    settings = Stage1Settings(
+        iterations=args.warmup + args.iterations,
+        top_view_probability=0.0,
+        camera=CameraSettings(width=args.render_size, height=args.render_size),
+    )
+    runs = time_stage1(guidance, settings, device=device)
+    median = medians(runs[args.warmup :])
+    own = own_seconds(median)  # render, render_backward, step
     return {
         "bench": "stage1_speed",
         "device": str(device),

@@ -3,9 +3,12 @@
     python bench/stage2_speed.py                      # the tests' tiny text-to-video model
     python bench/stage2_speed.py --model PATH_OR_ID   # any ModelScope-layout model
 
-The time per iteration is the median gap between consecutive progress events of a real run (the
-first ``--warmup`` iterations left out). Peak memory: CUDA max allocated, or on CPU the growth of
-the process's peak resident set over the run. Prints one JSON line.
+The time per iteration is the median of a real run's iterations (the first ``--warmup`` left out),
+each timed through ``run_stage2``'s ``hook`` by ``bench/laps.py`` and split into motion, render,
+encode, unet, vae_backward, render_backward, motion_backward and step as ``bench/stage_speed.py``
+splits it ("own code": motion, render, the two backwards through them, and Adam). Peak memory:
+CUDA max allocated, or on CPU the growth of the process's peak resident set over the run. Prints
+one JSON line.
 """
 
 from __future__ import annotations
@@ -13,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import statistics
 import sys
 import tempfile
 import time
@@ -23,10 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from core.cameras import CameraSettings  # noqa: E402
-from core.guidance.video import VideoSDSettings, VideoSDSGuidance  # noqa: E402
-from core.initialization import InitSettings, random_strokes  # noqa: E402
-from core.stage2 import Stage2Settings, run_stage2  # noqa: E402
+from bench.laps import medians, own_seconds, time_stage2  # noqa: E402
+from core.guidance.video import VideoSDSGuidance  # noqa: E402
+from core.initialization import random_strokes  # noqa: E402
+from core.settings import CameraSettings, InitSettings, Stage2Settings, VideoSDSettings  # noqa: E402
 
 # The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
 # bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but
@@ -52,9 +54,9 @@ def main() -> None:
             model = str(save_tiny_t2v(Path(tmp) / "tiny"))
         size = args.size or (256 if args.model else 64)
         guidance = VideoSDSGuidance(
-            VideoSDSettings(
-                model=model, resolution=size, device=args.device, num_frames=args.frames,
-                batch_views=not args.sequential_views, **({} if args.model else PLAIN),
+            VideoSDSettings(  # the frames' own size and count: Stage2Settings' camera and num_frames
+                model=model, device=args.device, batch_views=not args.sequential_views,
+                **({} if args.model else PLAIN),
             ),
             "a horse galloping",
         )  # fmt: skip
@@ -65,20 +67,18 @@ def main() -> None:
             camera=CameraSettings(width=size, height=size),
         )
         static = random_strokes(InitSettings(), 0).numpy() * 2.5  # a sketch-sized spread
-        stamps: list[float] = []
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         start = time.perf_counter()
-        run_stage2(
-            guidance, static, settings, device=device, progress=lambda e: stamps.append(time.perf_counter())
-        )
+        runs = time_stage2(guidance, static, settings, device=device)
         wall = time.perf_counter() - start
         if device.type == "cuda":
             peak_mb = torch.cuda.max_memory_allocated(device) / 2**20
         else:
             peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
-    gaps = [b - a for a, b in zip(stamps[args.warmup :], stamps[args.warmup + 1 :], strict=False)]
+    median = medians(runs[args.warmup :])
+    own = own_seconds(median)
     print(
         json.dumps(
             {
@@ -89,9 +89,11 @@ def main() -> None:
                 "frames": args.frames,
                 "size": size,
                 "views_batched": not args.sequential_views,
-                "seconds_per_iteration": round(statistics.median(gaps), 4),
+                "seconds_per_iteration": round(median["total"], 4),
                 "run_wall_s": round(wall, 2),
                 "peak_memory_mb": round(peak_mb, 1),
+                **{f"{k}_s": round(v, 5) for k, v in median.items()},
+                "own_code_share": round(own / median["total"], 3),
             }
         )
     )

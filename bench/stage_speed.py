@@ -9,18 +9,24 @@
 The networks are the real architectures (``bench/real_configs.py``: SD 2.1-base UNet, the SD VAE,
 the OpenCLIP ViT-H text encoder, ModelScope's UNet3D) with RANDOM weights: no download is needed,
 and compute and memory depend on the shapes only. They are handed to the project's own guidance
-(``StableDiffusionGuidance`` / ``VideoSDSGuidance`` through ``components=``), and each iteration
-makes the calls ``core.stage1.run_stage1`` / ``core.stage2.run_stage2`` make, in their order, timed
-piece by piece as ``bench/stage1_speed.py`` does:
+(``StableDiffusionGuidance`` / ``VideoSDSGuidance`` through ``components=``), and the iterations
+are the product's own: ``core.stage1.run_stage1`` (the 4 views, the top view turned off so every
+iteration renders the same 4) and ``core.stage2.run_stage2`` (front and side, the motion
+schedules held where a 1000-step run is at 3/4: global and local motion both on), timed through
+their ``hook`` by ``bench/laps.py``, which says where each piece begins and ends:
 
     motion          Stage II: the motion field's displacements (MotionField.displacement)
     render          the rasterizer forward (core.raster.render)
     encode          the VAE encoder forward (encode_images / encode_frames)
-    unet            timestep/noise draw + the CFG UNet call(s) (sds_loss, no gradients)
-    vae_backward    the SDS gradient back through the VAE encoder to the images
-    render_backward the images' gradient back through the rasterizer (+ geometric loss, Stage I)
-    motion_backward Stage II: back through the motion field (+ the smoothness loss)
+    unet            timestep/noise draw + the CFG UNet call(s) (no gradients)
+    vae_backward    the SDS gradient back through the VAE encoder to the images (+ the small
+                    geometric / smoothness loss, which autograd takes first)
+    render_backward the images' gradient back through the rasterizer
+    motion_backward Stage II: back through the motion field
     step            Adam
+
+``--sequential-views``: Stage II's ``VideoSDSettings.batch_views`` off; in Stage I (whose guidance
+always batches the views) the guidance's UNet call is made once per view, the same loss.
 
 "own code" is motion + render + render_backward + motion_backward + step; the networks are the
 rest. Peak memory: on CUDA ``torch.cuda.max_memory_allocated`` over the iterations; on CPU the
@@ -37,7 +43,6 @@ import argparse
 import json
 import os
 import resource
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -53,19 +58,24 @@ from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0
 from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer  # noqa: E402
 
 from bench import real_configs as rc  # noqa: E402
-from core.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras  # noqa: E402
+from bench.laps import medians, own_seconds, time_stage1, time_stage2  # noqa: E402
 from core.devices import auto_on_cpu  # noqa: E402
-from core.guidance.sd import SDComponents, SDSettings, StableDiffusionGuidance  # noqa: E402
-from core.guidance.video import VideoSDComponents, VideoSDSettings, VideoSDSGuidance  # noqa: E402
-from core.initialization import InitSettings, random_strokes  # noqa: E402
-from core.raster import RasterSettings, render  # noqa: E402
-from core.stage1 import geometric_loss  # noqa: E402
-from core.stage2 import MotionField, Stage2Settings, alpha_schedule, local_schedule, smoothness_loss  # noqa: E402
+from core.guidance.sd import SDComponents, StableDiffusionGuidance  # noqa: E402
+from core.guidance.video import VideoSDComponents, VideoSDSGuidance  # noqa: E402
+from core.initialization import random_strokes  # noqa: E402
+from core.settings import (  # noqa: E402
+    CameraSettings,
+    InitSettings,
+    Schedule,
+    SDSettings,
+    Stage1Settings,
+    Stage2Settings,
+    VideoSDSettings,
+)
 
 DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 STAGE1_VIEWS = ["front", "left", "right", "back"]
 PROGRESS = ["build"]  # the last finished piece, for the memory watch's abort message
-OWN = ("motion", "render", "render_backward", "motion_backward", "step")
 
 
 # ---------------------------------------------------------------- memory
@@ -161,12 +171,8 @@ def build_guidance(args: argparse.Namespace, folder: Path):
     if args.stage == 1:
         settings = SDSettings(model="random SD 2.1-base", resolution=args.size, **common)
         guidance = StableDiffusionGuidance(settings, "a horse", components=components)
-        guidance.view_embeddings(STAGE1_VIEWS)  # cached once, as in a real run's first step
-    else:
-        settings = VideoSDSettings(
-            model="random ModelScope", resolution=args.size, num_frames=args.frames,
-            batch_views=not args.sequential_views, **common,
-        )  # fmt: skip
+    else:  # the frames' own size (render = SDS size) and count (Stage2Settings.num_frames)
+        settings = VideoSDSettings(model="random ModelScope", batch_views=not args.sequential_views, **common)
         guidance = VideoSDSGuidance(settings, "a horse galloping", components=components)
     components.text_encoder = None  # the guidance released its own reference once prompts were encoded
     if args.compile:
@@ -174,113 +180,54 @@ def build_guidance(args: argparse.Namespace, folder: Path):
     return guidance
 
 
-# ---------------------------------------------------------------- iterations
+# ---------------------------------------------------------------- the stages' own runs
+
+# Stage II's schedules held where a 1000-step run is at 3/4 (global and local motion both on), as
+# this bench always timed it: a run of a few iterations would otherwise start with α ≈ 0 and the
+# local part off.
+HELD_AT = 0.75
 
 
-class Clock:
-    def __init__(self, device: torch.device) -> None:
-        self.device = device
-        self.last = self.now()
-        self.spans: dict[str, float] = {}
-
-    def now(self) -> float:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        return time.perf_counter()
-
-    def lap(self, name: str) -> None:
-        now = self.now()
-        self.spans[name] = self.spans.get(name, 0.0) + now - self.last
-        self.last = now
-        PROGRESS.append(name)
+def held(schedule: Schedule, fraction: float = HELD_AT) -> Schedule:
+    value = schedule(fraction)
+    return Schedule(value, value)
 
 
-def stage1_iteration(guidance: StableDiffusionGuidance, state: dict, i: int, total: int, args) -> dict:
-    """One ``run_stage1`` iteration (4 views, no top view), split at the images as stage1_speed does."""
-    points, optimizer = state["points"], state["optimizer"]
-    cameras, generator = state["cameras"], state["gen"]
-    clock = Clock(guidance.device)
-    images = render(points, cameras, RasterSettings()).rgb()  # (V, 3, H, W)
-    clock.lap("render")
-    latents = guidance.encode_images(images)  # (V, 4, h, w)
-    clock.lap("encode")
-    t, noise = guidance.draw(latents.shape, i, total, generator)
-    if args.sequential_views:  # one view (batch 2) per UNet call; the same loss, summed
-        n = latents.shape[0]
-        sds = sum(
-            guidance.sds_loss(latents[v : v + 1], t[v : v + 1], noise[v : v + 1], cameras.names[v : v + 1])
-            for v in range(n)
-        ) / n
-    else:
-        sds = guidance.sds_loss(latents, t, noise, cameras.names)
-    clock.lap("unet")
-    optimizer.zero_grad(set_to_none=True)
-    (image_grad,) = torch.autograd.grad(sds, images)  # through the VAE encoder
-    clock.lap("vae_backward")
-    images.backward(image_grad)  # through the rasterizer to the control points
-    (0.1 * geometric_loss(points)).backward()
-    clock.lap("render_backward")
-    optimizer.step()
-    clock.lap("step")
-    return clock.spans
+def one_view_at_a_time(guidance: StableDiffusionGuidance) -> None:
+    """--sequential-views in Stage I: the guidance's CFG UNet call made once per view (batch 2)
+    instead of once for all views (batch 2V); the same ε̂_cfg, so the same loss and gradient."""
+    predict = guidance.predict_noise
+
+    def per_view(x_t: torch.Tensor, t: torch.Tensor, views) -> torch.Tensor:
+        return torch.cat([predict(x_t[v : v + 1], t[v : v + 1], views[v : v + 1]) for v in range(len(t))])
+
+    guidance.predict_noise = per_view
 
 
-def stage1_state(args, device: torch.device) -> dict:
-    cameras = canonical_cameras(STAGE1_VIEWS, CameraSettings(width=args.size, height=args.size)).to(device)
-    points = random_strokes(InitSettings(), 0).to(device).requires_grad_()
-    return {
-        "points": points,
-        "optimizer": torch.optim.Adam([points], lr=1.5e-3),
-        "cameras": cameras,
-        "gen": torch.Generator().manual_seed(0),
-    }
+def time_run(guidance, args: argparse.Namespace, total: int) -> list[dict[str, float]]:
+    """``total`` iterations of ``run_stage1`` (4 views, the top view off so every iteration renders
+    the same 4) or ``run_stage2`` (2 views, schedules held at 3/4), timed by ``bench/laps.py``."""
+    device = guidance.device
+    camera = CameraSettings(width=args.size, height=args.size)
 
+    def report(done: int, spans: dict[str, float]) -> None:
+        print(f"iteration {done}/{total}: {spans['total']:.1f} s", file=sys.stderr, flush=True)
 
-def stage2_state(args, device: torch.device) -> dict:
+    options = dict(device=device, on_lap=PROGRESS.append, on_iteration=report)
+    if args.stage == 1:
+        if args.sequential_views:
+            one_view_at_a_time(guidance)
+        settings = Stage1Settings(
+            iterations=total, views=tuple(STAGE1_VIEWS), top_view_probability=0.0, camera=camera
+        )
+        return time_stage1(guidance, settings, **options)
+    defaults = Stage2Settings()
     settings = Stage2Settings(
-        iterations=1000, num_frames=args.frames, camera=CameraSettings(width=args.size, height=args.size)
-    )
-    static = (random_strokes(InitSettings(), 0) * 2.5).to(device)  # a sketch-sized spread, as stage2_speed
-    field = MotionField(static, settings).to(device)
-    return {
-        "settings": settings,
-        "static": static,
-        "field": field,
-        "optimizer": torch.optim.Adam(field.parameters(), lr=settings.lr),
-        "cameras": canonical_cameras(MOTION_VIEWS, settings.camera).to(device),
-        "gen": torch.Generator().manual_seed(0),
-    }
-
-
-def stage2_iteration(guidance: VideoSDSGuidance, state: dict, i: int, total: int, args) -> dict:
-    """One ``run_stage2`` iteration, at 3/4 of a 1000-step run (global and local motion both on)."""
-    settings, field, optimizer = state["settings"], state["field"], state["optimizer"]
-    k, s, run_step = settings.num_frames, settings.camera, 750 + i
-    clock = Clock(guidance.device)
-    displacement = field.displacement(
-        k, alpha_schedule(run_step, 1000, settings.beta), local_schedule(run_step, 1000, settings.local_start)
-    )  # (K, N, 4, 3)
-    frames = state["static"] + displacement
-    clock.lap("motion")
-    images = render(frames, state["cameras"], settings.raster).rgb()  # (2·K, 3, H, W), view-major
-    videos = images.view(len(MOTION_VIEWS), k, 3, s.height, s.width)
-    clock.lap("render")
-    latents = guidance.encode_frames(videos)  # (V, 4, K, h, w)
-    clock.lap("encode")
-    t, noise = guidance.draw(latents.shape, state["gen"])
-    sds = guidance.sds_loss(latents, t, noise)
-    clock.lap("unet")
-    optimizer.zero_grad(set_to_none=True)
-    (video_grad,) = torch.autograd.grad(sds, videos)  # through the VAE encoder
-    clock.lap("vae_backward")
-    (frames_grad,) = torch.autograd.grad(videos, frames, video_grad)  # through the rasterizer
-    clock.lap("render_backward")
-    smooth = settings.lambda_smooth * smoothness_loss(displacement, settings.loop)
-    torch.autograd.backward([displacement, smooth], [frames_grad, None])  # through the motion field
-    clock.lap("motion_backward")
-    optimizer.step()
-    clock.lap("step")
-    return clock.spans
+        iterations=total, num_frames=args.frames, camera=camera,
+        alpha=held(defaults.alpha), local_ramp=held(defaults.local_ramp),
+    )  # fmt: skip
+    sketch = (random_strokes(InitSettings(), 0) * 2.5).numpy()  # a sketch-sized spread, as stage2_speed
+    return time_stage2(guidance, sketch, settings, **options)
 
 
 # ---------------------------------------------------------------- one run
@@ -316,8 +263,6 @@ def run_once(args: argparse.Namespace) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         guidance = build_guidance(args, Path(tmp))
     build_s = time.perf_counter() - start
-    state = stage1_state(args, device) if args.stage == 1 else stage2_state(args, device)
-    iteration = stage1_iteration if args.stage == 1 else stage2_iteration
     model_mb = rss_mb() if device.type == "cpu" else torch.cuda.memory_allocated(device) / 2**20
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
@@ -325,17 +270,10 @@ def run_once(args: argparse.Namespace) -> dict:
     maxrss_before = maxrss_mb()
     warmup = args.warmup if args.warmup >= 0 else (1 if device.type == "cuda" or args.compile else 0)
     total = warmup + args.iterations
-    runs: list[dict] = []
-    for i in range(total):
-        spans = iteration(guidance, state, i, total, args)
-        spans["total"] = sum(spans.values())
-        runs.append(spans)
-        print(f"iteration {i + 1}/{total}: {spans['total']:.1f} s", file=sys.stderr, flush=True)
+    runs = time_run(guidance, args, total)
     watch.stop()
-    measured = runs[warmup:]
-    names = list(measured[0])
-    median = {k: statistics.median(r[k] for r in measured) for k in names}
-    own = sum(median.get(k, 0.0) for k in OWN)
+    median = medians(runs[warmup:])
+    own = own_seconds(median)
     if device.type == "cuda":
         peak = {"peak_memory_mb": round(torch.cuda.max_memory_allocated(device) / 2**20, 1)}
     else:

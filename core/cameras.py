@@ -78,13 +78,9 @@ class Cameras:
         return int(self.eye.shape[0])
 
     def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> Cameras:
-        return Cameras(
-            self.eye.to(device, dtype), self.rotation.to(device, dtype), self.settings, self.names
-        )
+        return Cameras(self.eye.to(device, dtype), self.rotation.to(device, dtype), self.settings, self.names)
 
-    def project(
-        self, points: torch.Tensor, per_view: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def project(self, points: torch.Tensor, per_view: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """World points to pixels.
 
         ``points``: (..., 3) shared by all views, or (V, ..., 3) with ``per_view``.
@@ -114,9 +110,7 @@ class Cameras:
         return torch.stack([u, vv], dim=-1), depth
 
 
-def look_at(
-    eye: Sequence[float], target: Sequence[float], up: Sequence[float]
-) -> torch.Tensor:
+def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float]) -> torch.Tensor:
     """(3, 3) rotation whose rows are the camera's right, up and forward axes."""
     eye_t = torch.tensor(eye, dtype=torch.float64)
     forward = torch.tensor(target, dtype=torch.float64) - eye_t
@@ -129,16 +123,12 @@ def look_at(
     return torch.stack([right, true_up, forward])
 
 
-def canonical_cameras(
-    views: Sequence[str], settings: CameraSettings | None = None
-) -> Cameras:
+def canonical_cameras(views: Sequence[str], settings: CameraSettings | None = None) -> Cameras:
     """Cameras for the named canonical views ("front", "right", "back", "left", "top")."""
     settings = settings or CameraSettings()
     unknown = [name for name in views if name not in _VIEWS]
     if unknown:
-        raise Doodle4DError(
-            f"Unknown view {unknown[0]!r}; the views are {', '.join(VIEW_NAMES)}."
-        )
+        raise Doodle4DError(f"Unknown view {unknown[0]!r}; the views are {', '.join(VIEW_NAMES)}.")
     target = torch.tensor(settings.target, dtype=torch.float64)
     eyes, rotations = [], []
     for name in views:
@@ -146,6 +136,4 @@ def canonical_cameras(
         eye = target + settings.distance * torch.tensor(direction, dtype=torch.float64)
         eyes.append(eye)
         rotations.append(look_at(eye.tolist(), settings.target, up))
-    return Cameras(
-        torch.stack(eyes).float(), torch.stack(rotations).float(), settings, list(views)
-    )
+    return Cameras(torch.stack(eyes).float(), torch.stack(rotations).float(), settings, list(views))

@@ -81,8 +81,7 @@ class SketchDocument:
             raise Doodle4DError("This is not a 4-Doodle sketch: the JSON top level is not an object.")
         if data.get("format") != FORMAT:
             raise Doodle4DError(
-                f"This is not a 4-Doodle sketch: its format is {data.get('format')!r}, "
-                f"expected {FORMAT!r}."
+                f"This is not a 4-Doodle sketch: its format is {data.get('format')!r}, expected {FORMAT!r}."
             )
         version = data.get("version")
         if not isinstance(version, int) or isinstance(version, bool):
@@ -147,9 +146,7 @@ def _as_array(value: Any, name: str) -> np.ndarray:
     try:
         return np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise Doodle4DError(
-            f"The sketch's {name!r} is not a regular array of numbers ({exc})."
-        ) from exc
+        raise Doodle4DError(f"The sketch's {name!r} is not a regular array of numbers ({exc}).") from exc
 
 
 def _check_points(value: Any, ndim: int, name: str) -> np.ndarray:

@@ -144,12 +144,7 @@ WITH_MODELS = {
 STOCHASTIC = WITH_MODELS
 # Contract checks an implementation does not keep yet: (check, guidance) → why. Each is a strict
 # xfail, so the suite turns red the day the implementation is fixed and the entry must go.
-NO_SHAPE_CHECKS = "the weight-free guidances (core/guidance/targets.py) check neither layout nor view count"
-KNOWN_GAPS: dict[tuple[str, str], str] = {
-    (check, name): NO_SHAPE_CHECKS
-    for check in ("wrong layout", "view count")
-    for name in ("image-target", "video-target", "mesh", "combined-targets")
-}
+KNOWN_GAPS: dict[tuple[str, str], str] = {}  # (check, case) → why it is expected to fail, for now none
 # --- end of the factory table ---------------------------------------------------------------------
 
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import huggingface_hub.constants
 import pytest
 import torch
 
 from core.config import from_dict, to_dict
+from core.devices import default_dtype
 from core.errors import Doodle4DError
 from core.guidance.video import (
     VideoSDComponents,
@@ -218,6 +220,60 @@ def test_settings_are_json_with_the_modelscope_defaults():
         30.0,
         None,  # the frames' own size: Stage II's camera, not a copy of it
     )
+    assert (settings.t_min, settings.t_max, settings.batch_views) == (0.05, 0.95, True)
+
+
+
+
+@pytest.mark.models
+@pytest.mark.parametrize(
+    "fixture, prediction_type", [("tiny_t2v_eps", "epsilon"), ("tiny_t2v_v", "v_prediction")]
+)
+def test_loading_a_local_diffusers_folder(request, fixture: str, prediction_type: str):
+    from diffusers import DDPMScheduler
+
+    folder: Path = request.getfixturevalue(fixture)
+    assert json.loads((folder / "model_index.json").read_text())["_class_name"] == "TextToVideoSDPipeline"
+    c = load_video_components(str(folder), CPU, torch.float32)
+    assert isinstance(c.scheduler, DDPMScheduler)
+    assert c.scheduler.config.prediction_type == prediction_type
+    torch.testing.assert_close(c.scheduler.alphas_cumprod, scaled_linear_alphas_cumprod())
+    for module in (c.unet, c.vae, c.text_encoder):
+        assert not module.training
+        assert not any(p.requires_grad for p in module.parameters())
+
+
+@pytest.mark.models
+def test_settings_route_loads_the_folder_like_a_hub_id(tiny_t2v_eps: Path, eps_components: VideoSDComponents):
+    loaded = VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps), dtype="fp32"), PROMPT)
+    given = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
+    assert loaded.device == CPU and loaded.dtype == torch.float32
+    assert VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps)), PROMPT).dtype == default_dtype(CPU)
+    videos = random_videos()
+    losses = [
+        g(videos, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(13)).loss
+        for g in (loaded, given)
+    ]
+    assert losses[0].item() == losses[1].item()
+
+
+@pytest.mark.models
+def test_a_folder_of_bin_weights_loads_only_when_pickles_are_allowed(tmp_path: Path):
+    from tests.tiny_video_model import save_tiny_t2v
+
+    folder = save_tiny_t2v(tmp_path / "bin", safetensors=False)
+    assert not list(folder.glob("unet/*.safetensors")) and list(folder.glob("unet/*.bin"))
+    with pytest.raises(Doodle4DError, match=r"only pickle \(.bin\) weights for unet, vae.*allow_pickle"):
+        load_video_components(str(folder), CPU, torch.float32)
+    c = load_video_components(str(folder), CPU, torch.float32, allow_pickle=True)
+    assert c.scheduler.config.prediction_type == "epsilon"
+
+
+@pytest.fixture
+def offline(monkeypatch: pytest.MonkeyPatch) -> None:
+    # huggingface_hub reads HF_HUB_OFFLINE once, at import, into its constants module.
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
 
 
 def test_unknown_hub_id_offline_says_how_to_get_it(offline):

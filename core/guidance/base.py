@@ -46,3 +46,44 @@ class Guidance(Protocol):
         total: int,
         generator: torch.Generator | None = None,
     ) -> GuidanceOutput: ...
+
+
+def check_images(images: torch.Tensor, views: Sequence[str], video: bool = False) -> None:
+    """What every guidance checks first: (V, 3, H, W) images, or (V, K, 3, H, W) videos, and one
+    view name per image (a ``ValueError``: a caller's bug, not a user's)."""
+    layout, ndim, what = ("(V, K, 3, H, W)", 5, "videos") if video else ("(V, 3, H, W)", 4, "images")
+    if images.ndim != ndim or images.shape[ndim - 3] != 3:
+        raise ValueError(f"expected {what} of shape {layout}, got {tuple(images.shape)}")
+    if len(views) != images.shape[0]:
+        raise ValueError(f"got {images.shape[0]} {what} but {len(views)} view names")
+
+
+class GuidanceBase:
+    """What the implementations share: ``__call__`` checks the input against ``layout``
+    (``"image"``: (V, 3, H, W); ``"video"``: (V, K, 3, H, W); None: no check) and hands it to the
+    implementation's ``score``."""
+
+    layout: str | None = "image"
+
+    def __call__(
+        self,
+        images: torch.Tensor,
+        views: Sequence[str],
+        *,
+        step: int,
+        total: int,
+        generator: torch.Generator | None = None,
+    ) -> GuidanceOutput:
+        if self.layout is not None:
+            check_images(images, views, video=self.layout == "video")
+        return self.score(images, views, step, total, generator)
+
+    def score(
+        self,
+        images: torch.Tensor,
+        views: Sequence[str],
+        step: int,
+        total: int,
+        generator: torch.Generator | None,
+    ) -> GuidanceOutput:
+        raise NotImplementedError

@@ -7,25 +7,26 @@ from collections.abc import Sequence
 import torch
 
 from ..errors import Doodle4DError
-from .base import Guidance, GuidanceOutput
+from .base import Guidance, GuidanceBase, GuidanceOutput
 
 
-class CombinedGuidance:
+class CombinedGuidance(GuidanceBase):
     """Weighted sum of guidances; each term's own terms are kept, prefixed by its index."""
+
+    layout = None  # each part checks its own input
 
     def __init__(self, parts: Sequence[tuple[Guidance, float]]) -> None:
         if not parts:
             raise Doodle4DError("A combined guidance needs at least one guidance.")
         self.parts = list(parts)
 
-    def __call__(
+    def score(
         self,
         images: torch.Tensor,
         views: Sequence[str],
-        *,
         step: int,
         total: int,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | None,
     ) -> GuidanceOutput:
         loss = images.new_zeros(())
         terms: dict[str, float] = {}

@@ -38,7 +38,7 @@ from ..devices import auto_on_cpu, resolve_device, resolve_dtype, to_channels_la
 from ..errors import Doodle4DError
 from ..models import first_line, freeze, load_model, locate, use_safetensors
 from ..settings import DEFAULT_IMAGE_MODEL, SDSettings
-from .base import GuidanceOutput
+from .base import GuidanceBase, GuidanceOutput
 
 logger = logging.getLogger(__name__)
 
@@ -244,7 +244,7 @@ def encode_prompt(
     return text_encoder(tokens.input_ids.to(device), attention_mask=mask)[0]
 
 
-class FrozenPrior:
+class FrozenPrior(GuidanceBase):
     """What image and video SDS share: a frozen UNet, VAE and text encoder, the model's own noise
     schedule (ᾱ_t), and the VAE's memory knobs."""
 
@@ -451,20 +451,15 @@ class StableDiffusionGuidance(FrozenPrior):
         """L = 0.5 Σ (z - sg(z - g))² / V, whose gradient w.r.t. ``latents`` is exactly g / V."""
         return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise, views)[0])
 
-    def __call__(
+    def score(
         self,
         images: torch.Tensor,
         views: Sequence[str],
-        *,
         step: int,
         total: int,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | None,
     ) -> GuidanceOutput:
         """SDS loss of the (V, 3, H, W) views in [0, 1]; see the class docstring for its scale."""
-        if images.ndim != 4 or images.shape[1] != 3:
-            raise ValueError(f"expected images of shape (V, 3, H, W), got {tuple(images.shape)}")
-        if len(views) != images.shape[0]:
-            raise ValueError(f"got {images.shape[0]} images but {len(views)} view names")
         latents = self.encode_images(images)  # (V, 4, h, w)
         t, noise = self.draw(latents.shape, step, total, generator)
         loss = self.sds_loss(latents, t, noise, views)

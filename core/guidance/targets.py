@@ -14,10 +14,10 @@ import torch.nn.functional as F
 
 from ..errors import Doodle4DError
 from ..settings import Schedule
-from .base import GuidanceOutput
+from .base import GuidanceBase, GuidanceOutput
 
 
-class ImageTargetGuidance:
+class ImageTargetGuidance(GuidanceBase):
     """L = Σ_l mean((pool_l(I_v) − pool_l(T_v))²) over views v and pyramid levels l.
 
     ``targets``: view name → (H, W) or (3, H, W) image in [0, 1] (black strokes on white).
@@ -44,19 +44,18 @@ class ImageTargetGuidance:
         self.blur = blur or Schedule(0.2, 0.0)
         self.level_gain = level_gain
 
-    def __call__(
+    def score(
         self,
         images: torch.Tensor,
         views: Sequence[str],
-        *,
         step: int,
         total: int,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | None,
     ) -> GuidanceOutput:
         missing = [v for v in views if v not in self.targets]
         if missing:
             raise Doodle4DError(f"The image targets have no {missing[0]!r} view.")
-        rendered = images.mean(dim=1, keepdim=True) if images.ndim == 4 else images  # (V, 1, H, W)
+        rendered = images.mean(dim=1, keepdim=True)  # (V, 1, H, W)
         target = torch.stack([self.targets[v] for v in views]).to(rendered)  # (V, 1, H, W)
         if target.shape[-2:] != rendered.shape[-2:]:
             target = F.interpolate(target, size=rendered.shape[-2:], mode="area")
@@ -96,7 +95,6 @@ def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
     kx = torch.fft.rfft(torch.roll(F.pad(kernel, (0, size[1] - kernel.numel())), -radius))
     out = torch.fft.irfft2(spectrum * (ky[:, None] * kx[None, :]), s=size)
     return out[..., :h, :w]
-
 
 
 def _as_grey(image: torch.Tensor) -> torch.Tensor:

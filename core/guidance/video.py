@@ -142,6 +142,8 @@ class VideoSDSGuidance(FrozenPrior):
     drawn t as a fraction of ``num_train_timesteps``.
     """
 
+    layout = "video"
+
     def __init__(
         self, settings: VideoSDSettings, motion_prompt: str, *, components: VideoSDComponents | None = None
     ) -> None:
@@ -224,24 +226,19 @@ class VideoSDSGuidance(FrozenPrior):
         """L = 0.5 Σ (z - sg(z - g))² / V, whose gradient w.r.t. ``latents`` is exactly g / V."""
         return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise)[0])
 
-    def __call__(
+    def score(
         self,
         images: torch.Tensor,
         views: Sequence[str],
-        *,
         step: int,
         total: int,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | None,
     ) -> GuidanceOutput:
         """Video SDS loss of V videos (V, K, 3, H, W) in [0, 1]; see the class docstring for its scale.
 
         ``step`` and ``total`` are accepted for the ``Guidance`` interface; the timestep range
         does not decay.
         """
-        if images.ndim != 5 or images.shape[2] != 3:
-            raise ValueError(f"expected videos of shape (V, K, 3, H, W), got {tuple(images.shape)}")
-        if len(views) != images.shape[0]:
-            raise ValueError(f"got {images.shape[0]} videos but {len(views)} view names")
         if images.shape[1] < 2:
             raise Doodle4DError(
                 f"{images.shape[1]} frame(s) cannot show motion: use at least 2 (the paper uses 24)."

@@ -12,13 +12,15 @@ from collections.abc import Sequence
 import torch
 
 from ..errors import Doodle4DError
-from .base import GuidanceOutput
+from .base import GuidanceBase, GuidanceOutput
 from .targets import ImageTargetGuidance
 
 
-class VideoTargetGuidance:
+class VideoTargetGuidance(GuidanceBase):
     """``targets``: view name → (K, H, W) or (K, 3, H, W) video in [0, 1]. The loss is the
     image-target loss over all V·K frames, with the same coarse-to-fine schedule."""
+
+    layout = "video"
 
     def __init__(self, targets: dict[str, torch.Tensor], **image_target_options) -> None:
         if not targets:
@@ -30,14 +32,13 @@ class VideoTargetGuidance:
         self.num_frames = {view: len(video) for view, video in targets.items()}
         self.frames = ImageTargetGuidance(frames, **image_target_options)
 
-    def __call__(
+    def score(
         self,
         images: torch.Tensor,
         views: Sequence[str],
-        *,
         step: int,
         total: int,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | None,
     ) -> GuidanceOutput:
         v, k = images.shape[:2]  # (V, K, 3, H, W)
         for view in views:
