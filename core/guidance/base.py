@@ -13,6 +13,10 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
+Images = torch.Tensor  # (V, 3, H, W), or (V, K, 3, H, W) for video
+Views = Sequence[str]
+RNG = torch.Generator | None
+
 
 @dataclass
 class GuidanceOutput:
@@ -79,11 +83,6 @@ class GuidanceBase:
         return self.score(images, views, step, total, generator)
 
     def score(
-        self,
-        images: torch.Tensor,
-        views: Sequence[str],
-        step: int,
-        total: int,
-        generator: torch.Generator | None,
+        self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
     ) -> GuidanceOutput:
         raise NotImplementedError

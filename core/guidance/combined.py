@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 
 from ..errors import Doodle4DError
-from .base import Guidance, GuidanceBase, GuidanceOutput
+from .base import RNG, Guidance, GuidanceBase, GuidanceOutput, Views
 
 
 class CombinedGuidance(GuidanceBase):
@@ -21,12 +21,7 @@ class CombinedGuidance(GuidanceBase):
         self.parts = list(parts)
 
     def score(
-        self,
-        images: torch.Tensor,
-        views: Sequence[str],
-        step: int,
-        total: int,
-        generator: torch.Generator | None,
+        self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
     ) -> GuidanceOutput:
         loss = images.new_zeros(())
         terms: dict[str, float] = {}

@@ -38,7 +38,7 @@ from ..devices import auto_on_cpu, resolve_device, resolve_dtype, to_channels_la
 from ..errors import Doodle4DError
 from ..models import first_line, freeze, load_model, locate, use_safetensors
 from ..settings import DEFAULT_IMAGE_MODEL, SDSettings
-from .base import GuidanceBase, GuidanceOutput
+from .base import RNG, GuidanceBase, GuidanceOutput, Views
 
 logger = logging.getLogger(__name__)
 
@@ -452,12 +452,7 @@ class StableDiffusionGuidance(FrozenPrior):
         return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise, views)[0])
 
     def score(
-        self,
-        images: torch.Tensor,
-        views: Sequence[str],
-        step: int,
-        total: int,
-        generator: torch.Generator | None,
+        self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
     ) -> GuidanceOutput:
         """SDS loss of the (V, 3, H, W) views in [0, 1]; see the class docstring for its scale."""
         latents = self.encode_images(images)  # (V, 4, h, w)

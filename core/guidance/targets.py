@@ -7,14 +7,12 @@ give a stroke far from its target a gradient to follow; the full-resolution leve
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
 import torch.nn.functional as F
 
 from ..errors import Doodle4DError
 from ..settings import Schedule
-from .base import GuidanceBase, GuidanceOutput
+from .base import RNG, GuidanceBase, GuidanceOutput, Views
 
 
 class ImageTargetGuidance(GuidanceBase):
@@ -45,12 +43,7 @@ class ImageTargetGuidance(GuidanceBase):
         self.level_gain = level_gain
 
     def score(
-        self,
-        images: torch.Tensor,
-        views: Sequence[str],
-        step: int,
-        total: int,
-        generator: torch.Generator | None,
+        self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
     ) -> GuidanceOutput:
         missing = [v for v in views if v not in self.targets]
         if missing:

@@ -25,7 +25,6 @@ through the VAE encoder to the frames and on to the motion field. The UNet is ne
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -36,7 +35,7 @@ from ..devices import resolve_device, resolve_dtype
 from ..errors import Doodle4DError
 from ..models import freeze, load_model, locate, pickled_only, use_safetensors
 from ..settings import DEFAULT_VIDEO_MODEL, VideoSDSettings
-from .base import GuidanceOutput
+from .base import RNG, GuidanceOutput, Views
 from .sd import MODEL_PARTS, FrozenPrior, detached_target_loss, load_common_parts
 
 WHAT = "text-to-video"
@@ -227,12 +226,7 @@ class VideoSDSGuidance(FrozenPrior):
         return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise)[0])
 
     def score(
-        self,
-        images: torch.Tensor,
-        views: Sequence[str],
-        step: int,
-        total: int,
-        generator: torch.Generator | None,
+        self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
     ) -> GuidanceOutput:
         """Video SDS loss of V videos (V, K, 3, H, W) in [0, 1]; see the class docstring for its scale.
 

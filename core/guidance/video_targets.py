@@ -7,12 +7,10 @@ recovers the 3D motion, with no model involved.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
 
 from ..errors import Doodle4DError
-from .base import GuidanceBase, GuidanceOutput
+from .base import RNG, GuidanceBase, GuidanceOutput, Views
 from .targets import ImageTargetGuidance
 
 
@@ -33,12 +31,7 @@ class VideoTargetGuidance(GuidanceBase):
         self.frames = ImageTargetGuidance(frames, **image_target_options)
 
     def score(
-        self,
-        images: torch.Tensor,
-        views: Sequence[str],
-        step: int,
-        total: int,
-        generator: torch.Generator | None,
+        self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
     ) -> GuidanceOutput:
         v, k = images.shape[:2]  # (V, K, 3, H, W)
         for view in views:
