@@ -471,11 +471,3 @@ def build_requests(
     requests["generate"].stage1.validate()
     requests["animate"].stage2.validate()
     return requests["generate"], requests["animate"]
-
-
-def request_settings(settings: Mapping[str, Any] | None, cls: type) -> dict[str, Any]:
-    """The part of a document's ``settings`` that is ``cls``'s request: a document stores its
-    request's fields beside what the run resolved (``model_dtype``) and, for Stage II, under
-    ``"motion"``; those extras are dropped here, once, for ``from_dict``."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {k: v for k, v in dict(settings or {}).items() if k in names}
