@@ -46,7 +46,7 @@ def generate(
         cancel=cancel,
         checkpoint=checkpoint,
     )
-    settings = {**to_dict(request), "device": str(device), **resolved_dtype(guidance)}
+    settings = recorded_settings(request, device, guidance)
     document = result.document(request.prompt, request.seed, settings)
     return document, result.cancelled
 
@@ -74,18 +74,22 @@ def animate(
         cancel=cancel,
         checkpoint=checkpoint,
     )
-    settings = {**to_dict(request), "device": str(device), **resolved_dtype(guidance)}
+    settings = recorded_settings(request, device, guidance)
     return result.document(document, request.motion_prompt, settings, request.stage2.fps), result.cancelled
 
 
-def resolved_dtype(guidance: Guidance) -> dict[str, str]:
-    """``{"model_dtype": "bfloat16"}``: what ``precision="auto"`` became, for the sketch's record
-    (empty for weight-free guidance such as a mesh)."""
+def recorded_settings(
+    request: GenerateRequest | AnimateRequest, device: torch.device, guidance: Guidance
+) -> dict:
+    """What a document records of its run: the request, the device it ran on and, for a model
+    guidance, what ``precision="auto"`` became (``"model_dtype": "bfloat16"``)."""
+    settings = {**to_dict(request), "device": str(device)}
     for part in [guidance, *(g for g, _ in getattr(guidance, "parts", []))]:
         dtype = getattr(part, "dtype", None)
         if isinstance(dtype, torch.dtype):
-            return {"model_dtype": str(dtype).removeprefix("torch.")}
-    return {}
+            settings["model_dtype"] = str(dtype).removeprefix("torch.")
+            break
+    return settings
 
 
 def pipeline(
