@@ -32,7 +32,6 @@ import csv
 import math
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -380,18 +379,15 @@ def sketch_files(folder: str | Path) -> list[Path]:
     return found
 
 
-def _settings_of(document: SketchDocument, size: int, stroke_width: float | None) -> tuple:
-    """The document's Stage I camera (at ``size``²) and stroke width, so views look as SDS saw them."""
-    from core.exports import document_camera
+def _settings_of(document: SketchDocument, size: int, line_width: float | None) -> tuple:
+    """The document's Stage I camera (at ``size``²) and stroke width (a fraction of the image
+    height, so the same at every size), so views look as SDS saw them."""
+    from core.exports import document_camera, document_raster
 
-    stage1 = document.settings.get("stage1", {}) if isinstance(document.settings, dict) else {}
     camera = document_camera(document, size)
-    raster = {
-        k: v for k, v in (stage1.get("raster") or {}).items() if k in {f.name for f in fields(RasterSettings)}
-    }
-    raster = RasterSettings(**raster)
-    if stroke_width is not None:
-        raster.stroke_width = stroke_width
+    raster = document_raster(document)
+    if line_width is not None:
+        raster.line_width = line_width
     return camera, raster
 
 
@@ -416,14 +412,14 @@ def evaluate_folder(
     *,
     views: Sequence[str] = EVAL_VIEWS,
     text_template: str = "{prompt}",
-    stroke_width: float | None = None,
+    line_width: float | None = None,
     rubric: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Score every sketch of a batch output folder; one row per sketch and view.
 
     ``clip``, ``xclip``, ``vlm``: ``(model, processor)`` pairs from the loaders; ``clip`` None
     loads :data:`DEFAULT_CLIP`, ``xclip`` / ``vlm`` None skip those metrics. Each view is rendered
-    at ``size``² with the sketch's own Stage I camera and stroke width (``stroke_width`` overrides
+    at ``size``² with the sketch's own Stage I camera and stroke width (``line_width`` overrides
     it). ``clip_t2i`` uses ``text_template.format(prompt=..., view=...)`` (default: the prompt, as
     in the paper; e.g. "A {view} view of {prompt}" for view-aware text). For animated sketches the
     rows of the motion views (front and right, the paper's "front" and "side") also hold
@@ -439,7 +435,7 @@ def evaluate_folder(
         document = SketchDocument.load(path)
         slug = path.parent.name
         prompt = document.prompt or slug.replace("-", " ")
-        camera, raster = _settings_of(document, size, stroke_width)
+        camera, raster = _settings_of(document, size, line_width)
         images = render_views(document.control_points, views, camera, raster)
         texts = [text_template.format(prompt=prompt, view=view) for view in views]
         t2i = clip_text_image_scores(images, texts, *clip)

@@ -84,7 +84,7 @@ def run_config(args: argparse.Namespace) -> dict:
         "views": len(VIEWS),
         "size": args.size,
         "strokes": args.strokes[0],
-        "stroke_width": settings.stroke_width,
+        "line_width": settings.line_width,
         "fast_median_ms": round(statistics.median(fast), 3),
         "fast_min_ms": round(min(fast), 3),
         "fast_repeats": len(fast),

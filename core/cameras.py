@@ -19,17 +19,23 @@ the viewing direction, positive in front of the camera.
 The paper projects the 3D control points and treats the result as a 2D cubic Bézier (the rational
 weights are nearly equal when the camera is far compared with the sketch), which is what
 :meth:`Cameras.project` is for.
+
+Stage II's two views are :func:`motion_cameras`: by default orthographic, so the front image is
+the drawing of the (x, z) plane coordinates and the side image that of (y, z) (eq. 4-5), framed
+once per run on the static sketch.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
+import numpy as np
 import torch
 
 from .errors import Doodle4DError
-from .settings import CameraSettings
+from .settings import CameraSettings, Stage2Settings
 
 # Eye direction (unit, from the target) and screen-up axis of each canonical view.
 _VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -137,3 +143,51 @@ def canonical_cameras(views: Sequence[str], settings: CameraSettings | None = No
         eyes.append(eye)
         rotations.append(look_at(eye.tolist(), settings.target, up))
     return Cameras(torch.stack(eyes).float(), torch.stack(rotations).float(), settings, list(views))
+
+
+def motion_camera_settings(
+    static_points: np.ndarray | torch.Tensor, settings: Stage2Settings
+) -> CameraSettings:
+    """Stage II's camera settings for the static sketch ``static_points`` (N, 4, 3).
+
+    Orthographic with ``ortho_half_extent`` unset (the default): the views look at the sketch's
+    centre c (the mean of its control points, the point the motion field's global part turns
+    about), and the half-extent (half the image height, in metres) is R·(1 + ``frame_margin``)
+    with R = max ‖p − c‖ over the control points. A Bézier curve lies in the convex hull of its
+    control points, so the whole sketch lies in the ball of radius R about c, and so does any
+    rotation of it about c, in both views: a turn or a flip stays in frame, and the margin leaves
+    room for the translation, scale and deformation the motion adds. One extent serves both views
+    and every frame (fitted once, on the static sketch), so the images of a clip share one scale
+    and a stroke's size in pixels does not depend on the view. The camera sits at least 2·extent
+    from c, so depth stays positive for everything in frame (depth does not change an orthographic
+    image; only the depth-coloured previews read it). A sketch with all points at one place keeps
+    the camera's own default extent.
+
+    Perspective, or an orthographic camera with ``ortho_half_extent`` set: ``settings.camera`` is
+    used as it is (target, distance, field of view or extent), the framing the user chose; the
+    perspective camera looks at ``target`` as every view does, where Stage I drew the sketch."""
+    camera = settings.camera
+    if not camera.orthographic or camera.ortho_half_extent is not None:
+        return camera
+    points = torch.as_tensor(np.asarray(static_points, dtype=np.float32)).reshape(-1, 3)
+    if points.shape[0] == 0 or not torch.isfinite(points).all():
+        raise Doodle4DError("Stage II frames a sketch of shape (N, 4, 3) with finite control points.")
+    centre = points.mean(0)  # as MotionField computes it: float32, the same value
+    radius = float((points - centre).norm(dim=-1).max())
+    if radius > 0:
+        half = radius * (1.0 + settings.frame_margin)
+    else:
+        half = camera.distance * math.tan(math.radians(camera.fov_deg) / 2)
+    return replace(
+        camera,
+        target=tuple(float(c) for c in centre),
+        ortho_half_extent=half,
+        distance=max(camera.distance, 2.0 * half),
+    )
+
+
+def motion_cameras(static_points: np.ndarray | torch.Tensor, settings: Stage2Settings) -> Cameras:
+    """The front and right cameras (:data:`MOTION_VIEWS`) of Stage II for the static sketch
+    ``static_points`` (N, 4, 3), framed by :func:`motion_camera_settings`: the cameras the run
+    renders its videos with, and those the motion GIFs are drawn with."""
+    return canonical_cameras(MOTION_VIEWS, motion_camera_settings(static_points, settings))

@@ -10,7 +10,8 @@ channels, and an animated tube would need a morph target per frame.
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+import typing
+from dataclasses import fields, is_dataclass, replace
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -18,11 +19,12 @@ import numpy as np
 import torch
 from PIL import Image
 
-from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
+from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
 from .config import from_dict
 from .errors import Doodle4DError
 from .files import atomic_path, write_atomic
 from .raster import RasterSettings, bezier_basis, depth_cue_rgb, render
+from .settings import Stage2Settings
 from .sketch import SketchDocument
 
 PREVIEW_VIEWS = ("front", "left", "right", "back")
@@ -42,7 +44,7 @@ def write_svg(document: SketchDocument, path: str | Path, view: str, size: int =
     """One view of the sketch as SVG: a white page, one black path per stroke (animated over the
     frames with SMIL when the document has motion)."""
     camera = CameraSettings(width=size, height=size)
-    width = max(1.0, 2.0 * size / 512)
+    width = document_raster(document).line_width * size  # an SVG stroke's width is its FWHM
     static = _svg_paths(document.control_points, view, camera)
     frames = (
         None if document.frames is None else [_svg_paths(frame, view, camera) for frame in document.frames]
@@ -116,10 +118,14 @@ def _tube(centre: np.ndarray, radius: float, sides: int):
     return trimesh.Trimesh(vertices=vertices, faces=np.asarray(faces), process=False)
 
 
-def write_glb(document: SketchDocument, path: str | Path, radius: float = 0.003) -> Path:
-    """The static sketch as tube meshes in a binary glTF, in Blender's axes turned to glTF's Y up."""
+def write_glb(document: SketchDocument, path: str | Path, radius: float | None = None) -> Path:
+    """The static sketch as tube meshes in a binary glTF, in Blender's axes turned to glTF's Y up.
+    ``radius`` (metres) defaults to half the document's stroke width at its Stage I camera's target,
+    so the tubes are as thick as the strokes the guidance saw."""
     import trimesh
 
+    if radius is None:
+        radius = 0.5 * document_raster(document).line_width * document_camera(document, 512).visible_height()
     mesh = tube_mesh(document.control_points, radius)
     z_up_to_y_up = trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])
     mesh.apply_transform(z_up_to_y_up)
@@ -129,14 +135,19 @@ def write_glb(document: SketchDocument, path: str | Path, radius: float = 0.003)
 
 def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 256) -> list[Path]:
     """``motion_front.gif`` and ``motion_side.gif``: the frames seen from the front and the right,
-    strokes depth-coloured, one GIF frame per animation frame at the document's fps."""
+    strokes depth-coloured, one GIF frame per animation frame at the document's fps.
+
+    They are framed as the video prior saw them: Stage II's cameras
+    (:func:`core.cameras.motion_cameras`) for the document's static control points and its recorded
+    Stage II settings (:func:`document_stage2_settings`), at ``size``² pixels, with its stroke
+    width (a fraction of the image height, so the same at any size)."""
     if document.frames is None:
         raise Doodle4DError("This sketch has no motion to write as GIFs; animate it first.")
-    camera = document_camera(document, size)
+    stage2 = document_stage2_settings(document)
+    stage2 = replace(stage2, camera=replace(stage2.camera, width=size, height=size))
+    cameras = motion_cameras(document.control_points, stage2)
     frames = torch.tensor(document.frames, dtype=torch.float32)  # (K, N, 4, 3)
-    out = render(
-        frames, canonical_cameras(MOTION_VIEWS, camera), RasterSettings(stroke_width=3.0), with_depth=True
-    )
+    out = render(frames, cameras, stage2.raster, with_depth=True)
     rgb = depth_cue_rgb(out).view(len(MOTION_VIEWS), len(frames), 3, size, size)
     written = []
     for view, name in zip(rgb, ("motion_front.gif", "motion_side.gif"), strict=True):
@@ -158,13 +169,49 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
     return written
 
 
+def recorded(document: SketchDocument, cls: type, *path: str):
+    """The ``cls`` settings a document recorded at ``path`` of its settings (e.g. ``"motion",
+    "stage2"``, as ``core.pipeline.recorded_settings`` writes them), so previews, exports and
+    metrics see the sketch as its guidance did. Keys this version does not know (an older
+    document's, e.g. ``stroke_width``) are left out; a document with none, or with values this
+    version refuses, gets the defaults."""
+    node: object = document.settings
+    for key in path:
+        node = node.get(key) if isinstance(node, dict) else None
+    try:
+        settings = from_dict(cls, _known_settings(cls, node if isinstance(node, dict) else {}))
+        if hasattr(settings, "validate"):
+            settings.validate()
+    except (Doodle4DError, TypeError, ValueError):
+        return cls()
+    return settings
+
+
+def document_stage2_settings(document: SketchDocument) -> Stage2Settings:
+    """The document's Stage II settings (its framing and stroke width), or the defaults."""
+    return recorded(document, Stage2Settings, "motion", "stage2")
+
+
+def _known_settings(cls: type, data: dict) -> dict:
+    """``data`` without the keys ``cls`` (a settings dataclass) does not have, nested ones too."""
+    hints = typing.get_type_hints(cls)
+    known = {}
+    for f in fields(cls):
+        if f.name not in data:
+            continue
+        value, hint = data[f.name], hints[f.name]
+        if is_dataclass(hint) and isinstance(value, dict):
+            value = _known_settings(hint, value)
+        known[f.name] = value
+    return known
+
+
 def write_views_png(document: SketchDocument, path: str | Path, size: int = 256) -> Path:
     """The four side views side by side, strokes coloured by depth (near blue, far orange)."""
     camera = document_camera(document, size)
     cameras = canonical_cameras(PREVIEW_VIEWS, camera)
     points = torch.tensor(document.control_points, dtype=torch.float32)
-    raster = RasterSettings(stroke_width=3.0)
-    rgb = depth_cue_rgb(render(points, cameras, raster, with_depth=True))  # (4, 3, H, W)
+    rgb = depth_cue_rgb(render(points, cameras, document_raster(document), with_depth=True))  # (4, 3, H, W)
     strip = torch.cat(list(rgb), dim=2).permute(1, 2, 0)  # (H, 4W, 3)
     path = Path(path)
     with atomic_path(path) as tmp:
@@ -173,21 +220,62 @@ def write_views_png(document: SketchDocument, path: str | Path, size: int = 256)
 
 
 def document_camera(document: SketchDocument, size: int) -> CameraSettings:
-    """The document's Stage I camera (distance, field of view, projection) at ``size``² pixels, so
-    previews and metrics see the sketch as the guidance did; the default camera when none is set."""
-    stage1 = document.settings.get("stage1", {}) if isinstance(document.settings, dict) else {}
-    stored = dict(stage1.get("camera") or {})
-    known = {f.name for f in fields(CameraSettings)}
-    camera = from_dict(CameraSettings, {k: v for k, v in stored.items() if k in known})
-    return replace(camera, width=size, height=size)
+    """The document's Stage I camera (distance, field of view, projection) at ``size``² pixels."""
+    return replace(recorded(document, CameraSettings, "stage1", "camera"), width=size, height=size)
+
+
+def document_raster(document: SketchDocument, stage: str = "stage1") -> RasterSettings:
+    """The stroke width (and sampling) the document's ``stage`` (``"stage1"``, ``"stage2"``)
+    drew with."""
+    path = ("stage1",) if stage == "stage1" else ("motion", "stage2")
+    return recorded(document, RasterSettings, *path, "raster")
+
+
+# What the convergence plot leaves out: the schedules' own values, not losses.
+_NOT_PLOTTED = {"t", "alpha", "local"}
+
+
+def write_loss_plot(document: SketchDocument, path: str | Path) -> Path:
+    """``loss.png``: the loss and each of its terms over the iterations, one panel per stage (the
+    supplement's convergence curves), from the document's ``history``; each term on its own
+    y-axis scale (symmetric log, as SDS losses are noisy and span decades)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    from matplotlib.figure import Figure
+
+    stages = [(stage, terms) for stage, terms in document.history.items() if terms]
+    if not stages:
+        raise Doodle4DError("This sketch has no loss history to plot; it was made before 4-Doodle kept one.")
+    figure = Figure(figsize=(6.4 * len(stages), 3.6), dpi=100, layout="constrained")
+    for index, (stage, terms) in enumerate(stages):
+        axes = figure.add_subplot(1, len(stages), index + 1)
+        for name, values in terms.items():
+            if name in _NOT_PLOTTED:
+                continue
+            series = np.array([np.nan if v is None else v for v in values], dtype=float)
+            axes.plot(np.arange(1, len(series) + 1), series, label=name, linewidth=1.0)
+        axes.set_title({"stage1": "Stage I (sketch)", "stage2": "Stage II (motion)"}.get(stage, stage))
+        axes.set_xlabel("iteration")
+        axes.set_ylabel("loss")
+        axes.set_yscale("symlog", linthresh=1e-3)
+        axes.grid(True, alpha=0.3)
+        axes.legend(fontsize="small")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png")
+    return path
 
 
 def write_outputs(document: SketchDocument, folder: str | Path) -> list[Path]:
-    """Everything the batch writes but the .blend: sketch.json, views.png, the motion GIFs (when
-    animated), view_<name>.svg for the four side views and sketch.glb."""
+    """Everything the batch writes but the .blend: sketch.json, views.png, loss.png (when the
+    document has a loss history), the motion GIFs (when animated), view_<name>.svg for the four
+    side views and sketch.glb."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = [document.save(folder / "sketch.json"), write_views_png(document, folder / "views.png")]
+    if any(document.history.values()):
+        written.append(write_loss_plot(document, folder / "loss.png"))
     if document.frames is not None:
         written += write_motion_gifs(document, folder)
     written += [write_svg(document, folder / f"view_{view}.svg", view) for view in PREVIEW_VIEWS]

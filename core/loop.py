@@ -10,6 +10,7 @@ where an uninterrupted one would.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from collections.abc import Callable
@@ -175,9 +176,23 @@ class Run:
 
 @dataclass
 class Outcome:
+    """``history``: the loss and each of its terms at every iteration done (resumed runs
+    included), e.g. ``{"loss": [...], "sds": [...], "geometric": [...]}``."""
+
     iterations_done: int
     cancelled: bool
     last_loss: float
+    history: dict[str, list[float | None]] = field(default_factory=dict)
+
+
+def record(history: dict[str, list[float | None]], iteration: int, values: dict[str, float]) -> None:
+    """Append one iteration's values, six significant digits, None where not finite; a term that
+    appears late is padded with None for the iterations before it."""
+    for name, value in values.items():
+        column = history.setdefault(name, [])
+        column.extend([None] * (iteration - len(column)))
+        number = float(value)
+        column.append(float(f"{number:.6g}") if math.isfinite(number) else None)
 
 
 def optimise(
@@ -195,21 +210,23 @@ def optimise(
     checkpoint is removed."""
     state = restore_run(checkpoint, run.stage, run.seed, run.fingerprint, run.optimizer, run.generator)
     first = 0
+    history: dict[str, list[float | None]] = {}
     if state is not None:
         run.load(state)
         first = int(state["iteration"])
+        history = {name: list(values)[:first] for name, values in state.get("history", {}).items()}
 
     def save(iteration: int) -> None:
         store_run(
             checkpoint, run.stage, iteration, run.seed, run.fingerprint, run.optimizer, run.generator,
-            **run.state(),
+            history=history, **run.state(),
         )  # fmt: skip
 
     last_loss = float("nan")
     for iteration in range(first, run.total):
         if cancel is not None and cancel.cancelled:
             save(iteration)
-            return Outcome(iteration, True, last_loss)
+            return Outcome(iteration, True, last_loss, history)
         out = run.step(iteration, hook)
         run.optimizer.zero_grad(set_to_none=True)
         out.loss.backward()
@@ -221,6 +238,7 @@ def optimise(
         if run.after_step is not None:
             run.after_step(iteration)
         last_loss = float(out.loss.detach())
+        record(history, iteration, {"loss": last_loss, **out.terms})
         done = iteration + 1
         if progress is not None:
             preview = done % run.preview_every == 0 or done == run.total
@@ -238,4 +256,4 @@ def optimise(
             save(done)
     if checkpoint is not None:
         Path(checkpoint).unlink(missing_ok=True)
-    return Outcome(run.total, False, last_loss)
+    return Outcome(run.total, False, last_loss, history)

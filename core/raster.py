@@ -93,14 +93,16 @@ def sample_curves(
         count = counts[stroke].to(points.dtype)
         t = (local.to(points.dtype) + 0.5) / count  # (S,)
         basis, deriv = bezier_basis(t)  # (S, 4) each
-    control = flat[stroke]  # (S, 4, 2)
+    # index_select, not flat[stroke]: advanced indexing's backward on the CPU adds the repeated
+    # indices with parallel atomics in a varying order, so a seeded run would not repeat bit for bit.
+    control = flat.index_select(0, stroke)  # (S, 4, 2)
     position = torch.einsum("sk,skc->sc", basis, control)
     velocity = torch.einsum("sk,skc->sc", deriv, control)
     # sqrt(|v|² + ε) keeps the gradient finite for a degenerate stroke (all points equal).
     weight = torch.sqrt((velocity**2).sum(-1) + 1e-12) / count
     sample_depth = None
     if depth is not None:
-        sample_depth = (basis * depth.reshape(b * n, 4)[stroke]).sum(-1)
+        sample_depth = (basis * depth.reshape(b * n, 4).index_select(0, stroke)).sum(-1)
         if near is not None:
             weight = weight * (sample_depth > near).to(weight.dtype)
     return CurveSamples(stroke // n, position, weight, sample_depth)

@@ -31,7 +31,8 @@ PRECISIONS = ("auto", "fp32", "fp16", "bf16")
 
 def setting(default: Any = dataclasses.MISSING, *, doc: str, factory: Any = None, **bounds: Any) -> Any:
     """A dataclass field with its user-facing description and bounds (``min``, ``max``,
-    ``soft_max``, ``choices``) in its metadata, where the panel and the batch read them."""
+    ``soft_max``, ``choices``; for the panel also ``precision``, ``step`` as Blender takes them) in
+    its metadata, where the panel and the batch read them."""
     metadata = {"doc": doc, **bounds}
     if factory is not None:
         return field(default_factory=factory, metadata=metadata)
@@ -106,21 +107,79 @@ class CameraSettings:
         if not 0 < self.fov_deg < 180:
             raise Doodle4DError(f"The field of view must be between 0° and 180°, not {self.fov_deg}.")
 
+    def visible_height(self) -> float:
+        """Metres the image height spans at the target: what a fraction of the image height is in
+        the scene (a stroke's width for the GLB tubes and Blender's curves)."""
+        half = self.distance * math.tan(math.radians(self.fov_deg) / 2)
+        return 2 * (self.ortho_half_extent or half if self.orthographic else half)
+
+
+# Full width at half maximum of one stroke in units of the kernel radius σ: a long straight
+# stroke's ink at distance h from its centre line is (1 − h²/σ²)^{5/2} (eq. 1 with our kernel).
+FWHM_PER_SIGMA = 2.0 * math.sqrt(1.0 - 2.0 ** (-2.0 / 5.0))  # ≈ 0.984
+
+# LiveSketch's strokes: 3 px (SVG) on a 224² canvas, diffvg half-width 1.5 → 2.94 px at half
+# maximum, 1.31 % of the height; CLIPasso draws at the same width. Stage II is LiveSketch's video
+# SDS, so its width is the anchor, and Stage I uses the same one so both stages see one sketch.
+DEFAULT_LINE_WIDTH = 0.013
+
 
 @dataclass
 class RasterSettings:
-    """``stroke_width``: the kernel radius σ in pixels at a 512-pixel-high image; it scales with
-    the image height so a sketch looks alike at every resolution (a stroke's ink falls to half at
-    about 0.49σ from its centre line). ``spacing``: the largest arc-length gap between curve
-    samples, as a fraction of σ."""
+    """``line_width``: a stroke's full width at half maximum as a fraction of the image height,
+    so a sketch looks alike at every resolution (0.013: 6.7 px at 512², 3.3 px at 256², 2.9 px at
+    224², LiveSketch's width). ``spacing``: the largest arc-length gap between curve samples, as
+    a fraction of σ."""
 
-    stroke_width: float = 2.0
+    line_width: float = setting(
+        DEFAULT_LINE_WIDTH,
+        doc="Stroke width as a fraction of the image height",
+        min=1e-4,
+        soft_max=0.1,
+        precision=4,
+        step=0.1,
+    )
     spacing: float = 0.5
     max_samples_per_stroke: int = 4096
     saturate: bool = True
 
     def sigma(self, height: int) -> float:
-        return self.stroke_width * height / 512
+        """The kernel radius σ in pixels for an image ``height`` pixels high."""
+        return self.line_width * height / FWHM_PER_SIGMA
+
+    @classmethod
+    def from_sigma(cls, sigma: float, height: int, **changes: Any) -> RasterSettings:
+        """The settings whose kernel radius is ``sigma`` pixels on an image ``height`` pixels high."""
+        return cls(line_width=sigma * FWHM_PER_SIGMA / height, **changes)
+
+    def validate(self) -> None:
+        if not self.line_width > 0:
+            raise Doodle4DError(f"The stroke width must be positive, not {self.line_width}.")
+
+
+@dataclass
+class AugmentSettings:
+    """LiveSketch's augmentation before SDS (``core.augment``): a random perspective warp (each
+    corner moved inward by up to ``perspective`` × half the image size, with probability
+    ``perspective_probability``), then a random square crop of ``crop_scale`` of the area resized
+    back to the frame size, ``fill`` (white) outside the image. One draw per clip: all frames of a
+    view's video get the same warp, drawn from the run's generator."""
+
+    enabled: bool = False
+    perspective: float = 0.5
+    perspective_probability: float = 1.0
+    crop_scale: tuple[float, float] = (0.4, 1.0)
+    crop_ratio: tuple[float, float] = (1.0, 1.0)
+    fill: float = 1.0
+
+    def validate(self) -> None:
+        low, high = self.crop_scale
+        if not 0 < low <= high <= 1:
+            raise Doodle4DError(f"The crop scale must be 0 < low ≤ high ≤ 1, not {self.crop_scale}.")
+        if not 0 < self.crop_ratio[0] <= self.crop_ratio[1]:
+            raise Doodle4DError(f"The crop aspect ratios must be 0 < low ≤ high, not {self.crop_ratio}.")
+        if not 0 <= self.perspective < 1 or not 0 <= self.perspective_probability <= 1:
+            raise Doodle4DError("The perspective distortion is in [0, 1) and its probability in [0, 1].")
 
 
 @dataclass
@@ -203,6 +262,7 @@ class Stage1Settings:
         if not self.views:
             raise Doodle4DError("Stage I needs at least one view.")
         self.reseed.validate()
+        self.raster.validate()
 
 
 @dataclass
@@ -221,6 +281,7 @@ class SDSettings:
     its activations (the UNet never needs it: it runs without gradients).
     ``channels_last``: channels-last convolution weights for the UNet and VAE. For these three,
     ``None`` is auto: on for the CPU, off on CUDA/MPS (``core.devices.auto_on_cpu``).
+    ``augment``: LiveSketch's augmentation of each view before SDS (off by default for images).
     ``device`` and ``dtype`` are the request's ``device`` and ``precision`` in a run.
     """
 
@@ -242,6 +303,7 @@ class SDSettings:
     enable_vae_slicing: bool | None = None
     gradient_checkpointing: bool | None = None
     channels_last: bool | None = None
+    augment: AugmentSettings = field(default_factory=AugmentSettings)
 
 
 @dataclass
@@ -250,7 +312,10 @@ class VideoSDSettings:
 
     ``model``: a hub id or a local diffusers folder of a text-to-video model with a
     UNet3DConditionModel (ModelScope); it is not published as a single file, so files are refused.
-    ``t_min``, ``t_max``: t ~ U[t_min, t_max] as fractions of ``num_train_timesteps``, no decay.
+    ``t_min`` and the ``t_max`` schedule: t ~ U[t_min, t_max(step)] as fractions of
+    ``num_train_timesteps``; t_max decays linearly from LiveSketch's 0.95 to Stage I's final 0.6
+    (the paper: Stage II "follows similar progressive strategies"), so large moves are settled
+    early and detail late. ``augment``: LiveSketch's clip augmentation, on by default.
     The frames are those Stage II renders (:class:`Stage2Settings` ``num_frames`` and camera);
     ``resolution`` resizes them (bilinear) before the VAE, ``None`` keeps their own size.
     ``batch_views``: all views and both CFG branches in ONE UNet call of batch 2V; False runs
@@ -267,7 +332,7 @@ class VideoSDSettings:
         30.0, doc="Classifier-free guidance scale of Stage II", min=0.0, soft_max=100.0
     )
     t_min: float = 0.05
-    t_max: float = 0.95
+    t_max: Schedule = field(default_factory=lambda: Schedule(0.95, 0.6))
     resolution: int | None = None
     device: str = "auto"
     dtype: str = "auto"
@@ -277,6 +342,10 @@ class VideoSDSettings:
     gradient_checkpointing: bool | None = None
     channels_last: bool | None = None
     allow_pickle: bool = False
+    augment: AugmentSettings = setting(
+        doc="Warp each clip (random perspective and crop) before video SDS, as LiveSketch does",
+        factory=lambda: AugmentSettings(enabled=True),
+    )
 
 
 # -------------------------------------------------------------------------------------- Stage II
@@ -289,7 +358,14 @@ class Stage2Settings:
     paper: α(s) = 1 − exp(−5 s) lets motion reach full amplitude after about half the run; the
     local deformation joins after half the run (so turns are learnt as turns) and ramps up
     linearly; λ_s = 0.1 is untuned (no real video model could be run here) and worth adjusting
-    per prompt. ``loop`` makes the time encoding periodic, so the last frame flows into the first."""
+    per prompt. ``loop`` makes the time encoding periodic, so the last frame flows into the first.
+
+    The front and side videos are the paper's plane projections (eq. 4-5): the ``camera`` is
+    orthographic by default, so a stroke moving in depth leaves a view unchanged. With
+    ``ortho_half_extent`` unset, the frame is fitted to the static sketch once per run (the same
+    extent for every frame and both views; :func:`core.cameras.motion_cameras`), with
+    ``frame_margin`` of room around it so the motion stays in frame. A perspective camera
+    (``orthographic=False``) is still available."""
 
     iterations: int = setting(1000, doc="Stage II iterations", min=1)
     lr: float = 1e-4
@@ -306,8 +382,10 @@ class Stage2Settings:
     local_weight: float = 1.0
     preview_every: int = 10
     checkpoint_every: int = 100
+    frame_margin: float = 0.25
     camera: CameraSettings = setting(
-        doc="Stage II video size in pixels", factory=lambda: CameraSettings(width=256, height=256)
+        doc="Stage II video size in pixels",
+        factory=lambda: CameraSettings(width=256, height=256, orthographic=True),
     )
     raster: RasterSettings = field(default_factory=RasterSettings)
 
@@ -321,6 +399,9 @@ class Stage2Settings:
             raise Doodle4DError("Turn on global motion, local motion or both.")
         self.alpha.validate("alpha")
         self.local_ramp.validate("local ramp")
+        self.raster.validate()
+        if self.frame_margin < 0:
+            raise Doodle4DError(f"The frame margin must be 0 or more, not {self.frame_margin}.")
 
 
 # -------------------------------------------------------------------------------------- requests
@@ -412,6 +493,12 @@ OPTIONS: tuple[Option, ...] = (
     Option("video_model", "Video Model", ("animate.video.model",)),
     Option("size", "Render Size", ("generate.stage1.camera.width", "generate.stage1.camera.height")),
     Option("sds_resolution", "Model Resolution", ("generate.image.resolution",)),
+    Option(
+        "stroke_width",
+        "Stroke Width",
+        ("generate.stage1.raster.line_width", "animate.stage2.raster.line_width"),
+    ),
+    Option("augment", "Augment Frames", ("animate.video.augment.enabled",)),
     Option("motion_size", "Video Size", ("animate.stage2.camera.width", "animate.stage2.camera.height")),
     Option("device", "Device", ("generate.device", "animate.device")),
     Option("precision", "Precision", ("generate.precision", "animate.precision")),

@@ -31,6 +31,8 @@ class SketchDocument:
     ``control_points``: (N, 4, 3) float, the static strokes.
     ``frames``: (K, N, 4, 3) float absolute control points per frame, or None when not animated.
     ``settings``: the settings the sketch was made with (JSON-serialisable), for reproducibility.
+    ``history``: per stage (``"stage1"``, ``"stage2"``), the loss and each of its terms at every
+    iteration (numbers, null where not finite), for convergence curves (``core.exports.write_loss_plot``).
     """
 
     control_points: np.ndarray
@@ -40,8 +42,10 @@ class SketchDocument:
     motion_prompt: str = ""
     seed: int | None = None
     settings: dict[str, Any] = field(default_factory=dict)
+    history: dict[str, dict[str, list[float | None]]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.history = _check_history(self.history)
         self.control_points = _check_points(self.control_points, 3, "control_points")
         if self.frames is not None:
             self.frames = _check_points(self.frames, 4, "frames")
@@ -73,6 +77,7 @@ class SketchDocument:
             "control_points": self.control_points.tolist(),
             "frames": None if self.frames is None else self.frames.tolist(),
             "settings": self.settings,
+            "history": self.history,
         }
 
     @classmethod
@@ -108,6 +113,7 @@ class SketchDocument:
             motion_prompt=data.get("motion_prompt", ""),
             seed=seed,
             settings=data.get("settings", {}),
+            history=data.get("history") or {},
         )
 
     def to_json(self) -> str:
@@ -136,6 +142,28 @@ class SketchDocument:
         except (OSError, UnicodeDecodeError) as exc:
             raise Doodle4DError(f"The sketch file {path} cannot be read: {exc}.") from exc
         return cls.from_json(text)
+
+
+def _check_history(history: Any) -> dict[str, dict[str, list[float | None]]]:
+    """{stage: {term: [number or None, ...]}}, refused in one sentence otherwise."""
+    problem = "The sketch's 'history' must map each stage to {term: [numbers]}."
+    if not isinstance(history, dict):
+        raise Doodle4DError(problem)
+    checked = {}
+    for stage, terms in history.items():
+        if not isinstance(stage, str) or not isinstance(terms, dict):
+            raise Doodle4DError(problem)
+        checked[stage] = {}
+        for name, values in terms.items():
+            if not isinstance(name, str) or not isinstance(values, list):
+                raise Doodle4DError(problem)
+            for value in values:
+                if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+                    raise Doodle4DError(problem)
+            checked[stage][name] = [
+                None if v is None or not math.isfinite(v) else float(v) for v in values
+            ]
+    return checked
 
 
 def _reject_constant(name: str) -> None:

@@ -8,7 +8,7 @@ SDS, an image target or a mesh's edges.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,9 +33,16 @@ class Stage1Result:
     iterations_done: int
     cancelled: bool
     last_loss: float
+    history: dict[str, list[float | None]] = field(default_factory=dict)
 
     def document(self, prompt: str, seed: int, settings: dict[str, Any]) -> SketchDocument:
-        return SketchDocument(control_points=self.control_points, prompt=prompt, seed=seed, settings=settings)
+        return SketchDocument(
+            control_points=self.control_points,
+            prompt=prompt,
+            seed=seed,
+            settings=settings,
+            history={STAGE: self.history},
+        )
 
 
 def geometric_loss(points: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
@@ -127,5 +134,9 @@ def run_stage1(
     )
     outcome = optimise(run, progress=progress, cancel=cancel, checkpoint=checkpoint, hook=hook)
     return Stage1Result(
-        points.detach().cpu().numpy(), outcome.iterations_done, outcome.cancelled, outcome.last_loss
+        points.detach().cpu().numpy(),
+        outcome.iterations_done,
+        outcome.cancelled,
+        outcome.last_loss,
+        outcome.history,
     )

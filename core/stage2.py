@@ -19,14 +19,14 @@ run done, so motion starts small and grows. L_motion = L_video^front + L_video^s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from .cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, canonical_cameras
+from .cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, motion_cameras
 from .errors import Doodle4DError
 from .guidance.base import Guidance
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
@@ -150,6 +150,7 @@ class Stage2Result:
     iterations_done: int
     cancelled: bool
     last_loss: float
+    history: dict[str, list[float | None]] = field(default_factory=dict)
 
     def document(
         self, static: SketchDocument, motion_prompt: str, settings: dict, fps: float
@@ -162,6 +163,7 @@ class Stage2Result:
             motion_prompt=motion_prompt,
             seed=static.seed,
             settings={**static.settings, "motion": settings},
+            history={**static.history, STAGE: self.history},
         )
 
 
@@ -184,6 +186,9 @@ def run_stage2(
     The magnitude α and the local part's weight follow ``settings.alpha`` and
     ``settings.local_ramp`` over s = (iteration + 1) / iterations. Checkpoints, cancel and seeds
     behave as in Stage I (:func:`core.loop.optimise`).
+
+    The views are :func:`core.cameras.motion_cameras`: by default orthographic plane projections
+    (front (x, z), side (y, z)) with one frame fitted to the static sketch for the whole run.
     """
     settings = settings or Stage2Settings()
     settings.validate()
@@ -196,7 +201,7 @@ def run_stage2(
         field_ = MotionField(static, settings).to(device)
     optimizer = torch.optim.Adam(field_.parameters(), lr=settings.lr)
     generator = torch.Generator().manual_seed(int(seed))
-    cameras = canonical_cameras(MOTION_VIEWS, settings.camera).to(device)
+    cameras = motion_cameras(static.cpu(), settings).to(device)  # framed once, on the static sketch
     k, s, total = settings.num_frames, settings.camera, settings.iterations
 
     def schedules(iteration: int) -> tuple[float, float]:
@@ -237,4 +242,6 @@ def run_stage2(
     outcome = optimise(run, progress=progress, cancel=cancel, checkpoint=checkpoint, hook=hook)
     with torch.no_grad():  # the frames as the last step taken left them
         final = field_.frames(k, *schedules(outcome.iterations_done - 1))
-    return Stage2Result(final.cpu().numpy(), outcome.iterations_done, outcome.cancelled, outcome.last_loss)
+    return Stage2Result(
+        final.cpu().numpy(), outcome.iterations_done, outcome.cancelled, outcome.last_loss, outcome.history
+    )

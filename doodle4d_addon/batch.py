@@ -91,8 +91,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def add_option(parser: argparse.ArgumentParser, option: Option) -> None:
     """``--flag`` for one of core.settings.OPTIONS: its default, help and choices from there."""
     default, help_text = option.default, f"{option.doc} (default: {option.default})"
-    if isinstance(default, bool):
-        parser.add_argument(option.cli, dest=option.name, action="store_true", help=option.doc)
+    if isinstance(default, bool):  # --augment / --no-augment
+        flag = argparse.BooleanOptionalAction
+        parser.add_argument(option.cli, dest=option.name, action=flag, default=default, help=help_text)
     elif isinstance(default, int):
         kind = positive(option.cli) if option.meta.get("min", 0) >= 1 else int
         parser.add_argument(option.cli, dest=option.name, type=kind, default=default, help=help_text)

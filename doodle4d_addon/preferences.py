@@ -21,6 +21,7 @@ BACKEND_REQUIREMENTS = [
     "trimesh",
     "pillow",
     "tqdm",
+    "matplotlib",
     "diffusers",
     "transformers",
     "accelerate",

@@ -49,7 +49,7 @@ def check_outputs(
         assert np.asarray(image).min() < 200  # there are strokes on the white
     check_blend(folder, objects, step=3)  # keys every 3 frames: 8 fps on a 24 fps scene
     assert not list(folder.glob("*.partial*")) and not list(folder.parent.glob(".*.partial"))
-    expected = {"sketch.json", "views.png", "scene.blend", "sketch.glb"}
+    expected = {"sketch.json", "views.png", "loss.png", "scene.blend", "sketch.glb"}
     expected |= {f"view_{v}.svg" for v in ("front", "left", "right", "back")}
     if frames:
         expected |= {"motion_front.gif", "motion_side.gif"}
@@ -64,6 +64,10 @@ def check_outputs(
         assert len(animated) == (strokes if frames else 0)
     glb = trimesh.load(folder / "sketch.glb", force="mesh")
     assert len(glb.faces) > 0 and np.isfinite(glb.vertices).all()
+    stages = {"stage1", "stage2"} if frames else {"stage1"}
+    assert set(document.history) == stages and all(document.history[s]["loss"] for s in stages)
+    with Image.open(folder / "loss.png") as plot:
+        assert plot.size[0] >= 600 and np.asarray(plot.convert("L")).min() < 100
     if frames:
         for name in ("motion_front.gif", "motion_side.gif"):
             with Image.open(folder / name) as gif:

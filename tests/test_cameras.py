@@ -1,10 +1,28 @@
-"""Projection conventions in Blender's axes (Z up, front from −Y)."""
+"""Projection conventions in Blender's axes (Z up, front from −Y), and Stage II's framing."""
 
+import math
+from dataclasses import replace
+
+import numpy as np
 import pytest
 import torch
+from PIL import Image
 
-from core.cameras import PLANE_AXES, CameraSettings, canonical_cameras
+from core.cameras import (
+    MOTION_VIEWS,
+    PLANE_AXES,
+    SHARED_AXIS,
+    CameraSettings,
+    canonical_cameras,
+    motion_camera_settings,
+    motion_cameras,
+)
+from core.config import to_dict
 from core.errors import Doodle4DError
+from core.exports import write_motion_gifs
+from core.raster import rasterize, render
+from core.settings import AnimateRequest, Stage2Settings
+from core.sketch import SketchDocument
 
 SETTINGS = CameraSettings(width=200, height=100)
 
@@ -88,3 +106,175 @@ def test_bad_camera_settings():
         CameraSettings(distance=0)
     with pytest.raises(Doodle4DError):
         CameraSettings(fov_deg=180)
+
+
+# ----------------------------------------------------------------------- Stage II's framing
+
+
+def stroke_sketch(n: int = 8, seed: int = 0, offset=(0.0, 0.0, 0.0)) -> torch.Tensor:
+    """N random cubic strokes (N, 4, 3), away from the origin with ``offset``."""
+    gen = torch.Generator().manual_seed(seed)
+    start = (torch.rand(n, 3, generator=gen) * 2 - 1) * 0.25
+    steps = torch.randn(n, 3, 3, generator=gen) * 0.06
+    points = torch.cat([start[:, None], start[:, None] + steps.cumsum(1)], 1)
+    return points + torch.tensor(offset)
+
+
+def random_rotations(k: int, seed: int = 0) -> torch.Tensor:
+    """(K, 3, 3) rotations about random axes by random angles (QR of Gaussian matrices)."""
+    gen = torch.Generator().manual_seed(seed)
+    q, r = torch.linalg.qr(torch.randn(k, 3, 3, generator=gen, dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1))[:, None, :]
+    q[torch.linalg.det(q) < 0, :, 0] *= -1
+    return q.float()
+
+
+def jittered_frames(static: torch.Tensor, k: int = 4, seed: int = 1) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return static + 0.02 * torch.randn(k, *static.shape, generator=gen)
+
+
+def test_framing_rule_is_the_ball_that_holds_every_rotation():
+    """Centre = mean control point (the global motion's pivot); half-extent = the largest distance
+    of a control point from it × (1 + frame_margin); one extent for both views."""
+    static = stroke_sketch(offset=(0.4, -0.3, 0.2))
+    settings = Stage2Settings()
+    camera = motion_camera_settings(static, settings)
+    centre = static.reshape(-1, 3).mean(0)
+    radius = float((static.reshape(-1, 3) - centre).norm(dim=-1).max())
+    assert camera.orthographic and (camera.width, camera.height) == (256, 256)
+    assert np.allclose(camera.target, centre.numpy())
+    assert math.isclose(camera.ortho_half_extent, radius * (1 + settings.frame_margin), rel_tol=1e-6)
+    cams = motion_cameras(static, settings)
+    assert cams.names == list(MOTION_VIEWS) and cams.settings == camera
+    uv, depth = cams.project(centre)
+    assert torch.allclose(uv, torch.tensor([128.0, 128.0]).expand(2, 2), atol=1e-4)
+    assert (depth > 0).all()
+    # The settings the user gave are not changed.
+    assert settings.camera.ortho_half_extent is None and settings.camera.target == (0.0, 0.0, 0.0)
+    # A set extent, or a perspective camera, is the user's framing: used as it is.
+    fixed = replace(settings, camera=replace(settings.camera, ortho_half_extent=0.7))
+    assert motion_camera_settings(static, fixed) == fixed.camera
+    perspective = replace(settings, camera=replace(settings.camera, orthographic=False))
+    assert motion_camera_settings(static, perspective) == perspective.camera
+    # A sketch collapsed to one point keeps the camera's default extent.
+    dot = motion_camera_settings(torch.ones(2, 4, 3), settings)
+    assert dot.ortho_half_extent == pytest.approx(1.5 * math.tan(math.radians(20)))
+    with pytest.raises(Doodle4DError, match="finite"):
+        motion_camera_settings(torch.full((1, 4, 3), float("nan")), settings)
+
+
+@pytest.mark.parametrize("view", MOTION_VIEWS)
+def test_a_move_along_the_depth_axis_leaves_the_view_unchanged(view):
+    """Orthographic Stage II (the default camera): moving every control point of every frame along
+    the view's depth axis (y for the front, x for the right) by different amounts changes nothing
+    in that view's frames, bit for bit; the other view does change."""
+    settings = Stage2Settings()
+    static = stroke_sketch()
+    cameras = motion_cameras(static, settings)  # fitted once, on the static sketch, as a run does
+    frames = jittered_frames(static)
+    depth_axis = 1 if view == "front" else 0
+    assert depth_axis not in PLANE_AXES[view]
+    moved = frames.clone()
+    gen = torch.Generator().manual_seed(5)
+    moved[..., depth_axis] += 0.3 * torch.randn(moved.shape[:-1], generator=gen)
+    k = len(frames)
+    before = render(frames, cameras, settings.raster).image.view(2, k, 256, 256)
+    after = render(moved, cameras, settings.raster).image.view(2, k, 256, 256)
+    index = MOTION_VIEWS.index(view)
+    assert before[index].min() < 0.5  # there are strokes to see
+    assert torch.equal(before[index], after[index])
+    assert not torch.equal(before[1 - index], after[1 - index])
+
+
+def test_front_and_side_images_are_the_plane_drawings():
+    """The front image is the drawing of the (x, z) plane coordinates, the side image that of
+    (y, z): u = W/2 + (a − c_a)·f, v = H/2 − (z − c_z)·f with f = (H/2)/half_extent."""
+    settings = Stage2Settings(camera=CameraSettings(width=96, height=80, orthographic=True))
+    static = stroke_sketch(offset=(0.3, 0.5, -0.2))
+    frames = jittered_frames(static, k=3)
+    cameras = motion_cameras(static, settings)
+    centre = torch.tensor(cameras.settings.target)
+    f = (80 / 2) / cameras.settings.ortho_half_extent
+    rendered = render(frames, cameras, settings.raster).image.view(2, 3, 80, 96)
+    for index, view in enumerate(MOTION_VIEWS):
+        a, z = PLANE_AXES[view]
+        assert z == SHARED_AXIS
+        u = 96 / 2 + (frames[..., a] - centre[a]) * f
+        v = 80 / 2 - (frames[..., z] - centre[z]) * f
+        by_hand = rasterize(torch.stack([u, v], -1), 80, 96, settings.raster).image  # (K, H, W)
+        assert by_hand.min() < 0.5
+        assert torch.allclose(rendered[index], by_hand, atol=1e-5)
+
+
+def test_framing_holds_every_frame_of_a_turning_sketch():
+    """Any rotation of the sketch about its centre stays inside the image, with room to spare:
+    24 random turns of a sketch away from the origin, rendered through the framing fitted to the
+    static sketch, leave no ink on the image's border band."""
+    settings = Stage2Settings()
+    static = stroke_sketch(n=16, seed=3, offset=(1.0, -2.0, 0.5))
+    centre = static.reshape(-1, 3).mean(0)
+    rotations = random_rotations(24)
+    frames = torch.einsum("kij,npj->knpi", rotations, static - centre) + centre  # (24, N, 4, 3)
+    cameras = motion_cameras(static, settings)
+    uv, _ = cameras.project(frames)  # (2, 24, N, 4, 2)
+    reach = (uv - 128).abs().amax()
+    assert reach <= 128 / (1 + settings.frame_margin) + 1e-3  # inside the margin, every frame, both views
+    ink = render(frames, cameras, settings.raster).ink.view(2, 24, 256, 256)
+    band = 12  # ~5 % of the image on every side
+    border = torch.ones(256, 256, dtype=torch.bool)
+    border[band:-band, band:-band] = False
+    assert float(ink[..., border].max()) == 0.0
+    assert float(ink.amax((-1, -2)).min()) > 0.5  # and every frame of both views shows the sketch
+
+
+def test_perspective_is_still_available():
+    """With ``orthographic=False`` the Stage II views are today's perspective cameras, looking at
+    the camera's target: a move in depth changes the front view."""
+    camera = CameraSettings(width=64, height=64, orthographic=False)
+    settings = Stage2Settings(camera=camera)
+    static = stroke_sketch()
+    cameras = motion_cameras(static, settings)
+    reference = canonical_cameras(MOTION_VIEWS, camera)
+    assert torch.equal(cameras.eye, reference.eye) and torch.equal(cameras.rotation, reference.rotation)
+    moved = static.clone()
+    moved[..., 1] += 0.3  # away from the front camera
+    before = render(static, cameras, settings.raster).image[0]
+    after = render(moved, cameras, settings.raster).image[0]
+    assert float((before - after).abs().max()) > 0.1
+
+
+def _gif_ink_box(path) -> tuple[int, int, int, int]:
+    with Image.open(path) as gif:
+        gif.seek(0)
+        grey = np.asarray(gif.convert("L"), dtype=np.float32) / 255
+    rows, cols = np.nonzero(grey < 0.9)
+    return int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+
+
+def _ink_box(image: torch.Tensor) -> tuple[int, int, int, int]:
+    rows, cols = np.nonzero(image.numpy() < 0.9)
+    return int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+
+
+def test_motion_gifs_are_framed_as_stage_two_saw_them(tmp_path):
+    """The GIFs use motion_cameras with the document's recorded Stage II settings (here a wide
+    frame margin) and its static points, at the GIF size; without recorded settings, the defaults."""
+    static = stroke_sketch(offset=(0.5, 0.2, -0.3))
+    frames = jittered_frames(static, k=3)
+    stage2 = Stage2Settings(frame_margin=1.0)
+    recorded = {"motion": to_dict(AnimateRequest(stage2=stage2))}
+    for name, settings, document_settings in [
+        ("recorded", stage2, recorded),
+        ("default", Stage2Settings(), {}),
+        ("old", Stage2Settings(), {"motion": {"stage2": {"raster": {"stroke_width": 2.0}, "bogus": 1}}}),
+    ]:
+        folder = tmp_path / name
+        folder.mkdir()
+        document = SketchDocument(static.numpy(), frames=frames.numpy(), fps=8.0, settings=document_settings)
+        front, side = write_motion_gifs(document, folder, size=96)
+        at_96 = replace(settings, camera=replace(settings.camera, width=96, height=96))
+        expected = render(frames[0], motion_cameras(static, at_96), at_96.raster).image  # (2, 96, 96)
+        for path, image in zip((front, side), expected, strict=True):
+            got, want = _gif_ink_box(path), _ink_box(image)
+            assert all(abs(g - w) <= 1 for g, w in zip(got, want, strict=True)), (name, got, want)

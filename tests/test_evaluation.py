@@ -102,11 +102,10 @@ def quiet():
     transformers.logging.set_verbosity(before)
 
 
-@pytest.fixture(scope="module")
-def tiny_clip(tmp_path_factory, quiet) -> Path:
+def save_tiny_clip(folder: Path) -> Path:
+    """A tiny random CLIP in save_pretrained layout."""
     from transformers import CLIPConfig, CLIPModel, CLIPProcessor
 
-    folder = tmp_path_factory.mktemp("tiny-clip")
     tokenizer = _tokenizer(folder / "tok")
     text, vision = _configs(tokenizer)
     torch.manual_seed(0)
@@ -115,11 +114,10 @@ def tiny_clip(tmp_path_factory, quiet) -> Path:
     return folder
 
 
-@pytest.fixture(scope="module")
-def tiny_xclip(tmp_path_factory, quiet) -> Path:
+def save_tiny_xclip(folder: Path) -> Path:
+    """A tiny random X-CLIP of 4 frame positions."""
     from transformers import XCLIPConfig, XCLIPModel, XCLIPProcessor
 
-    folder = tmp_path_factory.mktemp("tiny-xclip")
     tokenizer = _tokenizer(folder / "tok")
     text, vision = _configs(tokenizer)
     vision.update(mit_hidden_size=16, mit_intermediate_size=24, mit_num_attention_heads=2, num_frames=4)
@@ -130,6 +128,16 @@ def tiny_xclip(tmp_path_factory, quiet) -> Path:
     XCLIPModel(config).save_pretrained(folder)
     XCLIPProcessor(image_processor=_image_processor(), tokenizer=tokenizer).save_pretrained(folder)
     return folder
+
+
+@pytest.fixture(scope="module")
+def tiny_clip(tmp_path_factory, quiet) -> Path:
+    return save_tiny_clip(tmp_path_factory.mktemp("tiny-clip"))
+
+
+@pytest.fixture(scope="module")
+def tiny_xclip(tmp_path_factory, quiet) -> Path:
+    return save_tiny_xclip(tmp_path_factory.mktemp("tiny-xclip"))
 
 
 @pytest.fixture(scope="module")

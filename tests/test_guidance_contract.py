@@ -46,7 +46,7 @@ def _target_images(views: list[str], size: int = TARGET_SIZE) -> dict[str, torch
 
     strokes = 0.3 * (2 * _random(6, 4, 3, seed=1) - 1)  # (6, 4, 3)
     cameras = canonical_cameras(views, CameraSettings(width=size, height=size))
-    images = render(strokes, cameras, RasterSettings(stroke_width=12)).image.detach()  # (V, H, W)
+    images = render(strokes, cameras, RasterSettings.from_sigma(12, 512)).image.detach()  # (V, H, W)
     return dict(zip(cameras.names, images, strict=True))
 
 
@@ -100,7 +100,7 @@ def mesh(request: pytest.FixtureRequest) -> Built:
     from core.raster import RasterSettings
 
     camera = CameraSettings(width=TARGET_SIZE, height=TARGET_SIZE)
-    guidance = MeshGuidance(trimesh.creation.box(), camera=camera, raster=RasterSettings(stroke_width=12))
+    guidance = MeshGuidance(trimesh.creation.box(), camera=camera, raster=RasterSettings.from_sigma(12, 512))
     return guidance, _random(len(IMAGE_VIEWS), 3, TARGET_SIZE, TARGET_SIZE), IMAGE_VIEWS
 
 

@@ -30,7 +30,7 @@ def test_fast_equals_dense(orthographic, width):
     cams = canonical_cameras(FIVE, CameraSettings(width=40, height=32, orthographic=orthographic))
     cams = cams.to("cpu", torch.float64)
     strokes = random_strokes(7, seed=3, spread=0.5)  # some strokes leave the frame
-    settings = RasterSettings(stroke_width=width * 512 / 32)  # sigma = width pixels
+    settings = RasterSettings.from_sigma(width, 32)  # sigma = width pixels
     fast = render(strokes, cams, settings, with_depth=True)
     dense = render(strokes, cams, settings, with_depth=True, dense=True)
     assert fast.ink.shape == (5, 32, 40)
@@ -55,7 +55,7 @@ def test_fast_equals_dense_gradients():
 def test_straight_stroke_cross_section_matches_integral_of_kernel(sigma):
     """∫ w(√(h² + s²)) ds = (16/15)σ(1 − h²/σ²)^{5/2}; normalised by its centre value."""
     height, width = 40, 100
-    settings = RasterSettings(stroke_width=sigma * 512 / height)
+    settings = RasterSettings.from_sigma(sigma, height)
     y0 = 20.3
     ink = rasterize(line((-50.0, y0), (150.0, y0)), height, width, settings).ink[0]
     rows = torch.arange(height, dtype=torch.float64) + 0.5
@@ -68,7 +68,7 @@ def test_straight_stroke_cross_section_matches_integral_of_kernel(sigma):
 
 def test_ink_does_not_depend_on_control_point_spacing():
     height = width = 64
-    settings = RasterSettings(stroke_width=2.0 * 512 / height)  # sigma = 2 px
+    settings = RasterSettings.from_sigma(2.0, height)  # sigma = 2 px
     even = rasterize(line((8.0, 30.0), (56.0, 30.0)), height, width, settings).ink.sum()
     bunched = rasterize(
         line((8.0, 30.0), (56.0, 30.0), fractions=(0.0, 0.02, 0.05, 1.0)), height, width, settings
@@ -83,7 +83,7 @@ def test_gradcheck_float64():
     cams = canonical_cameras(["front", "right"], CameraSettings(width=10, height=9, distance=1.5))
     cams = cams.to("cpu", torch.float64)
     strokes = (random_strokes(2, seed=5, spread=0.1, step=0.08)).requires_grad_()
-    settings = RasterSettings(stroke_width=2.2 * 512 / 9)
+    settings = RasterSettings.from_sigma(2.2, 9)
 
     def ink(points: torch.Tensor) -> torch.Tensor:
         return render(points, cams, settings).ink
@@ -95,7 +95,7 @@ def test_gradcheck_float64():
 def test_gradient_step_moves_stroke_towards_target():
     cams = canonical_cameras(["front"], CameraSettings(width=64, height=64))
     stroke = torch.tensor([[[-0.2, 0.0, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0], [0.2, 0.0, 0.0]]])
-    wide = RasterSettings(stroke_width=16.0)  # sigma = 2 px at 64 px
+    wide = RasterSettings.from_sigma(2.0, 64)
     target = render(stroke + torch.tensor([0.0, 0.0, 0.02]), cams, wide).image.detach()  # up
     points = stroke.clone().requires_grad_()
     ((render(points, cams, wide).image - target) ** 2).sum().backward()
@@ -128,7 +128,7 @@ def test_depth_cue_colours_order_near_to_far():
     cams = canonical_cameras(["front"], CameraSettings(width=64, height=64))
     near = [[-0.2, -0.3, 0.1], [-0.1, -0.3, 0.1], [0.0, -0.3, 0.1], [0.1, -0.3, 0.1]]
     far = [[-0.2, 0.3, -0.1], [-0.1, 0.3, -0.1], [0.0, 0.3, -0.1], [0.1, 0.3, -0.1]]
-    out = render(torch.tensor([near, far]), cams, RasterSettings(stroke_width=16.0), with_depth=True)
+    out = render(torch.tensor([near, far]), cams, RasterSettings.from_sigma(2.0, 64), with_depth=True)
     rgb = depth_cue_rgb(out)
     assert rgb.shape == (1, 3, 64, 64)
     assert 0 <= rgb.min() and rgb.max() <= 1
@@ -164,3 +164,55 @@ def test_dense_and_fast_agree_on_raw_2d_points():
     a = rasterize(points, 30, 30)
     b = rasterize_dense(points, 30, 30, chunk=97)
     assert (a.ink - b.ink).abs().max() < 1e-10
+
+
+@pytest.mark.parametrize("height", [224, 256, 512])
+def test_default_stroke_has_the_stated_width_at_half_maximum(height):
+    """The default stroke, rendered alone, is 1.3 % of the image height wide at half its ink (the
+    README's figure, LiveSketch's 2.94 px at 224²), measured on the rendered pixels: a long
+    slanted line gives pixels at every distance from its centre line, and the half-ink distance
+    is read off their (distance, ink) profile."""
+    settings = RasterSettings()
+    assert settings.line_width == pytest.approx(0.013)
+    angle = math.radians(17.0)
+    direction = torch.tensor([math.cos(angle), math.sin(angle)], dtype=torch.float64)
+    centre = torch.tensor([height / 2 + 0.37, height / 2 - 0.21], dtype=torch.float64)
+    reach = 2 * height
+    stroke = line((centre - reach * direction).tolist(), (centre + reach * direction).tolist())
+    ink = rasterize(stroke, height, height, settings).ink[0]  # (H, W)
+    ys, xs = torch.meshgrid(
+        torch.arange(height, dtype=torch.float64) + 0.5,
+        torch.arange(height, dtype=torch.float64) + 0.5,
+        indexing="ij",
+    )
+    normal = torch.tensor([-direction[1], direction[0]])
+    distance = ((xs - centre[0]) * normal[0] + (ys - centre[1]) * normal[1]).abs().flatten()
+    near = distance < 3 * settings.sigma(height)
+    distance, value = distance[near], ink.flatten()[near]
+    order = distance.argsort()
+    distance, value = distance[order], value[order]
+    assert value[0] > 0.99  # full ink on the centre line
+    cross = int((value < 0.5).nonzero()[0])  # the first pixel below half ink, nearest-first
+    d0, d1, v0, v1 = distance[cross - 1], distance[cross], value[cross - 1], value[cross]
+    half = d0 + (v0 - 0.5) / (v0 - v1) * (d1 - d0)
+    fwhm = 2 * float(half)
+    assert fwhm == pytest.approx(0.013 * height, rel=0.02), (fwhm, 0.013 * height)
+
+
+@pytest.mark.slow
+def test_the_gradient_repeats_bit_for_bit():
+    """A seeded run must repeat exactly: the rasterizer's backward may not depend on the order in
+    which parallel threads accumulate (a gather by repeated indices did: 14 of 40 repeats of this
+    check differed in the last bits)."""
+    torch.set_num_threads(max(2, torch.get_num_threads()))
+    cams = canonical_cameras(["front", "right"], CameraSettings(width=64, height=64))
+    strokes = random_strokes(48, seed=4, spread=0.3, step=0.2).float()  # ~10⁴ samples
+    target = torch.rand(2, 64, 64, generator=torch.Generator().manual_seed(1))
+
+    def gradient() -> torch.Tensor:
+        points = strokes.clone().requires_grad_()
+        ((render(points, cams).ink - target) ** 2).sum().backward()
+        return points.grad
+
+    first = gradient()
+    assert all(torch.equal(gradient(), first) for _ in range(20))

@@ -62,7 +62,7 @@ def sphere_arcs(n: int = 16, radius: float = 0.35, length: float = 0.15) -> torc
 
 def _targets(size: int = 32) -> tuple[dict[str, torch.Tensor], list[str]]:
     cams = canonical_cameras(VIEWS5[:4], CameraSettings(width=size, height=size))
-    images = render(sphere_arcs(), cams, RasterSettings(stroke_width=10)).image
+    images = render(sphere_arcs(), cams, RasterSettings.from_sigma(10, 512)).image
     return {v: images[i] for i, v in enumerate(cams.names)}, cams.names
 
 
@@ -95,7 +95,7 @@ def test_image_target_gradient_reaches_images_and_strokes():
     # Through the rasterizer to the control points, too.
     points = (sphere_arcs() * 0.9).requires_grad_()
     cams = canonical_cameras(views, CameraSettings(width=32, height=32))
-    images = render(points, cams, RasterSettings(stroke_width=10)).rgb()
+    images = render(points, cams, RasterSettings.from_sigma(10, 512)).rgb()
     guidance(images, views, step=5, total=10).loss.backward()
     assert torch.isfinite(points.grad).all() and points.grad.abs().sum() > 0
 
@@ -132,7 +132,7 @@ def test_load_mesh_reads_written_files(tmp_path, suffix):
 def test_stage1_recovers_known_strokes_in_3d():
     """16 arcs on a sphere, seen from the four side views, recovered from the random init."""
     camera = CameraSettings(width=96, height=96)
-    raster = RasterSettings(stroke_width=10)
+    raster = RasterSettings.from_sigma(10, 512)
     known = sphere_arcs()
     cams = canonical_cameras(VIEWS5, camera)
     images = render(known, cams, raster).image
@@ -172,7 +172,7 @@ def test_stage1_abstracts_a_mesh_into_its_edges(primitive):
     mesh = trimesh.creation.box() if primitive == "cube" else octahedron()
     assert len(feature_edges(mesh)) == 12
     camera = CameraSettings(width=96, height=96)
-    raster = RasterSettings(stroke_width=10)
+    raster = RasterSettings.from_sigma(10, 512)
     guidance = MeshGuidance(mesh, camera, raster)
     settings = Stage1Settings(
         iterations=2000,

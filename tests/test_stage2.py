@@ -4,18 +4,19 @@ text-to-video model end to end (smoothness, cancel, resume, seeds)."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
-from core.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
+from core.cameras import motion_cameras
 from core.errors import Doodle4DError
 from core.guidance.video import VideoSDSettings, VideoSDSGuidance
 from core.guidance.video_targets import VideoTargetGuidance
 from core.loop import CancelToken, Progress
 from core.raster import RasterSettings, render
-from core.settings import Schedule
+from core.settings import FWHM_PER_SIGMA, Schedule
 from core.sketch import SketchDocument
 from core.stage2 import (
     MotionField,
@@ -85,25 +86,90 @@ def test_motion_recovery_through_front_and_side_videos(axis, angle):
     centre = static.reshape(-1, 3).mean(0)
     rotation = axis_angle_matrix(torch.linspace(0, angle, frames)[:, None] * torch.tensor(axis))
     truth = torch.einsum("kij,npj->knpi", rotation, static - centre) + centre  # (K, N, 4, 3)
-    camera = CameraSettings(width=size, height=size)
-    raster = RasterSettings(stroke_width=8.0)
-    videos = render(truth, canonical_cameras(MOTION_VIEWS, camera), raster).image.view(2, frames, size, size)
-    guidance = VideoTargetGuidance({"front": videos[0], "right": videos[1]}, blur=Schedule(0.1, 0.0))
     settings = Stage2Settings(
         iterations=1000,
-        lr=3e-3,
+        lr=1e-3,  # 3e-3 lands the orthographic flip's last frames in a wrong minimum (7 % error)
         num_frames=frames,
         lambda_smooth=0.0,
         local_ramp=Schedule(0.0, 1.0, start_at=0.75),
-        camera=camera,
-        raster=raster,
+        camera=replace(Stage2Settings().camera, width=size, height=size),  # orthographic, fitted
+        raster=RasterSettings(line_width=8.0 * FWHM_PER_SIGMA / size),  # σ = 8 px: a wide basin
         preview_every=1000,
     )
+    cameras = motion_cameras(static, settings)
+    videos = render(truth, cameras, settings.raster).image.view(2, frames, size, size)
+    guidance = VideoTargetGuidance({"front": videos[0], "right": videos[1]}, blur=Schedule(0.1, 0.0))
     result = run_stage2(guidance, static, settings, seed=0)
     extent = float((static.reshape(-1, 3).amax(0) - static.reshape(-1, 3).amin(0)).norm())
     error = (torch.tensor(result.frames) - truth).norm(dim=-1).mean((1, 2)) / extent  # (K,)
     assert float(error.mean()) < 0.03, error
     assert float(error.max()) < 0.05, error
+
+
+def winged_sketch() -> tuple[torch.Tensor, torch.Tensor]:
+    """Six random body strokes and two wings that share their first control point, the hinge:
+    (8, 4, 3) control points (the wings last) and the hinge point."""
+    gen = torch.Generator().manual_seed(0)
+    start = (torch.rand(6, 3, generator=gen) * 2 - 1) * 0.25
+    steps = torch.randn(6, 3, 3, generator=gen) * 0.06
+    body = torch.cat([start[:, None], start[:, None] + steps.cumsum(1)], 1)
+    hinge = torch.tensor([0.0, 0.0, 0.12])
+    right = [[0.0, 0.0, 0.0], [0.12, 0.06, 0.04], [0.25, 0.02, 0.07], [0.36, -0.07, 0.02]]
+    left = [[0.0, 0.0, 0.0], [-0.1, -0.05, 0.05], [-0.22, 0.03, 0.05], [-0.33, 0.08, -0.01]]
+    wings = hinge + torch.tensor([right, left])
+    return torch.cat([body, wings]), hinge
+
+
+def flapping_turn(
+    static: torch.Tensor, hinge: torch.Tensor, frames: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The articulated target: the two wings flap in opposite directions about the shared axis
+    through the hinge (+θ and −θ about y, θ = 0.6 sin 2πt: one beat), and the whole sketch turns
+    by 45° about a tilted axis through its centre on top. Returns the frames (K, N, 4, 3) and
+    the frames of the flap alone (before the turn)."""
+    t = torch.linspace(0, 1, frames)
+    theta = 0.6 * torch.sin(2 * math.pi * t)
+    flapped = static.expand(frames, -1, -1, -1).clone()
+    for stroke, sign in ((-2, 1.0), (-1, -1.0)):
+        rotation = axis_angle_matrix(sign * theta[:, None] * torch.tensor([0.0, 1.0, 0.0]))
+        flapped[:, stroke] = torch.einsum("kij,pj->kpi", rotation, static[stroke] - hinge) + hinge
+    axis = torch.tensor([0.0, 0.3, 1.0])
+    turn = axis_angle_matrix((math.pi / 4) * t[:, None] * axis / axis.norm())
+    centre = static.reshape(-1, 3).mean(0)
+    return torch.einsum("kij,knpj->knpi", turn, flapped - centre) + centre, flapped
+
+
+@pytest.mark.slow
+def test_articulated_motion_recovery_through_front_and_side_videos():
+    """A rigid turn plus two strokes flapping about a shared hinge, seen only as the front and
+    side videos of the default (orthographic, fitted) Stage II cameras, is recovered in 3D with a
+    mean control-point error under 2 % of the sketch's size, with Stage II's default iterations,
+    learning rate, α and local-ramp schedules. The wings, which no rigid motion explains, are
+    recovered too. Only what a weight-free target needs is set: no smoothness prior (the target
+    fixes the motion; λ_s would pull it off the truth), 64² frames (CPU time; the stroke keeps its
+    default width, a fraction of the height) and the coarse-to-fine blur of the rigid test."""
+    frames, size = 24, 64
+    static, hinge = winged_sketch()
+    truth, flapped = flapping_turn(static, hinge, frames)
+    defaults = Stage2Settings()
+    settings = Stage2Settings(
+        num_frames=frames,
+        lambda_smooth=0.0,
+        camera=replace(defaults.camera, width=size, height=size),
+        preview_every=defaults.iterations,
+    )
+    assert settings.alpha == defaults.alpha and settings.local_ramp == defaults.local_ramp
+    assert (settings.iterations, settings.lr) == (defaults.iterations, defaults.lr)
+    cameras = motion_cameras(static, settings)
+    videos = render(truth, cameras, settings.raster).image.view(2, frames, size, size)
+    guidance = VideoTargetGuidance({"front": videos[0], "right": videos[1]}, blur=Schedule(0.1, 0.0))
+    result = run_stage2(guidance, static, settings, seed=0)
+    extent = float((static.reshape(-1, 3).amax(0) - static.reshape(-1, 3).amin(0)).norm())
+    error = (torch.tensor(result.frames) - truth).norm(dim=-1) / extent  # (K, N, 4)
+    flap = float((flapped - static)[:, -2:].norm(dim=-1).mean()) / extent  # the wings' own motion
+    assert float(error.mean()) < 0.02, error.mean((1, 2))
+    assert float(error.mean((1, 2)).max()) < 0.03, error.mean((1, 2))
+    assert float(error[:, -2:].mean()) < flap / 3, (float(error[:, -2:].mean()), flap)
 
 
 ITERATIONS = 6
@@ -125,7 +191,7 @@ def tiny_settings(**changes) -> Stage2Settings:
         preview_every=2,
         checkpoint_every=3,
         local_ramp=Schedule(0.0, 1.0, start_at=0.0),
-        camera=CameraSettings(width=64, height=64),
+        camera=replace(Stage2Settings().camera, width=64, height=64),
     )
     base.update(changes)
     return Stage2Settings(**base)

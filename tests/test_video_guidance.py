@@ -9,6 +9,7 @@ import huggingface_hub.constants
 import pytest
 import torch
 
+from core.augment import augment
 from core.config import from_dict, to_dict
 from core.devices import default_dtype
 from core.errors import Doodle4DError
@@ -18,6 +19,7 @@ from core.guidance.video import (
     VideoSDSGuidance,
     load_video_components,
 )
+from core.settings import AugmentSettings, Schedule
 from tests.tiny_models import IMAGE_SIZE
 
 CPU = torch.device("cpu")
@@ -108,9 +110,9 @@ def test_latent_gradient_is_w_times_cfg_residual(components: VideoSDComponents):
     expected, eps_cond, eps_uncond = hand_sds(components, latents.detach(), t, noise, scale=30.0)
     assert (eps_cond - eps_uncond).abs().max() > 1e-3, "the prompt must matter, or CFG is untested"
     assert expected.abs().max() > 1e-2
-    # ∂L/∂z = g / V, the documented scale.
-    torch.testing.assert_close(latents.grad * len(VIEWS), expected, atol=1e-4, rtol=1e-4)
-    torch.testing.assert_close(loss, 0.5 * expected.pow(2).sum() / len(VIEWS), atol=1e-4, rtol=1e-5)
+    # ∂L/∂z_v = g_v: the views' losses are summed (eq. 11), the documented scale.
+    torch.testing.assert_close(latents.grad, expected, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(loss, 0.5 * expected.pow(2).sum(), atol=1e-4, rtol=1e-5)
 
     grad, eps_hat = guidance.sds_grad(latents.detach(), t, noise)
     torch.testing.assert_close(grad, expected, atol=1e-4, rtol=1e-4)
@@ -140,11 +142,17 @@ def test_frames_are_encoded_one_by_one_into_the_unet3d_layout(eps_components: Vi
             torch.testing.assert_close(latents[view, :, frame], alone[0] * scaling, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("augmented", [False, True], ids=["plain", "augmented"])
 @pytest.mark.models
-def test_frame_gradient_is_the_vae_pullback_of_the_sds_gradient(components: VideoSDComponents):
-    guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=components)
+def test_frame_gradient_is_the_vae_pullback_of_the_sds_gradient(
+    components: VideoSDComponents, augmented: bool
+):
+    settings = tiny_settings(augment=AugmentSettings(enabled=augmented))
+    guidance = VideoSDSGuidance(settings, PROMPT, components=components)
     videos = random_videos().requires_grad_()
-    out = guidance(videos, VIEWS, step=3, total=10, generator=torch.Generator().manual_seed(7))
+    # The last step: t ≤ t_max(9, 10) = 0.6, so the step reaches the draw and |g| stays at the
+    # scale the tolerances were set for.
+    out = guidance(videos, VIEWS, step=9, total=10, generator=torch.Generator().manual_seed(7))
     out.loss.backward()
 
     assert out.loss.dtype == torch.float32 and out.loss.ndim == 0
@@ -152,13 +160,16 @@ def test_frame_gradient_is_the_vae_pullback_of_the_sds_gradient(components: Vide
     per_frame = videos.grad.abs().sum(dim=(2, 3, 4))  # (V, K)
     assert (per_frame > 0).all(), "every frame of every view must receive a gradient"
 
-    # Redo it by hand with the same draw (t first, then ε, from the same seed).
+    # Redo it by hand with the same draws from the same seed: the clips' warps (if on), t, then ε.
     again = random_videos().requires_grad_()
-    latents = guidance.encode_frames(again)
-    t, noise = guidance.draw(latents.shape, torch.Generator().manual_seed(7))
+    gen = torch.Generator().manual_seed(7)
+    latents = guidance.encode_frames(augment(again, settings.augment, gen))
+    t, noise = guidance.draw(latents.shape, 9, 10, gen)
+    assert t.max() <= 600
     grad, *_ = hand_sds(components, latents.detach(), t, noise, scale=30.0)
-    (expected,) = torch.autograd.grad(latents, again, grad_outputs=grad / len(VIEWS))
-    torch.testing.assert_close(videos.grad, expected, atol=1e-6, rtol=1e-4)
+    (expected,) = torch.autograd.grad(latents, again, grad_outputs=grad)  # ∂L/∂z_v = g_v
+    # 1e-6 per view, as when the loss was the views' mean: it is their sum now (eq. 11).
+    torch.testing.assert_close(videos.grad, expected, atol=1e-6 * len(VIEWS), rtol=1e-4)
     assert out.terms["t"] == pytest.approx(t.float().mean().item() / 1000)
     assert out.terms["video_sds"] == pytest.approx(out.loss.item())
 
@@ -179,20 +190,27 @@ def test_views_one_at_a_time_and_memory_knobs_give_the_same_gradients(tiny_t2v_e
     loss, grad = run(channels_last=False, enable_vae_slicing=False, gradient_checkpointing=False)
     variants = ({"batch_views": False}, {"enable_vae_slicing": True, "gradient_checkpointing": False}, {})
     for knobs in variants:  # {}: slicing, checkpointing and channels-last all auto, on for the CPU
-        other_loss, other_grad = run(**knobs)
+        other_loss, other_grad = run(**knobs)  # the default augmentation on: the same seeded warps
         torch.testing.assert_close(other_loss, loss, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(other_grad, grad, atol=1e-6, rtol=1e-4)
+        # 1e-6 per view, as when the loss was the views' mean: it is their sum now (eq. 11).
+        torch.testing.assert_close(other_grad, grad, atol=1e-6 * len(VIEWS), rtol=1e-4)
 
 
 # --- schedule, determinism, interface --------------------------------------------------------------
 
 
 @pytest.mark.models
-def test_timesteps_cover_the_fixed_range(eps_components: VideoSDComponents):
+def test_timesteps_follow_the_decaying_schedule_like_stage_one(eps_components: VideoSDComponents):
     guidance = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
-    t, noise = guidance.draw(torch.Size([4000, 4, 1, 1, 1]), torch.Generator().manual_seed(10))
-    assert t.shape == (4000,) and noise.shape == (4000, 4, 1, 1, 1)
-    assert t.min() == 50 and t.max() == 950
+    assert guidance.t_max(0, 100) == pytest.approx(0.95)
+    assert guidance.t_max(99, 100) == pytest.approx(0.6)
+    assert guidance.t_max(33, 67) == pytest.approx(0.775)
+    gen = torch.Generator().manual_seed(10)
+    first, noise = guidance.draw(torch.Size([4000, 4, 1, 1, 1]), 0, 100, gen)
+    last, _ = guidance.draw(torch.Size([4000, 4, 1, 1, 1]), 99, 100, gen)
+    assert first.shape == (4000,) and noise.shape == (4000, 4, 1, 1, 1)
+    assert first.min() == 50 and first.max() == 950
+    assert last.min() == 50 and last.max() == 600
 
 
 @pytest.mark.models
@@ -220,7 +238,10 @@ def test_settings_are_json_with_the_modelscope_defaults():
         30.0,
         None,  # the frames' own size: Stage II's camera, not a copy of it
     )
-    assert (settings.t_min, settings.t_max, settings.batch_views) == (0.05, 0.95, True)
+    assert (settings.t_min, settings.t_max, settings.batch_views) == (0.05, Schedule(0.95, 0.6), True)
+    # LiveSketch's clip augmentation, on by default for video SDS.
+    livesketch = dict(perspective=0.5, perspective_probability=1.0, crop_scale=(0.4, 1.0), crop_ratio=(1, 1))
+    assert settings.augment == AugmentSettings(enabled=True, fill=1.0, **livesketch)
 
 
 
@@ -307,7 +328,10 @@ def test_user_errors_say_what_to_do(tmp_path: Path, tiny_sd_eps: Path, eps_compo
     with pytest.raises(Doodle4DError, match="timestep range"):
         VideoSDSGuidance(tiny_settings(t_min=0.95), PROMPT, components=eps_components)
     with pytest.raises(Doodle4DError, match="timestep range"):
-        VideoSDSGuidance(tiny_settings(t_max=1.5), PROMPT, components=eps_components)
+        VideoSDSGuidance(tiny_settings(t_max=Schedule(1.5, 0.6)), PROMPT, components=eps_components)
+    bad = AugmentSettings(crop_ratio=(2.0, 1.0))
+    with pytest.raises(Doodle4DError, match="aspect ratios"):
+        VideoSDSGuidance(tiny_settings(augment=bad), PROMPT, components=eps_components)
     with pytest.raises(Doodle4DError, match="guidance scale is negative"):
         VideoSDSGuidance(tiny_settings(guidance_scale=-1.0), PROMPT, components=eps_components)
     one_frame = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)

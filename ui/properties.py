@@ -34,7 +34,7 @@ def option_property(option: Option):
     are the settings dataclass's, so they are declared once."""
     default, meta = option.default, option.meta
     common = {"name": option.label, "description": option.doc}
-    bounds = {key: meta[key] for key in ("min", "max", "soft_max") if key in meta}
+    bounds = {key: meta[key] for key in ("min", "max", "soft_max", "precision", "step") if key in meta}
     if "choices" in meta:
         items = ENUM_ITEMS[option.name]
         assert {item[0] for item in items} == set(meta["choices"]), option.name
@@ -42,7 +42,7 @@ def option_property(option: Option):
     if isinstance(default, bool):
         return BoolProperty(default=default, **common)
     if isinstance(default, int):
-        return IntProperty(default=default, **common, **bounds)
+        return IntProperty(default=default, **common, **{k: v for k, v in bounds.items() if k != "precision"})
     if isinstance(default, float):
         return FloatProperty(default=default, **common, **bounds)
     return StringProperty(default=default, **common)

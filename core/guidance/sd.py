@@ -33,6 +33,7 @@ from diffusers.loaders.single_file_utils import infer_diffusers_model_type
 from safetensors import SafetensorError, safe_open
 from transformers import CLIPTextModel, CLIPTokenizer
 
+from ..augment import augment
 from ..cameras import VIEW_NAMES
 from ..devices import auto_on_cpu, resolve_device, resolve_dtype, to_channels_last
 from ..errors import Doodle4DError
@@ -312,6 +313,32 @@ class FrozenPrior(GuidanceBase):
         eps_cond, eps_uncond = eps.chunk(2)
         return eps_uncond + self.settings.guidance_scale * (eps_cond - eps_uncond)
 
+    def t_max(self, step: int, total: int) -> float:
+        """t_max(step): the ``t_max`` schedule at step / (total − 1), i.e. its start at step 0 and
+        its end at the last step."""
+        return self.settings.t_max(min(max(step / max(total - 1, 1), 0.0), 1.0))
+
+    def draw(
+        self,
+        latent_shape: torch.Size,
+        step: int,
+        total: int,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Timesteps t ~ U{⌊t_min T⌋ .. ⌊t_max(step) T⌋}, one per view, then noise ε ~ N(0, I).
+
+        Both come from ``generator`` in that order, on the generator's device, so a seed gives
+        the same draw on any accelerator. Returns t (V,) long and ε of ``latent_shape`` (V, 4, h, w)
+        for images, (V, 4, K, h, w) for videos, float32.
+        """
+        rng_device = generator.device if generator is not None else torch.device("cpu")
+        last = self.num_train_timesteps - 1
+        low = min(int(self.settings.t_min * self.num_train_timesteps), last)
+        high = min(max(int(self.t_max(step, total) * self.num_train_timesteps), low), last)
+        t = torch.randint(low, high + 1, (latent_shape[0],), generator=generator, device=rng_device)  # (V,)
+        noise = torch.randn(latent_shape, generator=generator, device=rng_device)
+        return t, noise
+
     @torch.no_grad()
     def distill(
         self,
@@ -337,9 +364,10 @@ class FrozenPrior(GuidanceBase):
 
 
 def detached_target_loss(latents: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-    """L = 0.5 Σ (z - sg(z - g))² / B, whose gradient w.r.t. ``latents`` (B, ...) is exactly g / B."""
+    """L = 0.5 Σ (z - sg(z - g))², summed over the B views (eq. 3 and 11 sum the views' losses),
+    whose gradient w.r.t. ``latents`` (B, ...) is exactly g."""
     target = (latents - grad).detach()
-    return 0.5 * F.mse_loss(latents, target, reduction="sum") / latents.shape[0]
+    return 0.5 * F.mse_loss(latents, target, reduction="sum")
 
 
 class StableDiffusionGuidance(FrozenPrior):
@@ -351,11 +379,12 @@ class StableDiffusionGuidance(FrozenPrior):
 
     The returned loss is
 
-        L = 0.5 * Σ (z - sg(z - g))² / V,       g = w(t) (ε̂_cfg - ε),
+        L = 0.5 * Σ (z - sg(z - g))²,           g = w(t) (ε̂_cfg - ε),
 
-    summed over every latent element and averaged over views, so ∂L/∂z_v = g_v / V exactly:
-    a view's gradient does not grow with the latent size, and the views' mean is what reaches the
-    shared control points. ``terms["sds"]`` is L (it tracks |g|², not a likelihood) and
+    summed over every latent element and over the views, as eq. 3 sums L_SDS over v, so
+    ∂L/∂z_v = g_v exactly: a view's gradient does not grow with the latent size, and the views'
+    sum is what reaches the shared control points (λ_g of eq. 10 weighs against that sum).
+    ``terms["sds"]`` is L (it tracks |g|², not a likelihood) and
     ``terms["t"]`` the mean drawn t as a fraction of ``num_train_timesteps``.
     """
 
@@ -394,31 +423,6 @@ class StableDiffusionGuidance(FrozenPrior):
             raise Doodle4DError(f"Unknown view {unknown[0]!r}; the views are {', '.join(VIEW_NAMES)}.")
         return torch.cat([self._view_embeddings[view] for view in views])
 
-    def t_max(self, step: int, total: int) -> float:
-        """t_max(step): the ``t_max`` schedule at step / (total − 1), i.e. its start at step 0 and
-        its end at the last step."""
-        return self.settings.t_max(min(max(step / max(total - 1, 1), 0.0), 1.0))
-
-    def draw(
-        self,
-        latent_shape: torch.Size,
-        step: int,
-        total: int,
-        generator: torch.Generator | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Timesteps t ~ U{⌊t_min T⌋ .. ⌊t_max(step) T⌋}, one per view, then noise ε ~ N(0, I).
-
-        Both come from ``generator`` in that order, on the generator's device, so a seed gives
-        the same draw on any accelerator. Returns t (V,) long and ε of ``latent_shape``, float32.
-        """
-        rng_device = generator.device if generator is not None else torch.device("cpu")
-        last = self.num_train_timesteps - 1
-        low = min(int(self.settings.t_min * self.num_train_timesteps), last)
-        high = min(max(int(self.t_max(step, total) * self.num_train_timesteps), low), last)
-        t = torch.randint(low, high + 1, (latent_shape[0],), generator=generator, device=rng_device)  # (V,)
-        noise = torch.randn(latent_shape, generator=generator, device=rng_device)  # (V, 4, h, w)
-        return t, noise
-
     def encode_images(self, images: torch.Tensor) -> torch.Tensor:
         """z = s_vae * mean(E(2 x - 1)) for images in [0, 1], with gradients: (V, 4, h, w) float32.
 
@@ -448,13 +452,18 @@ class StableDiffusionGuidance(FrozenPrior):
     def sds_loss(
         self, latents: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, views: Sequence[str]
     ) -> torch.Tensor:
-        """L = 0.5 Σ (z - sg(z - g))² / V, whose gradient w.r.t. ``latents`` is exactly g / V."""
+        """L = 0.5 Σ (z - sg(z - g))², whose gradient w.r.t. ``latents`` is exactly g."""
         return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise, views)[0])
 
     def score(
         self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
     ) -> GuidanceOutput:
-        """SDS loss of the (V, 3, H, W) views in [0, 1]; see the class docstring for its scale."""
+        """SDS loss of the (V, 3, H, W) views in [0, 1]; see the class docstring for its scale.
+
+        With ``settings.augment`` on, each view is first warped by its own random homography
+        (:mod:`core.augment`), drawn from ``generator`` before t and ε.
+        """
+        images = augment(images, self.settings.augment, generator)  # (V, 3, H, W)
         latents = self.encode_images(images)  # (V, 4, h, w)
         t, noise = self.draw(latents.shape, step, total, generator)
         loss = self.sds_loss(latents, t, noise, views)
@@ -462,17 +471,28 @@ class StableDiffusionGuidance(FrozenPrior):
         return GuidanceOutput(loss=loss, terms={"sds": loss.item(), "t": mean_t})
 
 
-def _check_settings(settings: SDSettings) -> None:
-    """Reject settings that would silently do nothing useful."""
-    settings.t_max.validate("t_max")
+def check_sds_settings(settings, what: str, paper: str, scale: str) -> None:
+    """What image and video SDS settings share: a non-empty timestep range under the t_max
+    schedule, a guidance scale ≥ 0 and valid augmentation. ``what`` names the prior ("SDS",
+    "video SDS"), ``paper`` its default range and ``scale`` its default guidance scale, for the
+    error sentences."""
+    settings.t_max.validate(f"{what} t_max")
+    settings.augment.validate()
     t_max_low, t_max_high = sorted((settings.t_max.start, settings.t_max.end))
     if not (0.0 <= settings.t_min < t_max_low and t_max_high <= 1.0):
         raise Doodle4DError(
-            "The SDS timestep range is empty: need 0 <= t_min < t_max_end, t_max_start <= 1 "
-            "(the paper uses 0.02, 0.8 -> 0.6)."
+            f"The {what} timestep range is empty: need 0 <= t_min < t_max_end, t_max_start <= 1 "
+            f"({paper})."
         )
     if settings.guidance_scale < 0:
-        raise Doodle4DError("The guidance scale is negative: use 7.5 (the paper's) or another value >= 0.")
+        raise Doodle4DError(
+            f"The {what} guidance scale is negative: use {scale} (the paper's) or another value >= 0."
+        )
+
+
+def _check_settings(settings: SDSettings) -> None:
+    """Reject settings that would silently do nothing useful."""
+    check_sds_settings(settings, "SDS", "the paper uses 0.02, 0.8 -> 0.6", "7.5")
     try:
         settings.view_prompt.format(view="front", prompt="a horse")
     except (KeyError, IndexError, ValueError) as err:

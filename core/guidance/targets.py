@@ -16,7 +16,8 @@ from .base import RNG, GuidanceBase, GuidanceOutput, Views
 
 
 class ImageTargetGuidance(GuidanceBase):
-    """L = Σ_l mean((pool_l(I_v) − pool_l(T_v))²) over views v and pyramid levels l.
+    """L = Σ_v Σ_l gain^l · mean_pixels((pool_l(I_v) − pool_l(T_v))²): summed over the views v
+    (as eq. 3 sums the views' losses) and the pyramid levels l, averaged over each image's pixels.
 
     ``targets``: view name → (H, W) or (3, H, W) image in [0, 1] (black strokes on white).
     ``levels``: pyramid depth; level l pools by 2^l and weighs ``level_gain``^l, so the coarse
@@ -58,7 +59,7 @@ class ImageTargetGuidance(GuidanceBase):
         diff = gaussian_blur(target - rendered, blur)
         loss = rendered.new_zeros(())
         for level in range(self.levels):
-            loss = loss + self.level_gain**level * diff.square().mean()
+            loss = loss + self.level_gain**level * diff.square().mean((1, 2, 3)).sum()
             if min(diff.shape[-2:]) < 4:
                 break
             diff = F.avg_pool2d(diff, 2)

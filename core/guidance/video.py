@@ -7,7 +7,7 @@ Stage II renders the animated sketch as two videos, its front and side projectio
 
 the video latents are noised with one timestep per view,
 
-    z_t^v = sqrt(ᾱ_t) z_v + sqrt(1 - ᾱ_t) ε,     ε ~ N(0, I),  t ~ U[t_min, t_max] (no decay),
+    z_t^v = sqrt(ᾱ_t) z_v + sqrt(1 - ᾱ_t) ε,     ε ~ N(0, I),  t ~ U[t_min, t_max(step)],
 
 and the frozen UNet3D, conditioned on the motion prompt y_motion, predicts the noise with
 classifier-free guidance ε̂_cfg = ε̂(z_t; ∅, t) + s (ε̂(z_t; y_motion, t) - ε̂(z_t; ∅, t)).
@@ -31,12 +31,13 @@ import torch
 from diffusers import AutoencoderKL, DDPMScheduler, UNet3DConditionModel
 from transformers import CLIPTextModel, CLIPTokenizer
 
+from ..augment import augment
 from ..devices import resolve_device, resolve_dtype
 from ..errors import Doodle4DError
 from ..models import freeze, load_model, locate, pickled_only, use_safetensors
 from ..settings import DEFAULT_VIDEO_MODEL, VideoSDSettings
 from .base import RNG, GuidanceOutput, Views
-from .sd import MODEL_PARTS, FrozenPrior, detached_target_loss, load_common_parts
+from .sd import MODEL_PARTS, FrozenPrior, check_sds_settings, detached_target_loss, load_common_parts
 
 WHAT = "text-to-video"
 VIDEO_UNET_CLASS = "UNet3DConditionModel"
@@ -134,11 +135,12 @@ class VideoSDSGuidance(FrozenPrior):
 
     The returned loss is
 
-        L = 0.5 * Σ (z - sg(z - g))² / V,       g = w(t) (ε̂_cfg - ε),
+        L = 0.5 * Σ (z - sg(z - g))²,           g = w(t) (ε̂_cfg - ε),
 
-    summed over every latent element of every frame and averaged over views, so ∂L/∂z_v = g_v / V
-    exactly (as in Stage I's image SDS). ``terms["video_sds"]`` is L and ``terms["t"]`` the mean
-    drawn t as a fraction of ``num_train_timesteps``.
+    summed over every latent element of every frame and over the views (eq. 11: L_video^front +
+    L_video^side), so ∂L/∂z_v = g_v exactly (as in Stage I's image SDS); λ_s weighs against that.
+    ``terms["video_sds"]`` is L and ``terms["t"]`` the mean drawn t as a fraction of
+    ``num_train_timesteps``.
     """
 
     layout = "video"
@@ -163,23 +165,6 @@ class VideoSDSGuidance(FrozenPrior):
         self.motion_embedding = self.encode_text(motion_prompt)  # (1, L, D)
         self.negative_embedding = self.encode_text(settings.negative_prompt)  # (1, L, D)
         self.release_text_encoder()
-
-    def draw(
-        self, latent_shape: torch.Size, generator: torch.Generator | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Timesteps t ~ U{⌊t_min T⌋ .. ⌊t_max T⌋}, one per view, then noise ε ~ N(0, I).
-
-        Both come from ``generator`` in that order, on the generator's device (Stage I's
-        convention), so a seed gives the same draw on any accelerator. Returns t (V,) long and ε of
-        ``latent_shape`` (V, 4, K, h, w), float32.
-        """
-        rng_device = generator.device if generator is not None else torch.device("cpu")
-        last = self.num_train_timesteps - 1
-        low = min(int(self.settings.t_min * self.num_train_timesteps), last)
-        high = min(max(int(self.settings.t_max * self.num_train_timesteps), low), last)
-        t = torch.randint(low, high + 1, (latent_shape[0],), generator=generator, device=rng_device)  # (V,)
-        noise = torch.randn(latent_shape, generator=generator, device=rng_device)  # (V, 4, K, h, w)
-        return t, noise
 
     def encode_frames(self, images: torch.Tensor) -> torch.Tensor:
         """z = s_vae * mean(E(2 x - 1)) frame by frame, with gradients: (V, 4, K, h, w) float32.
@@ -222,7 +207,7 @@ class VideoSDSGuidance(FrozenPrior):
         return self.distill(latents, t, noise, self.predict_noise)
 
     def sds_loss(self, latents: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """L = 0.5 Σ (z - sg(z - g))² / V, whose gradient w.r.t. ``latents`` is exactly g / V."""
+        """L = 0.5 Σ (z - sg(z - g))², whose gradient w.r.t. ``latents`` is exactly g."""
         return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise)[0])
 
     def score(
@@ -230,15 +215,17 @@ class VideoSDSGuidance(FrozenPrior):
     ) -> GuidanceOutput:
         """Video SDS loss of V videos (V, K, 3, H, W) in [0, 1]; see the class docstring for its scale.
 
-        ``step`` and ``total`` are accepted for the ``Guidance`` interface; the timestep range
-        does not decay.
+        ``step`` / ``total`` place the run on the ``t_max`` schedule. With ``settings.augment`` on
+        (the default), each view's clip is first warped by one random homography for all its
+        frames (:mod:`core.augment`, LiveSketch's), drawn from ``generator`` before t and ε.
         """
         if images.shape[1] < 2:
             raise Doodle4DError(
                 f"{images.shape[1]} frame(s) cannot show motion: use at least 2 (the paper uses 24)."
             )
+        images = augment(images, self.settings.augment, generator)  # (V, K, 3, H, W)
         latents = self.encode_frames(images)  # (V, 4, K, h, w)
-        t, noise = self.draw(latents.shape, generator)
+        t, noise = self.draw(latents.shape, step, total, generator)
         loss = self.sds_loss(latents, t, noise)
         mean_t = t.float().mean().item() / self.num_train_timesteps
         return GuidanceOutput(loss=loss, terms={"video_sds": loss.item(), "t": mean_t})
@@ -246,11 +233,4 @@ class VideoSDSGuidance(FrozenPrior):
 
 def _check_settings(settings: VideoSDSettings) -> None:
     """Reject settings that would silently do nothing useful."""
-    if not (0.0 <= settings.t_min < settings.t_max <= 1.0):
-        raise Doodle4DError(
-            "The video SDS timestep range is empty: need 0 <= t_min < t_max <= 1 (defaults 0.05, 0.95)."
-        )
-    if settings.guidance_scale < 0:
-        raise Doodle4DError(
-            "The video guidance scale is negative: use 30 (the paper's) or another value >= 0."
-        )
+    check_sds_settings(settings, "video SDS", "defaults 0.05, 0.95 -> 0.6", "30")

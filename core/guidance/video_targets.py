@@ -16,7 +16,8 @@ from .targets import ImageTargetGuidance
 
 class VideoTargetGuidance(GuidanceBase):
     """``targets``: view name → (K, H, W) or (K, 3, H, W) video in [0, 1]. The loss is the
-    image-target loss over all V·K frames, with the same coarse-to-fine schedule."""
+    image-target loss of the frames, averaged over a video's K frames and summed over the views
+    (eq. 11: L^front + L^side), with the same coarse-to-fine schedule."""
 
     layout = "video"
 
@@ -39,4 +40,5 @@ class VideoTargetGuidance(GuidanceBase):
                 raise Doodle4DError(f"The target video of the {view!r} view does not have {k} frames.")
         names = [f"{view}#{index}" for view in views for index in range(k)]
         out = self.frames(images.flatten(0, 1), names, step=step, total=total, generator=generator)
-        return GuidanceOutput(loss=out.loss, terms={"video": float(out.loss.detach())})
+        loss = out.loss / k
+        return GuidanceOutput(loss=loss, terms={"video": float(loss.detach())})

@@ -6,6 +6,7 @@ argv: zip, JSON of {option name: {"default", "doc", "min", "soft_max", "keywords
 """
 
 import json
+import math
 import sys
 
 import bpy
@@ -31,7 +32,9 @@ for name, want in expected.items():
             assert default == want["default"], f"{where} {name}: default {default!r} != {want['default']!r}"
         assert prop.description == want["doc"], f"{where} {name}: description {prop.description!r}"
         if "min" in want:
-            assert prop.hard_min == want["min"], f"{where} {name}: min {prop.hard_min} != {want['min']}"
+            # Blender stores float bounds in single precision.
+            close = math.isclose(prop.hard_min, want["min"], rel_tol=1e-6)
+            assert close, f"{where} {name}: min {prop.hard_min}"
         if "soft_max" in want:
-            assert prop.soft_max == want["soft_max"], f"{where} {name}: soft max {prop.soft_max}"
+            assert math.isclose(prop.soft_max, want["soft_max"], rel_tol=1e-6), f"{where} {name}: soft max"
 print("OK")
