@@ -37,6 +37,49 @@ def from_dict(cls: type[T], data: dict[str, Any] | None) -> T:
     return cls(**kwargs)
 
 
+def recorded_settings(recorded: Any, cls: type[T], *path: str) -> T:
+    """The ``cls`` settings a document recorded at ``path`` of its settings dict (e.g. ``"motion",
+    "stage2"``, as ``core.pipeline.recorded_settings`` writes them), so previews, exports, metrics
+    and Blender's objects see the sketch as its guidance did. Keys this version does not know (an
+    older document's, e.g. ``stroke_width``) are left out; a document with none, or with values
+    this version refuses, gets the defaults."""
+    node = recorded
+    for key in path:
+        node = node.get(key) if isinstance(node, dict) else None
+    try:
+        settings = from_dict(cls, _known(cls, node if isinstance(node, dict) else {}))
+        if hasattr(settings, "validate"):
+            settings.validate()
+    except (Doodle4DError, TypeError, ValueError):
+        return cls()
+    return settings
+
+
+def stroke_radius(recorded: Any) -> float:
+    """Half a stroke's width in scene units (metres): the recorded Stage I stroke width (a
+    fraction of the image height) times what the image height spans at the Stage I camera's
+    target, so GLB tubes and Blender's curves are as thick as the strokes the guidance saw."""
+    from .settings import CameraSettings, RasterSettings
+
+    raster = recorded_settings(recorded, RasterSettings, "stage1", "raster")
+    camera = recorded_settings(recorded, CameraSettings, "stage1", "camera")
+    return 0.5 * raster.line_width * camera.visible_height()
+
+
+def _known(cls: type, data: dict) -> dict:
+    """``data`` without the keys ``cls`` (a settings dataclass) does not have, nested ones too."""
+    hints = typing.get_type_hints(cls)
+    known = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value, hint = data[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = _known(hint, value)
+        known[f.name] = value
+    return known
+
+
 def _plain(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}

@@ -10,8 +10,7 @@ channels, and an animated tube would need a morph target per frame.
 
 from __future__ import annotations
 
-import typing
-from dataclasses import fields, is_dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -20,7 +19,7 @@ import torch
 from PIL import Image
 
 from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
-from .config import from_dict
+from .config import recorded_settings, stroke_radius
 from .errors import Doodle4DError
 from .files import atomic_path, write_atomic
 from .raster import RasterSettings, bezier_basis, depth_cue_rgb, render
@@ -125,7 +124,7 @@ def write_glb(document: SketchDocument, path: str | Path, radius: float | None =
     import trimesh
 
     if radius is None:
-        radius = 0.5 * document_raster(document).line_width * document_camera(document, 512).visible_height()
+        radius = stroke_radius(document.settings)
     mesh = tube_mesh(document.control_points, radius)
     z_up_to_y_up = trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])
     mesh.apply_transform(z_up_to_y_up)
@@ -170,40 +169,13 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
 
 
 def recorded(document: SketchDocument, cls: type, *path: str):
-    """The ``cls`` settings a document recorded at ``path`` of its settings (e.g. ``"motion",
-    "stage2"``, as ``core.pipeline.recorded_settings`` writes them), so previews, exports and
-    metrics see the sketch as its guidance did. Keys this version does not know (an older
-    document's, e.g. ``stroke_width``) are left out; a document with none, or with values this
-    version refuses, gets the defaults."""
-    node: object = document.settings
-    for key in path:
-        node = node.get(key) if isinstance(node, dict) else None
-    try:
-        settings = from_dict(cls, _known_settings(cls, node if isinstance(node, dict) else {}))
-        if hasattr(settings, "validate"):
-            settings.validate()
-    except (Doodle4DError, TypeError, ValueError):
-        return cls()
-    return settings
+    """The ``cls`` settings ``document`` recorded at ``path`` (:func:`core.config.recorded_settings`)."""
+    return recorded_settings(document.settings, cls, *path)
 
 
 def document_stage2_settings(document: SketchDocument) -> Stage2Settings:
     """The document's Stage II settings (its framing and stroke width), or the defaults."""
     return recorded(document, Stage2Settings, "motion", "stage2")
-
-
-def _known_settings(cls: type, data: dict) -> dict:
-    """``data`` without the keys ``cls`` (a settings dataclass) does not have, nested ones too."""
-    hints = typing.get_type_hints(cls)
-    known = {}
-    for f in fields(cls):
-        if f.name not in data:
-            continue
-        value, hint = data[f.name], hints[f.name]
-        if is_dataclass(hint) and isinstance(value, dict):
-            value = _known_settings(hint, value)
-        known[f.name] = value
-    return known
 
 
 def write_views_png(document: SketchDocument, path: str | Path, size: int = 256) -> Path:

@@ -263,6 +263,7 @@ def save_blend(document, path: Path, name: str, output: str) -> None:
     """scene.blend: the sketch as a Curve and/or Grease Pencil object with its motion baked."""
     import bpy
 
+    from core.config import stroke_radius
     from operators import objects
 
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -279,6 +280,7 @@ def save_blend(document, path: Path, name: str, output: str) -> None:
         depth_colours=True,
         pencil_name=f"{name} (pencil)",
         select=False,
+        radius=stroke_radius(document.settings),
     )
     partial = path.with_name(path.stem + ".partial.blend")
     bpy.ops.wm.save_as_mainfile(filepath=str(partial), check_existing=False, compress=True)

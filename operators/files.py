@@ -6,6 +6,7 @@ import bpy
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
+from ..core.config import stroke_radius
 from ..core.errors import Doodle4DError
 from ..core.sketch import SketchDocument
 from . import documents, objects
@@ -92,6 +93,7 @@ class DOODLE4D_OT_import_sketch(bpy.types.Operator, ImportHelper):
             frames=document.frames,
             start_frame=settings.start_frame,
             frame_step=settings.frame_step,
+            radius=stroke_radius(document.settings),
         )
         return {"FINISHED"}
 

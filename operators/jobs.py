@@ -13,7 +13,7 @@ import time
 import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
-from ..core.config import to_dict
+from ..core.config import stroke_radius, to_dict
 from ..core.errors import Doodle4DError
 from ..core.settings import OPTION, OPTIONS, build_requests
 from ..core.sketch import SketchDocument
@@ -245,6 +245,7 @@ class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
             output=s.output if self.output == "PANEL" else self.output,
             depth_colours=s.depth_colours,
             preview=self._preview_obj,
+            radius=stroke_radius(document.settings),
         )
 
     def discard(self, context) -> None:

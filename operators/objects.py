@@ -396,6 +396,7 @@ def build_sketch_objects(
     pencil_name: str | None = None,
     preview: bpy.types.Object | None = None,
     select: bool = True,
+    radius: float | None = None,
 ) -> list[bpy.types.Object]:
     """The objects of one sketch document, as Generate, Import and the batch make them.
 
@@ -406,8 +407,12 @@ def build_sketch_objects(
     ``start_frame + k * frame_step``. ``preview``, the Curve a live preview drew, becomes the sketch's
     Curve (moved to the document's points and renamed) or, when no Curve is asked for, is removed.
     With ``select`` the objects made are the selection and the first is active, as after any "Add".
+    ``radius``: half the strokes' width in scene units, the Curve's bevel and the pencil's radius
+    (callers pass ``core.config.stroke_radius(document.settings)``, the width the guidance saw);
+    None keeps :func:`build_curve_object`'s and :func:`build_grease_pencil_object`'s own defaults.
     Returns the objects made, the Curve first.
     """
+    widths = {} if radius is None else {"bevel_depth": radius}
     output = output.upper()
     if output not in OUTPUTS:
         raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, not {output!r}")
@@ -415,11 +420,13 @@ def build_sketch_objects(
     if output in ("CURVE", "BOTH"):
         if preview is not None:
             set_curve_points(preview, control_points)
+            if radius is not None:
+                preview.data.bevel_depth = radius
             preview[DOCUMENT_PROPERTY] = document_json
             preview.name = name
             curve = preview
         else:
-            curve = build_curve_object(name, control_points, document_json)
+            curve = build_curve_object(name, control_points, document_json, **widths)
         if frames is not None:
             bake_curve_frames(curve, frames, start_frame=start_frame, frame_step=frame_step)
         made.append(curve)
@@ -428,7 +435,11 @@ def build_sketch_objects(
     if output in ("GPENCIL", "BOTH"):
         colours = "depth" if depth_colours else None
         pencil = build_grease_pencil_object(
-            pencil_name or name, control_points, document_json, colours=colours
+            pencil_name or name,
+            control_points,
+            document_json,
+            colours=colours,
+            **({} if radius is None else {"radius": radius}),
         )
         if frames is not None:
             bake_grease_pencil_frames(pencil, frames, start_frame=start_frame, frame_step=frame_step)

@@ -10,6 +10,7 @@ import pytest
 import trimesh
 from PIL import Image
 
+from core.config import stroke_radius
 from core.exports import document_raster, write_glb, write_svg, write_views_png
 from core.settings import DEFAULT_LINE_WIDTH, CameraSettings
 from core.sketch import SketchDocument
@@ -66,3 +67,6 @@ def test_glb_tubes_are_as_wide_as_the_strokes_at_the_camera(tmp_path):
     expected = 0.5 * 0.02 * CameraSettings().visible_height()
     assert radius.max() == pytest.approx(expected, rel=1e-3)
     assert CameraSettings().visible_height() == pytest.approx(2 * 1.5 * np.tan(np.radians(20)))
+    assert stroke_radius(document(0.02).settings) == pytest.approx(expected)
+    assert stroke_radius({}) == pytest.approx(0.5 * DEFAULT_LINE_WIDTH * 1.0919, rel=1e-3)  # 7.1 mm
+    assert stroke_radius({"stage1": {"raster": {"line_width": -1}}}) == stroke_radius({})  # refused: defaults
