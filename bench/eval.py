@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -23,10 +22,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import evaluation  # noqa: E402  (bench/evaluation.py, beside this script)
 
 from core.errors import Doodle4DError  # noqa: E402
-
-
-def _json_safe(values: dict[str, float]) -> dict[str, float | None]:
-    return {k: (round(v, 6) if math.isfinite(v) else None) for k, v in values.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,13 +55,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     views = {
-        view: _json_safe(evaluation.means(r for r in rows if r["view"] == view))
+        view: evaluation.json_safe(evaluation.means(r for r in rows if r["view"] == view))
         for view in evaluation.EVAL_VIEWS
     }
     summary = {
         "sketches": len({r["slug"] for r in rows}),
         "rows": len(rows),
-        "mean": _json_safe(evaluation.means(rows)),
+        "mean": evaluation.json_safe(evaluation.means(rows)),
         "per_view": {k: v for k, v in views.items() if any(r["view"] == k for r in rows)},
         "csv": str(csv_path),
         "md": str(md_path),

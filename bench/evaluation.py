@@ -467,6 +467,11 @@ def evaluate_folder(
 # ----------------------------------------------------------------------------------------- tables
 
 
+def json_safe(values: dict[str, float]) -> dict[str, float | None]:
+    """Means for a JSON line: six decimals, None where not finite."""
+    return {k: (round(v, 6) if math.isfinite(v) else None) for k, v in values.items()}
+
+
 def means(rows: Iterable[dict[str, Any]]) -> dict[str, float]:
     """Mean of each metric over the rows that have it (NaN where none has)."""
     rows = list(rows)

@@ -58,6 +58,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench import evaluation  # noqa: E402
 from core.config import from_dict, to_dict  # noqa: E402
 from core.errors import Doodle4DError  # noqa: E402
+from core.files import slug as folder_slug  # noqa: E402
 from core.settings import (  # noqa: E402
     DEFAULT_IMAGE_MODEL,
     DEFAULT_VIDEO_MODEL,
@@ -132,11 +133,6 @@ class Prompt:
     slug: str
 
 
-def slugify(text: str, fallback: str) -> str:
-    """A folder name as the batch makes one: lower case, runs of other characters as one dash."""
-    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:60] or fallback
-
-
 def parse_prompts(text: str, source: str = "the prompt file") -> list[Prompt]:
     """``prompt`` or ``prompt | motion prompt`` per line; blank lines and ``#`` comments skipped.
     Without a motion prompt Stage II animates the prompt itself (as the batch does). Slugs are
@@ -153,7 +149,7 @@ def parse_prompts(text: str, source: str = "the prompt file") -> list[Prompt]:
                 f"Line {number} of {source} is not 'prompt' or 'prompt | motion prompt': {line!r}."
             )
         prompt, motion = parts[0], (parts[1] if len(parts) == 2 else "")
-        base = slug = slugify(prompt, f"prompt-{len(prompts) + 1:03d}")
+        base = slug = folder_slug(prompt, f"prompt-{len(prompts) + 1:03d}")
         count = 1
         while slug in seen:
             count += 1
@@ -296,10 +292,8 @@ def apply_variant(generate: GenerateRequest, animate: AnimateRequest, variant: V
     try:
         generate.stage1.validate()
         animate.stage2.validate()
-        for part in (generate.image, animate.video):
-            augment = getattr(part, "augment", None)
-            if augment is not None and hasattr(augment, "validate"):
-                augment.validate()
+        generate.image.augment.validate()
+        animate.video.augment.validate()
     except Doodle4DError as err:
         raise Doodle4DError(f"Variant {variant.name!r}: {err}") from err
 
@@ -748,10 +742,6 @@ def write_contact_sheet(
 # ------------------------------------------------------------------------------------------ main
 
 
-def _json_safe(values: dict[str, float]) -> dict[str, float | None]:
-    return {k: (round(v, 6) if math.isfinite(v) else None) for k, v in values.items()}
-
-
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -839,7 +829,7 @@ def main(argv: list[str] | None = None) -> int:
         "resumed": resumed,
         "resumed_stage1": resumed_static,
         "motion": not args.no_motion,
-        "mean": {name: _json_safe(values) for name, values in variant_means(table, variants).items()},
+        "mean": {name: evaluation.json_safe(m) for name, m in variant_means(table, variants).items()},
         "csv": str(csv_path),
         "md": str(md_path),
         "sheet": str(sheet),

@@ -75,8 +75,7 @@ class Cameras:
         self.names = list(names) if names is not None else [f"view{i}" for i in range(len(eye))]
         s = settings
         if s.orthographic:
-            half = s.ortho_half_extent or s.distance * math.tan(math.radians(s.fov_deg) / 2)
-            self.focal = (s.height / 2) / half  # pixels per metre
+            self.focal = s.height / s.visible_height()  # pixels per metre
         else:
             self.focal = (s.height / 2) / math.tan(math.radians(s.fov_deg) / 2)  # pixels
 
@@ -177,7 +176,7 @@ def motion_camera_settings(
     if radius > 0:
         half = radius * (1.0 + settings.frame_margin)
     else:
-        half = camera.distance * math.tan(math.radians(camera.fov_deg) / 2)
+        half = camera.visible_height() / 2
     return replace(
         camera,
         target=tuple(float(c) for c in centre),

@@ -168,14 +168,9 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
     return written
 
 
-def recorded(document: SketchDocument, cls: type, *path: str):
-    """The ``cls`` settings ``document`` recorded at ``path`` (:func:`core.config.recorded_settings`)."""
-    return recorded_settings(document.settings, cls, *path)
-
-
 def document_stage2_settings(document: SketchDocument) -> Stage2Settings:
     """The document's Stage II settings (its framing and stroke width), or the defaults."""
-    return recorded(document, Stage2Settings, "motion", "stage2")
+    return recorded_settings(document.settings, Stage2Settings, "motion", "stage2")
 
 
 def write_views_png(document: SketchDocument, path: str | Path, size: int = 256) -> Path:
@@ -193,14 +188,15 @@ def write_views_png(document: SketchDocument, path: str | Path, size: int = 256)
 
 def document_camera(document: SketchDocument, size: int) -> CameraSettings:
     """The document's Stage I camera (distance, field of view, projection) at ``size``² pixels."""
-    return replace(recorded(document, CameraSettings, "stage1", "camera"), width=size, height=size)
+    camera = recorded_settings(document.settings, CameraSettings, "stage1", "camera")
+    return replace(camera, width=size, height=size)
 
 
 def document_raster(document: SketchDocument, stage: str = "stage1") -> RasterSettings:
     """The stroke width (and sampling) the document's ``stage`` (``"stage1"``, ``"stage2"``)
     drew with."""
     path = ("stage1",) if stage == "stage1" else ("motion", "stage2")
-    return recorded(document, RasterSettings, *path, "raster")
+    return recorded_settings(document.settings, RasterSettings, *path, "raster")
 
 
 # What the convergence plot leaves out: the schedules' own values, not losses.

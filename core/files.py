@@ -10,10 +10,17 @@ Standard library only, so Blender's Python, the worker and ``build.py`` all use 
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+
+def slug(text: str, fallback: str) -> str:
+    """A folder name for ``text``: lower case, runs of other characters as one dash, at most 60
+    characters; ``fallback`` when nothing is left."""
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:60] or fallback
 
 
 @contextmanager

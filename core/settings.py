@@ -110,8 +110,9 @@ class CameraSettings:
     def visible_height(self) -> float:
         """Metres the image height spans at the target: what a fraction of the image height is in
         the scene (a stroke's width for the GLB tubes and Blender's curves)."""
-        half = self.distance * math.tan(math.radians(self.fov_deg) / 2)
-        return 2 * (self.ortho_half_extent or half if self.orthographic else half)
+        if self.orthographic and self.ortho_half_extent:
+            return 2 * self.ortho_half_extent
+        return 2 * self.distance * math.tan(math.radians(self.fov_deg) / 2)
 
 
 # Full width at half maximum of one stroke in units of the kernel radius σ: a long straight

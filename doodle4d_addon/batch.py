@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 import sys
 import time
@@ -34,7 +33,8 @@ if str(ROOT) not in sys.path:
 
 SCENE_FPS = 24
 
-from core.settings import OPTIONS, Option, default_of, field_of  # noqa: E402  (after sys.path)
+from core.files import slug  # noqa: E402  (after sys.path)
+from core.settings import OPTIONS, Option, default_of, field_of  # noqa: E402
 
 
 @dataclass
@@ -136,10 +136,6 @@ def read_entries(args: argparse.Namespace) -> list[PromptEntry]:
     if not entries:
         raise SystemExit(f"batch.py: error: the prompts file {args.prompts_file} holds no prompts")
     return entries
-
-
-def slug(text: str, fallback: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:60] or fallback
 
 
 def requests(entry: PromptEntry, args: argparse.Namespace) -> tuple[dict, dict | None]:
