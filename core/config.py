@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from typing import Any, TypeVar
 
@@ -58,12 +59,24 @@ def recorded_settings(recorded: Any, cls: type[T], *path: str) -> T:
 def stroke_radius(recorded: Any) -> float:
     """Half a stroke's width in scene units (metres): the recorded Stage I stroke width (a
     fraction of the image height) times what the image height spans at the Stage I camera's
-    target, so GLB tubes and Blender's curves are as thick as the strokes the guidance saw."""
+    target, so GLB tubes and Blender's curves are as thick as the strokes the guidance saw. A
+    sketch of a mesh was drawn in the mesh's unit frame: its width is scaled into the mesh's
+    units (``mesh_frame`` scale)."""
     from .settings import CameraSettings, RasterSettings
 
     raster = recorded_settings(recorded, RasterSettings, "stage1", "raster")
     camera = recorded_settings(recorded, CameraSettings, "stage1", "camera")
-    return 0.5 * raster.line_width * camera.visible_height()
+    return 0.5 * raster.line_width * camera.visible_height() * frame_scale(recorded)
+
+
+def frame_scale(recorded: Any) -> float:
+    """Mesh units per unit-frame unit of a sketch of a mesh (``settings["mesh_frame"]``), else 1."""
+    frame = recorded.get("mesh_frame") if isinstance(recorded, dict) else None
+    try:
+        scale = float(frame["scale"]) if isinstance(frame, dict) else 1.0
+    except (KeyError, TypeError, ValueError):
+        return 1.0
+    return scale if math.isfinite(scale) and scale > 0 else 1.0
 
 
 def _known(cls: type, data: dict) -> dict:

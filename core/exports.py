@@ -19,7 +19,7 @@ import torch
 from PIL import Image
 
 from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
-from .config import recorded_settings, stroke_radius
+from .config import frame_scale, recorded_settings, stroke_radius
 from .errors import Doodle4DError
 from .files import atomic_path, write_atomic
 from .raster import RasterSettings, bezier_basis, depth_cue_rgb, render
@@ -42,7 +42,7 @@ def _svg_paths(points: np.ndarray, view: str, camera: CameraSettings) -> list[st
 def write_svg(document: SketchDocument, path: str | Path, view: str, size: int = 512) -> Path:
     """One view of the sketch as SVG: a white page, one black path per stroke (animated over the
     frames with SMIL when the document has motion)."""
-    camera = CameraSettings(width=size, height=size)
+    camera = document_camera(document, size)
     width = document_raster(document).line_width * size  # an SVG stroke's width is its FWHM
     static = _svg_paths(document.control_points, view, camera)
     frames = (
@@ -187,9 +187,25 @@ def write_views_png(document: SketchDocument, path: str | Path, size: int = 256)
 
 
 def document_camera(document: SketchDocument, size: int) -> CameraSettings:
-    """The document's Stage I camera (distance, field of view, projection) at ``size``² pixels."""
+    """The document's Stage I camera (distance, field of view, projection) at ``size``² pixels.
+    A sketch of a mesh was drawn in the mesh's unit frame: the camera is moved and scaled with
+    that frame (``settings["mesh_frame"]``), so it frames the sketch in the mesh's coordinates as
+    Stage I saw it."""
     camera = recorded_settings(document.settings, CameraSettings, "stage1", "camera")
-    return replace(camera, width=size, height=size)
+    camera = replace(camera, width=size, height=size)
+    frame = document.settings.get("mesh_frame") if isinstance(document.settings, dict) else None
+    if not isinstance(frame, dict):
+        return camera
+    scale = frame_scale(document.settings)
+    centre = np.asarray(camera.target, dtype=np.float64) * scale + np.asarray(frame.get("center", (0, 0, 0)))
+    half = None if camera.ortho_half_extent is None else camera.ortho_half_extent * scale
+    return replace(
+        camera,
+        target=tuple(float(c) for c in centre),
+        distance=camera.distance * scale,
+        near=camera.near * scale,
+        ortho_half_extent=half,
+    )
 
 
 def document_raster(document: SketchDocument, stage: str = "stage1") -> RasterSettings:

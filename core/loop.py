@@ -156,7 +156,8 @@ class StepOutput:
 @dataclass
 class Run:
     """One optimisation as :func:`optimise` drives it. ``step(iteration, hook)`` builds the loss;
-    ``after_step`` runs after Adam's step (re-seeding); ``state()``/``load(state)`` are the
+    ``after_step`` runs after Adam's step (re-seeding); ``stop(done, history)`` ends the run early
+    (a plateau, not a cancel) when it returns True; ``state()``/``load(state)`` are the
     stage's own checkpoint entries (its parameters); ``fingerprint`` and ``seed`` identify the
     run a checkpoint belongs to."""
 
@@ -170,6 +171,7 @@ class Run:
     state: Callable[[], dict[str, Any]]
     load: Callable[[dict[str, Any]], None]
     after_step: Callable[[int], None] | None = None
+    stop: Callable[[int, dict[str, list[float | None]]], bool] | None = None
     preview_every: int = 10
     checkpoint_every: int = 100
 
@@ -205,7 +207,8 @@ def optimise(
 ) -> Outcome:
     """The loop both stages share: resume from ``checkpoint`` if one is there, then per
     iteration check ``cancel``, take the step, back-propagate, step Adam, report ``progress``
-    and save a checkpoint every ``checkpoint_every`` iterations. On cancel the state is saved
+    and save a checkpoint every ``checkpoint_every`` iterations, until ``total`` or until
+    ``run.stop`` says the run is done. On cancel the state is saved
     (so the run can go on later, bit-identical to an uninterrupted one); once done the
     checkpoint is removed."""
     state = restore_run(checkpoint, run.stage, run.seed, run.fingerprint, run.optimizer, run.generator)
@@ -222,7 +225,7 @@ def optimise(
             history=history, **run.state(),
         )  # fmt: skip
 
-    last_loss = float("nan")
+    last_loss, done = float("nan"), first
     for iteration in range(first, run.total):
         if cancel is not None and cancel.cancelled:
             save(iteration)
@@ -240,8 +243,9 @@ def optimise(
         last_loss = float(out.loss.detach())
         record(history, iteration, {"loss": last_loss, **out.terms})
         done = iteration + 1
+        finished = done == run.total or (run.stop is not None and run.stop(done, history))
         if progress is not None:
-            preview = done % run.preview_every == 0 or done == run.total
+            preview = done % run.preview_every == 0 or finished
             progress(
                 Progress(
                     stage=run.stage,
@@ -252,8 +256,10 @@ def optimise(
                     control_points=out.preview() if preview else None,
                 )
             )
-        if done % run.checkpoint_every == 0 and done < run.total:
+        if finished:
+            break
+        if done % run.checkpoint_every == 0:
             save(done)
     if checkpoint is not None:
         Path(checkpoint).unlink(missing_ok=True)
-    return Outcome(run.total, False, last_loss, history)
+    return Outcome(done, False, last_loss, history)

@@ -7,7 +7,9 @@ it, the stage runs, and the document records every setting used and what ``auto`
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -16,8 +18,8 @@ from .config import to_dict
 from .devices import release_memory, resolve_device
 from .guidance.base import Guidance
 from .guidance.registry import build_guidance
-from .loop import CancelToken, ProgressCallback
-from .settings import AnimateRequest, GenerateRequest
+from .loop import CancelToken, Progress, ProgressCallback
+from .settings import AnimateRequest, GenerateRequest, stage1_settings
 from .sketch import SketchDocument
 from .stage1 import run_stage1
 from .stage2 import run_stage2
@@ -31,14 +33,30 @@ def generate(
     checkpoint: str | Path | None = None,
     init_points: np.ndarray | None = None,
     guidance: Guidance | None = None,
+    mesh: Any = None,
 ) -> tuple[SketchDocument, bool]:
-    """Run Stage I for ``request`` (with ``guidance`` if already built from it). Returns the
-    document and whether it was cancelled."""
+    """Run Stage I for ``request`` (with ``guidance`` if already built from it; ``mesh``: geometry
+    to sketch instead of ``request.mesh``'s file). Returns the document and whether it was
+    cancelled.
+
+    With a mesh, Stage I runs in the mesh's unit frame (:class:`core.mesh.MeshFrame`): the
+    strokes start on its lines, and the document's control points, ``init_points`` and the
+    live preview's points are in the mesh's own coordinates (the document records the frame as
+    ``settings["mesh_frame"]``)."""
     device = resolve_device(request.device)
-    guidance = guidance or build_guidance(request, device)
+    guidance = guidance or build_guidance(request, device, mesh=mesh)
+    meshes = [g for g in [guidance, *(g for g, _ in getattr(guidance, "parts", []))] if hasattr(g, "frame")]
+    frame = meshes[0].frame if meshes else None
+    settings = stage1_settings(request, has_mesh=bool(meshes))
+    if frame is not None:
+        if init_points is not None:
+            init_points = frame.to_unit(init_points)
+        elif request.mesh_sketch.init_from_lines:
+            init_points = meshes[0].initial_strokes(settings.init.num_strokes)
+        progress = _in_frame(progress, frame)
     result = run_stage1(
         guidance,
-        request.stage1,
+        settings,
         seed=request.seed,
         init_points=init_points,
         device=device,
@@ -46,9 +64,26 @@ def generate(
         cancel=cancel,
         checkpoint=checkpoint,
     )
-    settings = recorded_settings(request, device, guidance)
-    document = result.document(request.prompt, request.seed, settings)
+    recorded = recorded_settings(request, device, guidance)
+    recorded["stage1"] = to_dict(settings)
+    if frame is not None:
+        result.control_points = frame.from_unit(result.control_points).astype(np.float32)
+        recorded["mesh_frame"] = frame.to_dict()
+    document = result.document(request.prompt, request.seed, recorded)
     return document, result.cancelled
+
+
+def _in_frame(progress: ProgressCallback | None, frame) -> ProgressCallback | None:
+    """``progress`` with the preview's unit-frame points mapped into ``frame``'s coordinates."""
+    if progress is None:
+        return None
+
+    def report(event: Progress) -> None:
+        if event.control_points is not None:
+            event = dataclasses.replace(event, control_points=frame.from_unit(event.control_points))
+        progress(event)
+
+    return report
 
 
 def animate(
@@ -61,12 +96,18 @@ def animate(
     guidance: Guidance | None = None,
 ) -> tuple[SketchDocument, bool]:
     """Run Stage II on ``document``'s strokes; returns the animated document and whether it was
-    cancelled (then the frames are those reached so far)."""
+    cancelled (then the frames are those reached so far). A sketch of a mesh moves in the
+    mesh's unit frame (its motion is learnt at the scale the defaults are made for) and its
+    frames come back in the mesh's coordinates."""
     device = resolve_device(request.device)
     guidance = guidance or build_guidance(request, device)
+    frame = document_frame(document)
+    points = document.control_points if frame is None else frame.to_unit(document.control_points)
+    if frame is not None:
+        progress = _in_frame(progress, frame)
     result = run_stage2(
         guidance,
-        document.control_points,
+        points,
         request.stage2,
         seed=request.seed,
         device=device,
@@ -74,8 +115,18 @@ def animate(
         cancel=cancel,
         checkpoint=checkpoint,
     )
+    if frame is not None:
+        result.frames = frame.from_unit(result.frames).astype(np.float32)
     settings = recorded_settings(request, device, guidance)
     return result.document(document, request.motion_prompt, settings, request.stage2.fps), result.cancelled
+
+
+def document_frame(document: SketchDocument):
+    """The :class:`core.mesh.MeshFrame` a sketch of a mesh records, or None."""
+    from .mesh import MeshFrame
+
+    recorded = document.settings.get("mesh_frame") if isinstance(document.settings, dict) else None
+    return None if recorded is None else MeshFrame.from_dict(recorded)
 
 
 def recorded_settings(
@@ -98,9 +149,10 @@ def pipeline(
     *,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
+    mesh: Any = None,
 ) -> tuple[SketchDocument, bool]:
     """Stage I, then (with ``animate_request``) Stage II. Returns the document and whether it was
-    cancelled.
+    cancelled. ``mesh`` as for :func:`generate`.
 
     The image model is loaded and the video model checked (reference, folder, UNet class; no
     weights) first, so a wrong model fails in seconds rather than after Stage I; the video model is
@@ -109,10 +161,12 @@ def pipeline(
     from .guidance.video import check_video_model
 
     device = resolve_device(generate_request.device)
-    guidance = build_guidance(generate_request, device)
+    guidance = build_guidance(generate_request, device, mesh=mesh)
     if animate_request is not None:
         check_video_model(animate_request.video.model, animate_request.video.allow_pickle)
-    document, cancelled = generate(generate_request, guidance=guidance, progress=progress, cancel=cancel)
+    document, cancelled = generate(
+        generate_request, guidance=guidance, progress=progress, cancel=cancel, mesh=mesh
+    )
     del guidance
     release_memory(device)
     if animate_request is not None and not cancelled:

@@ -52,9 +52,11 @@ def reseed_strokes(
     total: int,
     generator: torch.Generator,
 ) -> list[int]:
-    """Move the useless strokes (see :class:`ReseedSettings`) to the points of largest ink demand.
+    """Move the useless strokes (see :class:`ReseedSettings`) to where the ink demand is largest:
+    onto the piece of line that wants it most when the guidance draws lines (a mesh's, see
+    :meth:`core.mesh.MeshGuidance.reseed_pieces`), else to the best point of the init's ball.
     Returns their indices."""
-    reseed, init, raster = settings.reseed, settings.init, settings.raster
+    reseed, raster = settings.reseed, settings.raster
     n, views = points.shape[0], cameras.names
     height, width = cameras.settings.height, cameras.settings.width
     # Ink adds up before it saturates, so the images without some strokes are sums of the others'.
@@ -85,17 +87,75 @@ def reseed_strokes(
         return []
     demand = ink_demand(guidance, image(removed), views, total, generator)[:, None]  # (V, 1, H, W)
     demand = demand / demand.flatten(1).amax(1).clamp_min(1e-30).view(-1, 1, 1, 1)
+    state = optimizer.state.get(points, {})
+    pieces = _line_pieces(guidance)
+    if pieces is not None:
+        _reseed_on_lines(points, useless, pieces.to(points), demand, cameras, settings)
+    else:
+        _reseed_in_ball(points, useless, demand, cameras, settings, generator)
+    for i in useless:
+        for key in ("exp_avg", "exp_avg_sq"):
+            if key in state:
+                state[key][i] = 0
+    return useless
+
+
+def _line_pieces(guidance: Guidance) -> torch.Tensor | None:
+    """(C, 4, 3) strokes along the lines a guidance (or a part of a combined one) draws, if it
+    has such lines (a mesh's silhouettes and feature lines), else None."""
+    for part in [guidance, *(g for g, _ in getattr(guidance, "parts", []))]:
+        if hasattr(part, "reseed_pieces"):
+            return torch.as_tensor(part.reseed_pieces())
+    return None
+
+
+def _grid(pixels: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    return torch.stack([pixels[..., 0] / width * 2 - 1, pixels[..., 1] / height * 2 - 1], dim=-1)
+
+
+def _clear(demand: torch.Tensor, pixels: torch.Tensor, radius: float) -> torch.Tensor:
+    """``demand`` (V, 1, H, W) with the disks of ``radius`` px around ``pixels`` (V, P, 2) cleared."""
+    height, width = demand.shape[-2:]
+    ys = torch.arange(height, device=demand.device, dtype=demand.dtype).view(1, 1, -1, 1) + 0.5
+    xs = torch.arange(width, device=demand.device, dtype=demand.dtype).view(1, 1, 1, -1) + 0.5
+    keep = torch.ones_like(demand, dtype=torch.bool)[:, 0]
+    for k in range(pixels.shape[1]):
+        u, v = pixels[:, k, 0].view(-1, 1, 1, 1), pixels[:, k, 1].view(-1, 1, 1, 1)
+        keep &= (((ys - v) ** 2 + (xs - u) ** 2) >= radius**2)[:, 0]
+    return demand * keep[:, None].to(demand)
+
+
+def _reseed_on_lines(points, useless, pieces, demand, cameras, settings: Stage1Settings) -> None:
+    """Each useless stroke becomes the piece of line whose projections get the most ink demand
+    (mean over its curve, product over the views); its demand is then cleared."""
+    from .raster import bezier_basis
+
+    height, width = cameras.settings.height, cameras.settings.width
+    basis, _ = bezier_basis(torch.linspace(0, 1, 8, dtype=points.dtype, device=points.device))  # (8, 4)
+    samples = torch.einsum("kj,cjd->ckd", basis, pieces)  # (C, 8, 3)
+    pixels, depth = cameras.project(samples)  # (V, C, 8, 2), (V, C, 8)
+    clear = 2 * settings.raster.sigma(height)
+    for i in useless:
+        score = F.grid_sample(demand, _grid(pixels, height, width), align_corners=False)[:, 0]  # (V, C, 8)
+        score = torch.where(depth > cameras.settings.near, score, torch.zeros_like(score)).mean(-1)
+        best = int(torch.log(score + settings.reseed.floor).sum(0).argmax())
+        points[i] = pieces[best]
+        demand = _clear(demand, pixels[:, best], clear)
+
+
+def _reseed_in_ball(points, useless, demand, cameras, settings: Stage1Settings, generator) -> None:
+    """Each useless stroke becomes a short init stroke at the candidate point in the init's ball
+    whose projections get the most ink demand (product over the views)."""
+    reseed, init = settings.reseed, settings.init
+    height, width = cameras.settings.height, cameras.settings.width
     centre = torch.tensor(init.center, dtype=points.dtype, device=points.device)
     direction = torch.randn(reseed.candidates, 3, generator=generator).to(points)
     direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     radius = reseed.radius * torch.rand(reseed.candidates, 1, generator=generator).to(points) ** (1 / 3)
     candidates = centre + direction * radius  # (C, 3)
     pixels, depth = cameras.project(candidates)  # (V, C, 2), (V, C)
-    grid = torch.stack([pixels[..., 0] / width * 2 - 1, pixels[..., 1] / height * 2 - 1], dim=-1)
-    ys = torch.arange(height, device=points.device, dtype=points.dtype).view(1, -1, 1) + 0.5
-    xs = torch.arange(width, device=points.device, dtype=points.dtype).view(1, 1, -1) + 0.5
-    clear = (4 * raster.sigma(height)) ** 2
-    state = optimizer.state.get(points, {})
+    grid = _grid(pixels, height, width)
+    clear = 4 * settings.raster.sigma(height)
     for i in useless:
         score = F.grid_sample(demand, grid[:, None], align_corners=False)[:, 0, 0]  # (V, C)
         score = torch.where(depth > cameras.settings.near, score, torch.zeros_like(score))
@@ -108,10 +168,5 @@ def reseed_strokes(
             3, 1, generator=generator
         ).to(points)
         points[i] = torch.cat([candidates[best][None], candidates[best] + (steps * lengths).cumsum(0)])
-        for key in ("exp_avg", "exp_avg_sq"):
-            if key in state:
-                state[key][i] = 0
         # That demand is answered now: clear it around the chosen point's projections.
-        u, v = pixels[:, best, 0].view(-1, 1, 1), pixels[:, best, 1].view(-1, 1, 1)
-        demand = demand * (((ys - v) ** 2 + (xs - u) ** 2) >= clear)[:, None].to(demand)
-    return useless
+        demand = _clear(demand, pixels[:, best][:, None], clear)

@@ -231,6 +231,41 @@ class ReseedSettings:
             raise Doodle4DError("Re-seeding needs positive candidates, radius and floor.")
 
 
+@dataclass
+class PlateauSettings:
+    """Stop Stage I early once its loss has stopped falling (off by default: ``window`` = 0; a
+    mesh sketch turns it on, :class:`MeshSettings`). After the fraction ``after`` of the run, every
+    ``window`` iterations the mean loss of the last ``window`` iterations is compared with the mean
+    of the ``window`` before; if it fell by less than ``min_drop`` of it, the run ends there. The
+    iteration count stays the upper bound."""
+
+    window: int = 0
+    min_drop: float = 0.01
+    after: float = 0.5
+
+    def due(self, done: int, total: int) -> bool:
+        """Whether to compare after ``done`` iterations."""
+        return (
+            self.window > 0 and done >= max(2 * self.window, self.after * total) and done % self.window == 0
+        )
+
+    def reached(self, losses: list[float | None]) -> bool:
+        """Whether the last ``window`` losses fell by less than ``min_drop`` from the ones before."""
+        w = self.window
+        last = [x for x in losses[-w:] if x is not None]
+        before = [x for x in losses[-2 * w : -w] if x is not None]
+        if not last or not before:
+            return False
+        old, new = sum(before) / len(before), sum(last) / len(last)
+        return old - new < self.min_drop * abs(old)
+
+    def validate(self) -> None:
+        if not isinstance(self.window, int) or self.window < 0:
+            raise Doodle4DError(f"The plateau window must be a non-negative integer, not {self.window!r}.")
+        if not 0 <= self.after <= 1 or self.min_drop < 0:
+            raise Doodle4DError("The plateau stop needs 0 ≤ after ≤ 1 and min_drop ≥ 0.")
+
+
 def _positive_int(value: Any, what: str) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
         raise Doodle4DError(f"{what} must be a positive integer, not {value!r}.")
@@ -252,6 +287,7 @@ class Stage1Settings:
     camera: CameraSettings = setting(doc="Stage I render size in pixels", factory=CameraSettings)
     raster: RasterSettings = field(default_factory=RasterSettings)
     reseed: ReseedSettings = field(default_factory=ReseedSettings)
+    plateau: PlateauSettings = field(default_factory=PlateauSettings)
 
     def validate(self) -> None:
         _positive_int(self.iterations, "The number of Stage I iterations")
@@ -263,7 +299,82 @@ class Stage1Settings:
         if not self.views:
             raise Doodle4DError("Stage I needs at least one view.")
         self.reseed.validate()
+        self.plateau.validate()
         self.raster.validate()
+
+
+MESH_UP_AXES = ("auto", "y", "z")
+# A file's up axis as Blender's own importers read it by default: OBJ (forward −Z, up Y) and glTF
+# (Y up by specification) turn, PLY and STL (forward Y, up Z) do not; OFF has no Blender importer
+# and is read Y-up like most files written by other tools.
+DEFAULT_UP = {".obj": "y", ".glb": "y", ".gltf": "y", ".off": "y", ".ply": "z", ".stl": "z"}
+
+
+@dataclass
+class MeshSettings:
+    """How a mesh becomes a sketch (:mod:`core.mesh`).
+
+    ``up``: the mesh file's up axis. ``auto`` (the default) reads each format as Blender's own
+    importer does by default (:data:`DEFAULT_UP`: OBJ, glTF/GLB and OFF Y-up, PLY and STL Z-up),
+    so the sketch overlays the mesh Blender imports; ``y`` turns file (x, y, z) into Blender
+    (x, −z, y); ``z`` takes the file's axes as Blender's. A mesh sent from Blender (Sketch Selected
+    Mesh) is already in Blender's axes; ``up`` does not apply to it.
+
+    The targets are what an abstraction can follow: the outer silhouettes (the outline of the
+    mesh's projection in each side view) and the ``feature_lines`` strongest feature lines
+    (chains of edges whose faces meet at more than ``crease_deg``, ranked by length × crease
+    angle, none shorter than ``min_line`` of the bounding-box diagonal), not every crease of a
+    dense mesh. ``shared_lines``: every view draws the same 3D lines (the feature lines and the
+    side views' silhouettes, each once), so the views agree on one 3D sketch; off, each view draws
+    its own silhouette and the views pull against each other. ``init_from_lines`` starts the
+    strokes on those lines (pieces of equal length along chains joined across gaps under
+    ``join_gap`` of the diagonal) instead of the paper's random ball.
+
+    A mesh alone (no prompt) runs ``strokes`` strokes for at most ``iterations`` iterations and
+    stops early once the loss plateaus (``plateau``, checked once the ``blur`` has ended), with
+    ``reseed`` (every 100 iterations in the first half, while no plateau can end the run; a
+    stroke is put back on the piece of line, out of ``reseed_pieces``, that most wants ink) and the
+    coarse-to-fine ``blur`` (σ as a fraction of the height); with a prompt, the
+    prompt's strokes, iterations and schedules (Stage I's) apply. ``weight`` weighs the mesh loss
+    against image SDS when both run."""
+
+    up: str = setting(
+        "auto", doc="Up axis of a mesh file (auto: as Blender's importer of its format)", choices=MESH_UP_AXES
+    )
+    strokes: int = setting(32, doc="Strokes of a sketch of a mesh alone (no prompt)", min=1, soft_max=128)
+    iterations: int = setting(
+        800, doc="Most iterations of a sketch of a mesh alone; it stops once the loss plateaus", min=1
+    )
+    crease_deg: float = 40.0
+    feature_lines: int = 24
+    min_line: float = 0.05
+    shared_lines: bool = True
+    init_from_lines: bool = True
+    join_gap: float = 0.03
+    reseed: ReseedSettings = field(default_factory=lambda: ReseedSettings(every=100, start=0.1, until=0.5))
+    reseed_pieces: int = 128
+    blur: Schedule = field(default_factory=lambda: Schedule(0.05, 0.0, end_at=0.5))
+    plateau: PlateauSettings = field(default_factory=lambda: PlateauSettings(window=50, after=0.5))
+    weight: float = 1.0
+
+    def validate(self) -> None:
+        if self.up not in MESH_UP_AXES:
+            raise Doodle4DError(
+                f"The mesh's up axis must be one of {', '.join(MESH_UP_AXES)}, not {self.up!r}."
+            )
+        _positive_int(self.strokes, "The number of mesh strokes")
+        _positive_int(self.iterations, "The number of mesh iterations")
+        if not 0 < self.crease_deg < 180:
+            raise Doodle4DError(f"The crease angle must be between 0° and 180°, not {self.crease_deg}.")
+        if (
+            isinstance(self.feature_lines, bool)
+            or not isinstance(self.feature_lines, int)
+            or self.feature_lines < 0
+        ):
+            raise Doodle4DError(f"The number of feature lines must be 0 or more, not {self.feature_lines!r}.")
+        self.plateau.validate()
+        self.reseed.validate()
+        self.blur.validate("mesh blur")
 
 
 @dataclass
@@ -411,7 +522,7 @@ class Stage2Settings:
 @dataclass
 class GenerateRequest:
     """Stage I: ``prompt`` drives image SDS with the ``image`` prior; ``mesh`` adds (or, without a
-    prompt, is) the weight-free mesh guidance, weighted by ``mesh_weight`` when both are given.
+    prompt, is) the weight-free mesh guidance, as ``mesh_sketch`` says (:class:`MeshSettings`).
 
     ``precision`` is the diffusion model's dtype (see ``core.devices.default_dtype``);
     ``low_memory`` encodes the views one at a time and recomputes the VAE encoder in the backward
@@ -430,8 +541,8 @@ class GenerateRequest:
         False, doc="VAE slicing and checkpointing (on for the CPU anyway) and Stage II views one at a time"
     )
     mesh: str = setting("", doc="A mesh (OBJ/PLY/STL/GLB/glTF/OFF) to abstract into strokes")
-    mesh_weight: float = 1.0
     stage1: Stage1Settings = field(default_factory=Stage1Settings)
+    mesh_sketch: MeshSettings = field(default_factory=MeshSettings)
     image: SDSettings = field(default_factory=SDSettings)
 
 
@@ -449,6 +560,29 @@ class AnimateRequest:
     low_memory: bool = False
     stage2: Stage2Settings = field(default_factory=Stage2Settings)
     video: VideoSDSettings = field(default_factory=VideoSDSettings)
+
+
+def mesh_only(request: GenerateRequest, has_mesh: bool | None = None) -> bool:
+    """Whether ``request`` sketches a mesh alone: a mesh (its file, or ``has_mesh`` when the mesh
+    comes as geometry) and no prompt."""
+    mesh = bool(request.mesh) if has_mesh is None else has_mesh
+    return mesh and not request.prompt.strip()
+
+
+def stage1_settings(request: GenerateRequest, has_mesh: bool | None = None) -> Stage1Settings:
+    """The Stage I settings a run of ``request`` uses: Stage I's own, or for a mesh alone a copy
+    with the mesh run's strokes, iterations, re-seeding and plateau stop (:class:`MeshSettings`)."""
+    if not mesh_only(request, has_mesh):
+        return request.stage1
+    mesh = request.mesh_sketch
+    settings = dataclasses.replace(
+        request.stage1,
+        iterations=mesh.iterations,
+        init=dataclasses.replace(request.stage1.init, num_strokes=mesh.strokes),
+        reseed=dataclasses.replace(mesh.reseed),
+        plateau=dataclasses.replace(mesh.plateau),
+    )
+    return settings
 
 
 # ------------------------------------------------------------------------ the options users set
@@ -494,6 +628,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("video_model", "Video Model", ("animate.video.model",)),
     Option("size", "Render Size", ("generate.stage1.camera.width", "generate.stage1.camera.height")),
     Option("sds_resolution", "Model Resolution", ("generate.image.resolution",)),
+    Option("mesh_strokes", "Mesh Strokes", ("generate.mesh_sketch.strokes",)),
+    Option("mesh_iterations", "Mesh Iterations", ("generate.mesh_sketch.iterations",), "--mesh-iters"),
+    Option("mesh_up", "Mesh Up Axis", ("generate.mesh_sketch.up",)),
     Option(
         "stroke_width",
         "Stroke Width",
@@ -557,5 +694,6 @@ def build_requests(
             root, rest = path.split(".", 1)
             set_path(requests[root], rest, value)
     requests["generate"].stage1.validate()
+    requests["generate"].mesh_sketch.validate()
     requests["animate"].stage2.validate()
     return requests["generate"], requests["animate"]

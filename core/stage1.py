@@ -129,6 +129,9 @@ def run_stage1(
         state=lambda: {"points": points.detach().cpu()},
         load=load,
         after_step=after_step,
+        stop=lambda done, history: (
+            settings.plateau.due(done, total) and settings.plateau.reached(history["loss"])
+        ),
         preview_every=settings.preview_every,
         checkpoint_every=settings.checkpoint_every,
     )

@@ -7,10 +7,16 @@ A stock Blender has no torch, and a long optimisation must never freeze its UI o
 
 stdin, one JSON object per line — first the request, then optionally a cancel:
     {"type": "probe"}
-    {"type": "generate", "request": GenerateRequest, "checkpoint": path|null, "init_points": [[[x,y,z]]]|null}
+    {"type": "generate", "request": GenerateRequest, "checkpoint": path|null, "init_points": [[[x,y,z]]]|null,
+     "mesh": {"name": str, "vertices": [[x,y,z]], "faces": [[i,j,k]]}|null}
     {"type": "animate", "document": SketchDocument, "request": AnimateRequest, "checkpoint": path|null}
-    {"type": "pipeline", "generate": GenerateRequest, "animate": AnimateRequest|null, "outputs": folder|null}
+    {"type": "pipeline", "generate": GenerateRequest, "animate": AnimateRequest|null, "outputs": folder|null,
+     "mesh": ...|null}
     {"type": "cancel"}
+
+``mesh``: geometry to sketch instead of the request's mesh file (Sketch Selected Mesh sends the
+active object's evaluated triangles in world space, Blender's axes); the sketch comes back in
+those coordinates.
 
 stdout, one JSON object per line:
     {"type": "ready", "torch": "2.13.0", "device": "cpu"}
@@ -72,6 +78,26 @@ def probe() -> dict[str, Any]:
     return info
 
 
+def mesh_from_message(message: dict[str, Any]):
+    """The mesh a request message carries as ``{"vertices": [[x, y, z]], "faces": [[i, j, k]]}``
+    (world space, Blender's axes: no up-axis conversion), or None."""
+    data = message.get("mesh")
+    if data is None:
+        return None
+    import numpy as np
+
+    from .mesh import mesh_from_arrays
+
+    if not isinstance(data, dict) or "vertices" not in data or "faces" not in data:
+        raise Doodle4DError("The mesh sent to the worker needs vertices and faces; update the extension.")
+    try:
+        vertices = np.asarray(data["vertices"], dtype=np.float64).reshape(-1, 3)
+        faces = np.asarray(data["faces"], dtype=np.int64).reshape(-1, 3)
+    except (TypeError, ValueError) as exc:
+        raise Doodle4DError(f"The mesh sent to the worker is not vertex and triangle lists ({exc}).") from exc
+    return mesh_from_arrays(vertices, faces)
+
+
 def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
     """Carry out one request, emitting protocol messages."""
     from .exports import write_outputs
@@ -91,6 +117,7 @@ def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
             cancel=cancel,
             checkpoint=message.get("checkpoint"),
             init_points=message.get("init_points"),
+            mesh=mesh_from_message(message),
         )
     elif kind == "pipeline":
         animate_request = message.get("animate")
@@ -99,6 +126,7 @@ def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
             None if animate_request is None else from_dict(AnimateRequest, animate_request),
             progress=progress,
             cancel=cancel,
+            mesh=mesh_from_message(message),
         )
         if message.get("outputs") and not cancelled:
             write_outputs(document, message["outputs"])

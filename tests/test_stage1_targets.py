@@ -19,7 +19,7 @@ from core.guidance.targets import ImageTargetGuidance
 from core.initialization import InitSettings
 from core.mesh import MeshGuidance, feature_edges, load_mesh, mesh_from_arrays
 from core.raster import RasterSettings, render
-from core.settings import ReseedSettings, Schedule, Stage1Settings
+from core.settings import MeshSettings, ReseedSettings, Schedule, Stage1Settings
 from core.stage1 import run_stage1
 
 VIEWS5 = ["front", "left", "right", "back", "top"]
@@ -166,14 +166,15 @@ def octahedron():
 @pytest.mark.parametrize("primitive", ["cube", "octahedron"])
 @pytest.mark.slow
 def test_stage1_abstracts_a_mesh_into_its_edges(primitive):
-    """12 strokes for the 12 edges of a cube, and of an octahedron."""
+    """12 strokes for the 12 edges of a cube, and of an octahedron, from the paper's random init
+    (not the mesh path's line init), so with a coarse-to-fine blur from 20 % of the height."""
     import trimesh
 
     mesh = trimesh.creation.box() if primitive == "cube" else octahedron()
     assert len(feature_edges(mesh)) == 12
     camera = CameraSettings(width=96, height=96)
     raster = RasterSettings.from_sigma(10, 512)
-    guidance = MeshGuidance(mesh, camera, raster)
+    guidance = MeshGuidance(mesh, camera, raster, MeshSettings(blur=Schedule(0.2, 0.0)))
     settings = Stage1Settings(
         iterations=2000,
         lr=5e-3,

@@ -22,6 +22,15 @@ PRECISIONS = [
     ("fp16", "FP16", "Half precision: the usual choice on a GPU"),
     ("bf16", "BF16", "Brain float: fast on recent CPUs and GPUs"),
 ]
+MESH_UP_AXES = [
+    (
+        "auto",
+        "Auto",
+        "As Blender's importer of the format reads it: OBJ, glTF and OFF Y up, PLY and STL Z up",
+    ),
+    ("y", "Y", "Y up (glTF, and Blender's OBJ importer's default): file (x, y, z) is (x, -z, y)"),
+    ("z", "Z", "Z up: the file's axes are Blender's"),
+]
 OUTPUTS = [
     ("CURVE", "Curve", "One Bézier spline per stroke"),
     ("GPENCIL", "Grease Pencil", "One Grease Pencil stroke per Bézier stroke"),
@@ -52,13 +61,20 @@ def text_property(path: str, label: str):
     return StringProperty(name=label, description=field_of(path).metadata["doc"], default=default_of(path))
 
 
-ENUM_ITEMS = {"device": DEVICES, "precision": PRECISIONS}
+ENUM_ITEMS = {"device": DEVICES, "precision": PRECISIONS, "mesh_up": MESH_UP_AXES}
 
 # The panel's own settings (what to draw, how the result lands in the scene), then every option of
 # core.settings.OPTIONS, then the run state the operators write and the panel shows.
 _annotations = {
     "prompt": text_property("generate.prompt", "Prompt"),
     "motion_prompt": text_property("animate.motion_prompt", "Motion"),
+    "mesh_file": StringProperty(
+        name="Mesh File",
+        description=field_of("generate.mesh").metadata["doc"]
+        + " with Generate (then the prompt is optional)",
+        default="",
+        subtype="FILE_PATH",
+    ),
     **{option.name: option_property(option) for option in OPTIONS},
     "output": EnumProperty(name="Output", items=OUTPUTS, default="CURVE"),
     "depth_colours": BoolProperty(name="Depth Colours", description="Colour strokes by depth", default=True),

@@ -1,8 +1,9 @@
 """Guidance by name: what a request asks for becomes a guidance through this registry, so the stage
 runners never hold an if-chain of priors, and a new prior is one registered factory.
 
-Each factory takes the request and the resolved device and returns ``(guidance, weight)``, or None
-when the request does not ask for it (no prompt, no mesh). Stage I's factories that apply are
+Each factory takes the request, the resolved device and the run's inputs that are not settings
+(``mesh``: geometry sent from Blender instead of a file) and returns ``(guidance, weight)``, or
+None when the request does not ask for it (no prompt, no mesh). Stage I's factories that apply are
 summed (:class:`CombinedGuidance`), in the order they were registered. Factories import their
 models lazily, so looking up the registry loads no model library.
 """
@@ -19,7 +20,7 @@ from ..errors import Doodle4DError
 from ..settings import AnimateRequest, GenerateRequest
 from .base import Guidance
 
-Factory = Callable[[Any, torch.device], "tuple[Guidance, float] | None"]
+Factory = Callable[[Any, torch.device, dict[str, Any]], "tuple[Guidance, float] | None"]
 GUIDANCES: dict[str, tuple[str, Factory]] = {}
 
 
@@ -33,15 +34,18 @@ def register(name: str, stage: str) -> Callable[[Factory], Factory]:
     return add
 
 
-def build_guidance(request: GenerateRequest | AnimateRequest, device: torch.device) -> Guidance:
-    """The guidance ``request`` asks for: every registered factory of its stage that applies."""
+def build_guidance(
+    request: GenerateRequest | AnimateRequest, device: torch.device, *, mesh: Any = None
+) -> Guidance:
+    """The guidance ``request`` asks for: every registered factory of its stage that applies.
+    ``mesh``: a loaded mesh (trimesh) to sketch instead of ``request.mesh``'s file."""
     from .combined import CombinedGuidance
 
     stage = "stage1" if isinstance(request, GenerateRequest) else "stage2"
     parts = [
         part
         for kind, factory in GUIDANCES.values()
-        if kind == stage and (part := factory(request, device)) is not None
+        if kind == stage and (part := factory(request, device, {"mesh": mesh})) is not None
     ]
     if not parts:
         raise Doodle4DError(
@@ -53,7 +57,7 @@ def build_guidance(request: GenerateRequest | AnimateRequest, device: torch.devi
 
 
 @register("sd", "stage1")
-def _image_sds(request: GenerateRequest, device: torch.device) -> tuple[Guidance, float] | None:
+def _image_sds(request: GenerateRequest, device: torch.device, inputs: dict) -> tuple[Guidance, float] | None:
     if not request.prompt.strip():
         return None
     from .sd import StableDiffusionGuidance
@@ -63,18 +67,21 @@ def _image_sds(request: GenerateRequest, device: torch.device) -> tuple[Guidance
 
 
 @register("mesh", "stage1")
-def _mesh(request: GenerateRequest, device: torch.device) -> tuple[Guidance, float] | None:
-    if not request.mesh:
+def _mesh(request: GenerateRequest, device: torch.device, inputs: dict) -> tuple[Guidance, float] | None:
+    mesh = inputs.get("mesh")
+    if mesh is None and not request.mesh:
         return None
     from ..mesh import MeshGuidance, load_mesh
 
-    return MeshGuidance(
-        load_mesh(request.mesh), request.stage1.camera, request.stage1.raster
-    ), request.mesh_weight
+    settings = request.mesh_sketch
+    settings.validate()
+    if mesh is None:
+        mesh = load_mesh(request.mesh, settings.up)
+    return MeshGuidance(mesh, request.stage1.camera, request.stage1.raster, settings), settings.weight
 
 
 @register("video_sd", "stage2")
-def _video_sds(request: AnimateRequest, device: torch.device) -> tuple[Guidance, float] | None:
+def _video_sds(request: AnimateRequest, device: torch.device, inputs: dict) -> tuple[Guidance, float] | None:
     if not request.motion_prompt.strip():
         return None
     from .video import VideoSDSGuidance

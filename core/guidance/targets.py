@@ -25,6 +25,9 @@ class ImageTargetGuidance(GuidanceBase):
     ``blur``: coarse to fine, both images are first blurred by a Gaussian whose standard
     deviation (as a fraction of the image height) follows this schedule over step / total
     (default: linear from 0.2 to 0), so strokes first find where the ink is and then settle on it.
+    ``coarse_sigma``: a blur of σ pixels is taken at the pyramid level where it is still this many
+    of that level's pixels, and the finer levels are counted at that level's value
+    (``coarse_sigma`` = inf takes every blur at full resolution).
     """
 
     def __init__(
@@ -34,6 +37,7 @@ class ImageTargetGuidance(GuidanceBase):
         weight: float = 1.0,
         blur: Schedule | None = None,
         level_gain: float = 2.0,
+        coarse_sigma: float = 2.0,
     ) -> None:
         if not targets:
             raise Doodle4DError("An image target guidance needs at least one target view.")
@@ -42,6 +46,7 @@ class ImageTargetGuidance(GuidanceBase):
         self.weight = weight
         self.blur = blur or Schedule(0.2, 0.0)
         self.level_gain = level_gain
+        self.coarse_sigma = coarse_sigma
 
     def score(
         self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
@@ -53,16 +58,33 @@ class ImageTargetGuidance(GuidanceBase):
         target = torch.stack([self.targets[v] for v in views]).to(rendered)  # (V, 1, H, W)
         if target.shape[-2:] != rendered.shape[-2:]:
             target = F.interpolate(target, size=rendered.shape[-2:], mode="area")
-        blur = self.blur(step / max(total, 1)) * rendered.shape[-2]
+        sigma = self.blur(step / max(total, 1)) * rendered.shape[-2]  # pixels of the full image
         # The blur is linear, so mean((G∗a − G∗b)²) = mean((G∗(a − b))²): one blur, of the
         # difference of the inks a = 1 − rendered and b = 1 − target.
-        diff = gaussian_blur(target - rendered, blur)
+        diff = target - rendered
+        # A wide blur leaves no detail for the fine levels: start the pyramid at the coarsest level
+        # where σ is still ≥ ``coarse_sigma`` of that level's pixels, blur there (σ/2^k, less the
+        # box filter's own variance of the pooling), and count that level's mean for each finer
+        # level too (the mean square of a smooth image hardly changes with pooling). One FFT of a
+        # 32² image instead of a 512² one for most of the run.
+        start = 0
+        while (
+            start + 1 < self.levels
+            and sigma / 2 ** (start + 1) >= self.coarse_sigma
+            and min(diff.shape[-2:]) >= 8
+        ):
+            diff = F.avg_pool2d(diff, 2)
+            start += 1
+        box = (1 - 4.0**-start) / 12  # variance (in level pixels) of the 2^k box average
+        diff = gaussian_blur(diff, max(sigma**2 / 4**start - box, 0.0) ** 0.5)
         loss = rendered.new_zeros(())
-        for level in range(self.levels):
-            loss = loss + self.level_gain**level * diff.square().mean((1, 2, 3)).sum()
+        gain = sum(self.level_gain**level for level in range(start + 1))
+        for level in range(start, self.levels):
+            loss = loss + gain * diff.square().mean((1, 2, 3)).sum()
             if min(diff.shape[-2:]) < 4:
                 break
             diff = F.avg_pool2d(diff, 2)
+            gain = self.level_gain ** (level + 1)
         loss = self.weight * loss
         return GuidanceOutput(loss=loss, terms={"image": float(loss.detach())})
 
