@@ -1,4 +1,4 @@
-"""Generate, Animate, Cancel: modal operators that drive the worker process.
+"""Generate, Sketch Selected Mesh, Animate, Cancel: modal operators that drive the worker process.
 
 The worker (``core/worker.py``) runs the optimisation; these operators only start it, drain its
 messages from a timer on Blender's main thread (the only thread that touches bpy), update the
@@ -9,8 +9,10 @@ operators do not run, so the same job runs blocking.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import bpy
+import numpy as np
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..core.config import stroke_radius, to_dict
@@ -31,7 +33,7 @@ def _settings(context):
 
 
 class _WorkerOperator:
-    """What Generate and Animate share: start a job, pump its messages, finish or clean up."""
+    """What the worker's operators share: start a job, pump its messages, finish or clean up."""
 
     _job: WorkerJob | None = None
 
@@ -190,22 +192,65 @@ ANIMATE_KEYWORDS = {
 
 
 def _stage1_request(op, context) -> dict:
+    """Generate's worker message: the prompt (the operator's, else the panel's) and the panel's
+    mesh file, if one is chosen (then the prompt may be empty)."""
     prompt = op.prompt if op.properties.is_property_set("prompt") else _settings(context).prompt
-    if not prompt.strip():
-        raise Doodle4DError("The prompt is empty: describe what to draw, for example 'a horse'.")
-    generate, _ = build_requests(_option_values(op, context, GENERATE_KEYWORDS), prompt=prompt)
+    mesh_file = _settings(context).mesh_file
+    mesh = bpy.path.abspath(mesh_file) if mesh_file else ""
+    if not prompt.strip() and not mesh:
+        raise Doodle4DError(
+            "The prompt is empty: describe what to draw, for example 'a horse', or choose a mesh file."
+        )
+    generate, _ = build_requests(_option_values(op, context, GENERATE_KEYWORDS), prompt=prompt, mesh=mesh)
     generate.stage1.preview_every = PREVIEW_EVERY
     return {"type": "generate", "request": to_dict(generate)}
 
 
-class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
-    """Draw a 3D sketch from the prompt (Stage I); Esc cancels and keeps the sketch so far"""
+# Object types whose evaluated geometry ``to_mesh()`` turns into a surface (a curve only with a
+# bevel or extrusion, a text always).
+MESH_TYPES = ("MESH", "CURVE", "SURFACE", "META", "FONT")
+SKETCH_MESH_KEYWORDS = {**GENERATE_KEYWORDS, **{name: name for name in ("mesh_strokes", "mesh_iterations")}}
 
-    bl_idname = "doodle4d.generate"
-    bl_label = "Generate 3D Sketch"
-    bl_options = {"REGISTER", "UNDO"}
 
-    # Unset keyword arguments take the panel's values (``is_property_set``).
+def mesh_of(obj, depsgraph) -> dict:
+    """The worker's ``mesh`` of an object: its evaluated surface (modifiers applied) as triangles,
+    the vertices in world space (``matrix_world`` applied; Blender's axes, Z up)."""
+    if obj is None or obj.type not in MESH_TYPES:
+        raise Doodle4DError("Select a mesh object to sketch: the sketch follows the active object's surface.")
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        mesh.calc_loop_triangles()
+        count = len(mesh.loop_triangles)
+        if count == 0:
+            raise Doodle4DError(f"{obj.name} has no faces: a sketch of a mesh needs a surface to follow.")
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        faces = np.empty(count * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", faces)
+    finally:
+        evaluated.to_mesh_clear()
+    matrix = np.array(evaluated.matrix_world, dtype=np.float64)
+    world = co.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    return {"name": obj.name, "vertices": world.tolist(), "faces": faces.reshape(-1, 3).tolist()}
+
+
+def sketch_mesh_request(op, context) -> dict:
+    """The worker message of Sketch Selected Mesh: the active object's world-space surface, and
+    the prompt (the operator's, else the panel's) when there is one; with none, the mesh guides
+    alone, with the mesh run's strokes and iterations."""
+    prompt = op.prompt if op.properties.is_property_set("prompt") else _settings(context).prompt
+    mesh = mesh_of(context.active_object, context.evaluated_depsgraph_get())
+    generate, _ = build_requests(_option_values(op, context, SKETCH_MESH_KEYWORDS), prompt=prompt)
+    generate.stage1.preview_every = PREVIEW_EVERY
+    return {"type": "generate", "request": to_dict(generate), "mesh": mesh}
+
+
+class _SketchOperator(_WorkerOperator):
+    """What Generate and Sketch Selected Mesh share: a Stage I run whose live preview and result
+    are a new sketch, and their keyword arguments (unset ones take the panel's values,
+    ``is_property_set``)."""
+
     prompt: StringProperty(name="Prompt", description="What to draw (unset: the panel's prompt)", default="")
     strokes: option_property(OPTION["strokes"])
     iterations: option_property(OPTION["iterations"])
@@ -226,20 +271,18 @@ class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
     size: option_property(OPTION["size"])
     sds_resolution: option_property(OPTION["sds_resolution"])
 
-    def request(self, context) -> dict:
-        self._preview_obj = None
-        return _stage1_request(self, context)
+    _name = "4-Doodle Sketch"  # the preview's name, and the sketch's when there is no prompt
 
     def preview(self, context, points) -> None:
         if self._preview_obj is None:
-            self._preview_obj = objects.build_curve_object("4-Doodle Sketch", points, "")
+            self._preview_obj = objects.build_curve_object(self._name, points, "")
         else:
             objects.set_curve_points(self._preview_obj, points)
 
     def finish(self, context, document: SketchDocument, cancelled: bool) -> None:
         s = _settings(context)
         objects.build_sketch_objects(
-            document.prompt or "4-Doodle Sketch",
+            document.prompt or self._name,
             document.control_points,
             document.to_json(),
             output=s.output if self.output == "PANEL" else self.output,
@@ -252,6 +295,52 @@ class DOODLE4D_OT_generate(_WorkerOperator, bpy.types.Operator):
         if self._preview_obj is not None:
             bpy.data.objects.remove(self._preview_obj)
             self._preview_obj = None
+
+
+class DOODLE4D_OT_generate(_SketchOperator, bpy.types.Operator):
+    """Draw a 3D sketch from the prompt (Stage I); Esc cancels and keeps the sketch so far"""
+
+    bl_idname = "doodle4d.generate"
+    bl_label = "Generate 3D Sketch"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def request(self, context) -> dict:
+        self._preview_obj = None
+        message = _stage1_request(self, context)
+        if message["request"]["mesh"]:
+            self._name = f"{Path(message['request']['mesh']).stem} Sketch"
+        return message
+
+
+class DOODLE4D_OT_sketch_mesh(_SketchOperator, bpy.types.Operator):
+    """Draw a 3D sketch of the active mesh object (modifiers applied) over it; a prompt, when
+    given, guides it too. Esc cancels and keeps the sketch so far"""
+
+    bl_idname = "doodle4d.sketch_mesh"
+    bl_label = "Sketch Selected Mesh"
+    bl_options = {"REGISTER", "UNDO"}
+
+    prompt: StringProperty(
+        name="Prompt",
+        description="Optional: image guidance from this prompt as well (unset: the panel's prompt)",
+        default="",
+    )
+    mesh_strokes: option_property(OPTION["mesh_strokes"])
+    mesh_iterations: option_property(OPTION["mesh_iterations"])
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        if obj is None or obj.type not in MESH_TYPES:
+            cls.poll_message_set("Select a mesh object: the sketch follows the active object's surface")
+            return False
+        return True
+
+    def request(self, context) -> dict:
+        self._preview_obj = None
+        message = sketch_mesh_request(self, context)
+        self._name = f"{message['mesh']['name']} Sketch"
+        return message
 
 
 class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
@@ -328,4 +417,4 @@ class DOODLE4D_OT_cancel(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (DOODLE4D_OT_generate, DOODLE4D_OT_animate, DOODLE4D_OT_cancel)
+classes = (DOODLE4D_OT_generate, DOODLE4D_OT_sketch_mesh, DOODLE4D_OT_animate, DOODLE4D_OT_cancel)

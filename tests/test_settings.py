@@ -30,18 +30,20 @@ sys.path.insert(0, str(ROOT / "doodle4d_addon"))
 import batch  # noqa: E402  (doodle4d_addon/batch.py)
 
 KEYWORDS = {  # the operators' keyword arguments for each option: operator → property
-    "strokes": {"generate": "strokes"},
-    "iterations": {"generate": "iterations"},
+    "strokes": {"generate": "strokes", "sketch_mesh": "strokes"},
+    "iterations": {"generate": "iterations", "sketch_mesh": "iterations"},
     "motion_iterations": {"animate": "iterations"},
     "frames": {"animate": "frames"},
-    "seed": {"generate": "seed", "animate": "seed"},
-    "guidance_scale": {"generate": "guidance_scale"},
-    "image_model": {"generate": "image_model"},
+    "seed": {"generate": "seed", "animate": "seed", "sketch_mesh": "seed"},
+    "guidance_scale": {"generate": "guidance_scale", "sketch_mesh": "guidance_scale"},
+    "image_model": {"generate": "image_model", "sketch_mesh": "image_model"},
     "video_model": {"animate": "video_model"},
-    "size": {"generate": "size"},
-    "sds_resolution": {"generate": "sds_resolution"},
+    "size": {"generate": "size", "sketch_mesh": "size"},
+    "sds_resolution": {"generate": "sds_resolution", "sketch_mesh": "sds_resolution"},
     "motion_size": {"animate": "size"},
-    "device": {"generate": "device", "animate": "device"},
+    "device": {"generate": "device", "animate": "device", "sketch_mesh": "device"},
+    "mesh_strokes": {"sketch_mesh": "mesh_strokes"},
+    "mesh_iterations": {"sketch_mesh": "mesh_iterations"},
 }
 
 

@@ -43,6 +43,16 @@ class VIEW3D_PT_doodle4d(bpy.types.Panel):
         row.enabled = not s.running
         row.operator("doodle4d.generate", icon="GREASEPENCIL")
         row.operator("doodle4d.animate", icon="PLAY")
+        # A mesh to sketch: a file (Generate reads it, with its up axis) or the active object
+        # (Sketch Selected Mesh); no prompt needed, and a prompt guides it too.
+        mesh = layout.column(align=True)
+        mesh.prop(s, "mesh_file")
+        mesh.prop(s, "mesh_up")
+        mesh.prop(s, "mesh_strokes")
+        mesh.prop(s, "mesh_iterations")
+        row = mesh.row()
+        row.enabled = not s.running
+        row.operator("doodle4d.sketch_mesh", icon="OUTLINER_OB_MESH")
         row = layout.row(align=True)
         row.operator("doodle4d.cancel", icon="CANCEL")
         row.operator("doodle4d.bake", icon="KEYFRAME")

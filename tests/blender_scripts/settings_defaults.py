@@ -1,6 +1,7 @@
 """In a fresh Blender with the extension installed: every option's panel property (and the
-Generate / Animate operators' keyword arguments for it) has the default, description and bounds
-that the settings dataclasses declare. Each check asserts with a message; prints ``OK`` at the end.
+Generate / Animate / Sketch Selected Mesh operators' keyword arguments for it) has the default,
+description and bounds that the settings dataclasses declare. Each check asserts with a message;
+prints ``OK`` at the end.
 
 argv: zip, JSON of {option name: {"default", "doc", "min", "soft_max", "keywords": {operator: property}}}
 """
@@ -14,7 +15,11 @@ import bpy
 zip_path, expected = sys.argv[1], json.loads(sys.argv[2])
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
 panel = bpy.context.scene.doodle4d.bl_rna.properties
-operators = {"generate": bpy.ops.doodle4d.generate, "animate": bpy.ops.doodle4d.animate}
+operators = {
+    "generate": bpy.ops.doodle4d.generate,
+    "animate": bpy.ops.doodle4d.animate,
+    "sketch_mesh": bpy.ops.doodle4d.sketch_mesh,
+}
 
 for name, want in expected.items():
     targets = [("panel", panel[name])]

@@ -1,0 +1,227 @@
+"""In a fresh Blender (BLENDER_USER_RESOURCES empty): install the extension zip, point it at a
+backend Python, and check Sketch Selected Mesh (``bpy.ops.doodle4d.sketch_mesh``) through the real
+worker. Each step is checked here, with a message; the script prints the precision it measured
+(``PRECISION <mean distance / bounding-box diagonal>``) and then ``OK`` once all have passed.
+
+* errors: no active object, or an object with no surface, is one sentence and changes nothing;
+* the panel draws only properties and operators that exist, the mesh rows and button among them;
+* the worker's mesh is the evaluated surface (modifiers applied) in world space, as triangles;
+* the request carries the panel's prompt, or none, and the mesh run's strokes and iterations;
+* a moved, rotated, non-uniformly scaled object with a modifier: the sketch (named after the
+  object, holding its document, selected and active) lies on the object's evaluated world-space
+  surface and spans it, and the object itself is left as it was.
+
+argv: zip, backend python, work folder
+"""
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import bpy
+from mathutils import Matrix, Vector
+from mathutils.bvhtree import BVHTree
+
+zip_path, python, work = sys.argv[1:4]
+work = Path(work)
+MODULE = "bl_ext.user_default.doodle4d"
+MAX_MEAN_DISTANCE = 0.02  # of the world bounding-box diagonal
+
+
+def attempt(fn) -> str:
+    try:
+        fn()
+    except RuntimeError as exc:  # how bpy.ops surfaces a failed poll or an operator's ERROR report
+        return str(exc)
+    return ""
+
+
+def world_surface(obj):
+    """The evaluated surface of ``obj`` in world space, read independently of the extension:
+    a BVH tree of its triangles, and its vertices."""
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    mesh.calc_loop_triangles()
+    vertices = [evaluated.matrix_world @ v.co for v in mesh.vertices]
+    triangles = [tuple(t.vertices) for t in mesh.loop_triangles]
+    evaluated.to_mesh_clear()
+    return BVHTree.FromPolygons(vertices, triangles), vertices
+
+
+def sampled_points(curve, samples: int = 16) -> list:
+    """Points along every Bézier segment of a Curve object, in world space."""
+    out = []
+    for spline in curve.data.splines:
+        for a, b in zip(spline.bezier_points[:-1], spline.bezier_points[1:], strict=True):
+            p0, p1, p2, p3 = a.co, a.handle_right, b.handle_left, b.co
+            for i in range(samples + 1):
+                t = i / samples
+                u = 1 - t
+                local = u**3 * p0 + 3 * u * u * t * p1 + 3 * u * t * t * p2 + t**3 * p3
+                out.append(curve.matrix_world @ local)
+    return out
+
+
+def bounds(points) -> tuple[Vector, Vector]:
+    lo = Vector([min(p[i] for p in points) for i in range(3)])
+    hi = Vector([max(p[i] for p in points) for i in range(3)])
+    return lo, hi
+
+
+class Recorder:
+    """A stand-in for a UILayout that records what a panel draws."""
+
+    def __init__(self, log: dict) -> None:
+        self.log = log
+
+    def prop(self, data, name, **_):
+        self.log["props"].append(name)
+
+    def operator(self, idname, **_):
+        self.log["operators"].append(idname)
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: Recorder(self.log)
+
+    def __setattr__(self, name, value):
+        object.__setattr__(self, name, value)
+
+
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+assert MODULE in bpy.context.preferences.addons, f"{MODULE} not enabled after install"
+bpy.context.preferences.addons[MODULE].preferences.backend_python = python
+jobs = importlib.import_module(MODULE + ".operators.jobs")
+panel = importlib.import_module(MODULE + ".ui.panel")
+bpy.ops.wm.read_homefile(use_empty=True)
+scene = bpy.context.scene
+s = scene.doodle4d
+
+# Errors: no active object, a non-mesh object, a curve without a surface. One sentence each, and
+# nothing is added or changed.
+error = attempt(lambda: bpy.ops.doodle4d.sketch_mesh())
+assert "Select a mesh object" in error, f"no active object: {error!r}"
+empty = bpy.data.objects.new("Empty", None)
+scene.collection.objects.link(empty)
+bpy.context.view_layer.objects.active = empty
+error = attempt(lambda: bpy.ops.doodle4d.sketch_mesh())
+assert "Select a mesh object" in error, f"an Empty active: {error!r}"
+curve_data = bpy.data.curves.new("Wire", type="CURVE")
+curve_data.splines.new("POLY").points.add(2)
+wire = bpy.data.objects.new("Wire", curve_data)
+scene.collection.objects.link(wire)
+bpy.context.view_layer.objects.active = wire
+before = (sorted(o.name for o in bpy.data.objects), len(bpy.data.meshes), len(bpy.data.curves))
+error = attempt(lambda: bpy.ops.doodle4d.sketch_mesh(mesh_iterations=2))
+assert "Wire has no faces" in error and error.count(".") == 1, f"a curve without a surface: {error!r}"
+after = (sorted(o.name for o in bpy.data.objects), len(bpy.data.meshes), len(bpy.data.curves))
+assert after == before, f"the errors changed the scene: {before} -> {after}"
+assert "no faces" in s.message and not s.running, f"panel after the error: {s.message!r}, {s.running}"
+for obj in (empty, wire):
+    bpy.data.objects.remove(obj)
+
+# The panel draws only what exists: the mesh rows and the Sketch Selected Mesh button among them.
+log = {"props": [], "operators": []}
+panel.VIEW3D_PT_doodle4d.draw(type("Panel", (), {"layout": Recorder(log)})(), bpy.context)
+missing = [name for name in log["props"] if name not in s.bl_rna.properties]
+assert not missing, f"the panel draws properties that do not exist: {missing}"
+for idname in log["operators"]:
+    group, name = idname.split(".")
+    assert hasattr(getattr(bpy.ops, group), name), f"the panel's button {idname} has no operator"
+assert {"mesh_strokes", "mesh_iterations"} <= set(log["props"]), f"no mesh rows: {log['props']}"
+assert "doodle4d.sketch_mesh" in log["operators"], f"no Sketch Selected Mesh button: {log['operators']}"
+keywords = bpy.ops.doodle4d.sketch_mesh.get_rna_type().properties
+for name in ("mesh_strokes", "mesh_iterations", "strokes", "iterations", "seed", "device", "size"):
+    want, got = s.bl_rna.properties[name], keywords[name]
+    assert (got.default, got.description) == (want.default, want.description), f"sketch_mesh({name}=)"
+
+# An asymmetric object (a cube with one corner pulled out, doubled by an Array modifier), moved,
+# rotated and scaled non-uniformly.
+bpy.ops.mesh.primitive_cube_add(size=2.0)
+cube = bpy.context.active_object
+corner = max(cube.data.vertices, key=lambda v: sum(v.co))
+corner.co = Vector((1.8, 1.6, 1.4))
+array = cube.modifiers.new("Array", "ARRAY")
+array.count, array.relative_offset_displace = 2, (1.4, 0.0, 0.0)
+cube.location, cube.rotation_euler, cube.scale = (3.0, -2.0, 1.0), (0.3, 0.5, 1.1), (2.0, 1.0, 0.5)
+bpy.context.view_layer.update()
+tree, surface_vertices = world_surface(cube)
+
+# The worker's mesh: the evaluated (modified) surface, in world space, as triangles.
+mesh = jobs.mesh_of(cube, bpy.context.evaluated_depsgraph_get())
+assert mesh["name"] == "Cube", mesh["name"]
+assert len(mesh["vertices"]) == 16 and len(mesh["faces"]) == 24, (
+    f"{len(mesh['vertices'])} vertices and {len(mesh['faces'])} triangles: not the Array's 16 and 24"
+)
+worst = max((Vector(v) - w).length for v, w in zip(mesh["vertices"], surface_vertices, strict=True))
+assert worst < 1e-5, f"mesh vertices are {worst} from the world-space ones"
+assert all(len(f) == 3 and all(0 <= i < 16 for i in f) for f in mesh["faces"]), "faces are not triangles"
+text = bpy.data.objects.new("Text", bpy.data.curves.new("Text", type="FONT"))
+scene.collection.objects.link(text)
+assert len(jobs.mesh_of(text, bpy.context.evaluated_depsgraph_get())["faces"]) > 0, "a text has no faces"
+bpy.data.objects.remove(text)
+bpy.context.view_layer.objects.active = cube
+cube.select_set(True)
+
+
+# The request: the panel's prompt when there is one, none otherwise; the mesh run's strokes and
+# iterations from the panel, or from the operator's keywords when set.
+class Op:
+    def __init__(self, **given) -> None:
+        self.given = given
+        self.prompt = given.get("prompt", "")
+        for name, value in given.items():
+            setattr(self, name, value)
+        self.properties = self
+
+    def is_property_set(self, name: str) -> bool:
+        return name in self.given
+
+
+s.mesh_strokes, s.mesh_iterations = 12, 7
+s.prompt = "a box"
+message = jobs.sketch_mesh_request(Op(), bpy.context)
+request = message["request"]
+assert message["type"] == "generate" and message["mesh"]["name"] == "Cube", message.keys()
+assert request["prompt"] == "a box" and request["mesh"] == "", (request["prompt"], request["mesh"])
+assert (request["mesh_sketch"]["strokes"], request["mesh_sketch"]["iterations"]) == (12, 7), request[
+    "mesh_sketch"
+]
+assert request["stage1"]["preview_every"] == jobs.PREVIEW_EVERY, request["stage1"]["preview_every"]
+request = jobs.sketch_mesh_request(Op(prompt="", mesh_iterations=150), bpy.context)["request"]
+assert request["prompt"] == "" and request["mesh_sketch"]["iterations"] == 150, request["mesh_sketch"]
+s.prompt = ""
+
+# The run, blocking in background mode as a script runs it: no prompt, the panel's 12 strokes and
+# the operator's 150 iterations.
+matrix, modifiers = cube.matrix_world.copy(), [m.name for m in cube.modifiers]
+result = bpy.ops.doodle4d.sketch_mesh(mesh_iterations=150, device="cpu")
+assert result == {"FINISHED"}, f"Sketch Selected Mesh gave {result}: {s.message}"
+made = [o for o in bpy.data.objects if o is not cube]
+assert [(o.name, o.type) for o in made] == [("Cube Sketch", "CURVE")], f"made {[o.name for o in made]}"
+sketch = made[0]
+document = json.loads(sketch["doodle4d_sketch"])
+assert len(document["control_points"]) == 12 == len(sketch.data.splines), (
+    f"{len(document['control_points'])} strokes, not the panel's 12"
+)
+assert bpy.context.view_layer.objects.active == sketch and sketch.select_get(), "the sketch is not active"
+assert not cube.select_get(), "the source object is still selected"
+assert cube.matrix_world == matrix and [m.name for m in cube.modifiers] == modifiers, "the object changed"
+radius = jobs.stroke_radius(document["settings"])
+assert abs(sketch.data.bevel_depth - radius) < 1e-6, f"bevel {sketch.data.bevel_depth}, width {radius}"
+
+# The sketch lies on the evaluated world-space surface and spans it.
+points = sampled_points(sketch)
+lo, hi = bounds(surface_vertices)
+diagonal = (hi - lo).length
+distances = [(p - tree.find_nearest(p)[0]).length for p in points]
+mean = sum(distances) / len(distances) / diagonal
+worst = max(distances) / diagonal
+print(f"PRECISION {mean:.5f} (mean distance / diagonal; diagonal {diagonal:.3f}, worst {worst:.4f})")
+assert mean < MAX_MEAN_DISTANCE, f"the sketch is {mean:.4f} of the diagonal from the surface on average"
+slo, shi = bounds(points)
+cover = [(shi[i] - slo[i]) / (hi[i] - lo[i]) for i in range(3)]
+assert min(cover) > 0.6, f"the sketch spans {[round(c, 2) for c in cover]} of the object's extent"
+assert Matrix(sketch.matrix_world) == Matrix.Identity(4), "the sketch's points are not world space"
+print("OK")

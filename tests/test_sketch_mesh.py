@@ -1,0 +1,35 @@
+"""Sketch Selected Mesh end to end in Blender 5.0 and 4.5 (the bpy module), through the real worker.
+
+tests/blender_scripts/sketch_mesh.py installs the built zip in a fresh process, with .venv's Python
+as the worker backend (no model: the mesh guides alone), and checks each step with a message: the
+errors, the panel's rows, the world-space evaluated mesh sent to the worker, the request, and that
+the sketch of a moved, rotated, non-uniformly scaled object with a modifier lies on its surface.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+import build
+from tests.conftest import run_blender_script
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "tests" / "blender_scripts" / "sketch_mesh.py"
+
+pytestmark = pytest.mark.blender
+
+
+def test_sketch_selected_mesh_lies_on_the_object(tmp_path, blender_python):
+    """No active mesh or no faces: one sentence, nothing changed. Otherwise the sketch, named after
+    the object, lies on its evaluated world-space surface (mean distance under 2 % of the
+    bounding-box diagonal) and spans it."""
+    archive = build.build(tmp_path / "dist")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), OMP_NUM_THREADS="1")
+    result = run_blender_script(
+        blender_python, SCRIPT, archive, sys.executable, tmp_path, env=env, timeout=300
+    )
+    print(next(line for line in result.stdout.splitlines() if line.startswith("PRECISION")))
