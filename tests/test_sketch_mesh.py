@@ -26,10 +26,11 @@ pytestmark = pytest.mark.blender
 def test_sketch_selected_mesh_lies_on_the_object(tmp_path, blender_python):
     """No active mesh or no faces: one sentence, nothing changed. Otherwise the sketch, named after
     the object, lies on its evaluated world-space surface (mean distance under 2 % of the
-    bounding-box diagonal) and spans it."""
+    bounding-box diagonal) and spans it; Generate with the panel's Mesh File (a Y-up OBJ) lies on
+    the mesh Blender's OBJ importer makes of it."""
     archive = build.build(tmp_path / "dist")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), OMP_NUM_THREADS="1")
     result = run_blender_script(
         blender_python, SCRIPT, archive, sys.executable, tmp_path, env=env, timeout=300
     )
-    print(next(line for line in result.stdout.splitlines() if line.startswith("PRECISION")))
+    print(*(line for line in result.stdout.splitlines() if "PRECISION" in line), sep="\n")

@@ -9,7 +9,9 @@ worker. Each step is checked here, with a message; the script prints the precisi
 * the request carries the panel's prompt, or none, and the mesh run's strokes and iterations;
 * a moved, rotated, non-uniformly scaled object with a modifier: the sketch (named after the
   object, holding its document, selected and active) lies on the object's evaluated world-space
-  surface and spans it, and the object itself is left as it was.
+  surface and spans it, and the object itself is left as it was;
+* Generate with the panel's Mesh File and no prompt: the sketch of a Y-up OBJ lies on the mesh
+  Blender's own OBJ importer makes of the file.
 
 argv: zip, backend python, work folder
 """
@@ -224,4 +226,29 @@ slo, shi = bounds(points)
 cover = [(shi[i] - slo[i]) / (hi[i] - lo[i]) for i in range(3)]
 assert min(cover) > 0.6, f"the sketch spans {[round(c, 2) for c in cover]} of the object's extent"
 assert Matrix(sketch.matrix_world) == Matrix.Identity(4), "the sketch's points are not world space"
+
+# Generate with the panel's Mesh File and no prompt: a Y-up OBJ (written by Blender's exporter at
+# its defaults, as other tools write them) is sketched where Blender's OBJ importer puts the mesh.
+for obj in list(bpy.data.objects):
+    bpy.data.objects.remove(obj)
+bpy.ops.mesh.primitive_cone_add(radius1=1.0, depth=3.0, location=(5.0, 1.0, 2.0), rotation=(0.4, 0.0, 0.9))
+cone = bpy.context.active_object
+cone.scale = (1.0, 2.0, 1.0)
+obj_path = str(work / "leaning cone.obj")
+bpy.ops.wm.obj_export(filepath=obj_path)
+bpy.data.objects.remove(cone)
+bpy.ops.wm.obj_import(filepath=obj_path)
+imported = bpy.context.selected_objects[0]
+bpy.context.view_layer.update()
+tree, surface_vertices = world_surface(imported)
+s.mesh_file, s.mesh_strokes, s.mesh_iterations, s.prompt = obj_path, 24, 150, ""
+result = bpy.ops.doodle4d.generate(device="cpu")
+assert result == {"FINISHED"}, f"Generate with a mesh file gave {result}: {s.message}"
+sketch = bpy.data.objects.get("leaning cone Sketch")
+assert sketch is not None, f"no 'leaning cone Sketch' among {[o.name for o in bpy.data.objects]}"
+points = sampled_points(sketch)
+lo, hi = bounds(surface_vertices)
+mean = sum((p - tree.find_nearest(p)[0]).length for p in points) / len(points) / (hi - lo).length
+print(f"FILE PRECISION {mean:.5f}")
+assert mean < MAX_MEAN_DISTANCE, f"the sketch of the file is {mean:.4f} of the diagonal off Blender's import"
 print("OK")
