@@ -215,8 +215,9 @@ def document_raster(document: SketchDocument, stage: str = "stage1") -> RasterSe
     return recorded_settings(document.settings, RasterSettings, *path, "raster")
 
 
-# What the convergence plot leaves out: the schedules' own values, not losses.
-_NOT_PLOTTED = {"t", "alpha", "local"}
+# What the convergence plot leaves out: the schedules' own values and Stage I's top-view flag,
+# not losses.
+_NOT_PLOTTED = {"t", "alpha", "local", "top"}
 
 
 def write_loss_plot(document: SketchDocument, path: str | Path) -> Path:

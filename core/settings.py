@@ -249,11 +249,16 @@ class PlateauSettings:
             self.window > 0 and done >= max(2 * self.window, self.after * total) and done % self.window == 0
         )
 
-    def reached(self, losses: list[float | None]) -> bool:
-        """Whether the last ``window`` losses fell by less than ``min_drop`` from the ones before."""
+    def reached(self, losses: list[float | None], skip: list[float | None] | None = None) -> bool:
+        """Whether the last ``window`` losses fell by less than ``min_drop`` from the ones before.
+        ``skip``: per iteration, true where the loss is not comparable (Stage I's iterations that
+        drew the top view as well); those are left out of both means."""
         w = self.window
-        last = [x for x in losses[-w:] if x is not None]
-        before = [x for x in losses[-2 * w : -w] if x is not None]
+        keep = [not (skip and i < len(skip) and skip[i]) for i in range(len(losses))]
+        last = [x for x, k in zip(losses[-w:], keep[-w:], strict=True) if k and x is not None]
+        before = [
+            x for x, k in zip(losses[-2 * w : -w], keep[-2 * w : -w], strict=True) if k and x is not None
+        ]
         if not last or not before:
             return False
         old, new = sum(before) / len(before), sum(last) / len(last)

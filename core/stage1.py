@@ -106,7 +106,7 @@ def run_stage1(
         geometric = geometric_loss(points)
         return StepOutput(
             loss=guided.loss + settings.lambda_geometric * geometric,
-            terms={**guided.terms, "geometric": float(geometric.detach())},
+            terms={**guided.terms, "geometric": float(geometric.detach()), "top": float(with_top)},
             preview=lambda: points.detach().cpu().numpy(),
         )
 

@@ -44,7 +44,8 @@ def test_every_iteration_is_recorded_and_matches_the_progress_reports():
     events: list[Progress] = []
     result = run_stage1(target_guidance(), settings(), seed=0, progress=events.append)
     history = result.history
-    assert set(history) == {"loss", "image", "geometric"}
+    assert set(history) == {"loss", "image", "geometric", "top"}
+    assert set(history["top"]) <= {0.0, 1.0}  # whether the iteration drew the top view too
     assert all(len(values) == 12 for values in history.values())
     assert history["loss"] == [pytest.approx(e.loss, rel=1e-5) for e in events]
     assert history["geometric"] == [pytest.approx(e.terms["geometric"], rel=1e-5, abs=1e-12) for e in events]

@@ -325,6 +325,9 @@ def test_plateau_rule():
     assert rule.reached([1.0] * 20)
     assert not rule.reached([2.0] * 10 + [1.0] * 10)
     assert rule.reached([1.0] * 10 + [0.995] * 10)
+    # A top-view iteration's loss (five views, not four) is left out of both means.
+    spikes = [1.0] * 10 + [0.9] * 9 + [5.0]
+    assert rule.reached(spikes) and not rule.reached(spikes, skip=[0.0] * 19 + [1.0])
     assert not PlateauSettings().due(1000, 1000)  # off by default
 
 
