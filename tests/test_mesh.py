@@ -264,6 +264,7 @@ def test_interpolating_cubic_passes_through_its_points_and_strokes_cover_the_lin
         cover_with_strokes([], 4)
 
 
+@pytest.mark.slow
 def test_initial_strokes_lie_on_the_mesh_and_see_its_outline():
     teapotish = trimesh.creation.capsule(height=0.6, radius=0.3)
     guidance = MeshGuidance(teapotish, CameraSettings(width=128, height=128), RasterSettings())
@@ -274,6 +275,7 @@ def test_initial_strokes_lie_on_the_mesh_and_see_its_outline():
     assert min(recall.values()) > 0.8
 
 
+@pytest.mark.slow
 def test_recall_and_precision_measure_what_they_say():
     cube = trimesh.creation.box()
     edges = np.array([[a, b] for a, b in cube.edges_unique])
@@ -296,6 +298,7 @@ def test_recall_and_precision_measure_what_they_say():
 # --- Speed: the coarse-level blur, and the plateau stop --------------------------------------------
 
 
+@pytest.mark.slow
 def test_the_coarse_level_blur_matches_the_full_resolution_one():
     """The cheap loss (blur at the pyramid level where σ is 2 of its pixels) is within a few per
     cent of blurring at full resolution, and its gradient points the same way."""
@@ -331,6 +334,7 @@ def test_plateau_rule():
     assert not PlateauSettings().due(1000, 1000)  # off by default
 
 
+@pytest.mark.slow
 def test_a_run_stops_once_its_loss_plateaus():
     """Strokes a little off their target settle on it; the run ends at the first check that finds
     the loss flat, before the upper bound, with its history, iteration count and a last preview."""
