@@ -34,7 +34,7 @@ if str(ROOT) not in sys.path:
 SCENE_FPS = 24
 
 from core.files import slug  # noqa: E402  (after sys.path)
-from core.settings import OPTIONS, Option, default_of, field_of  # noqa: E402
+from core.settings import OPTION, OPTIONS, Option, default_of, field_of  # noqa: E402
 
 
 @dataclass
@@ -81,6 +81,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.prompt is None and args.prompts_file is None and not args.mesh:
         parser.error("give --prompt TEXT, --prompts-file FILE or --mesh FILE")
+    text_only = [OPTION["strokes"], OPTION["iterations"]]
+    if args.prompt is None and args.prompts_file is None and args.mesh:
+        given = [o.cli for o in text_only if getattr(args, o.name) != o.default]
+        if given:  # a mesh alone runs the mesh's counts: say so rather than ignore the flag
+            parser.error(
+                f"{' and '.join(given)} set a prompt's sketch; for a mesh alone use "
+                "--mesh-strokes and --mesh-iters"
+            )
     for option in OPTIONS:
         low = option.meta.get("min")
         if low is not None and getattr(args, option.name) < low:

@@ -127,7 +127,7 @@ def test_blender_without_torch_runs_the_batch_through_the_worker(tmp_path, blend
     mesh = tmp_path / "cube.obj"
     trimesh.creation.box().export(mesh)
     result = run_batch(
-        "--mesh", str(mesh), "--out", str(tmp_path / "out"), "--strokes", "12", "--iters", "4",
+        "--mesh", str(mesh), "--out", str(tmp_path / "out"), "--mesh-strokes", "12", "--mesh-iters", "4",
         "--size", "64", "--output", "both", "--backend-python", sys.executable, cwd=tmp_path,
         python=blender_python,
     )  # fmt: skip
@@ -157,9 +157,9 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
         str(mesh),
         "--out",
         str(tmp_path / "out"),
-        "--strokes",
+        "--mesh-strokes",
         "12",
-        "--iters",
+        "--mesh-iters",
         "5",
         "--size",
         "64",
@@ -182,6 +182,8 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
         (["--prompt", "a horse", "--frames", "1"], "--frames must be at least 2"),
         (["--prompt", "a horse", "--frames", "0"], "--frames must be a positive"),
         (["--prompt", "a horse", "--precision", "fp8"], "invalid choice: 'fp8'"),
+        (["--mesh", "cube.obj", "--strokes", "12"], "--strokes set a prompt's sketch; for a mesh alone use"),
+        (["--mesh", "cube.obj", "--mesh-up", "x"], "invalid choice: 'x'"),
     ],
 )
 def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, args, message):
@@ -221,9 +223,9 @@ def test_extension_cli_command_runs_the_batch(tmp_path, blender_python):
         str(mesh),
         "--out",
         str(tmp_path / "out"),
-        "--strokes",
+        "--mesh-strokes",
         "12",
-        "--iters",
+        "--mesh-iters",
         "3",
         "--size",
         "64",

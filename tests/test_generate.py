@@ -81,10 +81,10 @@ def test_pipeline_loads_the_video_model_only_after_stage1_released_its_models(
     seen_alive: list[bool] = []
     real_build = pipeline_module.build_guidance
 
-    def build(request, device):
+    def build(request, device, **inputs):
         if isinstance(request, AnimateRequest):
             seen_alive.append(image_unets[0]() is not None)
-        guidance = real_build(request, device)
+        guidance = real_build(request, device, **inputs)
         if isinstance(request, GenerateRequest):
             image_unets.append(weakref.ref(guidance.unet))
         return guidance

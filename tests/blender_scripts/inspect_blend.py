@@ -43,11 +43,13 @@ handle_types = {p.handle_left_type for s in curve.data.splines for p in s.bezier
 handle_types |= {p.handle_right_type for s in curve.data.splines for p in s.bezier_points}
 assert handle_types == {"FREE"}, f"handle types {sorted(handle_types)}"
 # As thick as the strokes the guidance saw: half the recorded stroke width at the Stage I camera
-# (0.5 × 1.3 % × 1.09 m = 7.1 mm by default), computed here by hand from the document.
+# (0.5 × 1.3 % × 1.09 m = 7.1 mm by default), computed here by hand from the document; a sketch
+# of a mesh was drawn in the mesh's unit frame, so times that frame's scale (mesh units per unit).
 stage1 = document["settings"]["stage1"]
 camera = stage1["camera"]
 seen = 2 * camera["distance"] * math.tan(math.radians(camera["fov_deg"]) / 2)
-radius = 0.5 * stage1["raster"]["line_width"] * seen
+scale = document["settings"].get("mesh_frame", {}).get("scale", 1.0)
+radius = 0.5 * stage1["raster"]["line_width"] * seen * scale
 assert abs(curve.data.bevel_depth - radius) < 1e-6, f"bevel depth {curve.data.bevel_depth}, not {radius}"
 stored = json.loads(curve["doodle4d_sketch"])
 assert np.array_equal(stored["control_points"], control_points), "the stored document is not sketch.json's"
