@@ -19,9 +19,10 @@ import torch
 from PIL import Image
 
 from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
-from .config import frame_scale, recorded_settings, stroke_radius
+from .config import recorded_settings, stroke_radius
 from .errors import Doodle4DError
 from .files import atomic_path, write_atomic
+from .mesh import MeshFrame
 from .raster import RasterSettings, bezier_basis, depth_cue_rgb, render
 from .settings import Stage2Settings
 from .sketch import SketchDocument
@@ -193,17 +194,15 @@ def document_camera(document: SketchDocument, size: int) -> CameraSettings:
     Stage I saw it."""
     camera = recorded_settings(document.settings, CameraSettings, "stage1", "camera")
     camera = replace(camera, width=size, height=size)
-    frame = document.settings.get("mesh_frame") if isinstance(document.settings, dict) else None
-    if not isinstance(frame, dict):
+    frame = MeshFrame.recorded(document.settings)
+    if frame is None:
         return camera
-    scale = frame_scale(document.settings)
-    centre = np.asarray(camera.target, dtype=np.float64) * scale + np.asarray(frame.get("center", (0, 0, 0)))
-    half = None if camera.ortho_half_extent is None else camera.ortho_half_extent * scale
+    half = None if camera.ortho_half_extent is None else camera.ortho_half_extent * frame.scale
     return replace(
         camera,
-        target=tuple(float(c) for c in centre),
-        distance=camera.distance * scale,
-        near=camera.near * scale,
+        target=tuple(float(c) for c in frame.from_unit(camera.target)),
+        distance=camera.distance * frame.scale,
+        near=camera.near * frame.scale,
         ortho_half_extent=half,
     )
 

@@ -15,19 +15,22 @@ mesh in its own coordinates.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from .cameras import VIEW_NAMES, CameraSettings, canonical_cameras
+from .config import frame_scale
 from .errors import Doodle4DError
 from .guidance.targets import ImageTargetGuidance
-from .raster import RasterSettings, render
+from .raster import RasterSettings, bezier_basis, render
 from .settings import DEFAULT_UP, MESH_UP_AXES, MeshSettings
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
@@ -122,14 +125,26 @@ class MeshFrame:
     def from_dict(cls, data: dict) -> MeshFrame:
         return cls(tuple(float(c) for c in data["center"]), float(data["scale"]))
 
+    @classmethod
+    def recorded(cls, settings: Any) -> MeshFrame | None:
+        """The frame a document's settings record (``settings["mesh_frame"]``), or None for a
+        sketch that is not of a mesh; the scale read as :func:`core.config.frame_scale` reads it."""
+        data = settings.get("mesh_frame") if isinstance(settings, dict) else None
+        if not isinstance(data, dict):
+            return None
+        return cls(tuple(float(c) for c in data.get("center", (0.0, 0.0, 0.0))), frame_scale(settings))
+
+    def unit_mesh(self, mesh):
+        """A copy of ``mesh`` in this frame's unit coordinates."""
+        mesh = mesh.copy()
+        mesh.vertices = self.to_unit(mesh.vertices)
+        return mesh
+
 
 def normalized(mesh, radius: float = 0.35):
     """A copy in its unit frame (:class:`MeshFrame`): centred on its bounding box centre and
     scaled so its bounding sphere has ``radius``."""
-    frame = MeshFrame.fit(mesh.vertices, radius)
-    mesh = mesh.copy()
-    mesh.vertices = frame.to_unit(mesh.vertices)
-    return mesh
+    return MeshFrame.fit(mesh.vertices, radius).unit_mesh(mesh)
 
 
 def feature_edges(mesh, crease_deg: float = 30.0) -> np.ndarray:
@@ -246,11 +261,6 @@ def contour_pairs(mesh, eye: np.ndarray) -> np.ndarray:
     return mesh.face_adjacency_edges[flips]
 
 
-def silhouette_edges(mesh, eye: np.ndarray) -> np.ndarray:
-    """(E, 2, 3) segments between a face that faces ``eye`` and one that faces away (perspective)."""
-    return mesh.vertices[contour_pairs(mesh, eye)]
-
-
 def projection_mask(mesh, cameras) -> np.ndarray:
     """(V, H, W) bool: the pixels each view's projection of the mesh covers (Pillow fills the
     projected triangles)."""
@@ -354,7 +364,7 @@ class MeshGuidance(ImageTargetGuidance):
     """Targets: the mesh's outer silhouettes and strongest feature lines seen from every canonical
     view (the top view included, since Stage I may ask for it), rendered with the sketch's own
     cameras and rasterizer, in the mesh's unit frame (``frame``). With ``shared_lines`` every view
-    draws the same 3D lines (:meth:`lines`: the feature lines and the silhouettes of the side views),
+    draws the same 3D lines (``lines``: the feature lines and the silhouettes of the side views),
     so the views agree on one 3D sketch; without, each view draws its own silhouette, and the
     views disagree wherever one view's silhouette crosses what another sees as interior."""
 
@@ -371,17 +381,19 @@ class MeshGuidance(ImageTargetGuidance):
     ) -> None:
         self.settings = settings or MeshSettings()
         self.frame = MeshFrame.fit(mesh.vertices, fit_radius)
-        self.mesh = normalized(mesh, fit_radius)
+        self.mesh = self.frame.unit_mesh(mesh)
         s = self.settings
         self.features = feature_lines(self.mesh, s.crease_deg, s.feature_lines, s.min_line)
         cameras = canonical_cameras(views, camera)
         self.outlines = dict(zip(cameras.names, outline_pairs(self.mesh, cameras), strict=True))
         feature_pairs = [np.stack([c[:-1], c[1:]], 1) for c in self.features]
-        shared = [np.stack([p[:-1], p[1:]], 1) for p in self.lines()] if s.shared_lines else []
+        self.lines = self._lines(feature_pairs)
+        shared = [np.stack([p[:-1], p[1:]], 1) for p in self.lines]
+        shared = np.concatenate(shared) if shared else np.zeros((0, 2, 3))
         targets = {}
         for name in cameras.names:
             if s.shared_lines:
-                segments = np.concatenate(shared).reshape(-1, 2, 3) if shared else np.zeros((0, 2, 3))
+                segments = shared
             else:
                 pairs = np.concatenate([*feature_pairs, self.outlines[name]]).reshape(-1, 2)
                 segments = self.mesh.vertices[pairs]
@@ -393,16 +405,14 @@ class MeshGuidance(ImageTargetGuidance):
             targets[name] = image.detach()
         super().__init__(targets, levels=levels, blur=s.blur)
 
-    def lines(self) -> list[np.ndarray]:
-        """The 3D lines the strokes start on, as unit-frame polylines: the feature lines, the
-        front and left silhouettes, and the back and right ones where they do not repeat those
-        (farther than ⅓ ``join_gap`` of the diagonal from them); chains of edges joined where
-        their ends are within ``join_gap`` of the diagonal, none shorter than ``min_line`` of it."""
-        if hasattr(self, "_lines"):
-            return self._lines
+    def _lines(self, feature_pairs: list[np.ndarray]) -> list[np.ndarray]:
+        """``lines``: the 3D lines the strokes start on, as unit-frame polylines: the feature
+        lines, the front and left silhouettes, and the back and right ones where they do not
+        repeat those (farther than ⅓ ``join_gap`` of the diagonal from them); chains of edges
+        joined where their ends are within ``join_gap`` of the diagonal, none shorter than
+        ``min_line`` of it."""
         diagonal = float(np.linalg.norm(self.mesh.bounds[1] - self.mesh.bounds[0]))
-        pairs = [np.stack([c[:-1], c[1:]], 1) for c in self.features]
-        pairs += [self.outlines[v] for v in ("front", "left") if v in self.outlines]
+        pairs = feature_pairs + [self.outlines[v] for v in ("front", "left") if v in self.outlines]
         base = np.concatenate(pairs).reshape(-1, 2) if pairs else np.zeros((0, 2), np.int64)
         # The back and right silhouettes where they are not the front and left ones again (under
         # perspective a thin part's far rim outlines it from the other side).
@@ -415,22 +425,19 @@ class MeshGuidance(ImageTargetGuidance):
             middle = torch.as_tensor(self.mesh.vertices[extra].mean(1))
             far = torch.cdist(middle, known).amin(1) > self.settings.join_gap * diagonal / 3
             extra = extra[far.numpy()]
-        joined = np.concatenate([base, extra])
-        lines = [self.mesh.vertices[chain] for chain in chains(joined)]
+        lines = [self.mesh.vertices[chain] for chain in chains(np.concatenate([base, extra]))]
         lines = join_polylines(lines, self.settings.join_gap * diagonal)
-        self._lines = [line for line in lines if polyline_length(line) >= self.settings.min_line * diagonal]
-        return self._lines
+        return [line for line in lines if polyline_length(line) >= self.settings.min_line * diagonal]
 
+    @functools.cached_property
     def reseed_pieces(self) -> np.ndarray:
-        """Where re-seeding (:mod:`core.reseed`) may put a stroke: :meth:`lines` cut into
-        ``reseed_pieces`` strokes."""
-        if not hasattr(self, "_pieces"):
-            self._pieces = cover_with_strokes(self.lines(), self.settings.reseed_pieces)
-        return self._pieces
+        """Where re-seeding (:mod:`core.reseed`) may put a stroke: ``lines`` cut into
+        ``MeshSettings.reseed_pieces`` strokes."""
+        return cover_with_strokes(self.lines, self.settings.reseed_pieces)
 
     def initial_strokes(self, n: int) -> np.ndarray:
-        """(n, 4, 3) unit-frame strokes laid along :meth:`lines`."""
-        return cover_with_strokes(self.lines(), n)
+        """(n, 4, 3) unit-frame strokes laid along ``lines``."""
+        return cover_with_strokes(self.lines, n)
 
 
 # --- Fidelity: how well a sketch draws a mesh (bench/mesh_speed.py and the tests) -------------------
@@ -438,9 +445,10 @@ class MeshGuidance(ImageTargetGuidance):
 
 def bezier_points(control_points: np.ndarray, samples: int = 64) -> np.ndarray:
     """(N·samples, 3) points along each cubic Bézier of (N, 4, 3) control points."""
-    t = np.linspace(0.0, 1.0, samples)[:, None]
-    basis = np.concatenate([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t**2 * (1 - t), t**3], axis=1)
-    return np.einsum("kj,njc->nkc", basis, np.asarray(control_points, dtype=np.float64)).reshape(-1, 3)
+    basis, _ = bezier_basis(torch.linspace(0.0, 1.0, samples, dtype=torch.float64))
+    return np.einsum("kj,njc->nkc", basis.numpy(), np.asarray(control_points, dtype=np.float64)).reshape(
+        -1, 3
+    )
 
 
 def surface_distance(points: np.ndarray, mesh, candidates: int = 16, chunk: int = 2048) -> np.ndarray:
@@ -481,7 +489,7 @@ def sketch_recall(
     mesh's unit frame (as the guidance sees it)."""
     camera = camera or CameraSettings()
     frame = MeshFrame.fit(mesh.vertices)
-    unit = normalized(mesh)
+    unit = frame.unit_mesh(mesh)
     cameras = canonical_cameras(views, camera)
     boundary = outline(projection_mask(unit, cameras))
     curve = torch.as_tensor(frame.to_unit(bezier_points(control_points, 256)))

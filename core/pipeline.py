@@ -17,8 +17,10 @@ import torch
 from .config import to_dict
 from .devices import release_memory, resolve_device
 from .guidance.base import Guidance
+from .guidance.combined import guidance_parts
 from .guidance.registry import build_guidance
 from .loop import CancelToken, Progress, ProgressCallback
+from .mesh import MeshFrame, MeshGuidance
 from .settings import AnimateRequest, GenerateRequest, stage1_settings
 from .sketch import SketchDocument
 from .stage1 import run_stage1
@@ -45,7 +47,7 @@ def generate(
     ``settings["mesh_frame"]``)."""
     device = resolve_device(request.device)
     guidance = guidance or build_guidance(request, device, mesh=mesh)
-    meshes = [g for g in [guidance, *(g for g, _ in getattr(guidance, "parts", []))] if hasattr(g, "frame")]
+    meshes = [part for part in guidance_parts(guidance) if isinstance(part, MeshGuidance)]
     frame = meshes[0].frame if meshes else None
     settings = stage1_settings(request, has_mesh=bool(meshes))
     if frame is not None:
@@ -101,7 +103,7 @@ def animate(
     frames come back in the mesh's coordinates."""
     device = resolve_device(request.device)
     guidance = guidance or build_guidance(request, device)
-    frame = document_frame(document)
+    frame = MeshFrame.recorded(document.settings)
     points = document.control_points if frame is None else frame.to_unit(document.control_points)
     if frame is not None:
         progress = _in_frame(progress, frame)
@@ -121,21 +123,13 @@ def animate(
     return result.document(document, request.motion_prompt, settings, request.stage2.fps), result.cancelled
 
 
-def document_frame(document: SketchDocument):
-    """The :class:`core.mesh.MeshFrame` a sketch of a mesh records, or None."""
-    from .mesh import MeshFrame
-
-    recorded = document.settings.get("mesh_frame") if isinstance(document.settings, dict) else None
-    return None if recorded is None else MeshFrame.from_dict(recorded)
-
-
 def recorded_settings(
     request: GenerateRequest | AnimateRequest, device: torch.device, guidance: Guidance
 ) -> dict:
     """What a document records of its run: the request, the device it ran on and, for a model
     guidance, what ``precision="auto"`` became (``"model_dtype": "bfloat16"``)."""
     settings = {**to_dict(request), "device": str(device)}
-    for part in [guidance, *(g for g, _ in getattr(guidance, "parts", []))]:
+    for part in guidance_parts(guidance):
         dtype = getattr(part, "dtype", None)
         if isinstance(dtype, torch.dtype):
             settings["model_dtype"] = str(dtype).removeprefix("torch.")

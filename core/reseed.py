@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F
 
 from .guidance.base import Guidance
-from .raster import render
+from .guidance.combined import guidance_parts
+from .raster import bezier_basis, render
 from .settings import Stage1Settings
 
 
@@ -103,9 +104,9 @@ def reseed_strokes(
 def _line_pieces(guidance: Guidance) -> torch.Tensor | None:
     """(C, 4, 3) strokes along the lines a guidance (or a part of a combined one) draws, if it
     has such lines (a mesh's silhouettes and feature lines), else None."""
-    for part in [guidance, *(g for g, _ in getattr(guidance, "parts", []))]:
+    for part in guidance_parts(guidance):
         if hasattr(part, "reseed_pieces"):
-            return torch.as_tensor(part.reseed_pieces())
+            return torch.as_tensor(part.reseed_pieces)
     return None
 
 
@@ -128,8 +129,6 @@ def _clear(demand: torch.Tensor, pixels: torch.Tensor, radius: float) -> torch.T
 def _reseed_on_lines(points, useless, pieces, demand, cameras, settings: Stage1Settings) -> None:
     """Each useless stroke becomes the piece of line whose projections get the most ink demand
     (mean over its curve, product over the views); its demand is then cleared."""
-    from .raster import bezier_basis
-
     height, width = cameras.settings.height, cameras.settings.width
     basis, _ = bezier_basis(torch.linspace(0, 1, 8, dtype=points.dtype, device=points.device))  # (8, 4)
     samples = torch.einsum("kj,cjd->ckd", basis, pieces)  # (C, 8, 3)

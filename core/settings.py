@@ -567,27 +567,20 @@ class AnimateRequest:
     video: VideoSDSettings = field(default_factory=VideoSDSettings)
 
 
-def mesh_only(request: GenerateRequest, has_mesh: bool | None = None) -> bool:
-    """Whether ``request`` sketches a mesh alone: a mesh (its file, or ``has_mesh`` when the mesh
-    comes as geometry) and no prompt."""
-    mesh = bool(request.mesh) if has_mesh is None else has_mesh
-    return mesh and not request.prompt.strip()
-
-
 def stage1_settings(request: GenerateRequest, has_mesh: bool | None = None) -> Stage1Settings:
     """The Stage I settings a run of ``request`` uses: Stage I's own, or for a mesh alone a copy
-    with the mesh run's strokes, iterations, re-seeding and plateau stop (:class:`MeshSettings`)."""
-    if not mesh_only(request, has_mesh):
+    with the mesh run's strokes, iterations, re-seeding and plateau stop (:class:`MeshSettings`).
+    A mesh alone: a mesh (its file, or ``has_mesh`` when the mesh comes as geometry), no prompt."""
+    if not (bool(request.mesh) if has_mesh is None else has_mesh) or request.prompt.strip():
         return request.stage1
     mesh = request.mesh_sketch
-    settings = dataclasses.replace(
+    return dataclasses.replace(
         request.stage1,
         iterations=mesh.iterations,
         init=dataclasses.replace(request.stage1.init, num_strokes=mesh.strokes),
         reseed=dataclasses.replace(mesh.reseed),
         plateau=dataclasses.replace(mesh.plateau),
     )
-    return settings
 
 
 # ------------------------------------------------------------------------ the options users set

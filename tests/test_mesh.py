@@ -134,7 +134,6 @@ def test_a_mesh_only_request_takes_the_mesh_runs_counts():
     assert (mesh_run.iterations, mesh_run.init.num_strokes) == (800, 32)
     assert (mesh_run.reseed.every, mesh_run.reseed.until) == (100, 0.5) and mesh_run.plateau.window == 50
     assert mesh_run.reseed.until <= mesh_run.plateau.after  # re-seeding ends before a stop can come
-    assert stage1_settings(GenerateRequest(mesh="cow.obj", prompt="a cow")) is not None
     with_prompt = stage1_settings(GenerateRequest(mesh="cow.obj", prompt="a cow"))
     assert (with_prompt.iterations, with_prompt.init.num_strokes, with_prompt.plateau.window) == (4000, 16, 0)
     assert stage1_settings(GenerateRequest(), has_mesh=True).iterations == 800

@@ -10,6 +10,12 @@ from ..errors import Doodle4DError
 from .base import RNG, Guidance, GuidanceBase, GuidanceOutput, Views
 
 
+def guidance_parts(guidance: Guidance) -> list[Guidance]:
+    """``guidance`` itself, followed by its parts when it is a :class:`CombinedGuidance`: where
+    callers look for a kind of guidance (a mesh's, a model's dtype) inside whatever they hold."""
+    return [guidance, *(part for part, _ in getattr(guidance, "parts", []))]
+
+
 class CombinedGuidance(GuidanceBase):
     """Weighted sum of guidances; each term's own terms are kept, prefixed by its index."""
 
