@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 from typing import Any, TypeVar
 
@@ -17,25 +18,104 @@ def to_dict(settings: Any) -> dict[str, Any]:
     return _plain(dataclasses.asdict(settings))
 
 
-def from_dict(cls: type[T], data: dict[str, Any] | None) -> T:
-    """Build ``cls`` from a (possibly partial) dict; unknown keys are a user error, not ignored."""
-    data = dict(data or {})
+def from_dict(cls: type[T], data: Any, where: str = "") -> T:
+    """Build ``cls`` from a (possibly partial) dict, each value checked against its field's type
+    (finite numbers, integers that are not booleans, text, nested settings) and bounds (``min``,
+    ``max``, ``choices`` in the field's metadata). Unknown keys and wrong values are a user error
+    (:class:`Doodle4DError`) that names the setting by its dotted path from ``where``."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise Doodle4DError(f"The settings {where or cls.__name__} must be an object, not {shown(data)}.")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
     if unknown:
         raise Doodle4DError(
-            f"Unknown setting {unknown[0]!r} for {cls.__name__}; known: {', '.join(sorted(names))}."
+            f"Unknown setting {_join(where, str(unknown[0]))!r}; known: {', '.join(sorted(fields))}."
         )
-    kwargs = {}
-    for name, value in data.items():
-        hint = hints[name]
-        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
-            value = from_dict(hint, value)
-        elif typing.get_origin(hint) is tuple and isinstance(value, list):
-            value = tuple(value)
-        kwargs[name] = value
+    kwargs = {
+        name: checked(value, hints[name], fields[name].metadata, _join(where, name))
+        for name, value in data.items()
+    }
     return cls(**kwargs)
+
+
+def checked(value: Any, hint: Any, meta: Any, name: str) -> Any:
+    """``value`` as a field of type ``hint`` holds it (a list as a tuple, an int as a float, a dict
+    as nested settings), or :class:`Doodle4DError` naming the setting ``name``."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (hint,) = [a for a in args if a is not type(None)]
+        return checked(value, hint, meta, name)
+    if dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            check_fields(value, name)
+            return value
+        return from_dict(hint, value, name)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise Doodle4DError(f"The setting {name} must be a list, not {shown(value)}.")
+        if args[-1] is Ellipsis:
+            return tuple(checked(v, args[0], {}, f"{name}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise Doodle4DError(f"The setting {name} must hold {len(args)} values, not {len(value)}.")
+        return tuple(
+            checked(v, a, {}, f"{name}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise Doodle4DError(f"The setting {name} must be true or false, not {shown(value)}.")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise Doodle4DError(f"The setting {name} must be an integer, not {shown(value)}.")
+    elif hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise Doodle4DError(f"The setting {name} must be a number, not {shown(value)}.")
+        if not math.isfinite(value):
+            raise Doodle4DError(f"The setting {name} must be a finite number, not {shown(value)}.")
+        value = float(value)
+    elif hint is str:
+        if not isinstance(value, str):
+            raise Doodle4DError(f"The setting {name} must be text, not {shown(value)}.")
+    check_bounds(value, meta, name)
+    return value
+
+
+def check_fields(settings: Any, where: str) -> None:
+    """Check every field of a settings dataclass as :func:`from_dict` checks what it reads (for
+    settings built in code or set option by option, e.g. by ``core.settings.build_requests``)."""
+    hints = typing.get_type_hints(type(settings))
+    for f in dataclasses.fields(settings):
+        checked(getattr(settings, f.name), hints[f.name], f.metadata, _join(where, f.name))
+
+
+def check_bounds(value: Any, meta: Any, name: str) -> None:
+    """The ``min``, ``max``, ``max_chars`` and ``choices`` of a field's metadata, as one sentence."""
+    label = f"The setting {name} ({meta['doc']})" if meta.get("doc") else f"The setting {name}"
+    if "choices" in meta and value not in meta["choices"]:
+        raise Doodle4DError(f"{label} must be one of {', '.join(meta['choices'])}, not {shown(value)}.")
+    if "min" in meta and value < meta["min"]:
+        raise Doodle4DError(f"{label} must be at least {meta['min']}, not {shown(value)}.")
+    if "max" in meta and value > meta["max"]:
+        raise Doodle4DError(f"{label} must be at most {meta['max']}, not {shown(value)}.")
+    if "max_chars" in meta and len(value) > meta["max_chars"]:
+        raise Doodle4DError(f"{label} must be at most {meta['max_chars']} characters, not {len(value)}.")
+
+
+def shown(value: Any, limit: int = 40) -> str:
+    """``value`` for a message: short, and safe for integers too long to print."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 128:
+        return f"an integer of about {int(value.bit_length() * math.log10(2)) + 1} digits"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _join(where: str, name: str) -> str:
+    return f"{where}.{name}" if where else name
 
 
 def recorded_settings(recorded: Any, cls: type[T], *path: str) -> T:
@@ -48,7 +128,7 @@ def recorded_settings(recorded: Any, cls: type[T], *path: str) -> T:
     for key in path:
         node = node.get(key) if isinstance(node, dict) else None
     try:
-        settings = from_dict(cls, _known(cls, node if isinstance(node, dict) else {}))
+        settings = from_dict(cls, known_fields(cls, node if isinstance(node, dict) else {}))
         if hasattr(settings, "validate"):
             settings.validate()
     except (Doodle4DError, TypeError, ValueError):
@@ -79,7 +159,7 @@ def frame_scale(recorded: Any) -> float:
     return scale if math.isfinite(scale) and scale > 0 else 1.0
 
 
-def _known(cls: type, data: dict) -> dict:
+def known_fields(cls: type, data: dict) -> dict:
     """``data`` without the keys ``cls`` (a settings dataclass) does not have, nested ones too."""
     hints = typing.get_type_hints(cls)
     known = {}
@@ -88,7 +168,7 @@ def _known(cls: type, data: dict) -> dict:
             continue
         value, hint = data[f.name], hints[f.name]
         if dataclasses.is_dataclass(hint) and isinstance(value, dict):
-            value = _known(hint, value)
+            value = known_fields(hint, value)
         known[f.name] = value
     return known
 

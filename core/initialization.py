@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from .errors import Doodle4DError
-from .settings import InitSettings
+from .settings import MAX_STROKES, InitSettings
 
 
 def random_strokes(settings: InitSettings, seed: int) -> torch.Tensor:
@@ -39,7 +39,14 @@ def random_strokes(settings: InitSettings, seed: int) -> torch.Tensor:
 
 def strokes_from_array(points: np.ndarray | torch.Tensor) -> torch.Tensor:
     """Given strokes (an artist's sketch, a saved document) as the starting point. (N, 4, 3)."""
-    tensor = torch.as_tensor(np.asarray(points, dtype=np.float32))
+    try:
+        tensor = torch.as_tensor(np.asarray(points, dtype=np.float32))
+    except (TypeError, ValueError) as exc:
+        raise Doodle4DError(f"Starting strokes must be lists of (x, y, z) numbers ({exc}).") from exc
+    if tensor.ndim == 3 and tensor.shape[0] > MAX_STROKES:
+        raise Doodle4DError(
+            f"There are {tensor.shape[0]:,} starting strokes; at most {MAX_STROKES} are refined."
+        )
     if tensor.ndim != 3 or tensor.shape[1:] != (4, 3) or tensor.shape[0] == 0:
         raise Doodle4DError(
             "Starting strokes must have shape (N, 4, 3), one cubic Bézier per stroke; "

@@ -32,8 +32,14 @@ from .errors import Doodle4DError
 from .guidance.targets import ImageTargetGuidance
 from .raster import RasterSettings, bezier_basis, render
 from .settings import DEFAULT_UP, MESH_UP_AXES, MeshSettings
+from .sketch import MAX_COORDINATE
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
+# The largest mesh read (a 2M-triangle scan takes about a minute to read and line up; more is a
+# film asset to decimate first) and the coordinates a sketch document holds (core.sketch).
+MAX_MESH_FACES = 2_000_000
+MAX_MESH_FILE_BYTES = 1 << 30
+MIN_MESH_EXTENT = 1e-6
 
 
 def to_blender_axes(vertices: np.ndarray, up: str = "y") -> np.ndarray:
@@ -60,6 +66,11 @@ def load_mesh(path: str | os.PathLike[str], up: str = "auto"):
         raise Doodle4DError(
             f"{path.name} is not a mesh file 4-Doodle reads; use one of {', '.join(MESH_SUFFIXES)}."
         )
+    if path.stat().st_size > MAX_MESH_FILE_BYTES:
+        raise Doodle4DError(
+            f"The mesh {path.name} is {path.stat().st_size:,} bytes; at most {MAX_MESH_FILE_BYTES:,} are "
+            "read: decimate it first (Blender's Decimate modifier)."
+        )
     try:
         loaded = trimesh.load(path, force="mesh", process=True)
     except Exception as exc:  # trimesh raises many kinds for a broken file
@@ -75,23 +86,55 @@ def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray):
     """A mesh from vertices (V, 3) and triangle faces (F, 3), e.g. taken from a Blender object."""
     import trimesh
 
-    vertices = np.asarray(vertices, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64)
+    try:
+        vertices = np.asarray(vertices, dtype=np.float64)
+        faces = np.asarray(faces)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise Doodle4DError(f"The mesh is not lists of vertex coordinates and triangles ({exc}).") from exc
     if vertices.ndim != 2 or vertices.shape[-1] != 3:
         raise Doodle4DError(f"Mesh vertices must have shape (V, 3), not {vertices.shape}.")
     if faces.size == 0:
         raise Doodle4DError("The mesh has no faces; mesh guidance needs a surface.")
+    if faces.dtype.kind not in "iu":
+        raise Doodle4DError("Mesh faces must be whole-number vertex indices.")
     if faces.ndim != 2 or faces.shape[-1] != 3 or faces.min() < 0 or faces.max() >= len(vertices):
         raise Doodle4DError("Mesh faces must be (F, 3) triangles indexing the vertices.")
-    return _checked(trimesh.Trimesh(vertices=vertices, faces=faces, process=True), "the mesh")
+    if len(faces) > MAX_MESH_FACES:
+        raise Doodle4DError(
+            f"The mesh has {len(faces):,} triangles; at most {MAX_MESH_FACES:,} are read: decimate it first."
+        )
+    faces = faces.astype(np.int64)
+    _check_vertices(vertices[np.unique(faces)], "The mesh")  # before trimesh's merge overflows
+    return _checked(trimesh.Trimesh(vertices=vertices, faces=faces, process=True), "The mesh")
 
 
 def _checked(mesh, name: str):
     if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
         raise Doodle4DError(f"{name} has no faces; mesh guidance needs a surface, not points or lines.")
-    if not np.isfinite(mesh.vertices).all():
-        raise Doodle4DError(f"{name} has NaN or infinite vertex coordinates.")
+    if len(mesh.faces) > MAX_MESH_FACES:
+        raise Doodle4DError(
+            f"{name} has {len(mesh.faces):,} triangles; at most {MAX_MESH_FACES:,} are read: decimate it "
+            "first (Blender's Decimate modifier)."
+        )
+    _check_vertices(mesh.vertices[np.unique(mesh.faces)], name)
     return mesh
+
+
+def _check_vertices(vertices: np.ndarray, name: str) -> None:
+    if not np.isfinite(vertices).all():
+        raise Doodle4DError(f"{name} has NaN or infinite vertex coordinates.")
+    reach = float(np.abs(vertices).max())
+    if reach > MAX_COORDINATE:
+        raise Doodle4DError(
+            f"{name} reaches {reach:.3g} from the origin; 4-Doodle reads meshes within {MAX_COORDINATE:g} "
+            "units: scale it down or move it nearer the origin."
+        )
+    extent = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    if extent < MIN_MESH_EXTENT * max(1.0, reach):
+        raise Doodle4DError(
+            f"{name} is {extent:.3g} units across, too small to sketch (its vertices all but coincide): "
+            "scale it up."
+        )
 
 
 @dataclass(frozen=True)

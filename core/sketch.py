@@ -8,7 +8,6 @@ that ``sketch.json`` and ``doodle4d.export_sketch`` write.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -17,11 +16,22 @@ from typing import Any
 
 import numpy as np
 
+from .config import shown
 from .errors import Doodle4DError
-from .files import write_atomic
+from .files import MAX_JSON_BYTES, parse_json, write_atomic
+from .settings import MAX_SEED
 
 FORMAT = "doodle4d.sketch"
 VERSION = 1
+
+# The largest document read: beyond these a file is not a sketch anyone drew, and building it in
+# Blender or rendering its previews would run for hours. Coordinates are metres (or the mesh's
+# units): a thousand kilometres is not a sketch either, and larger values overflow the cameras.
+MAX_STROKES = 100_000
+MAX_FRAMES = 10_000
+MAX_FRAME_STROKES = 5_000_000  # frames × strokes: 480 MB of control points
+MAX_COORDINATE = 1e6
+MIN_FPS, MAX_FPS = 0.01, 1000.0
 
 
 @dataclass
@@ -54,9 +64,27 @@ class SketchDocument:
                     f"The sketch's frames have shape {self.frames.shape} but its control points "
                     f"{self.control_points.shape}: every frame must hold the same strokes."
                 )
-        if not (isinstance(self.fps, (int, float)) and math.isfinite(self.fps) and self.fps > 0):
-            raise Doodle4DError(f"The sketch's fps must be a positive number, not {self.fps!r}.")
-        self.fps = float(self.fps)
+            if self.frames.shape[0] * self.frames.shape[1] > MAX_FRAME_STROKES:
+                raise Doodle4DError(
+                    f"The sketch has {self.frames.shape[0]:,} frames of {self.frames.shape[1]:,} strokes; "
+                    f"at most {MAX_FRAME_STROKES:,} strokes in all frames together are read."
+                )
+        fps = self.fps
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not MIN_FPS <= fps <= MAX_FPS:
+            raise Doodle4DError(
+                f"The sketch's fps must be a number from {MIN_FPS:g} to {MAX_FPS:g}, not {fps!r}."
+            )
+        self.fps = float(fps)
+        if not isinstance(self.prompt, str) or not isinstance(self.motion_prompt, str):
+            raise Doodle4DError("The sketch's prompt and motion_prompt must be text.")
+        seed = self.seed
+        if seed is not None and (
+            isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED
+        ):
+            raise Doodle4DError(
+                f"The sketch's seed must be null or an integer from 0 to {MAX_SEED}, not {shown(seed)}."
+            )
+        _check_settings(self.settings)
 
     @property
     def num_strokes(self) -> int:
@@ -98,12 +126,7 @@ class SketchDocument:
             )
         if "control_points" not in data:
             raise Doodle4DError("This sketch has no 'control_points'.")
-        for key, kind in (("prompt", str), ("motion_prompt", str), ("settings", dict)):
-            if key in data and not isinstance(data[key], kind):
-                raise Doodle4DError(f"The sketch's {key!r} must be a {kind.__name__}.")
         seed = data.get("seed")
-        if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
-            raise Doodle4DError(f"The sketch's seed must be an integer or null, not {seed!r}.")
         frames = data.get("frames")
         return cls(
             control_points=_as_array(data["control_points"], "control_points"),
@@ -117,15 +140,13 @@ class SketchDocument:
         )
 
     def to_json(self) -> str:
+        import json
+
         return json.dumps(self.to_dict(), allow_nan=False)
 
     @classmethod
-    def from_json(cls, text: str) -> SketchDocument:
-        try:
-            data = json.loads(text, parse_constant=_reject_constant)
-        except json.JSONDecodeError as exc:
-            raise Doodle4DError(f"This is not a 4-Doodle sketch: not valid JSON ({exc.msg}).") from exc
-        return cls.from_dict(data)
+    def from_json(cls, text: str | bytes) -> SketchDocument:
+        return cls.from_dict(parse_json(text, "This sketch"))
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the document as JSON; atomically, so a crash never leaves a half-written file."""
@@ -136,6 +157,11 @@ class SketchDocument:
     def load(cls, path: str | os.PathLike[str]) -> SketchDocument:
         path = Path(path)
         try:
+            size = path.stat().st_size
+            if size > MAX_JSON_BYTES:
+                raise Doodle4DError(
+                    f"The sketch file {path} is {size:,} bytes; at most {MAX_JSON_BYTES:,} are read."
+                )
             text = path.read_text(encoding="utf-8")
         except FileNotFoundError as exc:
             raise Doodle4DError(f"There is no sketch file at {path}.") from exc
@@ -160,14 +186,52 @@ def _check_history(history: Any) -> dict[str, dict[str, list[float | None]]]:
             for value in values:
                 if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
                     raise Doodle4DError(problem)
-            checked[stage][name] = [
-                None if v is None or not math.isfinite(v) else float(v) for v in values
-            ]
+            checked[stage][name] = [None if v is None or not math.isfinite(v) else float(v) for v in values]
     return checked
 
 
-def _reject_constant(name: str) -> None:
-    raise Doodle4DError(f"This sketch contains {name}; control points must be finite numbers.")
+def _check_settings(settings: Any) -> None:
+    """The parts of a document's settings that previews, exports and Blender read (Stage I's and
+    Stage II's camera and strokes, a mesh sketch's frame), checked as a request's are: the field
+    that is wrong is named. Keys this version does not read are kept as they are."""
+    from .config import from_dict, known_fields
+    from .settings import Stage1Settings, Stage2Settings
+
+    if not isinstance(settings, dict):
+        raise Doodle4DError(f"The sketch's settings must be an object, not {type(settings).__name__}.")
+    motion = settings.get("motion")
+    if motion is not None and not isinstance(motion, dict):
+        raise Doodle4DError("The sketch's settings.motion must be an object.")
+    for node, cls, where in (
+        (settings.get("stage1"), Stage1Settings, "The sketch's settings.stage1"),
+        ((motion or {}).get("stage2"), Stage2Settings, "The sketch's settings.motion.stage2"),
+    ):
+        if node is None:
+            continue
+        if not isinstance(node, dict):
+            raise Doodle4DError(f"{where} must be an object.")
+        try:
+            from_dict(cls, known_fields(cls, node), where.removeprefix("The sketch's settings.")).validate()
+        except Doodle4DError as exc:
+            message = str(exc)
+            raise Doodle4DError(f"In the sketch's settings, {message[0].lower()}{message[1:]}") from exc
+    frame = settings.get("mesh_frame")
+    if frame is not None:
+        center = frame.get("center") if isinstance(frame, dict) else None
+        scale = frame.get("scale") if isinstance(frame, dict) else None
+        numbers = [scale, *center] if isinstance(center, list) and len(center) == 3 else []
+        if not numbers or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in numbers):
+            raise Doodle4DError(
+                "The sketch's settings.mesh_frame must be {center: [x, y, z], scale: number}."
+            )
+        if (
+            not (0 < scale <= MAX_COORDINATE and 1 / scale <= MAX_COORDINATE)
+            or max(map(abs, center)) > MAX_COORDINATE
+        ):
+            raise Doodle4DError(
+                f"The sketch's settings.mesh_frame needs a scale between {1 / MAX_COORDINATE:g} and "
+                f"{MAX_COORDINATE:g} and a center within {MAX_COORDINATE:g} of the origin."
+            )
 
 
 def _as_array(value: Any, name: str) -> np.ndarray:
@@ -187,6 +251,16 @@ def _check_points(value: Any, ndim: int, name: str) -> np.ndarray:
         )
     if ndim == 4 and array.shape[1] == 0:
         raise Doodle4DError(f"The sketch's {name!r} holds no strokes.")
+    strokes, most = array.shape[-3], MAX_STROKES
+    if strokes > most or (ndim == 4 and array.shape[0] > MAX_FRAMES):
+        count = f"{strokes:,} strokes" if strokes > most else f"{array.shape[0]:,} frames"
+        limit = f"{most:,} strokes" if strokes > most else f"{MAX_FRAMES:,} frames"
+        raise Doodle4DError(f"The sketch's {name!r} holds {count}; at most {limit} are read.")
     if not np.isfinite(array).all():
         raise Doodle4DError(f"The sketch's {name!r} contains NaN or infinite values.")
+    if np.abs(array).max() > MAX_COORDINATE:
+        raise Doodle4DError(
+            f"The sketch's {name!r} reach {np.abs(array).max():.3g} from the origin; at most "
+            f"{MAX_COORDINATE:g} (metres, or the mesh's units) are read."
+        )
     return array

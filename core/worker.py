@@ -39,8 +39,9 @@ import threading
 import traceback
 from typing import IO, Any
 
-from .config import from_dict
+from .config import from_dict, shown
 from .errors import Doodle4DError
+from .files import parse_json
 from .hub import quiet_model_libraries
 from .loop import CancelToken, Progress
 
@@ -48,8 +49,8 @@ from .loop import CancelToken, Progress
 def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
     for line in stream:
         try:
-            message = json.loads(line)
-        except ValueError:
+            message = parse_json(line, "A message to the worker")
+        except Doodle4DError:
             continue
         if isinstance(message, dict) and message.get("type") == "cancel":
             token.cancel()
@@ -84,18 +85,29 @@ def mesh_from_message(message: dict[str, Any]):
     data = message.get("mesh")
     if data is None:
         return None
-    import numpy as np
 
     from .mesh import mesh_from_arrays
 
     if not isinstance(data, dict) or "vertices" not in data or "faces" not in data:
         raise Doodle4DError("The mesh sent to the worker needs vertices and faces; update the extension.")
-    try:
-        vertices = np.asarray(data["vertices"], dtype=np.float64).reshape(-1, 3)
-        faces = np.asarray(data["faces"], dtype=np.int64).reshape(-1, 3)
-    except (TypeError, ValueError) as exc:
-        raise Doodle4DError(f"The mesh sent to the worker is not vertex and triangle lists ({exc}).") from exc
-    return mesh_from_arrays(vertices, faces)
+    return mesh_from_arrays(data["vertices"], data["faces"])
+
+
+def _field(message: dict[str, Any], key: str, kinds: tuple[type, ...]) -> Any:
+    """``message[key]``, None when absent, or one sentence naming the field when of a wrong type."""
+    value = message.get(key)
+    if value is not None and (isinstance(value, bool) or not isinstance(value, kinds)):
+        names = " or ".join({str: "text", dict: "an object", list: "a list"}[k] for k in kinds)
+        raise Doodle4DError(f"The request's {key!r} must be {names} or null, not {shown(value)}.")
+    return value
+
+
+def request_from(cls: type, data: Any, where: str):
+    """A request from its message dict: every field checked (``core.config.from_dict``), then
+    the request's own checks (``validate``); every problem is one sentence naming the field."""
+    request = from_dict(cls, data, where)
+    request.validate()
+    return request
 
 
 def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
@@ -109,35 +121,38 @@ def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
         emit(event.to_dict())
 
     kind = message.get("type")
+    checkpoint = _field(message, "checkpoint", (str,))
     if kind == "generate":
-        request = from_dict(GenerateRequest, message.get("request"))
+        request = request_from(GenerateRequest, message.get("request"), "request")
         document, cancelled = generate(
             request,
             progress=progress,
             cancel=cancel,
-            checkpoint=message.get("checkpoint"),
-            init_points=message.get("init_points"),
+            checkpoint=checkpoint,
+            init_points=_field(message, "init_points", (list,)),
             mesh=mesh_from_message(message),
         )
     elif kind == "pipeline":
-        animate_request = message.get("animate")
+        generate_request = request_from(GenerateRequest, message.get("generate"), "generate")
+        animate_request = _field(message, "animate", (dict,))
+        outputs = _field(message, "outputs", (str,))
         document, cancelled = pipeline(
-            from_dict(GenerateRequest, message.get("generate")),
-            None if animate_request is None else from_dict(AnimateRequest, animate_request),
+            generate_request,
+            None if animate_request is None else request_from(AnimateRequest, animate_request, "animate"),
             progress=progress,
             cancel=cancel,
             mesh=mesh_from_message(message),
         )
-        if message.get("outputs") and not cancelled:
-            write_outputs(document, message["outputs"])
+        if outputs and not cancelled:
+            write_outputs(document, outputs)
     elif kind == "animate":
         document = SketchDocument.from_dict(message.get("document"))
-        request = from_dict(AnimateRequest, message.get("request"))
+        request = request_from(AnimateRequest, message.get("request"), "request")
         document, cancelled = animate(
-            document, request, progress=progress, cancel=cancel, checkpoint=message.get("checkpoint")
+            document, request, progress=progress, cancel=cancel, checkpoint=checkpoint
         )
     else:
-        raise Doodle4DError(f"The worker does not know the request {kind!r}; update the extension.")
+        raise Doodle4DError(f"The worker does not know the request {shown(kind)}; update the extension.")
     emit({"type": "result", "document": document.to_dict(), "cancelled": cancelled})
 
 
@@ -155,11 +170,14 @@ def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
             stdout.flush()
 
     try:
-        message = json.loads(stdin.readline() or "null")
+        message = parse_json(stdin.readline() or "null", "The request to the worker")
         if not isinstance(message, dict):
-            raise ValueError("not an object")
-    except ValueError:
-        emit({"type": "error", "message": "The worker got no valid request; update the extension."})
+            raise Doodle4DError("The worker got no request object; update the extension.")
+    except Doodle4DError as exc:
+        emit({"type": "error", "message": str(exc)})
+        return 2
+    except Exception as exc:  # e.g. a line of gigabytes (MemoryError is not an Exception: it ends us)
+        emit({"type": "error", "message": f"The worker cannot read its request: {type(exc).__name__}: {exc}"})
         return 2
     try:
         if message.get("type") == "probe":

@@ -29,25 +29,42 @@ def curve_strokes(obj) -> list:
     return strokes
 
 
+def stored_document(obj) -> SketchDocument | None:
+    """The sketch document stored on an object, or None; a damaged one (edited by hand, cut short)
+    is one sentence that names the object and says how to go on, never a traceback."""
+    text = obj.get(objects.DOCUMENT_PROPERTY)
+    if text is None:
+        return None
+    try:
+        if not isinstance(text, str):
+            raise Doodle4DError(f"its {objects.DOCUMENT_PROPERTY!r} property is not text")
+        return SketchDocument.from_json(text)
+    except Doodle4DError as exc:
+        reason = str(exc).rstrip(".")
+        raise Doodle4DError(
+            f"The sketch stored on {obj.name!r} is damaged ({reason[0].lower()}{reason[1:]}); delete its "
+            f"{objects.DOCUMENT_PROPERTY!r} custom property to use the strokes as drawn, or regenerate it."
+        ) from exc
+
+
 def document_of(obj) -> SketchDocument:
     """The sketch an object holds: its stored document (with the strokes as the object shows them
     now, for a Curve an artist may have edited), or one read from what was drawn by hand."""
-    stored = objects.stored_document(obj)
+    stored = stored_document(obj)
     if obj.type == "CURVE":
         strokes = curve_strokes(obj)
     elif obj.type == "GREASEPENCIL":
         strokes = [fit_cubic(line) for line in objects.grease_pencil_polylines(obj) if line]
-        if stored:
-            return SketchDocument.from_dict(stored)
+        if stored is not None:
+            return stored
     else:
         raise Doodle4DError(f"{obj.name} is not a sketch: select a Curve or Grease Pencil object.")
     if not strokes:
         raise Doodle4DError(f"{obj.name} has no strokes to animate.")
-    if stored:
-        document = SketchDocument.from_dict(stored)
-        if len(strokes) == document.num_strokes:
-            document.control_points = np.asarray(strokes, dtype=np.float64)
-        return document
+    if stored is not None:
+        if len(strokes) == stored.num_strokes:
+            stored.control_points = np.asarray(strokes, dtype=np.float64)
+        return stored
     return SketchDocument(control_points=np.asarray(strokes, dtype=np.float64), prompt=obj.name)
 
 

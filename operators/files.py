@@ -31,7 +31,7 @@ class DOODLE4D_OT_bake(bpy.types.Operator):
         settings = context.scene.doodle4d
         obj = context.active_object
         try:
-            document = SketchDocument.from_json(obj[objects.DOCUMENT_PROPERTY])
+            document = documents.stored_document(obj)
         except Doodle4DError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -93,7 +93,7 @@ def test_bad_variant_paths_values_and_names_are_one_sentence_errors():
         ),
         ({"generate.stage1.iterations.value": 10}, "generate.stage1.iterations is a value"),
         ({"animate.video.augment.enabled": "yes"}, "animate.video.augment.enabled takes a bool, not 'yes'"),
-        ({"generate.stage1.raster.line_width": -1}, "Variant 'bad': The stroke width must be positive"),
+        ({"generate.stage1.raster.line_width": -1}, "Variant 'bad': The stroke width must be above 0"),
     ]
     for overrides, message in cases:
         generate, animate = requests()

@@ -107,7 +107,7 @@ def test_every_format_reads_as_blenders_importer_does_and_as_told(tmp_path, suff
 def test_mesh_up_option_and_settings_refuse_unknown_axes():
     generate_request, _ = build_requests({"mesh_up": "z"}, mesh="a.obj")
     assert generate_request.mesh_sketch.up == "z"
-    with pytest.raises(Doodle4DError, match="up axis"):
+    with pytest.raises(Doodle4DError, match="mesh_sketch.up"):
         build_requests({"mesh_up": "x"}, mesh="a.obj")
     with pytest.raises(Doodle4DError, match="feature lines"):
         MeshSettings(feature_lines=-1).validate()
@@ -179,8 +179,10 @@ def test_the_worker_takes_geometry_and_refuses_broken_geometry():
     assert mesh_from_message({}) is None
     with pytest.raises(Doodle4DError, match="vertices and faces"):
         mesh_from_message({"mesh": {"vertices": []}})
-    with pytest.raises(Doodle4DError, match="not vertex and triangle lists"):
+    with pytest.raises(Doodle4DError, match=r"shape \(V, 3\)"):
         mesh_from_message({"mesh": {"vertices": [[0, 0]], "faces": [["a", "b", "c"]]}})
+    with pytest.raises(Doodle4DError, match="not lists of vertex coordinates"):
+        mesh_from_message({"mesh": {"vertices": [[0, 0, "x"]], "faces": [[0, 0, 0]]}})
     with pytest.raises(Doodle4DError, match="no faces"):
         mesh_from_message({"mesh": {"vertices": [[0, 0, 0]], "faces": []}})
 

@@ -90,7 +90,7 @@ def test_requests_from_options_equal_the_dataclass_defaults():
     assert generate.precision == animate.precision == "bf16" and animate.motion_prompt == "a cat jumping"
     with pytest.raises(Doodle4DError, match="Unknown option 'strokez'"):
         build_requests({"strokez": 3})
-    with pytest.raises(Doodle4DError, match="at least 2 frames"):
+    with pytest.raises(Doodle4DError, match="num_frames .* must be at least 2, not 1"):
         build_requests({"frames": 1})
 
 

@@ -134,7 +134,7 @@ def test_errors_come_back_as_one_sentence(tmp_path):
     assert "does not exist" in error["message"] and "\n" not in error["message"]
     bad = {"type": "generate", "request": {"no_such_setting": 1}}
     error = next(m for m in run_to_end(WorkerJob(sys.executable, ROOT, bad)) if m["type"] == "error")
-    assert "Unknown setting 'no_such_setting'" in error["message"]
+    assert "Unknown setting 'request.no_such_setting'" in error["message"]
 
 
 def test_missing_backend_python_is_a_clear_error(tmp_path):
