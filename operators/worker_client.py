@@ -61,7 +61,7 @@ class WorkerJob:
         for line in self.process.stdout:
             try:
                 message = json.loads(line)
-            except ValueError:
+            except (ValueError, RecursionError):  # not the protocol: never let it stop the reader
                 continue
             if isinstance(message, dict):
                 self.messages.put(message)
