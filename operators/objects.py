@@ -14,7 +14,6 @@ Both run on Blender 4.5 LTS and 5.0; where the two differ, the helpers below say
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 
 import bpy
@@ -39,6 +38,13 @@ OUTPUTS = ("CURVE", "GPENCIL", "BOTH")  # which objects a sketch is made as
 GP_RADIUS_PROPERTY = "doodle4d_gp_radius"
 GP_COLOURS_PROPERTY = "doodle4d_gp_colours"
 GP_LAYER_NAME = "Strokes"
+
+# Speed: a sketch may hold tens of thousands of strokes, so everything below writes Blender data in
+# bulk (``foreach_set`` on a spline's points, a drawing's attributes, an F-curve's keys) and never
+# through one RNA property per point. Setting ``point.co`` (or a handle, or a handle type) runs the
+# curve's update, which looks the point's spline up by walking every spline from the first: one such
+# write per point made importing N strokes O(N²) (20k strokes took 20 s, 200k did not finish).
+# ``foreach_set`` skips that update; with FREE handles it has nothing to recompute anyway.
 
 
 # --- materials ------------------------------------------------------------------------------------
@@ -70,6 +76,43 @@ def ink_material(name: str = "4-Doodle Ink", colour: Sequence[float] = (0.0, 0.0
 def _colour_material(colour: Sequence[float]) -> bpy.types.Material:
     """A Curve-stroke material of one colour, named by its hex code so equal colours share it."""
     return ink_material(f"4-Doodle Ink #{colour_hex(colour)}", rgba(colour)[:3])
+
+
+def _enum_value(struct: type[bpy.types.bpy_struct], prop: str, identifier: str) -> int:
+    """The integer behind an enum item: what ``foreach_set`` writes for an enum property (as
+    ``bpy_extras.anim_utils`` does for keyframe interpolation, on 4.5 and 5.0 alike)."""
+    items = struct.bl_rna.properties[prop].enum_items
+    if identifier not in items:
+        raise ValueError(f"{prop} must be one of {', '.join(items.keys())}, not {identifier!r}")
+    return items[identifier].value
+
+
+def _plain(values):
+    """Nested lists from an array (a numpy array's ``tolist``, far faster than reading it element by
+    element), anything else as it is; no numpy import, so this works in a stock Blender."""
+    tolist = getattr(values, "tolist", None)
+    return tolist() if callable(tolist) else values
+
+
+def _channel_values(stroke: Sequence[Sequence[float]]) -> list[float]:
+    """The 18 values a stroke's keyframes hold at one frame: per spline point (first, last), per
+    property (co, handle_left, handle_right), x, y, z."""
+    values = []
+    for point in spline_point_values(stroke):
+        for prop in ("co", "handle_left", "handle_right"):
+            values += point[prop]
+    return values
+
+
+def _point_arrays(stroke: Sequence[Sequence[float]]) -> tuple[list[float], list[float], list[float]]:
+    """co, handle_left and handle_right of a stroke's two spline points, 6 floats each (both points
+    in a row): the layout ``foreach_set`` takes on a two-point spline's ``bezier_points``."""
+    first, last = spline_point_values(stroke)
+    return (
+        [*first["co"], *last["co"]],
+        [*first["handle_left"], *last["handle_left"]],
+        [*first["handle_right"], *last["handle_right"]],
+    )
 
 
 def gp_ink_material(name: str = "4-Doodle GP Ink") -> bpy.types.Material:
@@ -111,31 +154,41 @@ def build_curve_object(
     gives each spline a material of its colour; materials are shared by colour, so re-building a
     sketch adds none. By default every stroke uses the one black ink.
     """
-    control_points = as_strokes(control_points)
+    control_points = as_strokes(_plain(control_points))
     per_stroke = stroke_colours(colours, control_points)
     curve = bpy.data.curves.new(name, type="CURVE")
     curve.dimensions = "3D"
     curve.bevel_depth = bevel_depth
     curve.bevel_resolution = 2
-    slots: dict[str, int] = {}
     if per_stroke is None:
         curve.materials.append(ink_material())
-    for i, stroke in enumerate(control_points):
-        spline = curve.splines.new("BEZIER")
-        if per_stroke is not None:
-            material = _colour_material(per_stroke[i])
-            if material.name not in slots:
-                slots[material.name] = len(curve.materials)
-                curve.materials.append(material)
-            spline.material_index = slots[material.name]
-        spline.bezier_points.add(1)
-        first, last = spline.bezier_points
-        for point in (first, last):
-            point.handle_left_type = "FREE"
-            point.handle_right_type = "FREE"
-        for point, value in zip((first, last), spline_point_values(stroke), strict=True):
-            point.co = value["co"]
-            point.handle_left, point.handle_right = value["handle_left"], value["handle_right"]
+    else:  # one slot per material, in order of first use; a colour's material looked up once
+        slots: dict[str, int] = {}
+        by_hex: dict[str, int] = {}
+        indices = []
+        for colour in per_stroke:
+            key = colour_hex(colour)
+            if key not in by_hex:
+                material = _colour_material(colour)
+                if material.name not in slots:
+                    slots[material.name] = len(curve.materials)
+                    curve.materials.append(material)
+                by_hex[key] = slots[material.name]
+            indices.append(by_hex[key])
+    free = [_enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")] * 2
+    splines = curve.splines
+    for stroke in control_points:  # a handful of bulk writes per stroke, none per point
+        points = splines.new("BEZIER").bezier_points
+        points.add(1)
+        points.foreach_set("handle_left_type", free)
+        points.foreach_set("handle_right_type", free)
+        co, handle_left, handle_right = _point_arrays(stroke)
+        points.foreach_set("co", co)
+        points.foreach_set("handle_left", handle_left)
+        points.foreach_set("handle_right", handle_right)
+    if per_stroke is not None:
+        splines.foreach_set("material_index", indices)
+    curve.update_tag()
     obj = bpy.data.objects.new(name, curve)
     obj[DOCUMENT_PROPERTY] = document_json
     (collection or bpy.context.scene.collection).objects.link(obj)
@@ -143,9 +196,25 @@ def build_curve_object(
 
 
 def set_curve_points(obj: bpy.types.Object, control_points: Strokes) -> None:
-    """Move a sketch Curve's spline points to new (N, 4, 3) control points (the live preview)."""
-    for spline, stroke in zip(obj.data.splines, as_strokes(control_points), strict=True):
-        for point, value in zip(spline.bezier_points, spline_point_values(stroke), strict=True):
+    """Move a sketch Curve's spline points to new (N, 4, 3) control points (the live preview).
+
+    A two-point spline with FREE handles (what :func:`build_curve_object` makes) is written in bulk;
+    any other spline point by point, through the RNA update that recomputes its non-free handles.
+    """
+    free = _enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")
+    for spline, stroke in zip(obj.data.splines, as_strokes(_plain(control_points)), strict=True):
+        points = spline.bezier_points
+        if len(points) == 2:
+            left, right = [-1, -1], [-1, -1]
+            points.foreach_get("handle_left_type", left)
+            points.foreach_get("handle_right_type", right)
+            if left == right == [free] * 2:
+                co, handle_left, handle_right = _point_arrays(stroke)
+                points.foreach_set("co", co)
+                points.foreach_set("handle_left", handle_left)
+                points.foreach_set("handle_right", handle_right)
+                continue
+        for point, value in zip(points, spline_point_values(stroke), strict=True):
             point.co = value["co"]
             point.handle_left, point.handle_right = value["handle_left"], value["handle_right"]
     obj.data.update_tag()
@@ -173,12 +242,6 @@ def curve_control_points(obj: bpy.types.Object) -> list[list[list[float]]]:
             stroke = [first.co, first.handle_right, last.handle_left, last.co]
             strokes.append([list(matrix @ v) for v in stroke])
     return strokes
-
-
-def stored_document(obj: bpy.types.Object) -> dict | None:
-    """The sketch document stored on an object, parsed, or None."""
-    text = obj.get(DOCUMENT_PROPERTY)
-    return json.loads(text) if text else None
 
 
 def _ensure_channelbag(action: bpy.types.Action, slot: bpy.types.ActionSlot) -> bpy.types.ActionChannelbag:
@@ -214,9 +277,11 @@ def bake_curve_frames(
     range is set to the baked span.
     """
     curve = obj.data
-    frames = [as_strokes(frame) for frame in frames]
-    if len(frames) == 0 or any(len(frame) != len(curve.splines) for frame in frames):
+    frames = [as_strokes(_plain(frame)) for frame in _plain(frames)]
+    count = len(curve.splines)
+    if len(frames) == 0 or any(len(frame) != count for frame in frames):
         raise ValueError("the frames must hold one stroke per spline of the curve")
+    keyed = _enum_value(bpy.types.Keyframe, "interpolation", interpolation)
     anim = curve.animation_data or curve.animation_data_create()
     if anim.action is None:
         anim.action = bpy.data.actions.new(f"{obj.name} Motion")
@@ -225,24 +290,33 @@ def bake_curve_frames(
         anim.action_slot = action.slots.new(id_type="CURVE", name=curve.name)
     channelbag = _ensure_channelbag(action, anim.action_slot)
     times = [float(number) for number in frame_numbers(len(frames), start_frame, frame_step)]
-    values = [[spline_point_values(stroke) for stroke in frame] for frame in frames]  # [K][N][2]{prop}
-    for i in range(len(curve.splines)):
+    interpolations = [keyed] * len(times)
+    fcurves = channelbag.fcurves
+    # One pass over the F-curves already there, instead of ``fcurves.find`` (a scan of them all) per
+    # channel. ``fcurves.new`` still scans them (Blender checks that the path is free, and has no
+    # bulk "new" in Python), which keeps baking quadratic in N, if about 3× faster than it was;
+    # making every F-curve before any key keeps them close in memory, which speeds those scans up.
+    existing = {(fcurve.data_path, fcurve.array_index): fcurve for fcurve in fcurves}
+    made = []
+    for i in range(count):
         for b in range(2):
             for prop in ("co", "handle_left", "handle_right"):
                 path = f"splines[{i}].bezier_points[{b}].{prop}"
                 for axis in range(3):
-                    old = channelbag.fcurves.find(path, index=axis)
+                    old = existing.pop((path, axis), None)
                     if old is not None:
-                        channelbag.fcurves.remove(old)
-                    fcurve = channelbag.fcurves.new(path, index=axis)
-                    fcurve.keyframe_points.add(len(times))
-                    co = []
-                    for k, time in enumerate(times):
-                        co += [time, values[k][i][b][prop][axis]]
-                    fcurve.keyframe_points.foreach_set("co", co)
-                    for key in fcurve.keyframe_points:
-                        key.interpolation = interpolation
-                    fcurve.update()
+                        fcurves.remove(old)
+                    made.append(fcurves.new(path, index=axis))
+    # Per stroke, its 18 channels' values over the K frames, in the F-curves' (point, prop, axis) order.
+    values = [[_channel_values(stroke) for stroke in frame] for frame in frames]  # [K][N][18]
+    for i in range(count):
+        channels = zip(*(frame[i] for frame in values), strict=True)
+        for fcurve, channel in zip(made[18 * i : 18 * i + 18], channels, strict=True):
+            keys = fcurve.keyframe_points
+            keys.add(len(times))
+            keys.foreach_set("co", [c for key in zip(times, channel, strict=True) for c in key])
+            keys.foreach_set("interpolation", interpolations)
+            fcurve.update()
     scene = bpy.context.scene
     scene.frame_start = start_frame
     scene.frame_end = int(times[-1])
@@ -329,7 +403,7 @@ def build_grease_pencil_object(
     radius and the colours are stored on the object, so :func:`bake_grease_pencil_frames` draws every
     frame alike; the document JSON is stored as on the Curve object.
     """
-    control_points = as_strokes(control_points)
+    control_points = as_strokes(_plain(control_points))
     per_stroke = stroke_colours(colours, control_points)
     data = _grease_pencil_datablocks().new(name)
     data.materials.append(gp_ink_material())
@@ -367,7 +441,7 @@ def bake_grease_pencil_frames(
         raise ValueError("no frames to bake")
     layer = _gp_layer(obj)
     radius = float(obj.get(GP_RADIUS_PROPERTY, 0.005))
-    frames = [as_strokes(frame) for frame in frames]
+    frames = [as_strokes(_plain(frame)) for frame in _plain(frames)]
     numbers = frame_numbers(len(frames), start_frame, frame_step)
     for number, strokes in zip(numbers, frames, strict=True):
         if colours is None:

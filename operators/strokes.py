@@ -96,9 +96,22 @@ def sample_bezier(stroke: Stroke, samples: int) -> list[tuple[float, float, floa
 
 
 def sampled_positions(control_points: Strokes, samples: int) -> list[float]:
-    """Every stroke sampled with :func:`sample_bezier`, flattened to (N · samples · 3) floats: the
-    layout of a Grease Pencil drawing's ``position`` attribute for ``foreach_set``."""
-    return [c for stroke in control_points for point in sample_bezier(stroke, samples) for c in point]
+    """Every stroke sampled as :func:`sample_bezier` samples it (the same floats), flattened to
+    (N · samples · 3) floats: the layout of a Grease Pencil drawing's ``position`` attribute for
+    ``foreach_set``. The weights are computed once for all strokes: this is most of the time a
+    Grease Pencil build takes (N strokes × samples points, per frame)."""
+    if samples < 2:
+        raise ValueError("a stroke needs at least 2 samples")
+    weights = [_bernstein(j / (samples - 1)) for j in range(samples)]
+    flat: list[float] = []
+    for (ax, ay, az), (bx, by, bz), (cx, cy, cz), (dx, dy, dz) in control_points:
+        for w0, w1, w2, w3 in weights:
+            flat += (
+                w0 * ax + w1 * bx + w2 * cx + w3 * dx,
+                w0 * ay + w1 * by + w2 * cy + w3 * dy,
+                w0 * az + w1 * bz + w2 * cz + w3 * dz,
+            )
+    return flat
 
 
 def _straight_cubic(p0: list[float], p3: list[float]) -> list[list[float]]:

@@ -15,6 +15,9 @@ asserts on what it reads back from the saved file, each check with a message:
 * the documents survive save and reload;
 * ``build_sketch_objects`` (what Generate, Import and the batch use) makes the asked-for objects
   with their names and selection, bakes the frames onto each, reuses or removes a live preview.
+* a sketch of 3000 strokes (built in bulk, numpy control points, as Import and the batch pass them)
+  holds every stroke: 3000 FREE two-point splines with the control points, 3000 pencil strokes on
+  the curve with depth colours. No timing is asserted (``bench/blender_import.py`` times it).
 """
 
 from __future__ import annotations

@@ -91,6 +91,9 @@ def test_sampled_positions_are_flat_stroke_after_stroke() -> None:
     np.testing.assert_allclose(points[0], bezier(CURVED, np.linspace(0, 1, 5)), atol=1e-15)
     np.testing.assert_allclose(points[1], bezier(second, np.linspace(0, 1, 5)), atol=1e-15)
     assert strokes.sampled_positions([], 5) == []
+    for samples in (2, 5, 16):  # bit for bit what sample_bezier gives, stroke by stroke
+        reference = [c for s in (CURVED, second) for p in strokes.sample_bezier(s, samples) for c in p]
+        assert strokes.sampled_positions([CURVED, second], samples) == reference
 
 
 def test_spline_handles_hold_p1_p2_and_mirror_them_outside() -> None:

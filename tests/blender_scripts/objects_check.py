@@ -43,9 +43,18 @@ def make_sketch() -> tuple[np.ndarray, np.ndarray]:
     return control, np.stack(frames)
 
 
+def depth_colours(control: np.ndarray) -> np.ndarray:
+    """(N, 3): near → far by each stroke's mean depth (y: the front view looks along +Y)."""
+    depth = control[:, :, 1].mean(axis=1)
+    return NEAR + ((depth - depth.min()) / (depth.max() - depth.min()))[:, None] * (FAR - NEAR)
+
+
 CONTROL, FRAMES = make_sketch()
-DEPTH = CONTROL[:, :, 1].mean(axis=1)  # front view looks along +Y
-DEPTH_COLOURS = NEAR + ((DEPTH - DEPTH.min()) / (DEPTH.max() - DEPTH.min()))[:, None] * (FAR - NEAR)
+DEPTH_COLOURS = depth_colours(CONTROL)
+# A sketch of many strokes, built in bulk: a per-point RNA write would make this O(N²) (every point
+# write walks the splines before it), so the bulk writes must hold the same data at this size too.
+MANY = 3000
+MANY_CONTROL = np.random.default_rng(11).uniform(-1.0, 1.0, size=(MANY, 4, 3))
 
 
 def bezier(stroke: np.ndarray, samples: int) -> np.ndarray:
@@ -157,9 +166,9 @@ def check_drawing(name: str, number: int, drawn: list, control: np.ndarray) -> N
         assert close(stroke["radius"], 0.005, atol=1e-7), f"{where}: radii {stroke['radius']}"
 
 
-def check_depth_colours(name: str, drawn: list) -> None:
+def check_depth_colours(name: str, drawn: list, colours: np.ndarray = DEPTH_COLOURS) -> None:
     for i, stroke in enumerate(drawn):
-        expected = [[*DEPTH_COLOURS[i], 1.0]] * SAMPLES
+        expected = [[*colours[i], 1.0]] * SAMPLES
         assert stroke["colours"] is not None, f"{name} stroke {i} has no vertex colours"
         assert close(stroke["colours"], expected, atol=1e-6), f"{name} stroke {i}: {stroke['colours'][0]}"
 
@@ -258,6 +267,38 @@ def check_sketch_objects(made: dict[str, bpy.types.Object]) -> None:
         check_stored_document(obj)
 
 
+def check_many_strokes(curve: bpy.types.Object, pencil: bpy.types.Object) -> None:
+    """The bulk build of MANY strokes: one two-point FREE spline per stroke holding its control
+    points, every one of them, in black ink; one sampled, depth-coloured pencil stroke per stroke."""
+    splines = curve.data.splines
+    assert len(splines) == MANY, f"{curve.name}: {len(splines)} splines, not {MANY}"
+    shown = {prop: [] for prop in ("co", "handle_left", "handle_right")}
+    types = set()
+    for spline in splines:  # iterated, not indexed: indexing a spline list walks it
+        points = spline.bezier_points
+        assert len(points) == 2, f"{curve.name}: a spline of {len(points)} points"
+        for prop, values in shown.items():
+            flat = [0.0] * 6
+            points.foreach_get(prop, flat)
+            values.append(flat)
+        types |= {p.handle_left_type for p in points} | {p.handle_right_type for p in points}
+    assert types == {"FREE"}, f"{curve.name}: handle types {types}"
+    for prop, values in shown.items():
+        expected = np.stack([point_values(stroke)[prop] for stroke in MANY_CONTROL]).reshape(MANY, 6)
+        error = np.abs(np.array(values) - expected).max()
+        assert error < 1e-5, f"{curve.name} {prop}: {error} off the control points"
+    last = splines[MANY - 1].bezier_points[1]  # one point read the plain way, by index
+    assert close(list(last.co), MANY_CONTROL[-1, 3]), f"last point {list(last.co)}"
+    assert close(list(last.handle_left), MANY_CONTROL[-1, 2]), f"last left handle {list(last.handle_left)}"
+    assert close(stroke_colours(curve), 0.0, atol=0.0), "the Curve of a bulk build is not in black ink"
+    drawn = drawings(pencil)
+    assert list(drawn) == [1], f"{pencil.name} frames {list(drawn)}"
+    check_drawing(pencil.name, 1, drawn[1], MANY_CONTROL)
+    check_depth_colours(pencil.name, drawn[1], depth_colours(MANY_CONTROL))
+    for obj in (curve, pencil):
+        check_stored_document(obj)
+
+
 # --- building ---------------------------------------------------------------------------------------
 
 
@@ -329,6 +370,11 @@ def main() -> None:
     pencil_first_bake = sorted(f.frame_number for f in pencil.data.layers[0].frames)
     objects.bake_grease_pencil_frames(pencil, frames, **timing)
     build_with_build_sketch_objects(document)
+    bpy.context.scene.frame_set(1)
+    objects.build_sketch_objects(  # numpy control points, as Import and the batch pass them
+        "Many", MANY_CONTROL, document, output="both", depth_colours=True,
+        pencil_name="Many (pencil)", select=False,
+    )  # fmt: skip
 
     path = out / "objects.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
@@ -341,6 +387,7 @@ def main() -> None:
     check_static_grease_pencil(found["Static Pencil"])
     check_grease_pencil_frames(found["Sketch Pencil"], pencil_first_bake)
     check_sketch_objects(found)
+    check_many_strokes(found["Many"], found["Many (pencil)"])
     print("OK")
 
 
