@@ -68,10 +68,31 @@ def document_of(obj) -> SketchDocument:
     return SketchDocument(control_points=np.asarray(strokes, dtype=np.float64), prompt=obj.name)
 
 
+# Keying a Curve grows with the square of its strokes (Blender's fcurves.new looks through every
+# F-curve of the action: bench/blender_import.py, 4000 strokes × 24 frames take 17 s), so above
+# this a Curve's motion is not keyed in one go; a Grease Pencil bake is linear and has no bound.
+MAX_CURVE_BAKE_STROKES = 4096
+
+
+def too_many_to_key(kind: str, name: str, document: SketchDocument) -> str | None:
+    """Why the document's motion is not keyed onto an object of type ``kind`` named ``name`` (a
+    Curve of too many strokes), or None."""
+    if kind == "CURVE" and document.num_strokes > MAX_CURVE_BAKE_STROKES:
+        return (
+            f"{name} has {document.num_strokes:,} strokes; a Curve's motion is keyed for at most "
+            f"{MAX_CURVE_BAKE_STROKES:,} (it would freeze Blender for minutes): bake it onto a Grease "
+            "Pencil object instead."
+        )
+    return None
+
+
 def bake_document(obj, document: SketchDocument, start_frame: int, frame_step: int) -> None:
     """Keyframes (Curve) or one drawing per frame (Grease Pencil) from the document's frames."""
     if document.frames is None:
         raise Doodle4DError("This sketch has no motion yet: press Animate first.")
+    refusal = too_many_to_key(obj.type, obj.name, document)
+    if refusal:
+        raise Doodle4DError(refusal)
     frames = document.frames.tolist()
     if obj.type == "CURVE":
         objects.bake_curve_frames(obj, frames, start_frame=start_frame, frame_step=frame_step)

@@ -40,7 +40,11 @@ class DOODLE4D_OT_bake(bpy.types.Operator):
             return {"CANCELLED"}
         start = self.start_frame if self.start_frame >= 0 else settings.start_frame
         step = self.frame_step or settings.frame_step
-        documents.bake_document(obj, document, start, step)
+        try:
+            documents.bake_document(obj, document, start, step)
+        except Doodle4DError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
         self.report({"INFO"}, f"Baked {document.num_frames} frames from frame {start}, every {step}.")
         return {"FINISHED"}
 
@@ -85,16 +89,20 @@ class DOODLE4D_OT_import_sketch(bpy.types.Operator, ImportHelper):
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         settings = context.scene.doodle4d
-        objects.build_sketch_objects(
-            document.prompt or bpy.path.display_name_from_filepath(self.filepath),
+        name = document.prompt or bpy.path.display_name_from_filepath(self.filepath)
+        refusal = documents.too_many_to_key("CURVE", name, document)
+        made = objects.build_sketch_objects(
+            name,
             document.control_points,
             document.to_json(),
             output="CURVE",
-            frames=document.frames,
+            frames=None if refusal else document.frames,
             start_frame=settings.start_frame,
             frame_step=settings.frame_step,
             radius=stroke_radius(document.settings),
         )
+        if refusal and document.frames is not None:
+            self.report({"WARNING"}, f"Imported {made[0].name} without its motion: {refusal}")
         return {"FINISHED"}
 
 

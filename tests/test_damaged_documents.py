@@ -21,8 +21,9 @@ pytestmark = pytest.mark.blender
 def test_damaged_documents_are_one_sentence_and_lose_nothing(tmp_path, blender_python):
     """Export, Animate and Bake of 7 kinds of damaged stored document, a property that is not
     text, and Import of 6 hostile files: one line each; the strokes, the stored text and the
-    scene are unchanged and no file is written."""
+    scene are unchanged and no file is written. An animated sketch of more strokes than a Curve's
+    motion is keyed for imports without its motion, and Bake says why."""
     archive = build.build(tmp_path / "dist")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
     result = run_blender_script(blender_python, SCRIPT, archive, tmp_path, env=env, timeout=300)
-    assert "CASES 29" in result.stdout, result.stdout[-2000:]
+    assert "CASES 31" in result.stdout, result.stdout[-2000:]

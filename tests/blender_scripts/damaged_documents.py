@@ -131,5 +131,18 @@ for name, text in files.items():
     assert sorted(o.name for o in bpy.data.objects) == before, f"Import of {name} added objects"
     cases += 1
 
+# An animated sketch of more strokes than a Curve's motion is keyed for: imported without its
+# motion (a warning, the document kept whole on the object), and Bake says why in one sentence.
+many = [[[0.001 * i, 0.0, 0.01 * j] for j in range(4)] for i in range(4097)]
+big = work / "big.json"
+big.write_text(json.dumps({**document, "control_points": many, "frames": [many, many]}), encoding="utf-8")
+bpy.ops.doodle4d.import_sketch(filepath=str(big))
+imported = bpy.context.active_object
+assert imported is not obj and len(imported.data.splines) == 4097, "the big sketch did not import"
+assert imported.data.animation_data is None, "a 4097-stroke Curve was keyed"
+assert '"frames": [[[[' in imported["doodle4d_sketch"], "the big sketch's motion was not kept"
+one_sentence(attempt(lambda: bpy.ops.doodle4d.bake()), "4,097 strokes", "Grease Pencil")
+cases += 2
+
 print(f"CASES {cases}")
 print("OK")
