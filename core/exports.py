@@ -1,11 +1,10 @@
-"""Files made from a sketch document: SVG per view and GLB tube meshes views.png (the four side views,
-depth-coloured) and the motion GIFs; and ``write_outputs``, all of them into a batch folder.
+"""Files made from a sketch document: SVG per view, views.png (the four side views,
+depth-coloured) and the motion GIFs; and ``write_outputs``, all of them into a batch folder, with
+the GLB and USD files of :mod:`core.interchange`.
 
 SVG: each stroke's control points are projected with the view's camera, which gives a 2D cubic
 Bézier (the paper's approximation), written as one ``<path d="M … C …">`` per stroke; an animated
-sketch gets SMIL ``<animate>`` of each path over its frames. GLB: each stroke becomes a tube mesh
-(trimesh) around the sampled curve. The GLB is the static sketch: trimesh writes no glTF animation
-channels, and an animated tube would need a morph target per frame.
+sketch gets SMIL ``<animate>`` of each path over its frames.
 """
 
 from __future__ import annotations
@@ -19,11 +18,12 @@ import torch
 from PIL import Image
 
 from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
-from .config import recorded_settings, stroke_radius
+from .config import recorded_settings
 from .errors import Doodle4DError
 from .files import atomic_path, write_atomic
+from .interchange import write_glb, write_usd
 from .mesh import MeshFrame
-from .raster import RasterSettings, bezier_basis, depth_cue_rgb, render
+from .raster import RasterSettings, depth_cue_rgb, render
 from .settings import Stage2Settings
 from .sketch import SketchDocument
 
@@ -74,63 +74,6 @@ def write_svg(document: SketchDocument, path: str | Path, view: str, size: int =
 
 def _escape(text: str) -> str:
     return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
-
-
-def tube_mesh(points: np.ndarray, radius: float = 0.003, samples: int = 32, sides: int = 6):
-    """A trimesh tube of ``radius`` around every cubic stroke of (N, 4, 3) control points."""
-    import trimesh
-
-    basis, _ = bezier_basis(torch.linspace(0, 1, samples, dtype=torch.float64))
-    meshes = []
-    for stroke in np.asarray(points, dtype=np.float64):
-        centre = basis.numpy() @ stroke  # (samples, 3)
-        if np.linalg.norm(centre[-1] - centre[0]) + np.linalg.norm(np.diff(centre, axis=0)).sum() < 1e-9:
-            continue  # a collapsed stroke has no direction to sweep along
-        meshes.append(_tube(centre, radius, sides))
-    if not meshes:
-        return trimesh.Trimesh()
-    return trimesh.util.concatenate(meshes)
-
-
-def _tube(centre: np.ndarray, radius: float, sides: int):
-    """Rings of ``sides`` vertices around the polyline, in frames that turn with it, stitched."""
-    import trimesh
-
-    tangents = np.gradient(centre, axis=0)
-    tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-12)
-    helper = np.array([0.0, 0.0, 1.0]) if abs(tangents[0, 2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    normal = np.cross(tangents[0], helper)
-    normal /= np.linalg.norm(normal)
-    rings = []
-    for point, tangent in zip(centre, tangents, strict=True):
-        normal = normal - tangent * (normal @ tangent)  # carried along: no sudden twists
-        normal /= max(np.linalg.norm(normal), 1e-12)
-        binormal = np.cross(tangent, normal)
-        angles = np.linspace(0, 2 * np.pi, sides, endpoint=False)
-        rings.append(point + radius * (np.cos(angles)[:, None] * normal + np.sin(angles)[:, None] * binormal))
-    vertices = np.concatenate(rings)
-    faces = []
-    for r in range(len(rings) - 1):
-        for s in range(sides):
-            a, b = r * sides + s, r * sides + (s + 1) % sides
-            c, d = a + sides, b + sides
-            faces += [[a, b, d], [a, d, c]]
-    return trimesh.Trimesh(vertices=vertices, faces=np.asarray(faces), process=False)
-
-
-def write_glb(document: SketchDocument, path: str | Path, radius: float | None = None) -> Path:
-    """The static sketch as tube meshes in a binary glTF, in Blender's axes turned to glTF's Y up.
-    ``radius`` (metres) defaults to half the document's stroke width at its Stage I camera's target,
-    so the tubes are as thick as the strokes the guidance saw."""
-    import trimesh
-
-    if radius is None:
-        radius = stroke_radius(document.settings)
-    mesh = tube_mesh(document.control_points, radius)
-    z_up_to_y_up = trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])
-    mesh.apply_transform(z_up_to_y_up)
-    data = trimesh.Scene(mesh).export(file_type="glb")
-    return write_atomic(path, data)
 
 
 def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 256) -> list[Path]:
@@ -254,7 +197,7 @@ def write_loss_plot(document: SketchDocument, path: str | Path) -> Path:
 def write_outputs(document: SketchDocument, folder: str | Path) -> list[Path]:
     """Everything the batch writes but the .blend: sketch.json, views.png, loss.png (when the
     document has a loss history), the motion GIFs (when animated), view_<name>.svg for the four
-    side views and sketch.glb."""
+    side views, sketch.glb and sketch.usda (both animated when the sketch moves)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = [document.save(folder / "sketch.json"), write_views_png(document, folder / "views.png")]
@@ -264,4 +207,5 @@ def write_outputs(document: SketchDocument, folder: str | Path) -> list[Path]:
         written += write_motion_gifs(document, folder)
     written += [write_svg(document, folder / f"view_{view}.svg", view) for view in PREVIEW_VIEWS]
     written.append(write_glb(document, folder / "sketch.glb"))
+    written.append(write_usd(document, folder / "sketch.usda"))
     return written

@@ -22,6 +22,8 @@ BACKEND_REQUIREMENTS = [
     "pillow",
     "tqdm",
     "matplotlib",
+    "usd-core",
+    "pygltflib",
     "diffusers",
     "transformers",
     "accelerate",

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 import trimesh
 from PIL import Image
+from pxr import Usd, UsdGeom
 
+from core.interchange import glb_frames
 from core.sketch import SketchDocument
 from tests.conftest import run_blender_script
 
@@ -49,7 +51,15 @@ def check_outputs(
         assert np.asarray(image).min() < 200  # there are strokes on the white
     check_blend(folder, objects, step=3)  # keys every 3 frames: 8 fps on a 24 fps scene
     assert not list(folder.glob("*.partial*")) and not list(folder.parent.glob(".*.partial"))
-    expected = {"sketch.json", "views.png", "loss.png", "scene.blend", "sketch.glb"}
+    expected = {
+        "sketch.json",
+        "views.png",
+        "loss.png",
+        "scene.blend",
+        "sketch.glb",
+        "sketch.usda",
+        "done.json",
+    }
     expected |= {f"view_{v}.svg" for v in ("front", "left", "right", "back")}
     if frames:
         expected |= {"motion_front.gif", "motion_side.gif"}
@@ -64,6 +74,14 @@ def check_outputs(
         assert len(animated) == (strokes if frames else 0)
     glb = trimesh.load(folder / "sketch.glb", force="mesh")
     assert len(glb.faces) > 0 and np.isfinite(glb.vertices).all()
+    tubes, times = glb_frames(folder / "sketch.glb")  # animated: one frame of tubes per frame
+    assert len(tubes) == max(frames, 1) and len(times) == (frames if frames else 0)
+    stage = Usd.Stage.Open(str(folder / "sketch.usda"))
+    points = UsdGeom.BasisCurves(stage.GetPrimAtPath("/Sketch/Strokes")).GetPointsAttr()
+    assert points.GetNumTimeSamples() == frames and len(points.Get()) == 4 * strokes
+    marker = json.loads((folder / "done.json").read_text())  # written last: the folder is complete
+    assert marker["files"] == {p.name: p.stat().st_size for p in folder.iterdir() if p.name != "done.json"}
+    assert (marker["prompt"], marker["seed"]) == (prompt, document.seed)
     stages = {"stage1", "stage2"} if frames else {"stage1"}
     assert set(document.history) == stages and all(document.history[s]["loss"] for s in stages)
     with Image.open(folder / "loss.png") as plot:
@@ -133,6 +151,7 @@ def test_blender_without_torch_runs_the_batch_through_the_worker(tmp_path, blend
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     assert "Stage I  cube" in result.stderr  # the worker's progress reached the bars
+    assert result.stdout == ""  # Blender's "Info: Saved as ..." does not reach stdout
     check_outputs(tmp_path / "out" / "cube", 12, "", objects=("CURVE", "GREASEPENCIL"))
 
 
@@ -166,6 +185,7 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
         cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout == ""  # Blender's "Info: Saved as ..." does not reach stdout
     check_outputs(tmp_path / "out" / "cube", 12, "")
 
 
@@ -175,7 +195,7 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
         (["--bogus"], "unrecognized arguments"),
         ([], "give --prompt"),
         (["--prompts-file", "missing.txt"], "cannot read the prompts file"),
-        (["--prompts-file", "bad.jsonl"], "line 2 of bad.jsonl is not a prompt entry"),
+        (["--prompts-file", "bad.jsonl"], 'Line 2 of bad.jsonl has no "prompt"'),
         (["--prompt", "a horse", "--strokes", "0"], "--strokes must be a positive"),
         (["--prompt", "a horse", "--iters", "-1"], "--iters must be a positive"),
         (["--prompt", "a horse", "--iters", "x"], "--iters must be a positive integer, not 'x'"),
@@ -186,12 +206,15 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
         (["--mesh", "cube.obj", "--mesh-up", "x"], "invalid choice: 'x'"),
     ],
 )
-def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, args, message):
+def test_bad_arguments_exit_2_with_one_line(tmp_path, args, message):
+    """A bad argument: argparse's usage, then one error line; a bad file it names: the one line."""
     (tmp_path / "bad.jsonl").write_text('a horse\n{"motion": "no prompt"}\n')
     result = run_batch(*args, "--out", str(tmp_path / "out"), cwd=tmp_path)
-    assert result.returncode != 0
+    assert result.returncode == 2
     errors = [line for line in result.stderr.splitlines() if "error" in line]
     assert len(errors) == 1 and message in errors[0]
+    assert result.stderr.splitlines()[-1] == errors[0] and errors[0].startswith("batch.py: error: ")
+    assert result.stderr.startswith("usage: batch.py ") == (args[:1] != ["--prompts-file"])
     assert not (tmp_path / "out").exists()
 
 
