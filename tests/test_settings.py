@@ -66,7 +66,12 @@ def test_the_batch_takes_every_default_from_the_dataclasses():
         assert getattr(args, option.name) == option.default, option.name
         assert option.cli in help_text, option.cli
         if not isinstance(option.default, bool):
-            assert f"(default: {option.default})" in help_text.replace("- ", "-"), option.name
+            shown = help_text.replace("- ", "-")
+            assert f"(default: {option.default})" in shown or f"(default: {option.default}," in shown, (
+                option.name
+            )
+            if "max" in option.meta:
+                assert f"at most {option.meta['max']})" in shown, option.name
 
 
 def test_the_paper_defaults_are_declared_once():
