@@ -7,9 +7,11 @@
 It runs in-process and so needs a Python with torch *and* the ``bpy`` module (the project's
 ``.venv`` has both). Per prompt it writes, in ``OUT/<folder>/``: ``sketch.json`` (the document,
 with frames when animated), ``views.png`` (the four views, depth-coloured), ``motion_front.gif``
-and ``motion_side.gif`` (when animated), ``scene.blend`` (a Curve object with the document stored
-on it and the motion baked as keyframes) and, last, ``done.json``: the marker that says the folder
-is complete (every file was written and read back; their sizes, the prompt, motion and seed).
+and ``motion_side.gif`` (when animated), ``sketch.glb`` and ``sketch.usda`` (animated when the
+sketch moves), ``scene.blend`` (a Curve object with the document stored on it and the motion baked
+as keyframes), ``scene.abc`` (Blender's Alembic export of that scene) and, last, ``done.json``:
+the marker that says the folder is complete (every file was written and read back; their sizes,
+the prompt, motion and seed).
 
 Nothing lost, nothing corrupted, every bad input one sentence:
 
@@ -60,7 +62,7 @@ EXIT_REFUSED = 2  # nothing ran: a bad argument, prompts file or output folder (
 ENTRY_KEYS = ("prompt", "motion", "seed")
 
 from core.errors import Doodle4DError  # noqa: E402  (after sys.path)
-from core.files import parse_json, slug, write_atomic  # noqa: E402
+from core.files import atomic_path, parse_json, slug, write_atomic  # noqa: E402
 from core.settings import MAX_SEED, OPTION, OPTIONS, Option, default_of, field_of  # noqa: E402
 
 
@@ -638,6 +640,7 @@ def save_blend(document, path: Path, name: str, output: str) -> list[str]:
         bpy.ops.wm.read_homefile(use_empty=True)
         scene = bpy.context.scene
         scene.render.fps = SCENE_FPS
+        step = max(1, round(SCENE_FPS / document.fps))
         made = objects.build_sketch_objects(
             name,
             document.control_points,
@@ -645,7 +648,7 @@ def save_blend(document, path: Path, name: str, output: str) -> list[str]:
             output=output,
             frames=document.frames,
             start_frame=1,
-            frame_step=max(1, round(SCENE_FPS / document.fps)),
+            frame_step=step,
             depth_colours=True,
             pencil_name=f"{name} (pencil)",
             select=False,
@@ -658,6 +661,8 @@ def save_blend(document, path: Path, name: str, output: str) -> list[str]:
         except RuntimeError as exc:  # Blender's report, e.g. "Cannot open file ... for writing"
             raise PromptFailed(f"scene.blend cannot be saved: {one_line(exc, 300)}") from exc
         defect = blend_defect(partial, names)
+        if defect is None:
+            save_alembic(document, path.with_name("scene.abc"), step, [o for o in made if o.type == "CURVE"])
     if defect is not None:
         free = shutil.disk_usage(path.parent).free
         raise PromptFailed(
@@ -665,6 +670,28 @@ def save_blend(document, path: Path, name: str, output: str) -> list[str]:
         )
     partial.replace(path)
     return names
+
+
+def save_alembic(document, path: Path, step: int, curves: list) -> None:
+    """scene.abc, through Blender's own Alembic exporter: the sketch's Curve with its baked motion
+    (every frame of the scene from 1 to the last key), for tools that take curves as Alembic. Only
+    the Curve: the Grease Pencil object is the same strokes again (as polylines)."""
+    import bpy
+
+    if not curves:
+        return
+    for obj in bpy.context.scene.objects:
+        obj.select_set(obj in curves)
+    last = 1 + (max(document.num_frames, 1) - 1) * step
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, last
+    with atomic_path(path) as tmp:
+        try:
+            bpy.ops.wm.alembic_export(filepath=str(tmp), start=1, end=last, selected=False)
+        except RuntimeError as exc:
+            raise PromptFailed(f"scene.abc cannot be written: {one_line(exc, 300)}") from exc
+        if tmp.stat().st_size == 0:
+            raise PromptFailed("scene.abc was written empty; is the disk full?")
 
 
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"

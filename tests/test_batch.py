@@ -37,6 +37,11 @@ def check_blend(folder: Path, objects: tuple[str, ...], step: int) -> None:
     script = ROOT / "tests" / "blender_scripts" / "inspect_blend.py"
     args = [folder / "scene.blend", folder / "sketch.json", ",".join(objects), step]
     run_blender_script(sys.executable, script, *args, env=ENV)
+    if "CURVE" in objects:  # scene.abc, read back by Blender's Alembic importer, is the frames too
+        script = ROOT / "tests" / "blender_scripts" / "alembic_frames.py"
+        run_blender_script(
+            sys.executable, script, folder / "scene.abc", folder / "sketch.json", 1, step, env=ENV
+        )
 
 
 def check_outputs(
@@ -63,6 +68,8 @@ def check_outputs(
     expected |= {f"view_{v}.svg" for v in ("front", "left", "right", "back")}
     if frames:
         expected |= {"motion_front.gif", "motion_side.gif"}
+    if "CURVE" in objects:
+        expected.add("scene.abc")
     assert {p.name for p in folder.iterdir()} == expected
     for view in ("front", "left", "right", "back"):
         svg = ElementTree.parse(folder / f"view_{view}.svg").getroot()
