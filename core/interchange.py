@@ -213,6 +213,21 @@ def write_glb(document: SketchDocument, path: str | Path, radius: float | None =
     return write_atomic(path, b"".join(gltf.save_to_bytes()))
 
 
+MOTION_SUFFIXES = (".glb", ".usd", ".usda", ".usdc")
+
+
+def write_motion(document: SketchDocument, path: str | Path) -> Path:
+    """The document as the file ``path`` names: ``.glb`` (:func:`write_glb`) or USD (:func:`write_usd`)."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".glb":
+        return write_glb(document, path)
+    if suffix in (".usd", ".usda", ".usdc"):
+        return write_usd(document, path)
+    raise Doodle4DError(
+        f"4-Doodle exports motion as {', '.join(MOTION_SUFFIXES)}, not {suffix or 'no suffix'}."
+    )
+
+
 def glb_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read back what :func:`write_glb` wrote: the tube vertices of every frame (K, V, 3), in
     Blender's axes, and the animation's key times (K,) (empty for a static sketch)."""

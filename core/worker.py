@@ -12,6 +12,7 @@ stdin, one JSON object per line — first the request, then optionally a cancel:
     {"type": "animate", "document": SketchDocument, "request": AnimateRequest, "checkpoint": path|null}
     {"type": "pipeline", "generate": GenerateRequest, "animate": AnimateRequest|null, "outputs": folder|null,
      "mesh": ...|null}
+    {"type": "export", "document": SketchDocument, "path": file}  (.glb, .usd, .usda, .usdc)
     {"type": "cancel"}
 
 ``mesh``: geometry to sketch instead of the request's mesh file (Sketch Selected Mesh sends the
@@ -25,7 +26,8 @@ stdout, one JSON object per line:
     then exactly one of
     {"type": "result", "document": SketchDocument, "cancelled": bool}
     {"type": "error", "message": "one sentence for the user"}
-    and, for a probe, {"type": "probe", "torch": ..., "cuda": bool, "devices": [...], "diffusers": ...}.
+    and, for a probe, {"type": "probe", "torch": ..., "cuda": bool, "devices": [...], "diffusers": ...};
+    for an export, {"type": "exported", "path": file} (or an error), without loading torch.
 
 Library output that would land on stdout is sent to stderr, so stdout carries only the protocol.
 """
@@ -110,6 +112,21 @@ def request_from(cls: type, data: Any, where: str):
     return request
 
 
+def export(message: dict[str, Any]) -> dict[str, Any]:
+    """Write the message's document as the file its ``path`` names (the formats of
+    :mod:`core.interchange`), for a Blender whose Python lacks pxr or pygltflib."""
+    from .interchange import write_motion
+    from .sketch import SketchDocument
+
+    path = _field(message, "path", (str,))
+    if not path:
+        raise Doodle4DError("The export request has no 'path'; update the extension.")
+    return {
+        "type": "exported",
+        "path": str(write_motion(SketchDocument.from_dict(message.get("document")), path)),
+    }
+
+
 def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
     """Carry out one request, emitting protocol messages."""
     from .exports import write_outputs
@@ -182,6 +199,9 @@ def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
     try:
         if message.get("type") == "probe":
             emit(probe())
+            return 0
+        if message.get("type") == "export":
+            emit(export(message))
             return 0
         import torch
 

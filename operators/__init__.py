@@ -9,22 +9,24 @@ import bpy
 
 
 def _modules():
-    from . import files, jobs
+    from . import files, jobs, motion_export
 
-    return files, jobs
+    return files, jobs, motion_export
 
 
 def register() -> None:
-    files, jobs = _modules()
-    for cls in (*jobs.classes, *files.classes):
+    files, jobs, motion_export = _modules()
+    for cls in (*jobs.classes, *files.classes, *motion_export.classes):
         bpy.utils.register_class(cls)
     bpy.types.TOPBAR_MT_file_export.append(files.menu_export)
+    bpy.types.TOPBAR_MT_file_export.append(motion_export.menu_export)
     bpy.types.TOPBAR_MT_file_import.append(files.menu_import)
 
 
 def unregister() -> None:
-    files, jobs = _modules()
+    files, jobs, motion_export = _modules()
     bpy.types.TOPBAR_MT_file_import.remove(files.menu_import)
+    bpy.types.TOPBAR_MT_file_export.remove(motion_export.menu_export)
     bpy.types.TOPBAR_MT_file_export.remove(files.menu_export)
-    for cls in reversed((*jobs.classes, *files.classes)):
+    for cls in reversed((*jobs.classes, *files.classes, *motion_export.classes)):
         bpy.utils.unregister_class(cls)
