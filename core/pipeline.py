@@ -100,11 +100,17 @@ def animate(
     """Run Stage II on ``document``'s strokes; returns the animated document and whether it was
     cancelled (then the frames are those reached so far). A sketch of a mesh moves in the
     mesh's unit frame (its motion is learnt at the scale the defaults are made for) and its
-    frames come back in the mesh's coordinates."""
+    frames come back in the mesh's coordinates. A document with ``pinned`` frames is animated
+    again around them: its frames are the starting motion and the pinned ones stay as they are
+    (:func:`core.stage2.run_stage2` ``initial`` and ``pins``)."""
     device = resolve_device(request.device)
     guidance = guidance or build_guidance(request, device)
     frame = MeshFrame.recorded(document.settings)
     points = document.control_points if frame is None else frame.to_unit(document.control_points)
+    initial = pins = None
+    if document.pinned:
+        initial = document.frames if frame is None else frame.to_unit(document.frames)
+        pins = {k: initial[k] for k in document.pinned}
     if frame is not None:
         progress = _in_frame(progress, frame)
     result = run_stage2(
@@ -116,11 +122,16 @@ def animate(
         progress=progress,
         cancel=cancel,
         checkpoint=checkpoint,
+        initial=initial,
+        pins=pins,
     )
     if frame is not None:
         result.frames = frame.from_unit(result.frames).astype(np.float32)
+    if pins:  # exactly as the animator set them, not as a float32 round trip leaves them
+        result.frames[document.pinned] = document.frames[document.pinned]
     settings = recorded_settings(request, device, guidance)
-    return result.document(document, request.motion_prompt, settings, request.stage2.fps), result.cancelled
+    fps = request.stage2.fps
+    return result.document(document, request.motion_prompt, settings, fps, document.pinned), result.cancelled
 
 
 def recorded_settings(

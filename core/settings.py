@@ -515,7 +515,13 @@ class Stage2Settings:
     ``ortho_half_extent`` unset, the frame is fitted to the static sketch once per run (the same
     extent for every frame and both views; :func:`core.cameras.motion_cameras`), with
     ``frame_margin`` of room around it so the motion stays in frame. A perspective camera
-    (``orthographic=False``) is still available."""
+    (``orthographic=False``) is still available.
+
+    Re-animating around an animator's keys (a document's ``pinned`` frames,
+    :func:`core.stage2.run_stage2` ``pins``): the field is first fitted to the current animation
+    for ``warm_start_iterations`` (Adam, MSE), the pinned frames are rendered as the animator set
+    them, and ``pin_weight`` · Σ‖field frame − pin‖² keeps the field's own frames at the pins, so
+    the frames around them follow; α and the local ramp are 1 (the motion already exists)."""
 
     iterations: int = setting(1000, doc="Stage II iterations", min=1, max=MAX_ITERATIONS)
     lr: float = 1e-4
@@ -533,6 +539,8 @@ class Stage2Settings:
     preview_every: int = 10
     checkpoint_every: int = 100
     frame_margin: float = 0.25
+    pin_weight: float = 100.0
+    warm_start_iterations: int = 200
     camera: CameraSettings = setting(
         doc="Stage II video size in pixels",
         factory=lambda: CameraSettings(width=256, height=256, orthographic=True),
@@ -558,6 +566,12 @@ class Stage2Settings:
         self.alpha.validate("alpha")
         self.local_ramp.validate("local ramp")
         self.raster.validate()
+        if (
+            self.pin_weight < 0
+            or isinstance(self.warm_start_iterations, bool)
+            or self.warm_start_iterations < 0
+        ):
+            raise Doodle4DError("The pin weight and the warm-start iterations must be 0 or more.")
         if self.frame_margin < 0:
             raise Doodle4DError(f"The frame margin must be 0 or more, not {self.frame_margin}.")
 

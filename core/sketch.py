@@ -43,6 +43,8 @@ class SketchDocument:
     ``settings``: the settings the sketch was made with (JSON-serialisable), for reproducibility.
     ``history``: per stage (``"stage1"``, ``"stage2"``), the loss and each of its terms at every
     iteration (numbers, null where not finite), for convergence curves (``core.exports.write_loss_plot``).
+    ``pinned``: indices of the frames an animator set (their ``frames`` are kept as they are when
+    the sketch is animated again; :func:`core.stage2.run_stage2` ``pins``).
     """
 
     control_points: np.ndarray
@@ -53,6 +55,7 @@ class SketchDocument:
     seed: int | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     history: dict[str, dict[str, list[float | None]]] = field(default_factory=dict)
+    pinned: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.history = _check_history(self.history)
@@ -85,6 +88,7 @@ class SketchDocument:
                 f"The sketch's seed must be null or an integer from 0 to {MAX_SEED}, not {shown(seed)}."
             )
         _check_settings(self.settings)
+        self.pinned = _check_pinned(self.pinned, self.num_frames)
 
     @property
     def num_strokes(self) -> int:
@@ -106,6 +110,7 @@ class SketchDocument:
             "frames": None if self.frames is None else self.frames.tolist(),
             "settings": self.settings,
             "history": self.history,
+            "pinned": self.pinned,
         }
 
     @classmethod
@@ -137,6 +142,7 @@ class SketchDocument:
             seed=seed,
             settings=data.get("settings", {}),
             history=data.get("history") or {},
+            pinned=data.get("pinned") or [],
         )
 
     def to_json(self) -> str:
@@ -188,6 +194,20 @@ def _check_history(history: Any) -> dict[str, dict[str, list[float | None]]]:
                     raise Doodle4DError(problem)
             checked[stage][name] = [None if v is None or not math.isfinite(v) else float(v) for v in values]
     return checked
+
+
+def _check_pinned(pinned: Any, frames: int) -> list[int]:
+    """Distinct frame indices, sorted, each one of the document's frames."""
+    if not isinstance(pinned, list) or any(isinstance(k, bool) or not isinstance(k, int) for k in pinned):
+        raise Doodle4DError("The sketch's 'pinned' must be a list of frame numbers (0 for the first frame).")
+    bad = [k for k in pinned if not 0 <= k < frames]
+    if bad:
+        raise Doodle4DError(
+            f"The sketch pins frame {bad[0]}, but it has {frames} frames (numbered from 0)."
+            if frames
+            else "The sketch pins frames but has no motion: pins need frames."
+        )
+    return sorted(set(pinned))
 
 
 def _check_settings(settings: Any) -> None:

@@ -153,7 +153,12 @@ class Stage2Result:
     history: dict[str, list[float | None]] = field(default_factory=dict)
 
     def document(
-        self, static: SketchDocument, motion_prompt: str, settings: dict, fps: float
+        self,
+        static: SketchDocument,
+        motion_prompt: str,
+        settings: dict,
+        fps: float,
+        pinned: list[int] | None = None,
     ) -> SketchDocument:
         return SketchDocument(
             control_points=static.control_points,
@@ -164,6 +169,7 @@ class Stage2Result:
             seed=static.seed,
             settings={**static.settings, "motion": settings},
             history={**static.history, STAGE: self.history},
+            pinned=list(pinned or []),
         )
 
 
@@ -178,6 +184,8 @@ def run_stage2(
     cancel: CancelToken | None = None,
     checkpoint: str | Path | None = None,
     hook: Hook | None = None,
+    initial: np.ndarray | None = None,
+    pins: dict[int, np.ndarray] | None = None,
 ) -> Stage2Result:
     """Animate the static strokes ``control_points`` (N, 4, 3) under a video ``guidance``.
 
@@ -189,6 +197,12 @@ def run_stage2(
 
     The views are :func:`core.cameras.motion_cameras`: by default orthographic plane projections
     (front (x, z), side (y, z)) with one frame fitted to the static sketch for the whole run.
+
+    Re-animation around an animator's keys: ``initial`` (K, N, 4, 3), the current animation, is
+    what the field is fitted to first (``settings.warm_start_iterations``), and ``pins``
+    {frame: (N, 4, 3)} are frames kept as the animator set them: rendered, smoothed and returned as
+    they are, while L_pin = ``settings.pin_weight`` · Σ_k ‖p_field^(k) − pin_k‖² holds the field's
+    own frames there, so the frames between follow. With either, α and the local ramp are 1.
     """
     settings = settings or Stage2Settings()
     settings.validate()
@@ -199,19 +213,26 @@ def run_stage2(
     with torch.random.fork_rng(devices=[]):  # the MLP's initial weights, without touching global state
         torch.manual_seed(seed)
         field_ = MotionField(static, settings).to(device)
+    k, s, total = settings.num_frames, settings.camera, settings.iterations
+    pinned, pin_values = _pins(pins, k, static)
+    if initial is not None:
+        _warm_start(field_, _as_frames(initial, k, static, "initial"), settings)
     optimizer = torch.optim.Adam(field_.parameters(), lr=settings.lr)
     generator = torch.Generator().manual_seed(int(seed))
     cameras = motion_cameras(static.cpu(), settings).to(device)  # framed once, on the static sketch
-    k, s, total = settings.num_frames, settings.camera, settings.iterations
+    existing = initial is not None or bool(pinned.any())
 
     def schedules(iteration: int) -> tuple[float, float]:
+        if existing:  # the motion is there already: no ramp from rest
+            return 1.0, 1.0
         done = (iteration + 1) / total
         return settings.alpha(done), settings.local_ramp(done)
 
     def step(iteration: int, hook: Hook | None) -> StepOutput:
         alpha, local = schedules(iteration)
-        displacement = field_.displacement(k, alpha, local)  # (K, N, 4, 3)
-        frames = static + displacement
+        own = static + field_.displacement(k, alpha, local)  # (K, N, 4, 3)
+        frames = torch.where(pinned.view(k, 1, 1, 1), pin_values, own)
+        displacement = frames - static
         images = render(frames, cameras, settings.raster).rgb()  # (2·K, 3, H, W), view-major
         if hook is not None:
             hook("render", images)
@@ -220,9 +241,13 @@ def run_stage2(
         if hook is not None:
             hook("guidance", guided.loss)
         smooth = smoothness_loss(displacement, settings.loop)
+        pin = ((own - pin_values)[pinned] ** 2).sum()
+        terms = {**guided.terms, "smooth": float(smooth.detach()), "alpha": alpha, "local": local}
+        if pinned.any():
+            terms["pin"] = float(pin.detach())
         return StepOutput(
-            loss=guided.loss + settings.lambda_smooth * smooth,
-            terms={**guided.terms, "smooth": float(smooth.detach()), "alpha": alpha, "local": local},
+            loss=guided.loss + settings.lambda_smooth * smooth + settings.pin_weight * pin,
+            terms=terms,
             preview=lambda: frames.detach().cpu().numpy(),
         )
 
@@ -240,8 +265,45 @@ def run_stage2(
         checkpoint_every=settings.checkpoint_every,
     )
     outcome = optimise(run, progress=progress, cancel=cancel, checkpoint=checkpoint, hook=hook)
-    with torch.no_grad():  # the frames as the last step taken left them
+    with torch.no_grad():  # the frames as the last step taken left them, the pins as they were set
         final = field_.frames(k, *schedules(outcome.iterations_done - 1))
+        final = torch.where(pinned.view(k, 1, 1, 1), pin_values, final)
     return Stage2Result(
         final.cpu().numpy(), outcome.iterations_done, outcome.cancelled, outcome.last_loss, outcome.history
     )
+
+
+def _as_frames(frames: np.ndarray, k: int, static: torch.Tensor, what: str) -> torch.Tensor:
+    tensor = torch.as_tensor(np.asarray(frames, dtype=np.float32), device=static.device)
+    if tuple(tensor.shape) != (k, *static.shape) or not torch.isfinite(tensor).all():
+        raise Doodle4DError(
+            f"The {what} motion has shape {tuple(tensor.shape)}, not {(k, *static.shape)}: re-animating "
+            f"around keys needs the same {k} frames of the same strokes (set Frames to {len(tensor)})."
+        )
+    return tensor
+
+
+def _pins(
+    pins: dict[int, np.ndarray] | None, k: int, static: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K,) mask of the pinned frames and (K, N, 4, 3) their control points (the static strokes elsewhere)."""
+    mask = torch.zeros(k, dtype=torch.bool, device=static.device)
+    values = static.expand(k, *static.shape).clone()
+    for frame, points in (pins or {}).items():
+        if not 0 <= frame < k:
+            raise Doodle4DError(
+                f"Frame {frame} is pinned, but the animation has {k} frames (numbered from 0)."
+            )
+        values[frame] = _as_frames(np.asarray(points)[None], 1, static, "pinned")[0]
+        mask[frame] = True
+    return mask, values
+
+
+def _warm_start(field_: MotionField, frames: torch.Tensor, settings: Stage2Settings) -> None:
+    """Fit the field to an existing animation (MSE, Adam), so re-animation starts from it."""
+    optimizer = torch.optim.Adam(field_.parameters(), lr=1e-3)
+    for _ in range(settings.warm_start_iterations):
+        optimizer.zero_grad()
+        loss = ((field_.frames(len(frames)) - frames) ** 2).mean()
+        loss.backward()
+        optimizer.step()

@@ -1,0 +1,97 @@
+"""Re-animation around an animator's keys (a document's pinned frames), with a tiny text-to-video
+model: the pinned frames come back as the animator set them, the others are optimised; the same
+through the worker. A document's pins are checked like the rest of it."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.cameras import CameraSettings
+from core.config import to_dict
+from core.errors import Doodle4DError
+from core.pipeline import animate
+from core.settings import AnimateRequest, Stage2Settings, VideoSDSettings
+from core.sketch import SketchDocument
+from operators.worker_client import WorkerJob
+from tests.test_worker import run_to_end
+
+ROOT = Path(__file__).resolve().parents[1]
+K, N = 6, 3
+
+
+def edited_document(pinned: list[int]) -> SketchDocument:
+    """A sketch with a motion (a slow turn) in which the animator moved the pinned frames up."""
+    rng = np.random.default_rng(5)
+    static = rng.uniform(-0.2, 0.2, size=(N, 4, 3))
+    frames = np.stack([static @ _turn(0.1 * k).T for k in range(K)])
+    for k in pinned:
+        frames[k] = frames[k] + [0.0, 0.0, 0.05]
+    return SketchDocument(
+        static, frames=frames, fps=8.0, prompt="a cat", motion_prompt="a cat turning", pinned=pinned
+    )
+
+
+def _turn(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def request(model: Path, frames: int = K) -> AnimateRequest:
+    stage2 = Stage2Settings(
+        iterations=4, num_frames=frames, warm_start_iterations=30, camera=CameraSettings(width=64, height=64)
+    )
+    return AnimateRequest(
+        motion_prompt="a cat turning", device="cpu", video=VideoSDSettings(model=str(model)), stage2=stage2
+    )
+
+
+@pytest.mark.models
+def test_pinned_frames_stay_as_the_animator_set_them_and_the_rest_is_optimised(tiny_t2v_eps):
+    document = edited_document(pinned=[0, 3])
+    result, cancelled = animate(document, request(tiny_t2v_eps))
+    assert not cancelled and result.pinned == [0, 3] and result.num_frames == K
+    for k in (0, 3):
+        assert np.abs(result.frames[k] - document.frames[k]).max() < 1e-4, k
+    free = [k for k in range(K) if k not in (0, 3)]
+    change = np.abs(result.frames[free] - document.frames[free]).reshape(len(free), -1).max(1)
+    assert (change > 1e-5).all(), change  # optimised: every other frame moved
+    assert "pin" in result.history["stage2"] and len(result.history["stage2"]["pin"]) == 4
+    # The warm start took the current animation: the free frames stay near it, not near rest.
+    rest = np.abs(result.frames[free] - document.control_points).max()
+    assert np.abs(result.frames[free] - document.frames[free]).max() < rest
+
+
+@pytest.mark.models
+def test_pins_need_the_same_frames(tiny_t2v_eps):
+    with pytest.raises(Doodle4DError, match="same 4 frames"):
+        animate(edited_document(pinned=[1]), request(tiny_t2v_eps, frames=4))
+
+
+@pytest.mark.models
+def test_the_worker_keeps_a_documents_pins(tiny_t2v_eps):
+    document = edited_document(pinned=[5])
+    message = {"type": "animate", "document": document.to_dict(), "request": to_dict(request(tiny_t2v_eps))}
+    seen = run_to_end(WorkerJob(sys.executable, ROOT, message))
+    result = SketchDocument.from_dict(next(m for m in seen if m["type"] == "result")["document"])
+    assert result.pinned == [5] and np.abs(result.frames[5] - document.frames[5]).max() < 1e-4
+
+
+def test_a_documents_pins_are_frame_numbers_of_its_motion():
+    document = edited_document(pinned=[2])
+    assert SketchDocument.from_json(document.to_json()).pinned == [2]
+    for pinned, needle in (
+        ([6], "pins frame 6"),
+        ([-1], "pins frame -1"),
+        (["2"], "frame numbers"),
+        ([True], "frame numbers"),
+    ):
+        data = {**document.to_dict(), "pinned": pinned}
+        with pytest.raises(Doodle4DError, match=needle):
+            SketchDocument.from_dict(data)
+    with pytest.raises(Doodle4DError, match="no motion"):
+        SketchDocument(document.control_points, pinned=[0])
+    assert SketchDocument.from_dict({**document.to_dict(), "pinned": [3, 1, 3]}).pinned == [1, 3]
