@@ -9,7 +9,8 @@ stdin, one JSON object per line — first the request, then optionally a cancel:
     {"type": "probe"}
     {"type": "generate", "request": GenerateRequest, "checkpoint": path|null, "init_points": [[[x,y,z]]]|null,
      "mesh": {"name": str, "vertices": [[x,y,z]], "faces": [[i,j,k]]}|null}
-    {"type": "animate", "document": SketchDocument, "request": AnimateRequest, "checkpoint": path|null}
+    {"type": "animate", "document": SketchDocument, "request": AnimateRequest, "checkpoint": path|null,
+     "outputs": folder|null}
     {"type": "pipeline", "generate": GenerateRequest, "animate": AnimateRequest|null, "outputs": folder|null,
      "mesh": ...|null}
     {"type": "export", "document": SketchDocument, "path": file}  (.glb, .usd, .usda, .usdc)
@@ -165,9 +166,12 @@ def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
     elif kind == "animate":
         document = SketchDocument.from_dict(message.get("document"))
         request = request_from(AnimateRequest, message.get("request"), "request")
+        outputs = _field(message, "outputs", (str,))
         document, cancelled = animate(
             document, request, progress=progress, cancel=cancel, checkpoint=checkpoint
         )
+        if outputs and not cancelled:
+            write_outputs(document, outputs)
     else:
         raise Doodle4DError(f"The worker does not know the request {shown(kind)}; update the extension.")
     emit({"type": "result", "document": document.to_dict(), "cancelled": cancelled})

@@ -176,6 +176,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--prompt", help="what to draw, e.g. 'a horse'")
     source.add_argument("--prompts-file", type=Path, help="one prompt per line, or JSON lines")
+    source.add_argument(
+        "--document",
+        type=Path,
+        help="animate a sketch document (sketch.json) again (Stage II only), its pinned frames as they are",
+    )
     parser.add_argument("--motion", default="", help=field_of("animate.motion_prompt").metadata["doc"])
     parser.add_argument("--no-motion", action="store_true", help="Stage I only: a static sketch")
     parser.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
@@ -191,8 +196,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument("--backend-python", default="", help="a Python with torch, when this one has none")
     args = parser.parse_args(argv)
+    if args.document is not None:
+        if args.mesh or args.no_motion:
+            parser.error("--document animates a sketch: it takes neither --mesh nor --no-motion")
+        return args
     if args.prompt is None and args.prompts_file is None and not args.mesh:
-        parser.error("give --prompt TEXT, --prompts-file FILE or --mesh FILE")
+        parser.error("give --prompt TEXT, --prompts-file FILE, --mesh FILE or --document FILE")
     if args.prompt is not None and not args.prompt.strip() and not args.mesh:
         parser.error("--prompt is empty; say what to draw, e.g. --prompt 'a horse' (or give --mesh FILE)")
     text_only = [OPTION["strokes"], OPTION["iterations"]]
@@ -223,6 +232,22 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def read_entries(args: argparse.Namespace) -> list[PromptEntry]:
     """The batch's prompts; a prompts file is read and checked whole (every line, as its requests
     would be built) before anything runs, so a bad line refuses the file: :class:`Refused`."""
+    if args.document is not None:
+        from core.sketch import SketchDocument
+
+        try:
+            args.static = SketchDocument.load(args.document)
+        except Doodle4DError as exc:
+            raise Refused(str(exc).rstrip(".")) from exc
+        static = args.static
+        entry = PromptEntry(static.prompt, args.motion or static.motion_prompt, args.seed)
+        if not motion_of(entry, args).strip():
+            raise Refused(f"{args.document} has no prompt or motion prompt; say how it moves with --motion")
+        try:
+            requests(entry, args)
+        except Doodle4DError as exc:
+            raise Refused(str(exc).rstrip(".")) from exc
+        return [entry]
     if args.prompts_file is None:
         return [PromptEntry(args.prompt or "", args.motion, args.seed)]
     name = args.prompts_file
@@ -306,7 +331,8 @@ def folder_names(entries: list[PromptEntry], args: argparse.Namespace) -> list[s
     names: list[str] = []
     taken: set[str] = set()
     for index, entry in enumerate(entries):
-        base = slug(entry.prompt or Path(args.mesh).stem, f"sketch-{index:03d}")
+        stem = Path(args.document).stem if args.document else Path(args.mesh).stem
+        base = slug(entry.prompt or stem, f"sketch-{index:03d}")
         name, n = base, 2
         while name in taken:
             name, n = f"{base}-{n}", n + 1
@@ -439,22 +465,28 @@ class Signals:
 
 
 # ------------------------------------------------------------------------------------- running
-def run_in_process(generate: dict, animate: dict | None, folder: Path, bars: Bars):
+def run_in_process(generate: dict, animate: dict | None, folder: Path, bars: Bars, static=None):
+    """Stage I then II (or, for ``static``, a document given with --document, Stage II alone)."""
     from core.config import from_dict
     from core.exports import write_outputs
+    from core.pipeline import animate as animate_document
     from core.pipeline import pipeline
     from core.settings import AnimateRequest, GenerateRequest
 
-    document, _ = pipeline(
-        from_dict(GenerateRequest, generate),
-        None if animate is None else from_dict(AnimateRequest, animate),
-        progress=lambda event: bars(event.to_dict()),
-    )
+    progress = lambda event: bars(event.to_dict())  # noqa: E731
+    if static is not None:
+        document, _ = animate_document(static, from_dict(AnimateRequest, animate), progress=progress)
+    else:
+        document, _ = pipeline(
+            from_dict(GenerateRequest, generate),
+            None if animate is None else from_dict(AnimateRequest, animate),
+            progress=progress,
+        )
     write_outputs(document, folder)
     return document
 
 
-def run_in_worker(generate: dict, animate: dict | None, folder: Path, bars: Bars, python: str):
+def run_in_worker(generate: dict, animate: dict | None, folder: Path, bars: Bars, python: str, static=None):
     """The same job in a worker process: how a stock Blender (no torch) runs the batch. Whatever
     ends the wait (an error, an interruption) kills the worker and waits for it, so it writes
     nothing more into ``folder``."""
@@ -462,6 +494,13 @@ def run_in_worker(generate: dict, animate: dict | None, folder: Path, bars: Bars
     from operators.worker_client import WorkerJob
 
     message = {"type": "pipeline", "generate": generate, "animate": animate, "outputs": str(folder)}
+    if static is not None:
+        message = {
+            "type": "animate",
+            "document": static.to_dict(),
+            "request": animate,
+            "outputs": str(folder),
+        }
     try:
         job = WorkerJob(python, ROOT, message)
     except RuntimeError as exc:
@@ -506,9 +545,9 @@ def run_one(
                 f"{partial} appeared while it was being made; is another batch writing to {folder.parent}?"
             ) from None
         if backend is None:
-            document = run_in_process(generate, animate, partial, bars)
+            document = run_in_process(generate, animate, partial, bars, getattr(args, "static", None))
         else:
-            document = run_in_worker(generate, animate, partial, bars, backend)
+            document = run_in_worker(generate, animate, partial, bars, backend, getattr(args, "static", None))
         bars.close()
         objects = save_blend(document, partial / "scene.blend", folder.name, args.output)
         verify_outputs(partial, objects)
@@ -572,6 +611,7 @@ def entry_record(entry: PromptEntry, args: argparse.Namespace) -> dict:
         "motion": motion_of(entry, args),
         "seed": entry.seed,
         "mesh": str(Path(args.mesh).resolve()) if args.mesh else "",
+        **({"document": str(Path(args.document).resolve())} if args.document else {}),
     }
 
 

@@ -95,3 +95,33 @@ def test_a_documents_pins_are_frame_numbers_of_its_motion():
     with pytest.raises(Doodle4DError, match="no motion"):
         SketchDocument(document.control_points, pinned=[0])
     assert SketchDocument.from_dict({**document.to_dict(), "pinned": [3, 1, 3]}).pinned == [1, 3]
+
+
+@pytest.mark.models
+@pytest.mark.blender
+def test_the_batch_animates_a_document_again_around_its_pins(tmp_path, tiny_t2v_eps):
+    from tests.test_batch import run_batch
+
+    document = edited_document(pinned=[2])
+    path = document.save(tmp_path / "edited.json")
+    out = tmp_path / "out"
+    result = run_batch(
+        "--document", str(path), "--out", str(out), "--video-model", str(tiny_t2v_eps),
+        "--motion-iters", "3", "--frames", str(K), "--motion-size", "64", cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    again = SketchDocument.load(out / "a-cat" / "sketch.json")
+    assert again.pinned == [2] and np.abs(again.frames[2] - document.frames[2]).max() < 1e-4
+    assert np.array_equal(again.control_points, document.control_points)
+    assert again.motion_prompt == "a cat turning" and (out / "a-cat" / "done.json").is_file()
+    for args, needle in (
+        (("--document", str(path), "--mesh", "x.obj"), "neither --mesh nor --no-motion"),
+        (("--document", str(tmp_path / "missing.json")), "no sketch file"),
+        (("--document", str(path), "--frames", "4"), ""),
+    ):
+        refused = run_batch(
+            *args, "--out", str(tmp_path / "o2"), "--video-model", str(tiny_t2v_eps), cwd=tmp_path
+        )
+        lines = [line for line in refused.stderr.splitlines() if line.startswith("batch.py:")]
+        assert refused.returncode in (1, 2) and len(lines) == 1 and needle in lines[0], refused.stderr[-2000:]
+        assert "Traceback" not in refused.stderr
