@@ -713,13 +713,27 @@ def save_blend(document, path: Path, name: str, output: str) -> list[str]:
 
 
 def save_alembic(document, path: Path, step: int, curves: list) -> None:
-    """scene.abc, through Blender's own Alembic exporter: the sketch's Curve with its baked motion
-    (every frame of the scene from 1 to the last key), for tools that take curves as Alembic. Only
-    the Curve: the Grease Pencil object is the same strokes again (as polylines)."""
+    """scene.abc, through Blender's own Alembic exporter: the sketch's Curve with its motion (every
+    frame of the scene from 1 to the last key), for tools that take curves as Alembic. Only the
+    Curve (the Grease Pencil object is the same strokes again, as polylines), re-keyed with no key
+    reduction once scene.blend is saved, so the file holds the frames themselves."""
     import bpy
+
+    from operators import objects, rig
 
     if not curves:
         return
+    if document.frames is not None:  # keyed exactly (no key reduction): Alembic gets the frames as they are
+        for curve in curves:
+            objects.bake_curve_frames(
+                curve,
+                document.frames,
+                start_frame=1,
+                frame_step=step,
+                rest=document.control_points,
+                key_tolerance=0.0,
+                loop=rig.motion_loops(document.settings),
+            )
     for obj in bpy.context.scene.objects:
         obj.select_set(obj in curves)
     last = 1 + (max(document.num_frames, 1) - 1) * step

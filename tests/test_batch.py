@@ -38,10 +38,11 @@ def check_blend(folder: Path, objects: tuple[str, ...], step: int) -> None:
     args = [folder / "scene.blend", folder / "sketch.json", ",".join(objects), step]
     run_blender_script(sys.executable, script, *args, env=ENV)
     if "CURVE" in objects:  # scene.abc, read back by Blender's Alembic importer, is the frames too
+        points = np.asarray(json.loads((folder / "sketch.json").read_text())["control_points"]).reshape(-1, 3)
+        bound = 1e-5 * float(np.linalg.norm(points.max(0) - points.min(0))) + 1e-6
         script = ROOT / "tests" / "blender_scripts" / "alembic_frames.py"
-        run_blender_script(
-            sys.executable, script, folder / "scene.abc", folder / "sketch.json", 1, step, env=ENV
-        )
+        args = [folder / "scene.abc", folder / "sketch.json", 1, step, bound]
+        run_blender_script(sys.executable, script, *args, env=ENV)
 
 
 def check_outputs(

@@ -2,7 +2,8 @@
 each keyed frame are the document's control points of that frame (P0 and P3 of every stroke as
 the points, P1 and P2 as their handles).
 
-argv: scene.abc, sketch.json, the first frame, the frame step. Prints ``OK`` once every check passed.
+argv: scene.abc, sketch.json, the first frame, the frame step, the largest distance allowed (the
+bake's key tolerance). Prints ``OK`` once every check passed.
 """
 
 import json
@@ -11,7 +12,8 @@ import sys
 import bpy
 import numpy as np
 
-abc, sketch, start, step = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+abc, sketch = sys.argv[1], sys.argv[2]
+start, step, bound = int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])
 document = json.loads(open(sketch, encoding="utf-8").read())
 frames = np.asarray(document["frames"] or [document["control_points"]])  # (K, N, 4, 3)
 bpy.ops.wm.read_homefile(use_empty=True)
@@ -35,7 +37,7 @@ for obj, (k, frame) in ((o, f) for o in curves for f in enumerate(frames)):
     rebuilt = np.stack(
         [got["position"][:, 0], got["handle_right"][:, 0], got["handle_left"][:, 1], got["position"][:, 1]], 1
     )
-    worst = max(worst, float(np.abs(rebuilt - frame).max()))
-assert worst < 1e-5, f"the Alembic file is {worst} from the document's frames"
+    worst = max(worst, float(np.linalg.norm(rebuilt - frame, axis=-1).max()))
+assert worst <= bound, f"the Alembic file is {worst} from the document's frames (bound {bound})"
 print(f"WORST {worst:.3g}")
 print("OK")
