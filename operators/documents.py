@@ -1,14 +1,18 @@
 """Objects ↔ sketch documents: read the strokes of any sketch object (generated, or drawn by an
 artist as a Curve or Grease Pencil, whose polylines :func:`strokes.fit_cubic` turns into cubics),
-and bake a document's frames onto it."""
+bake a document's frames onto it, and read a baked Curve's motion back (whatever an animator did to
+its keys) as the document's frames."""
 
 from __future__ import annotations
 
+import math
+
+import bpy
 import numpy as np
 
 from ..core.errors import Doodle4DError
 from ..core.sketch import SketchDocument
-from . import objects
+from . import objects, rig
 from .strokes import fit_cubic
 
 
@@ -47,10 +51,66 @@ def stored_document(obj) -> SketchDocument | None:
         ) from exc
 
 
+def read_frames(obj, count: int, start_frame: int, frame_step: int) -> np.ndarray:
+    """(K, N, 4, 3): the Curve's world-space control points as the scene shows them at each of the
+    ``count`` frames ``start_frame + k * frame_step``: the object's transform and its spline points
+    evaluated by Blender (``scene.frame_set``), so whatever drives them (keys an animator edited,
+    F-curve modifiers, drivers, constraints) is in them. The scene's frame is put back after."""
+    scene = bpy.context.scene
+    now, subframe = scene.frame_current, scene.frame_subframe
+    frames = []
+    try:
+        for number in rig.sample_times(count, start_frame, frame_step, loop=False):
+            scene.frame_set(int(number))
+            frames.append(objects.curve_control_points(obj))
+    finally:
+        scene.frame_set(now, subframe=subframe)
+    return np.asarray(frames, dtype=np.float64)
+
+
+def baked_from(obj, document: SketchDocument) -> dict | None:
+    """What the last bake recorded on a Curve (:func:`objects.bake_info`) when its keys were baked
+    from this document's motion (as many frames and strokes), else None."""
+    info = objects.bake_info(obj) if obj.type == "CURVE" else None
+    if (
+        info is None
+        or document.frames is None
+        or info["frame_count"] != document.num_frames
+        or not is_stroke_curve(obj)
+        or len(obj.data.splines) != document.num_strokes
+    ):
+        return None
+    return info
+
+
+def with_baked_motion(obj, document: SketchDocument) -> SketchDocument:
+    """The document with the motion a Curve's keys show as its frames, read at the frames the last
+    bake keyed, when the object was baked from it (:func:`baked_from`): where the keys show the
+    document's own frames (within the bake's tolerance) those are kept as they are, so re-baking an
+    unedited motion is exact; otherwise (an animator retimed, damped or exaggerated it) the frames
+    become what the keys show, and the frames that changed are ``pinned`` (Animate with Keep My
+    Keys optimises the motion around them). The static strokes stay the document's."""
+    info = baked_from(obj, document)
+    if info is None:
+        return document
+    shown = read_frames(obj, info["frame_count"], info["start_frame"], info["frame_step"])
+    # Blender keeps single-precision floats: its rounding, relative to the coordinates, is no edit.
+    slack = 1e-6 * max(rig.sketch_size(document.control_points), float(np.abs(document.frames).max()), 1e-9)
+    off = np.linalg.norm(shown - document.frames, axis=-1).reshape(len(shown), -1).max(axis=1)  # (K,)
+    edited = [int(k) for k in np.flatnonzero(off > math.sqrt(3) * info["key_tolerance"] + slack)]
+    if edited:  # the frames the animator changed are pinned: a re-animation keeps them as they are
+        document.frames = shown
+        document.pinned = sorted(set(document.pinned) | set(edited))
+    return document
+
+
 def document_of(obj) -> SketchDocument:
-    """The sketch an object holds: its stored document (with the strokes as the object shows them
-    now, for a Curve an artist may have edited), or one read from what was drawn by hand."""
+    """The sketch an object holds: its stored document (for a baked Curve with the motion its keys
+    show now, :func:`with_baked_motion`; for any other Curve with the strokes as the object shows
+    them now, which an artist may have edited), or one read from what was drawn by hand."""
     stored = stored_document(obj)
+    if stored is not None and baked_from(obj, stored) is not None:
+        return with_baked_motion(obj, stored)
     if obj.type == "CURVE":
         strokes = curve_strokes(obj)
     elif obj.type == "GREASEPENCIL":
@@ -86,15 +146,33 @@ def too_many_to_key(kind: str, name: str, document: SketchDocument) -> str | Non
     return None
 
 
-def bake_document(obj, document: SketchDocument, start_frame: int, frame_step: int) -> None:
-    """Keyframes (Curve) or one drawing per frame (Grease Pencil) from the document's frames."""
+def bake_document(
+    obj,
+    document: SketchDocument,
+    start_frame: int,
+    frame_step: int,
+    mode: str = "RIG",
+    key_tolerance: float = objects.DEFAULT_KEY_TOLERANCE,
+) -> None:
+    """Keyframes (Curve: in ``mode``, RIG or POINTS, within ``key_tolerance``, the document's control
+    points the rest, cycling when its motion loops) or one drawing per frame (Grease Pencil) from
+    the document's frames."""
     if document.frames is None:
         raise Doodle4DError("This sketch has no motion yet: press Animate first.")
     refusal = too_many_to_key(obj.type, obj.name, document)
     if refusal:
         raise Doodle4DError(refusal)
-    frames = document.frames.tolist()
     if obj.type == "CURVE":
-        objects.bake_curve_frames(obj, frames, start_frame=start_frame, frame_step=frame_step)
+        objects.bake_curve_frames(
+            obj,
+            document.frames,
+            start_frame=start_frame,
+            frame_step=frame_step,
+            mode=mode,
+            rest=document.control_points,
+            key_tolerance=key_tolerance,
+            loop=rig.motion_loops(document.settings),
+        )
     elif obj.type == "GREASEPENCIL":
+        frames = document.frames.tolist()
         objects.bake_grease_pencil_frames(obj, frames, start_frame=start_frame, frame_step=frame_step)

@@ -9,6 +9,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from ..core.config import stroke_radius
 from ..core.errors import Doodle4DError
 from ..core.sketch import SketchDocument
+from ..ui.properties import BAKE_MODES, key_tolerance_property
 from . import documents, objects
 
 
@@ -19,8 +20,11 @@ class DOODLE4D_OT_bake(bpy.types.Operator):
     bl_label = "Bake Motion"
     bl_options = {"REGISTER", "UNDO"}
 
-    start_frame: bpy.props.IntProperty(name="Start Frame", description="-1: the panel's", default=-1)
-    frame_step: bpy.props.IntProperty(name="Frame Step", description="0: the panel's", default=0, min=0)
+    # Unset, these take the panel's values (``is_property_set``).
+    start_frame: bpy.props.IntProperty(name="Start Frame", description="The first frame keyed", default=1)
+    frame_step: bpy.props.IntProperty(name="Frame Step", description="Frames between keys", default=3, min=1)
+    bake_mode: bpy.props.EnumProperty(name="Bake Mode", items=BAKE_MODES, default="RIG")
+    key_tolerance: key_tolerance_property()
 
     @classmethod
     def poll(cls, context):
@@ -38,14 +42,23 @@ class DOODLE4D_OT_bake(bpy.types.Operator):
         if document.frames is None:
             self.report({"ERROR"}, "This sketch has no motion yet: press Animate first.")
             return {"CANCELLED"}
-        start = self.start_frame if self.start_frame >= 0 else settings.start_frame
-        step = self.frame_step or settings.frame_step
+        given = self.properties.is_property_set
+        start = self.start_frame if given("start_frame") else settings.start_frame
+        step = self.frame_step if given("frame_step") else settings.frame_step
+        mode = self.bake_mode if given("bake_mode") else settings.bake_mode
+        tolerance = self.key_tolerance if given("key_tolerance") else settings.key_tolerance
         try:
-            documents.bake_document(obj, document, start, step)
+            # The motion as the keys show it (an animator's edits included), read at the frames it
+            # was baked at, then keyed again at these.
+            document = documents.with_baked_motion(obj, document)
+            documents.bake_document(obj, document, start, step, mode=mode, key_tolerance=tolerance)
         except Doodle4DError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"Baked {document.num_frames} frames from frame {start}, every {step}.")
+        obj[objects.DOCUMENT_PROPERTY] = document.to_json()
+        self.report(
+            {"INFO"}, f"Baked {document.num_frames} frames ({mode.lower()}) from frame {start}, every {step}."
+        )
         return {"FINISHED"}
 
 
@@ -100,6 +113,8 @@ class DOODLE4D_OT_import_sketch(bpy.types.Operator, ImportHelper):
             start_frame=settings.start_frame,
             frame_step=settings.frame_step,
             radius=stroke_radius(document.settings),
+            bake_mode=settings.bake_mode,
+            key_tolerance=settings.key_tolerance,
         )
         if refusal and document.frames is not None:
             self.report({"WARNING"}, f"Imported {made[0].name} without its motion: {refusal}")

@@ -359,6 +359,12 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
     device: option_property(OPTION["device"])
     size: option_property(OPTION["motion_size"])
     bake: BoolProperty(name="Bake", description="Bake the motion into keyframes when done", default=True)
+    keep_keys: BoolProperty(
+        name="Keep My Keys",
+        description="Keep the frames whose keys you set or moved, and optimise the motion around them "
+        "(unset: the panel's)",
+        default=True,
+    )
 
     @classmethod
     def poll(cls, context):
@@ -379,8 +385,14 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
         motion = self.motion_prompt or s.motion_prompt or document.prompt
         if not motion.strip():
             raise Doodle4DError("The motion prompt is empty: describe the motion, e.g. 'a horse galloping'.")
+        keep = self.keep_keys if self.properties.is_property_set("keep_keys") else s.keep_keys
+        values = _option_values(self, context, ANIMATE_KEYWORDS)
+        if not keep or document.frames is None:
+            document.pinned = []
+        elif document.pinned:  # the pins are frames of this motion: animate the same frames again
+            values["frames"] = document.num_frames
         self._static = document
-        _, animate = build_requests(_option_values(self, context, ANIMATE_KEYWORDS), motion_prompt=motion)
+        _, animate = build_requests(values, motion_prompt=motion)
         animate.stage2.preview_every = PREVIEW_EVERY
         return {"type": "animate", "document": document.to_dict(), "request": to_dict(animate)}
 
@@ -395,7 +407,16 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
             objects.set_curve_points(self._target, document.control_points.tolist())
         if self.bake and not cancelled:
             s = _settings(context)
-            documents.bake_document(self._target, document, s.start_frame, s.frame_step)
+            documents.bake_document(
+                self._target,
+                document,
+                s.start_frame,
+                s.frame_step,
+                mode=s.bake_mode,
+                key_tolerance=s.key_tolerance,
+            )
+        elif self._target.type == "CURVE":
+            objects.forget_bake(self._target)  # the new frames are the motion, not the old keys
 
     def discard(self, context) -> None:
         if self._target.type == "CURVE":

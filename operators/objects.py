@@ -1,11 +1,14 @@
-"""Sketch documents → Blender objects. bpy only, plain data in: no torch, no numpy, no ``core``
-import, so this module works inside a stock Blender and from the headless batch entry alike. The
-geometry and colour it writes come from ``strokes`` (no bpy, tested without Blender).
+"""Sketch documents → Blender objects. bpy and numpy (which every Blender ships), plain data in: no
+torch and no ``core`` import, so this module works inside a stock Blender and from the headless
+batch entry alike. The geometry and colour it writes come from ``strokes`` (no bpy), the numbers of
+a bake from ``rig`` (numpy, no bpy): both are tested without Blender.
 
 Two kinds of object hold a sketch:
 
-* a Curve object (one two-point Bézier spline per stroke), animated by keyframing its spline points
-  through the curve data's slotted action (Blender 4.4+);
+* a Curve object (one two-point Bézier spline per stroke), animated by keyframes: by default
+  (``RIG``) the object's own location, rotation and scale carry the sketch's global motion and its
+  spline points the local deformation, each through a slotted action (Blender 4.4+); or (``POINTS``)
+  the spline points alone carry the whole motion;
 * a Grease Pencil v3 object (one layer, strokes sampled from the Béziers), animated as one drawing per
   frame, the way a 2D animator's pencil test works.
 
@@ -14,10 +17,13 @@ Both run on Blender 4.5 LTS and 5.0; where the two differ, the helpers below say
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 
 import bpy
+import numpy as np
 
+from . import rig
 from .strokes import (
     RGBA,
     Colours,
@@ -92,16 +98,6 @@ def _plain(values):
     element), anything else as it is; no numpy import, so this works in a stock Blender."""
     tolist = getattr(values, "tolist", None)
     return tolist() if callable(tolist) else values
-
-
-def _channel_values(stroke: Sequence[Sequence[float]]) -> list[float]:
-    """The 18 values a stroke's keyframes hold at one frame: per spline point (first, last), per
-    property (co, handle_left, handle_right), x, y, z."""
-    values = []
-    for point in spline_point_values(stroke):
-        for prop in ("co", "handle_left", "handle_right"):
-            values += point[prop]
-    return values
 
 
 def _point_arrays(stroke: Sequence[Sequence[float]]) -> tuple[list[float], list[float], list[float]]:
@@ -195,14 +191,26 @@ def build_curve_object(
     return obj
 
 
+def _world_to_local(obj: bpy.types.Object, strokes: list) -> list:
+    """World-space strokes in the object's own space (as they are when the object is at the origin,
+    unturned and unscaled; a rig-baked sketch's object is not)."""
+    matrix = obj.matrix_world
+    if matrix == matrix.Identity(4):
+        return strokes
+    inverse = [list(row) for row in matrix.inverted_safe()]
+    return rig.apply_matrix(inverse, strokes).tolist()
+
+
 def set_curve_points(obj: bpy.types.Object, control_points: Strokes) -> None:
-    """Move a sketch Curve's spline points to new (N, 4, 3) control points (the live preview).
+    """Move a sketch Curve's spline points to new (N, 4, 3) world-space control points (the live
+    preview), through the object's transform as it is now.
 
     A two-point spline with FREE handles (what :func:`build_curve_object` makes) is written in bulk;
     any other spline point by point, through the RNA update that recomputes its non-free handles.
     """
     free = _enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")
-    for spline, stroke in zip(obj.data.splines, as_strokes(_plain(control_points)), strict=True):
+    strokes = _world_to_local(obj, as_strokes(_plain(control_points)))
+    for spline, stroke in zip(obj.data.splines, strokes, strict=True):
         points = spline.bezier_points
         if len(points) == 2:
             left, right = [-1, -1], [-1, -1]
@@ -244,6 +252,27 @@ def curve_control_points(obj: bpy.types.Object) -> list[list[list[float]]]:
     return strokes
 
 
+# --- baking a Curve's motion ----------------------------------------------------------------------
+
+# What a bake records on the object, so that the motion can be read back at the frames it was
+# keyed at (``documents.read_frames``) and a re-bake knows what it wrote.
+BAKE_MODE_PROPERTY = "doodle4d_bake_mode"
+START_FRAME_PROPERTY = "doodle4d_start_frame"
+FRAME_STEP_PROPERTY = "doodle4d_frame_step"
+FRAME_COUNT_PROPERTY = "doodle4d_frame_count"
+KEY_TOLERANCE_PROPERTY = "doodle4d_key_tolerance"  # scene units: how far a key may stray
+BAKE_PROPERTIES = (
+    BAKE_MODE_PROPERTY,
+    START_FRAME_PROPERTY,
+    FRAME_STEP_PROPERTY,
+    FRAME_COUNT_PROPERTY,
+    KEY_TOLERANCE_PROPERTY,
+)
+BAKE_MODES = rig.MODES
+DEFAULT_KEY_TOLERANCE = rig.DEFAULT_KEY_TOLERANCE
+TRANSFORM_CHANNELS = [(path, axis) for path in rig.TRANSFORM_PATHS for axis in range(3)]
+
+
 def _ensure_channelbag(action: bpy.types.Action, slot: bpy.types.ActionSlot) -> bpy.types.ActionChannelbag:
     """The action's channelbag for ``slot``, made (with a layer and a keyframe strip) when missing.
 
@@ -261,66 +290,255 @@ def _ensure_channelbag(action: bpy.types.Action, slot: bpy.types.ActionSlot) -> 
     return strip.channelbag(slot, ensure=True)
 
 
+def _channelbag(owner: bpy.types.ID, id_type: str, action_name: str) -> bpy.types.ActionChannelbag:
+    """The channelbag of ``owner``'s action slot, the animation data, action and slot made when
+    missing (an action the owner already has is kept: an animator's channels in it stay)."""
+    anim = owner.animation_data or owner.animation_data_create()
+    if anim.action is None:
+        anim.action = bpy.data.actions.new(action_name)
+    if anim.action_slot is None:
+        anim.action_slot = anim.action.slots.new(id_type=id_type, name=owner.name)
+    return _ensure_channelbag(anim.action, anim.action_slot)
+
+
+def _existing_channelbag(owner: bpy.types.ID) -> bpy.types.ActionChannelbag | None:
+    anim = owner.animation_data
+    if anim is None or anim.action is None or anim.action_slot is None:
+        return None
+    from bpy_extras import anim_utils
+
+    return anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
+
+
+def _remove_fcurves(channelbag: bpy.types.ActionChannelbag | None, channels) -> None:
+    """Remove the F-curves of ``channels`` ((data path, index) pairs) from a channelbag, one pass over
+    its F-curves; any other F-curve stays."""
+    if channelbag is None:
+        return
+    wanted = set(channels)
+    for fcurve in [f for f in channelbag.fcurves if (f.data_path, f.array_index) in wanted]:
+        channelbag.fcurves.remove(fcurve)
+
+
+def _add_keys(fcurve: bpy.types.FCurve, times, values, cyclic: bool, interpolation: int) -> None:
+    """Bézier keys with auto-clamped handles at (times, values), the handles made by Blender with the
+    F-curve's auto smoothing None (the rule ``rig`` replicates); a Cycles modifier first when the
+    motion loops (so the handles are continuous across the wrap)."""
+    count = len(times)
+    fcurve.auto_smoothing = "NONE"
+    keys = fcurve.keyframe_points
+    keys.add(count)
+    keys.foreach_set("co", [float(c) for key in zip(times, values, strict=True) for c in key])
+    keys.foreach_set("interpolation", [interpolation] * count)
+    auto = _enum_value(bpy.types.Keyframe, "handle_left_type", "AUTO_CLAMPED")
+    keys.foreach_set("handle_left_type", [auto] * count)
+    keys.foreach_set("handle_right_type", [auto] * count)
+    if cyclic and count > 1 and not len(fcurve.modifiers):
+        fcurve.modifiers.new("CYCLES")
+    fcurve.update()
+
+
+def _settle(fcurve: bpy.types.FCurve, times, targets, keyed, tolerance: float) -> int:
+    """Check the F-curve as Blender evaluates it at every sample frame between its keys (``keyed``
+    marks the samples that are keys) and, where it strays from its target by more than
+    ``tolerance``, key the worst sample, until none does (the replica in ``rig`` and Blender agree to
+    about 1e-6 of the values, so this seldom adds a key). Returns the keys added."""
+    added = 0
+    between = [j for j, key in enumerate(keyed) if not key]
+    while between:
+        errors = [abs(fcurve.evaluate(float(times[j])) - targets[j]) for j in between]
+        worst = max(range(len(errors)), key=errors.__getitem__)
+        if errors[worst] <= tolerance:
+            break
+        j = between.pop(worst)
+        key = fcurve.keyframe_points.insert(float(times[j]), float(targets[j]), options={"FAST"})
+        key.interpolation = "BEZIER"
+        key.handle_left_type = key.handle_right_type = "AUTO_CLAMPED"
+        fcurve.update()
+        added += 1
+    return added
+
+
+def _write_channels(
+    channelbag: bpy.types.ActionChannelbag,
+    channels,
+    plan: rig.KeyPlan,
+    tolerances,
+    interpolation: int,
+    keep_constant: bool = False,
+) -> tuple[list[bpy.types.FCurve | None], int]:
+    """One F-curve per channel of ``plan`` that has keys (``keep_constant``: a constant channel gets
+    one key holding its value instead of none), each settled against Blender's evaluation. Returns
+    the F-curves (None for a channel left without) and the keys :func:`_settle` added."""
+    fcurves = channelbag.fcurves
+    keep = [c for c in range(len(channels)) if keep_constant or not plan.constant[c]]
+    # Every F-curve is made before any key: ``fcurves.new`` scans the F-curves already there (Blender
+    # checks that the path is free, and has no bulk "new" in Python), and making them together keeps
+    # them close in memory, which speeds those scans up.
+    made: list[bpy.types.FCurve | None] = [None] * len(channels)
+    for c in keep:
+        path, axis = channels[c]
+        made[c] = fcurves.new(path, index=axis)
+    added = 0
+    settle = interpolation == _enum_value(bpy.types.Keyframe, "interpolation", "BEZIER")
+    for c in keep:
+        if plan.constant[c]:
+            times, values = plan.times[:1], plan.constant_value[c : c + 1]
+        else:
+            times, values = plan.keys(c)
+        _add_keys(made[c], times, values, plan.cyclic and not plan.constant[c], interpolation)
+        if settle and not plan.constant[c] and not plan.mask[c].all():
+            added += _settle(made[c], plan.times, plan.values[c], plan.mask[c], float(tolerances[c]))
+    return made, added
+
+
+def _write_spline_values(curve: bpy.types.Curve, values) -> None:
+    """Every spline point's co and handles from per-stroke channel values (N, 18), handles FREE (so
+    what is keyed on them is what shows), in bulk."""
+    free = [_enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")] * 2
+    for spline, stroke in zip(curve.splines, values, strict=True):
+        points = spline.bezier_points
+        points.foreach_set("handle_left_type", free)
+        points.foreach_set("handle_right_type", free)
+        for p, prop in enumerate(rig.SPLINE_PROPS):
+            points.foreach_set(
+                prop, [float(stroke[b * 9 + p * 3 + axis]) for b in range(2) for axis in range(3)]
+            )
+    curve.update_tag()
+
+
+def bake_info(obj: bpy.types.Object) -> dict | None:
+    """What the last bake of a Curve recorded on it: mode, start frame, frame step, frame count and
+    key tolerance (scene units), or None when it was never baked (or its bake was forgotten)."""
+    if any(name not in obj for name in BAKE_PROPERTIES):
+        return None
+    return {
+        "mode": str(obj[BAKE_MODE_PROPERTY]),
+        "start_frame": int(obj[START_FRAME_PROPERTY]),
+        "frame_step": int(obj[FRAME_STEP_PROPERTY]),
+        "frame_count": int(obj[FRAME_COUNT_PROPERTY]),
+        "key_tolerance": float(obj[KEY_TOLERANCE_PROPERTY]),
+    }
+
+
+def forget_bake(obj: bpy.types.Object) -> None:
+    """Drop what a bake recorded on the object (its keys stay): its document's frames are then the
+    motion, not what the keys show."""
+    for name in BAKE_PROPERTIES:
+        if name in obj:
+            del obj[name]
+
+
+def _object_scale(obj: bpy.types.Object) -> float:
+    """The largest scale factor of the object's matrix (how much a local error grows in the world)."""
+    return max(max(abs(s) for s in obj.matrix_world.to_scale()), rig.MIN_SCALE)
+
+
 def bake_curve_frames(
     obj: bpy.types.Object,
     frames: Sequence[Strokes],
     start_frame: int = 1,
     frame_step: int = 1,
     interpolation: str = "BEZIER",
-) -> bpy.types.Action:
-    """Keyframe every spline point's co, handle_left and handle_right for each of the K frames
-    (K, N, 4, 3), at ``start_frame + k * frame_step``.
+    *,
+    mode: str = "RIG",
+    rest: Strokes | None = None,
+    key_tolerance: float = DEFAULT_KEY_TOLERANCE,
+    loop: bool = False,
+) -> dict:
+    """Key the K frames (K, N, 4, 3) of world-space control points at ``start_frame + k * frame_step``.
 
-    The F-curves live in the curve data's action, in the channelbag of its slot (Blender 4.4+
-    slotted actions; ``action.fcurves`` is gone in 5.0). Re-baking replaces the F-curves it writes
-    (never duplicates keys) and leaves any other F-curve of that action alone. The scene's frame
-    range is set to the baked span.
+    ``mode`` ``"RIG"`` (the default): the object's origin goes to the centre of the static strokes
+    ``rest`` (default: the first frame), its location, rotation_euler (XYZ) and scale get keys of
+    each frame's least-squares similarity transform from ``rest`` (``rig.fit_rig``), and the spline
+    points' co, handle_left and handle_right keys of what is left, relative to the object as its
+    keys evaluate: the local deformation. ``"POINTS"``: the spline points alone carry the motion
+    (a rig an earlier bake made is removed, the object back at the origin).
+
+    ``key_tolerance`` (× the diagonal of ``rest``'s bounding box; 0: a key on every frame of every
+    channel): each F-curve gets only the keys it needs to stay that close to its value at every
+    frame (``rig.reduce_keys``, then checked against Blender's own evaluation); a spline point
+    channel that stays that close to one value gets no F-curve, the value set on the point. So every
+    point shows within √3 × the tolerance of the document's frames at every keyed frame. ``loop``:
+    one more key at ``start_frame + K * frame_step`` (the first frame again) and a Cycles modifier on
+    every keyed F-curve. ``interpolation`` other than ``"BEZIER"`` keys every frame.
+
+    The F-curves live in slotted actions (the object's, the curve data's; ``action.fcurves`` is gone
+    in 5.0). Re-baking replaces the F-curves a bake writes (every spline point channel, and in RIG
+    mode the object's 9 transform channels) and leaves any other F-curve alone. The mode, start
+    frame, step, frame count and tolerance are stored on the object (:func:`bake_info`). The
+    scene's frame range is set to the baked span. Returns counts: ``keys`` and ``fcurves`` (points
+    and object), ``object_keys``, ``point_keys``, ``settled`` (keys added by Blender's check).
     """
+    mode = mode.upper()
+    if mode not in BAKE_MODES:
+        raise ValueError(f"mode must be one of {', '.join(BAKE_MODES)}, not {mode!r}")
     curve = obj.data
-    frames = [as_strokes(_plain(frame)) for frame in _plain(frames)]
+    frames = np.asarray(_plain(frames), dtype=np.float64)
     count = len(curve.splines)
-    if len(frames) == 0 or any(len(frame) != count for frame in frames):
+    if frames.ndim != 4 or len(frames) == 0 or frames.shape[1:] != (count, 4, 3):
         raise ValueError("the frames must hold one stroke per spline of the curve")
+    rest = frames[0] if rest is None else np.asarray(_plain(rest), dtype=np.float64)
+    if rest.shape != (count, 4, 3):
+        raise ValueError("the rest strokes must hold one stroke per spline of the curve")
     keyed = _enum_value(bpy.types.Keyframe, "interpolation", interpolation)
-    anim = curve.animation_data or curve.animation_data_create()
-    if anim.action is None:
-        anim.action = bpy.data.actions.new(f"{obj.name} Motion")
-    action = anim.action
-    if anim.action_slot is None:
-        anim.action_slot = action.slots.new(id_type="CURVE", name=curve.name)
-    channelbag = _ensure_channelbag(action, anim.action_slot)
-    times = [float(number) for number in frame_numbers(len(frames), start_frame, frame_step)]
-    interpolations = [keyed] * len(times)
-    fcurves = channelbag.fcurves
-    # One pass over the F-curves already there, instead of ``fcurves.find`` (a scan of them all) per
-    # channel. ``fcurves.new`` still scans them (Blender checks that the path is free, and has no
-    # bulk "new" in Python), which keeps baking quadratic in N, if about 3× faster than it was;
-    # making every F-curve before any key keeps them close in memory, which speeds those scans up.
-    existing = {(fcurve.data_path, fcurve.array_index): fcurve for fcurve in fcurves}
-    made = []
-    for i in range(count):
-        for b in range(2):
-            for prop in ("co", "handle_left", "handle_right"):
-                path = f"splines[{i}].bezier_points[{b}].{prop}"
-                for axis in range(3):
-                    old = existing.pop((path, axis), None)
-                    if old is not None:
-                        fcurves.remove(old)
-                    made.append(fcurves.new(path, index=axis))
-    # Per stroke, its 18 channels' values over the K frames, in the F-curves' (point, prop, axis) order.
-    values = [[_channel_values(stroke) for stroke in frame] for frame in frames]  # [K][N][18]
-    for i in range(count):
-        channels = zip(*(frame[i] for frame in values), strict=True)
-        for fcurve, channel in zip(made[18 * i : 18 * i + 18], channels, strict=True):
-            keys = fcurve.keyframe_points
-            keys.add(len(times))
-            keys.foreach_set("co", [c for key in zip(times, channel, strict=True) for c in key])
-            keys.foreach_set("interpolation", interpolations)
-            fcurve.update()
+    exact = interpolation != "BEZIER" or key_tolerance <= 0
+    tolerance = 0.0 if exact else float(key_tolerance) * rig.sketch_size(rest)
+    k = len(frames)
+    times = rig.sample_times(k, start_frame, frame_step, loop)
+    wrap = (lambda values: np.concatenate([values, values[:, :1]], axis=1)) if loop else (lambda v: v)
     scene = bpy.context.scene
+    was_rig = obj.get(BAKE_MODE_PROPERTY) == "RIG"
+    object_bag = _existing_channelbag(obj)
+    _remove_fcurves(object_bag, TRANSFORM_CHANNELS if mode == "RIG" or was_rig else ())
+    counts = {"object_keys": 0, "settled": 0}
+    if mode == "RIG":
+        fitted = rig.fit_rig(rest, frames)
+        tolerances = rig.transform_tolerances(tolerance, rest)
+        rest_channels = rig.Rig.rest_channels(fitted.centre)
+        plan = rig.reduce_keys(times, wrap(fitted.channels()), tolerances, cyclic=loop, rest=rest_channels)
+        obj.rotation_mode = "XYZ"
+        obj.location, obj.rotation_euler, obj.scale = fitted.centre.tolist(), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
+        object_bag = _channelbag(obj, "OBJECT", f"{obj.name} Rig")
+        made, counts["settled"] = _write_channels(
+            object_bag, TRANSFORM_CHANNELS, plan, tolerances, keyed, keep_constant=True
+        )
+        counts["object_keys"] = sum(len(f.keyframe_points) for f in made)
+        # The points hold what the object's keys, as Blender evaluates them, leave over: so the
+        # object's own tolerance never adds to the points'.
+        evaluated = np.array([[f.evaluate(float(t)) for t in times[:k]] for f in made])  # (9, K)
+        local = rig.local_points(frames, evaluated)
+        rest_local = rest - fitted.centre
+        point_tolerance = tolerance / max(float(np.abs(evaluated[6:9]).max()), rig.MIN_SCALE)
+    elif was_rig:  # the object back at the origin, unturned, unscaled: local is world
+        obj.location, obj.rotation_euler, obj.scale = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
+        local, rest_local, point_tolerance = frames, rest, tolerance
+    else:  # where the object is (never baked as a rig: at the origin, unless someone moved it)
+        local = np.array(_world_to_local(obj, frames.tolist()))
+        rest_local = np.array(_world_to_local(obj, rest.tolist()))
+        point_tolerance = tolerance / _object_scale(obj)
+    values = rig.spline_channels(local).reshape(k, -1).T  # (18 N, K)
+    rest_values = rig.spline_channels(rest_local).reshape(-1)
+    plan = rig.reduce_keys(times, wrap(values), point_tolerance, cyclic=loop, rest=rest_values)
+    base = np.where(plan.constant, plan.constant_value, rest_values)
+    _write_spline_values(curve, base.reshape(count, 18))
+    data_bag = _channelbag(curve, "CURVE", f"{obj.name} Motion")
+    paths = rig.spline_channel_paths(count)
+    _remove_fcurves(data_bag, paths)
+    tolerances = np.full(len(paths), point_tolerance)
+    made, settled = _write_channels(data_bag, paths, plan, tolerances, keyed)
+    counts["settled"] += settled
+    counts["point_keys"] = sum(len(f.keyframe_points) for f in made if f is not None)
+    counts["keys"] = counts["object_keys"] + counts["point_keys"]
+    counts["fcurves"] = sum(f is not None for f in made) + (9 if mode == "RIG" else 0)
+    obj[BAKE_MODE_PROPERTY] = mode
+    obj[START_FRAME_PROPERTY] = int(start_frame)
+    obj[FRAME_STEP_PROPERTY] = int(frame_step)
+    obj[FRAME_COUNT_PROPERTY] = k
+    obj[KEY_TOLERANCE_PROPERTY] = tolerance
     scene.frame_start = start_frame
-    scene.frame_end = int(times[-1])
-    return action
+    scene.frame_end = int(times[k - 1])
+    return counts
 
 
 # --- Grease Pencil v3 objects ---------------------------------------------------------------------
@@ -458,6 +676,15 @@ def bake_grease_pencil_frames(
 # --- one sketch, its objects ----------------------------------------------------------------------
 
 
+def document_loops(document_json: str) -> bool:
+    """Whether the motion of a document (its JSON) loops; False for text that is not one."""
+    try:
+        document = json.loads(document_json) if document_json else None
+    except ValueError:
+        return False
+    return isinstance(document, dict) and rig.motion_loops(document.get("settings"))
+
+
 def build_sketch_objects(
     name: str,
     control_points: Strokes,
@@ -471,6 +698,9 @@ def build_sketch_objects(
     preview: bpy.types.Object | None = None,
     select: bool = True,
     radius: float | None = None,
+    bake_mode: str = "RIG",
+    key_tolerance: float = DEFAULT_KEY_TOLERANCE,
+    loop: bool | None = None,
 ) -> list[bpy.types.Object]:
     """The objects of one sketch document, as Generate, Import and the batch make them.
 
@@ -478,8 +708,11 @@ def build_sketch_objects(
     Pencil object named ``pencil_name`` (default ``name``), or both; each holds the document JSON.
     ``depth_colours`` colours the Grease Pencil strokes by depth; the Curve keeps the black ink.
     ``frames`` (K, N, 4, 3), when given, are baked onto every object made, at
-    ``start_frame + k * frame_step``. ``preview``, the Curve a live preview drew, becomes the sketch's
-    Curve (moved to the document's points and renamed) or, when no Curve is asked for, is removed.
+    ``start_frame + k * frame_step``: the Curve's with :func:`bake_curve_frames` in ``bake_mode``
+    (``"RIG"`` by default, or ``"POINTS"``) within ``key_tolerance``, the control points its rest;
+    ``loop`` (None: as the document's ``settings.motion.stage2.loop`` says) makes it cycle.
+    ``preview``, the Curve a live preview drew, becomes the sketch's Curve (moved to the document's
+    points and renamed) or, when no Curve is asked for, is removed.
     With ``select`` the objects made are the selection and the first is active, as after any "Add".
     ``radius``: half the strokes' width in scene units, the Curve's bevel and the pencil's radius
     (callers pass ``core.config.stroke_radius(document.settings)``, the width the guidance saw);
@@ -502,7 +735,16 @@ def build_sketch_objects(
         else:
             curve = build_curve_object(name, control_points, document_json, **widths)
         if frames is not None:
-            bake_curve_frames(curve, frames, start_frame=start_frame, frame_step=frame_step)
+            bake_curve_frames(
+                curve,
+                frames,
+                start_frame=start_frame,
+                frame_step=frame_step,
+                mode=bake_mode,
+                rest=control_points,
+                key_tolerance=key_tolerance,
+                loop=document_loops(document_json) if loop is None else loop,
+            )
         made.append(curve)
     elif preview is not None:
         bpy.data.objects.remove(preview)

@@ -7,14 +7,17 @@ Blender 4.5 module when one is installed (``DOODLE4D_BPY45_PYTHON``, default .ve
 asserts on what it reads back from the saved file, each check with a message:
 
 * a plain Curve holds the control points as FREE handles (outer ones mirrored), in black ink;
-* baked Curve keyframes hold every frame at ``start + k * step``, evaluate to it, and a re-bake
-  replaces them (same F-curves, same keys); depth colours ramp near → far by stroke depth;
+* baked Curve keyframes (the per-point bake, a key on every frame) hold every frame at
+  ``start + k * step``, evaluate to it, and a re-bake replaces them (same F-curves, same keys);
+  depth colours ramp near → far by stroke depth;
 * a Grease Pencil drawing holds one sampled stroke per Bézier (ends at P0 and P3, on the curve),
   one drawing per baked frame, the build's own frame kept, re-baking adds none; depth colours are
   the points' vertex colours on every frame;
 * the documents survive save and reload;
 * ``build_sketch_objects`` (what Generate, Import and the batch use) makes the asked-for objects
-  with their names and selection, bakes the frames onto each, reuses or removes a live preview.
+  with their names and selection, bakes the frames onto each (the Curve's as a rig: a rigid motion
+  keys only the object's 9 transform channels, and shows the frames within the key tolerance),
+  reuses or removes a live preview.
 * a sketch of 3000 strokes (built in bulk, numpy control points, as Import and the batch pass them)
   holds every stroke: 3000 FREE two-point splines with the control points, 3000 pencil strokes on
   the curve with depth colours. No timing is asserted (``bench/blender_import.py`` times it).
@@ -35,16 +38,35 @@ SCRIPT = ROOT / "tests" / "blender_scripts" / "objects_check.py"
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 
 
-def test_module_imports_only_bpy_stdlib_and_strokes() -> None:
-    """objects.py runs inside a stock Blender: no numpy, torch or ``core`` at import."""
-    tree = ast.parse((ROOT / "operators" / "objects.py").read_text())
+def imported_names(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names |= {alias.name.split(".")[0] for alias in node.names}
         elif isinstance(node, ast.ImportFrom):
             names.add("." * node.level + (node.module or "").split(".")[0])
-    assert names <= {"__future__", "json", "collections", "bpy", "bpy_extras", ".strokes"}, names
+            if node.level and not node.module:
+                names |= {"." + alias.name for alias in node.names}
+    return names
+
+
+def test_module_imports_only_bpy_numpy_stdlib_strokes_and_rig() -> None:
+    """objects.py runs inside a stock Blender (which ships numpy): no torch or ``core`` at import."""
+    names = imported_names(ROOT / "operators" / "objects.py")
+    allowed = {"__future__", "json", "collections", "bpy", "bpy_extras", "numpy", ".", ".strokes", ".rig"}
+    assert names <= allowed, names
+
+
+def test_rig_imports_no_blender() -> None:
+    """rig.py, the numbers of a bake, is numpy and the standard library only (tested without bpy)."""
+    assert imported_names(ROOT / "operators" / "rig.py") <= {
+        "__future__",
+        "math",
+        "dataclasses",
+        "typing",
+        "numpy",
+    }
 
 
 @pytest.mark.blender

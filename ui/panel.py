@@ -57,6 +57,9 @@ class VIEW3D_PT_doodle4d(bpy.types.Panel):
         row.operator("doodle4d.cancel", icon="CANCEL")
         row.operator("doodle4d.bake", icon="KEYFRAME")
         sub = layout.column(align=True)
+        sub.prop(s, "keep_keys")
+        sub.prop(s, "bake_mode")
+        sub.prop(s, "key_tolerance")
         sub.prop(s, "start_frame")
         sub.prop(s, "frame_step")
         if s.running and s.total:

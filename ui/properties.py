@@ -9,6 +9,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..core.settings import OPTIONS, Option, default_of, field_of
+from ..operators.rig import DEFAULT_KEY_TOLERANCE
 
 DEVICES = [
     ("auto", "Auto", "CUDA if present, then Apple MPS, then the CPU"),
@@ -36,6 +37,34 @@ OUTPUTS = [
     ("GPENCIL", "Grease Pencil", "One Grease Pencil stroke per Bézier stroke"),
     ("BOTH", "Both", "A Curve and a Grease Pencil object"),
 ]
+
+BAKE_MODES = [
+    (
+        "RIG",
+        "Rig",
+        "The object's location, rotation and scale carry the sketch's global motion (a similarity "
+        "transform about its centre per frame), its spline points only the local deformation",
+    ),
+    ("POINTS", "Points", "The spline points alone carry the whole motion (the object stays put)"),
+]
+
+
+def key_tolerance_property():
+    """How far a baked F-curve may stray from the motion at any frame: as the panel, Bake and
+    Import take it."""
+    return FloatProperty(
+        name="Key Tolerance",
+        description=(
+            "How far a baked key curve may stray from the motion at any frame, as a fraction of the "
+            "sketch's size (its bounding-box diagonal): fewer keys the larger; 0 keys every frame"
+        ),
+        default=DEFAULT_KEY_TOLERANCE,
+        min=0.0,
+        max=0.1,
+        soft_max=0.01,
+        precision=4,
+        step=0.01,
+    )
 
 
 def option_property(option: Option):
@@ -80,6 +109,19 @@ _annotations = {
     "depth_colours": BoolProperty(name="Depth Colours", description="Colour strokes by depth", default=True),
     "start_frame": IntProperty(name="Start Frame", default=1),
     "frame_step": IntProperty(name="Frame Step", default=3, min=1),
+    "bake_mode": EnumProperty(
+        name="Bake Mode",
+        description="How a Curve's motion is keyed (Bake, Animate and Import)",
+        items=BAKE_MODES,
+        default="RIG",
+    ),
+    "key_tolerance": key_tolerance_property(),
+    "keep_keys": BoolProperty(
+        name="Keep My Keys",
+        description="Animate keeps the frames whose keys you set or moved, and optimises the motion "
+        "around them",
+        default=True,
+    ),
     "running": BoolProperty(default=False),
     "stage": StringProperty(default=""),
     "iteration": IntProperty(default=0),

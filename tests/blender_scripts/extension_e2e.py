@@ -27,13 +27,25 @@ def attempt(fn) -> str:
 
 
 def keys_of(obj) -> dict:
+    """Every key of the object's and its curve's F-curves, by owner and channel."""
     from bpy_extras import anim_utils
 
-    anim = obj.data.animation_data
-    if anim is None or anim.action is None:
-        return {}
-    bag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
-    return {f"{f.data_path}[{f.array_index}]": [list(k.co) for k in f.keyframe_points] for f in bag.fcurves}
+    keys = {}
+    for owner, prefix in ((obj, "object."), (obj.data, "")):
+        anim = owner.animation_data
+        if anim is None or anim.action is None:
+            continue
+        bag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
+        for f in bag.fcurves:
+            keys[f"{prefix}{f.data_path}[{f.array_index}]"] = [list(k.co) for k in f.keyframe_points]
+    return keys
+
+
+def shown_at(obj, number: int) -> np.ndarray:
+    """The curve's control points in world space at a scene frame, as Blender evaluates them."""
+    bpy.context.scene.frame_set(number)
+    matrix = obj.matrix_world
+    return np.array([[list(matrix @ v) for v in stroke] for stroke in local_strokes(obj)])
 
 
 def spline_points(obj) -> list:
@@ -42,6 +54,11 @@ def spline_points(obj) -> list:
         a, b = spline.bezier_points
         out.append([list(a.co), list(a.handle_right), list(b.handle_left), list(b.co)])
     return out
+
+
+def local_strokes(obj) -> list:
+    pairs = (spline.bezier_points for spline in obj.data.splines)
+    return [[a.co, a.handle_right, b.handle_left, b.co] for a, b in pairs]
 
 
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
@@ -84,20 +101,53 @@ bpy.ops.doodle4d.animate(
 animated = json.loads(curve["doodle4d_sketch"])
 first_keys = keys_of(curve)
 bpy.ops.doodle4d.bake()
-# Animate + Bake: keys at 10, 12, 14, 16 whose values are the document's frames.
+# Animate + Bake (the panel's rig bake): the object's 9 transform channels keyed, every key at 10,
+# 12, 14 or 16, and what the scene shows there (world space) the document's frames, within the
+# bake's tolerance (√3 × 1e-3 of the sketch's size).
 frames = np.asarray(animated["frames"])  # (K, N, 4, 3)
 keys = keys_of(curve)
 assert frames.shape == (4, 5, 4, 3), f"frames of shape {frames.shape}"
 assert animated["motion_prompt"] == "a horse galloping", animated["motion_prompt"]
-co = keys["splines[2].bezier_points[1].co[1]"]
-assert [t for t, _ in co] == [10, 12, 14, 16], f"keyed at {[t for t, _ in co]}"
-assert np.allclose([v for _, v in co], frames[:, 2, 3, 1], atol=1e-5), f"co keys {co}"
-handle = [v for _, v in keys["splines[0].bezier_points[1].handle_left[0]"]]
-assert np.allclose(handle, frames[:, 0, 2, 0]), f"handle keys {handle}"
-# Re-baking replaced the keys: same F-curves, same number of keys.
-assert keys.keys() == first_keys.keys(), "re-baking changed the F-curves"
-counts = sorted({len(v) for v in keys.values()})
-assert counts == [4] and len(keys) == 5 * 2 * 3 * 3, f"{len(keys)} F-curves with {counts} keys"
+transforms = {f"object.{p}[{i}]" for p in ("location", "rotation_euler", "scale") for i in range(3)}
+assert {k for k in keys if k.startswith("object.")} == transforms, f"the rig's F-curves: {sorted(keys)}"
+times = {t for channel in keys.values() for t, _ in channel}
+assert times <= {10, 12, 14, 16}, f"keyed at {sorted(times)}"
+bound = 3**0.5 * curve["doodle4d_key_tolerance"] * 1.0001 + 1e-6
+for k, number in enumerate([10, 12, 14, 16]):
+    error = np.linalg.norm(shown_at(curve, number) - frames[k], axis=-1).max()
+    assert error <= bound, f"frame {number} shows the document's frame {k} {error} off (bound {bound})"
+# Re-baking replaced the keys with the same ones: same F-curves, same keys.
+assert keys == first_keys, "re-baking changed the keys"
+# Keep My Keys: the animator lifts the sketch at frame 14 (a key on the object's Z location);
+# Animate again keeps that frame as set (it is pinned) and optimises the others around it.
+bpy.context.scene.frame_set(14)
+curve.location[2] += 0.05
+curve.keyframe_insert("location", index=2, frame=14)
+lifted = shown_at(curve, 14)
+bpy.ops.doodle4d.animate(
+    motion_prompt="a horse galloping", iterations=2, video_model=video_model, device="cpu", size=64
+)
+again = json.loads(curve["doodle4d_sketch"])
+assert 2 in again["pinned"] and len(again["frames"]) == 4, f"pinned {again['pinned']}"
+error = np.linalg.norm(np.asarray(again["frames"][2]) - lifted, axis=-1).max()
+assert error <= bound, f"the kept frame moved by {error} (bound {bound})"
+free = [k for k in range(4) if k not in again["pinned"]]
+assert free and not np.allclose(np.asarray(again["frames"])[free], frames[free], atol=1e-7), (
+    "nothing was optimised"
+)
+bpy.ops.doodle4d.animate(
+    motion_prompt="a horse galloping",
+    iterations=2,
+    video_model=video_model,
+    device="cpu",
+    size=64,
+    keep_keys=False,
+)
+assert json.loads(curve["doodle4d_sketch"])["pinned"] == [], "Keep My Keys off still pinned frames"
+animated = json.loads(curve["doodle4d_sketch"])
+frames = np.asarray(animated["frames"])
+bpy.ops.doodle4d.bake()
+keys = keys_of(curve)
 bpy.ops.doodle4d.export_sketch(filepath=str(work / "exported.json"))
 blend = work / "scene.blend"
 bpy.ops.wm.save_as_mainfile(filepath=str(blend))
@@ -112,6 +162,6 @@ bpy.ops.wm.read_homefile(use_empty=True)
 bpy.ops.doodle4d.import_sketch(filepath=str(work / "exported.json"))
 imported = bpy.context.view_layer.objects.active
 assert imported is not None and imported.select_get(), "the imported sketch is not active and selected"
-assert len(keys_of(imported)) == len(keys), f"imported with {len(keys_of(imported))} F-curves"
+assert keys_of(imported).keys() == keys.keys(), f"imported with the F-curves {sorted(keys_of(imported))}"
 assert len(spline_points(imported)) == 5, f"imported {len(spline_points(imported))} strokes"
 print("OK")

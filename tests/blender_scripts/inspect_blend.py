@@ -3,8 +3,10 @@
 Run as ``python inspect_blend.py SCENE.blend SKETCH.json TYPES FRAME_STEP`` with a Python that has
 ``bpy``; TYPES is the comma-separated object types the scene must hold (e.g. ``CURVE,GREASEPENCIL``).
 The scene holds one Curve object, the document stored on it, which opens on frame 1 showing the
-static sketch or the animation's first frame; an animated one is keyed at 1, 1 + step, ... with the
-document's frames. Each check asserts with a message; the script prints ``OK`` once all have passed.
+static sketch or the animation's first frame; an animated one is baked as a rig (the object's 9
+transform channels and the points' deformation) keyed from 1 every step, and shows (world space, as
+Blender evaluates it) the document's frames at 1, 1 + step, ... within the bake's key tolerance.
+Each check asserts with a message; the script prints ``OK`` once all have passed.
 """
 
 import json
@@ -29,16 +31,27 @@ curves = [o for o in bpy.data.objects if o.type == "CURVE"]
 assert len(curves) == 1, f"{len(curves)} Curve objects"
 curve = curves[0]
 
-shown = np.array(
-    [
-        [list(a.co), list(a.handle_right), list(b.handle_left), list(b.co)]
-        for a, b in (spline.bezier_points for spline in curve.data.splines)
-    ]
-)
+
+def shown_at(number: int) -> np.ndarray:
+    """(N, 4, 3): the curve's control points in world space at a scene frame."""
+    bpy.context.scene.frame_set(number)
+    matrix = np.array(curve.matrix_world)
+    local = np.array(
+        [
+            [list(a.co), list(a.handle_right), list(b.handle_left), list(b.co)]
+            for a, b in (spline.bezier_points for spline in curve.data.splines)
+        ]
+    )
+    return local @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+# Within the bake's tolerance of the document (√3 × it: per channel, in three axes); 0 unbaked.
+bound = 3**0.5 * curve.get("doodle4d_key_tolerance", 0.0) * 1.0001 + 1e-5
+shown = shown_at(1)
 expected = control_points if frames is None else frames[0]
 assert shown.shape == expected.shape, f"the curve shows strokes of shape {shown.shape}, not {expected.shape}"
-error = np.abs(shown - expected).max()
-assert error < 1e-5, f"the curve on frame 1 is {error} off the document"
+error = np.linalg.norm(shown - expected, axis=-1).max()
+assert error < bound, f"the curve on frame 1 is {error} off the document"
 handle_types = {p.handle_left_type for s in curve.data.splines for p in s.bezier_points}
 handle_types |= {p.handle_right_type for s in curve.data.splines for p in s.bezier_points}
 assert handle_types == {"FREE"}, f"handle types {sorted(handle_types)}"
@@ -54,26 +67,34 @@ assert abs(curve.data.bevel_depth - radius) < 1e-6, f"bevel depth {curve.data.be
 stored = json.loads(curve["doodle4d_sketch"])
 assert np.array_equal(stored["control_points"], control_points), "the stored document is not sketch.json's"
 
-keys = {}
-anim = curve.data.animation_data
-if anim is not None and anim.action is not None:
+
+def fcurves(owner) -> dict:
+    anim = owner.animation_data
+    if anim is None or anim.action is None:
+        return {}
     channelbag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
-    for fcurve in channelbag.fcurves:
-        keys[f"{fcurve.data_path}[{fcurve.array_index}]"] = np.array(
-            [list(k.co) for k in fcurve.keyframe_points]
-        )
+    return {(f.data_path, f.array_index): f for f in channelbag.fcurves}
+
+
 if frames is None:
-    assert keys == {}, f"a static sketch with {len(keys)} F-curves"
+    keyed = {**fcurves(curve), **fcurves(curve.data)}
+    assert keyed == {}, f"a static sketch with {len(keyed)} F-curves"
 else:
     count = len(frames)
     scene = bpy.context.scene
     span = [scene.frame_start, scene.frame_end]
     assert span == [1, 1 + (count - 1) * step], f"frame range {span} for {count} frames every {step}"
-    assert len(keys) == strokes * 2 * 3 * 3, f"{len(keys)} F-curves"  # 2 points × (co, 2 handles) × xyz
-    co_x = keys["splines[1].bezier_points[1].co[0]"]
-    times = [1 + k * step for k in range(count)]
-    assert co_x[:, 0].tolist() == times, f"keyed at {co_x[:, 0].tolist()}, not {times}"
-    assert np.allclose(co_x[:, 1], frames[:, 1, 3, 0], atol=1e-5), f"co keys {co_x[:, 1]}"
-    handle = keys["splines[0].bezier_points[0].handle_right[2]"]
-    assert np.allclose(handle[:, 1], frames[:, 0, 1, 2], atol=1e-5), f"handle keys {handle[:, 1]}"
+    baked = [curve.get(f"doodle4d_{name}") for name in ("bake_mode", "start_frame", "frame_step")]
+    assert baked == ["RIG", 1, step], f"the bake recorded {baked}, not a rig from 1 every {step}"
+    rigged = set(fcurves(curve))
+    transforms = {(path, axis) for path in ("location", "rotation_euler", "scale") for axis in range(3)}
+    assert rigged == transforms, f"the object's F-curves {sorted(rigged)}"
+    for channel, fcurve in fcurves(curve.data).items():
+        times = [k.co[0] for k in fcurve.keyframe_points]
+        assert set(times) <= {1 + k * step for k in range(count + 1)}, f"{channel} keyed at {times}"
+    for k in range(count):
+        error = np.linalg.norm(shown_at(1 + k * step) - frames[k], axis=-1).max()
+        assert error < bound, (
+            f"frame {1 + k * step} shows the document's frame {k} {error} off (bound {bound})"
+        )
 print("OK")

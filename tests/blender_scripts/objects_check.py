@@ -249,14 +249,29 @@ def check_grease_pencil_frames(obj: bpy.types.Object, first_bake: list[int]) -> 
     check_stored_document(obj)
 
 
+def object_fcurves(obj: bpy.types.Object) -> set[tuple[str, int]]:
+    anim = obj.animation_data
+    if anim is None or anim.action is None:
+        return set()
+    bag = anim_utils.action_get_channelbag_for_slot(anim.action, anim.action_slot)
+    return {(f.data_path, f.array_index) for f in bag.fcurves}
+
+
 def check_sketch_objects(made: dict[str, bpy.types.Object]) -> None:
-    """What build_sketch_objects made, reopened: a Curve and a Grease Pencil with the frames baked."""
+    """What build_sketch_objects made, reopened: a Curve and a Grease Pencil with the frames baked,
+    the Curve's as a rig (its default): this motion turns and rises without changing shape, so the
+    object's 9 transform channels carry it and its points need no keys; what the scene shows at
+    every keyed frame (world space) is the frame, within the bake's tolerance."""
     curve, pencil = made["Both Sketch"], made["Both Sketch (pencil)"]
     assert (curve.type, pencil.type) == ("CURVE", "GREASEPENCIL"), f"{curve.type}, {pencil.type}"
+    transforms = {(path, axis) for path in ("location", "rotation_euler", "scale") for axis in range(3)}
+    assert object_fcurves(curve) == transforms, f"the rig's F-curves: {sorted(object_fcurves(curve))}"
+    assert channel_counts(curve) == (0, 0), f"a rigid motion keyed the points: {channel_counts(curve)}"
+    bound = 3**0.5 * curve["doodle4d_key_tolerance"] * 1.0001
     for k, number in enumerate(BAKED):
         bpy.context.scene.frame_set(number)
-        check_splines_show(curve, FRAMES[k], f"at frame {number}")
-    assert channel_counts(curve) == (KEYED_CHANNELS, KEYED_CHANNELS * K), f"{channel_counts(curve)}"
+        error = np.linalg.norm(np.array(objects.curve_control_points(curve)) - FRAMES[k], axis=-1).max()
+        assert error <= bound, f"{curve.name} at frame {number} is {error} off (bound {bound})"
     assert close(stroke_colours(curve), 0.0, atol=0.0), "depth colours are for the Grease Pencil only"
     drawn = drawings(pencil)
     assert sorted(drawn) == sorted([*BAKED, GP_BUILD_FRAME]), f"pencil frames {sorted(drawn)}"
@@ -356,10 +371,12 @@ def main() -> None:
     objects.build_curve_object("Static Curve", control, document)
     objects.build_grease_pencil_object("Static Pencil", control, document, samples_per_stroke=SAMPLES)
 
+    # The per-point bake with a key on every frame (tolerance 0): every channel keyed at every frame.
     curve = objects.build_curve_object("Sketch Curve", control, document, colours="depth")
-    objects.bake_curve_frames(curve, frames, start_frame=START, frame_step=STEP)
+    exact = {"start_frame": START, "frame_step": STEP, "mode": "POINTS", "key_tolerance": 0.0}
+    objects.bake_curve_frames(curve, frames, **exact)
     curve_first_bake = channel_counts(curve)
-    objects.bake_curve_frames(curve, frames, start_frame=START, frame_step=STEP)
+    objects.bake_curve_frames(curve, frames, **exact)
 
     bpy.context.scene.frame_set(GP_BUILD_FRAME)
     pencil = objects.build_grease_pencil_object(
