@@ -40,15 +40,15 @@ from operators import objects, rig  # noqa: E402  (bpy and numpy only, as the ba
 START, STEP = 1, 3  # 8 fps motion on a 24 fps scene, as the batch bakes it
 
 
-def synthetic(kind: str, frames: int = 24, strokes: int = 16, seed: int = 5) -> dict:
-    """A motion as a document's numbers: static (N, 4, 3), frames (K, N, 4, 3), loop."""
-    rng = np.random.default_rng(seed)
-    static = rng.uniform(-0.3, 0.3, size=(strokes, 4, 3)) + np.array([0.6, -0.4, 1.1])
-    size = rig.sketch_size(static)
+def smooth_motion(
+    static: np.ndarray, frames: int, wobble: float, loop: bool = False, turn_axes=(0.35, 0.2, 1.4)
+):
+    """(K, N, 4, 3) frames of ``static``: a similarity that turns (Euler angles ``turn_axes`` at the
+    peak), grows and travels smoothly about the sketch's centre, plus a smooth per-point wobble of
+    amplitude ``wobble``; frame 0 is the static sketch. ``loop``: every term periodic over K
+    frames. The bench's motions and the rig bake's Blender test (tests/blender_scripts/rig_bake.py)."""
     centre = static.reshape(-1, 3).mean(axis=0)
     local = static - centre
-    wobble = 0.0 if kind == "rigid" else 0.002 * size
-    loop = kind == "loop"
     out = []
     for k in range(frames):
         if loop:
@@ -57,11 +57,29 @@ def synthetic(kind: str, frames: int = 24, strokes: int = 16, seed: int = 5) -> 
         else:
             u = k / (frames - 1)
             ramp, bump = 0.5 - 0.5 * math.cos(math.pi * u), math.sin(math.pi * u)
-        rotation = rig.euler_xyz_matrices(np.array([0.35, 0.2, 1.4]) * ramp)
+        rotation = rig.euler_xyz_matrices(np.array(turn_axes) * ramp)
         scale = 1.0 + 0.15 * bump
         wave = wobble * bump * np.sin(6.0 * local[..., :1] + np.array([0.0, 1.0, 2.0]))
         out.append(centre + np.array([0.4, 0.1, 0.2]) * ramp + scale * (local + wave) @ rotation.T)
-    return {"name": kind, "static": static, "frames": np.stack(out), "loop": loop}
+    return np.stack(out)
+
+
+def random_static(strokes: int, seed: int = 5) -> np.ndarray:
+    """(N, 4, 3) strokes in a 0.6 m box away from the origin."""
+    return np.random.default_rng(seed).uniform(-0.3, 0.3, size=(strokes, 4, 3)) + np.array([0.6, -0.4, 1.1])
+
+
+def synthetic(kind: str, frames: int = 24, strokes: int = 16, seed: int = 5) -> dict:
+    """A motion as a document's numbers: static (N, 4, 3), frames (K, N, 4, 3), loop."""
+    static = random_static(strokes, seed)
+    wobble = 0.0 if kind == "rigid" else 0.002 * rig.sketch_size(static)
+    loop = kind == "loop"
+    return {
+        "name": kind,
+        "static": static,
+        "frames": smooth_motion(static, frames, wobble, loop),
+        "loop": loop,
+    }
 
 
 def from_document(path: Path) -> dict:

@@ -113,13 +113,8 @@ def write_usd(document: SketchDocument, path: str | Path) -> Path:
         stage.SetEndTimeCode(k - 1)
         for index, frame in enumerate(document.frames):
             points.Set(Vt.Vec3fArray.FromNumpy(_flat(frame)), Usd.TimeCode(index))
-        extent = [document.frames.reshape(-1, 3).min(0), document.frames.reshape(-1, 3).max(0)]
-    else:
-        extent = [
-            document.control_points.reshape(-1, 3).min(0),
-            document.control_points.reshape(-1, 3).max(0),
-        ]
-    curves.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.asarray(extent, dtype=np.float32)))
+    every = _flat(document.control_points if document.frames is None else document.frames)
+    curves.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([every.min(0), every.max(0)])))
     with atomic_path(path) as tmp:
         layer = stage.GetRootLayer()
         args = {"format": "usda"} if path.suffix.lower() == ".usda" else {"format": "usdc"}

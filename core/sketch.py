@@ -271,11 +271,14 @@ def _check_points(value: Any, ndim: int, name: str) -> np.ndarray:
         )
     if ndim == 4 and array.shape[1] == 0:
         raise Doodle4DError(f"The sketch's {name!r} holds no strokes.")
-    strokes, most = array.shape[-3], MAX_STROKES
-    if strokes > most or (ndim == 4 and array.shape[0] > MAX_FRAMES):
-        count = f"{strokes:,} strokes" if strokes > most else f"{array.shape[0]:,} frames"
-        limit = f"{most:,} strokes" if strokes > most else f"{MAX_FRAMES:,} frames"
-        raise Doodle4DError(f"The sketch's {name!r} holds {count}; at most {limit} are read.")
+    counts = [(array.shape[-3], MAX_STROKES, "strokes")] + (
+        [(array.shape[0], MAX_FRAMES, "frames")] if ndim == 4 else []
+    )
+    for count, most, what in counts:
+        if count > most:
+            raise Doodle4DError(
+                f"The sketch's {name!r} holds {count:,} {what}; at most {most:,} {what} are read."
+            )
     if not np.isfinite(array).all():
         raise Doodle4DError(f"The sketch's {name!r} contains NaN or infinite values.")
     if np.abs(array).max() > MAX_COORDINATE:

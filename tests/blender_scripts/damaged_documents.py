@@ -12,18 +12,11 @@ import sys
 from pathlib import Path
 
 import bpy
+from operator_calls import attempt
 
 zip_path, work = sys.argv[1:3]
 work = Path(work)
 MODULE = "bl_ext.user_default.doodle4d"
-
-
-def attempt(fn) -> str:
-    try:
-        fn()
-    except RuntimeError as exc:  # how bpy.ops surfaces an operator's ERROR report
-        return str(exc)
-    return ""
 
 
 def one_sentence(error: str, *needles: str) -> None:

@@ -12,18 +12,11 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+from operator_calls import attempt
 
 zip_path, python, sd_model, video_model, work = sys.argv[1:6]
 work = Path(work)
 MODULE = "bl_ext.user_default.doodle4d"
-
-
-def attempt(fn) -> str:
-    try:
-        fn()
-    except RuntimeError as exc:  # how bpy.ops surfaces an operator's ERROR report
-        return str(exc)
-    return ""
 
 
 def keys_of(obj) -> dict:

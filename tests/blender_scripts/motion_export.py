@@ -12,18 +12,11 @@ import sys
 from pathlib import Path
 
 import bpy
+from operator_calls import attempt
 
 zip_path, python, sketch, work = sys.argv[1:5]
 work = Path(work)
 MODULE = "bl_ext.user_default.doodle4d"
-
-
-def attempt(fn) -> str:
-    try:
-        fn()
-    except RuntimeError as exc:
-        return str(exc)
-    return ""
 
 
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)

@@ -29,6 +29,9 @@ rig = importlib.import_module(f"{MODULE}.operators.rig")
 SketchDocument = importlib.import_module(f"{MODULE}.core.sketch").SketchDocument
 
 N, K = 16, 24
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from bench.bake_keys import random_static, smooth_motion  # noqa: E402  (the bench's motions)
+
 TRANSFORMS = {(path, axis) for path in ("location", "rotation_euler", "scale") for axis in range(3)}
 
 
@@ -36,28 +39,10 @@ TRANSFORMS = {(path, axis) for path in ("location", "rotation_euler", "scale") f
 
 
 def make_motion(wobble: float, loop: bool = False, turn_axes=(0.35, 0.2, 1.4), seed: int = 5):
-    """(static (N, 4, 3), frames (K, N, 4, 3)): a similarity that turns, grows and travels smoothly
-    about the sketch's centre, plus a smooth per-point wobble of amplitude ``wobble``; frame 0 is the
-    static sketch. ``loop``: every term periodic over K frames."""
-    rng = np.random.default_rng(seed)
-    static = rng.uniform(-0.3, 0.3, size=(N, 4, 3)) + np.array([0.6, -0.4, 1.1])
-    centre = static.reshape(-1, 3).mean(axis=0)
-    local = static - centre
-    frames = []
-    for k in range(K):
-        if loop:
-            phase = 2 * math.pi * k / K
-            ramp, bump = math.sin(phase), math.sin(phase) ** 2
-        else:
-            u = k / (K - 1)
-            ramp, bump = 0.5 - 0.5 * math.cos(math.pi * u), math.sin(math.pi * u)
-        euler = np.array(turn_axes) * ramp
-        rotation = rig.euler_xyz_matrices(euler)
-        scale = 1.0 + 0.15 * bump
-        move = np.array([0.4, 0.1, 0.2]) * ramp
-        wave = wobble * bump * np.sin(6.0 * local[..., :1] + np.array([0.0, 1.0, 2.0]))
-        frames.append(centre + move + scale * (local + wave) @ rotation.T)
-    return static, np.stack(frames)
+    """(static (N, 4, 3), frames (K, N, 4, 3)): bench/bake_keys.py's smooth similarity motion with a
+    per-point wobble of amplitude ``wobble``."""
+    static = random_static(N, seed)
+    return static, smooth_motion(static, K, wobble, loop, turn_axes)
 
 
 def document_json(static, frames, loop: bool = False) -> str:

@@ -24,19 +24,12 @@ from pathlib import Path
 import bpy
 from mathutils import Matrix, Vector
 from mathutils.bvhtree import BVHTree
+from operator_calls import attempt
 
 zip_path, python, work = sys.argv[1:4]
 work = Path(work)
 MODULE = "bl_ext.user_default.doodle4d"
 MAX_MEAN_DISTANCE = 0.02  # of the world bounding-box diagonal
-
-
-def attempt(fn) -> str:
-    try:
-        fn()
-    except RuntimeError as exc:  # how bpy.ops surfaces a failed poll or an operator's ERROR report
-        return str(exc)
-    return ""
 
 
 def world_surface(obj):
