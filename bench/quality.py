@@ -22,9 +22,10 @@ option names, e.g. ``strokes``) and their values applied over the requests the o
 
 ``--variants FILE`` reads a JSON list of them instead of the defaults (``DEFAULT_VARIANTS`` below:
 the shipped defaults, the old thin strokes, no clip augmentation, a perspective Stage II, 32
-strokes); ``--only a,b`` picks some. Each model is loaded once and shared by every run (a guidance
-per prompt is built on the loaded components); all Stage I runs come first, then the image model
-is released and the video model loaded, so the run needs the larger model's memory, not the sum.
+strokes, the tiny SDS encoder); ``--only a,b`` picks some. Each model is loaded once and shared
+by every run (a guidance per prompt is built on the loaded components; TAESD, a few MB, is loaded
+by each guidance that asks for it); all Stage I runs come first, then the image model is released
+and the video model loaded, so the run needs the larger model's memory, not the sum.
 A variant whose Stage I request equals an earlier one's (it changes Stage II only) reuses that
 static sketch, so the Stage II variants animate the very same sketch. Each static sketch is saved
 as soon as its Stage I ends; ``--resume`` keeps what a folder already holds that was made with the
@@ -98,6 +99,12 @@ DEFAULT_VARIANTS: list[dict[str, Any]] = [
         "name": "strokes-32",
         "doc": "32 strokes instead of 16 (the supplement: 32 converge faster)",
         "set": {"generate.stage1.init.num_strokes": 32},
+    },
+    {
+        "name": "tiny-encoder",
+        "doc": "SDS through TAESD (madebyollin/taesd) instead of the VAE encoder, both stages: "
+        "faster; whether the sketches hold up is what this variant is for",
+        "set": {"generate.image.encoder": "tiny", "animate.video.encoder": "tiny"},
     },
 ]
 

@@ -5,21 +5,25 @@
     python bench/stage_speed.py --stage 1 --dtype bf16 --no-sdpa --sequential-views
     python bench/stage_speed.py --stage 1 --dtype bf16 --sweep   # each option changed alone, then the winners
     python bench/stage_speed.py --stage both --sweep --configs tiny --size 64 --frames 2   # the path only
+    python bench/stage_speed.py --stage both --dtype bf16 --compare-encoders --iterations 1   # VAE vs TAESD
+    python bench/stage_speed.py --device cuda --stage both --sweep \
+        --results bench/results/stage_speed_sweep_cuda.jsonl    # the day a GPU is lent
 
 The networks are the real architectures (``bench/real_configs.py``: SD 2.1-base UNet, the SD VAE,
-the OpenCLIP ViT-H text encoder, ModelScope's UNet3D) with RANDOM weights: no download is needed,
-and compute and memory depend on the shapes only. They are handed to the project's own guidance
-(``StableDiffusionGuidance`` / ``VideoSDSGuidance`` through ``components=``), and the iterations
-are the product's own: ``core.stage1.run_stage1`` (the 4 views, the top view turned off so every
-iteration renders the same 4) and ``core.stage2.run_stage2`` (front and side, the motion
-schedules held where a 1000-step run is at 3/4: global and local motion both on), timed through
-their ``hook`` by ``bench/laps.py``, which says where each piece begins and ends:
+the OpenCLIP ViT-H text encoder, ModelScope's UNet3D, TAESD for ``--encoder tiny``) with RANDOM
+weights: no download is needed, and compute and memory depend on the shapes only. They are handed
+to the project's own guidance (``StableDiffusionGuidance`` / ``VideoSDSGuidance`` through
+``components=``), and the iterations are the product's own: ``core.stage1.run_stage1`` (the 4
+views, the top view turned off so every iteration renders the same 4) and ``core.stage2.run_stage2``
+(front and side, the motion schedules held where a 1000-step run is at 3/4: global and local
+motion both on), timed through their ``hook`` by ``bench/laps.py``, which says where each piece
+begins and ends:
 
     motion          Stage II: the motion field's displacements (MotionField.displacement)
     render          the rasterizer forward (core.raster.render)
-    encode          the VAE encoder forward (encode_images / encode_frames)
+    encode          the encoder forward (encode_images / encode_frames): the VAE's, or TAESD's
     unet            timestep/noise draw + the CFG UNet call(s) (no gradients)
-    vae_backward    the SDS gradient back through the VAE encoder to the images (+ the small
+    vae_backward    the SDS gradient back through the encoder (VAE or TAESD) to the images (+ the small
                     geometric / smoothness loss, which autograd takes first)
     render_backward the images' gradient back through the rasterizer
     motion_backward Stage II: back through the motion field
@@ -27,14 +31,20 @@ their ``hook`` by ``bench/laps.py``, which says where each piece begins and ends
 
 ``--sequential-views``: Stage II's ``VideoSDSettings.batch_views`` off; in Stage I (whose guidance
 always batches the views) the guidance's UNet call is made once per view, the same loss.
+``--encoder tiny``: the views are encoded by TAESD (``SDSettings.encoder``), the VAE let go.
+``--compile``: ``torch.compile`` of the UNet (the encoders are left as they are).
 
 "own code" is motion + render + render_backward + motion_backward + step; the networks are the
 rest. Peak memory: on CUDA ``torch.cuda.max_memory_allocated`` over the iterations; on CPU the
 process's resident set, sampled every 50 ms (and ``ru_maxrss``), above what it was once the models
 were built. ``--max-rss-gb`` aborts the run (with a JSON line saying so) before it exhausts RAM.
 Prints one JSON line per run; ``--sweep`` runs the given combination, then each option of
-``--sweep-options`` changed alone, then the changes that helped together, each in a fresh process,
-and ends with a line naming the fastest combination it found.
+``--sweep-options`` changed alone (the encoder and ``torch.compile`` among them), then the changes
+that helped together, each in a fresh process, and ends with a line naming the fastest combination
+it found. ``--compare-encoders`` runs the given combination with the VAE and with TAESD, each in a
+fresh process, then a line with their ratios (seconds per iteration and peak memory).
+``--results FILE`` appends every line to FILE too (``bench/results/``, which
+``bench/estimate_table.py`` turns into the estimate table the product reads).
 """
 
 from __future__ import annotations
@@ -53,17 +63,25 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
-from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel, UNet3DConditionModel  # noqa: E402
+from diffusers import (  # noqa: E402
+    AutoencoderKL,
+    AutoencoderTiny,
+    DDPMScheduler,
+    UNet2DConditionModel,
+    UNet3DConditionModel,
+)
 from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0  # noqa: E402
 from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer  # noqa: E402
 
 from bench import real_configs as rc  # noqa: E402
 from bench.laps import medians, own_seconds, time_stage1, time_stage2  # noqa: E402
 from core.devices import auto_on_cpu  # noqa: E402
+from core.estimate import hardware  # noqa: E402
 from core.guidance.sd import SDComponents, StableDiffusionGuidance  # noqa: E402
 from core.guidance.video import VideoSDComponents, VideoSDSGuidance  # noqa: E402
 from core.initialization import random_strokes  # noqa: E402
 from core.settings import (  # noqa: E402
+    ENCODERS,
     CameraSettings,
     InitSettings,
     Schedule,
@@ -121,9 +139,7 @@ def maxrss_mb() -> float:
 # ---------------------------------------------------------------- models
 
 
-def build_text_side(
-    folder: Path, device: torch.device, config: dict
-) -> tuple[CLIPTextModel, CLIPTokenizer]:
+def build_text_side(folder: Path, device: torch.device, config: dict) -> tuple[CLIPTextModel, CLIPTokenizer]:
     """The text encoder of ``config`` (random) and a tiny-vocabulary tokenizer padding to 77 tokens."""
     from tests.tiny_models import write_tiny_clip_tokenizer
 
@@ -143,20 +159,29 @@ def build_components(args: argparse.Namespace, folder: Path):
             configs = rc.TINY if args.configs == "tiny" else rc.REAL
             text_encoder, tokenizer = build_text_side(folder, device, configs["text"])
             vae = AutoencoderKL(**configs["vae"]).to(device)
+            tiny = AutoencoderTiny(**configs["taesd"]).to(device) if args.encoder == "tiny" else None
             if args.stage == 1:
                 unet = UNet2DConditionModel(**configs["unet2d"]).to(device)
             else:
                 unet = UNet3DConditionModel(**configs["unet3d"]).to(device)
     finally:
         torch.set_default_dtype(previous)
-    for module in (unet, vae, text_encoder):
-        module.requires_grad_(False).eval()
+    for module in (unet, vae, text_encoder, tiny):
+        if module is not None:
+            module.requires_grad_(False).eval()
     processor = AttnProcessor2_0 if args.sdpa else AttnProcessor
     unet.set_attn_processor(processor())
     vae.set_attn_processor(processor())
     scheduler = DDPMScheduler(**rc.SD_SCHEDULER)
     kind = SDComponents if args.stage == 1 else VideoSDComponents
-    return kind(unet=unet, vae=vae, text_encoder=text_encoder, tokenizer=tokenizer, scheduler=scheduler)
+    return kind(
+        unet=unet,
+        vae=vae,
+        text_encoder=text_encoder,
+        tokenizer=tokenizer,
+        scheduler=scheduler,
+        tiny_encoder=tiny,
+    )
 
 
 def build_guidance(args: argparse.Namespace, folder: Path):
@@ -167,6 +192,7 @@ def build_guidance(args: argparse.Namespace, folder: Path):
         enable_vae_slicing=args.vae_slicing,
         gradient_checkpointing=args.vae_checkpointing,
         channels_last=args.channels_last,  # the guidance converts the 2D convolutions
+        encoder=args.encoder,
     )
     if args.stage == 1:
         settings = SDSettings(model="random SD 2.1-base", resolution=args.size, **common)
@@ -175,6 +201,8 @@ def build_guidance(args: argparse.Namespace, folder: Path):
         settings = VideoSDSettings(model="random ModelScope", batch_views=not args.sequential_views, **common)
         guidance = VideoSDSGuidance(settings, "a horse galloping", components=components)
     components.text_encoder = None  # the guidance released its own reference once prompts were encoded
+    if args.encoder == "tiny":
+        components.vae = None  # as the guidance let its own go: TAESD encodes
     if args.compile:
         guidance.unet = torch.compile(guidance.unet)
     return guidance
@@ -204,30 +232,61 @@ def one_view_at_a_time(guidance: StableDiffusionGuidance) -> None:
     guidance.predict_noise = per_view
 
 
-def time_run(guidance, args: argparse.Namespace, total: int) -> list[dict[str, float]]:
+class CpuLaps:
+    """The process's CPU seconds (all its threads, ``time.process_time``) of each piece, ended
+    where ``bench/laps.py`` ends the wall-clock pieces. On a machine others are busy on, the wall
+    clock stretches with their share of the cores; the CPU time much less, so two runs made under
+    different loads compare better by it."""
+
+    def __init__(self) -> None:
+        self.iterations: list[dict[str, float]] = []
+        self._spans: dict[str, float] = {}
+        self._last = time.process_time()
+
+    def lap(self, name: str) -> None:
+        now = time.process_time()
+        self._spans[name] = self._spans.get(name, 0.0) + now - self._last
+        self._last = now
+
+    def end(self) -> None:
+        spans, self._spans = self._spans, {}
+        spans["total"] = sum(spans.values())
+        self.iterations.append(spans)
+
+
+def time_run(
+    guidance, args: argparse.Namespace, total: int
+) -> tuple[list[dict[str, float]], list[dict[str, float]]]:
     """``total`` iterations of ``run_stage1`` (4 views, the top view off so every iteration renders
-    the same 4) or ``run_stage2`` (2 views, schedules held at 3/4), timed by ``bench/laps.py``."""
+    the same 4) or ``run_stage2`` (2 views, schedules held at 3/4), timed by ``bench/laps.py``:
+    each iteration's wall-clock pieces, and the same pieces' CPU seconds (:class:`CpuLaps`)."""
     device = guidance.device
     camera = CameraSettings(width=args.size, height=args.size)
+    cpu = CpuLaps()
+
+    def lap(name: str) -> None:
+        PROGRESS.append(name)
+        cpu.lap(name)
 
     def report(done: int, spans: dict[str, float]) -> None:
+        cpu.end()
         print(f"iteration {done}/{total}: {spans['total']:.1f} s", file=sys.stderr, flush=True)
 
-    options = dict(device=device, on_lap=PROGRESS.append, on_iteration=report)
+    options = dict(device=device, on_lap=lap, on_iteration=report)
     if args.stage == 1:
         if args.sequential_views:
             one_view_at_a_time(guidance)
         settings = Stage1Settings(
             iterations=total, views=tuple(STAGE1_VIEWS), top_view_probability=0.0, camera=camera
         )
-        return time_stage1(guidance, settings, **options)
+        return time_stage1(guidance, settings, **options), cpu.iterations
     defaults = Stage2Settings()
     settings = Stage2Settings(
         iterations=total, num_frames=args.frames, camera=camera,
         alpha=held(defaults.alpha), local_ramp=held(defaults.local_ramp),
     )  # fmt: skip
     sketch = (random_strokes(InitSettings(), 0) * 2.5).numpy()  # a sketch-sized spread, as stage2_speed
-    return time_stage2(guidance, sketch, settings, **options)
+    return time_stage2(guidance, sketch, settings, **options), cpu.iterations
 
 
 # ---------------------------------------------------------------- one run
@@ -242,6 +301,7 @@ def options_of(args: argparse.Namespace) -> dict:
         "sequential_views": args.sequential_views,
         "vae_slicing": args.vae_slicing,
         "vae_checkpointing": args.vae_checkpointing,
+        "encoder": args.encoder,
     }
 
 
@@ -251,9 +311,11 @@ def run_once(args: argparse.Namespace) -> dict:
         "bench": "stage_speed",
         "stage": args.stage,
         "models": ("SD 2.1-base" if args.stage == 1 else "ModelScope t2v 1.7b")
+        + (" + TAESD" if args.encoder == "tiny" else "")
         + (" (random)" if args.configs == "real" else " miniature (random; timings not meaningful)"),
         "device": str(device),
         "threads": torch.get_num_threads(),
+        "hardware": hardware(str(device)),  # the estimate prefers rows of the same CPU model or GPU
         "size": args.size,
         **({"frames": args.frames} if args.stage == 2 else {"views": len(STAGE1_VIEWS)}),
         "options": options_of(args),
@@ -270,7 +332,8 @@ def run_once(args: argparse.Namespace) -> dict:
     maxrss_before = maxrss_mb()
     warmup = args.warmup if args.warmup >= 0 else (1 if device.type == "cuda" or args.compile else 0)
     total = warmup + args.iterations
-    runs = time_run(guidance, args, total)
+    load_before = os.getloadavg()[0]
+    runs, cpu_runs = time_run(guidance, args, total)
     watch.stop()
     median = medians(runs[warmup:])
     own = own_seconds(median)
@@ -290,6 +353,8 @@ def run_once(args: argparse.Namespace) -> dict:
         "warmup": warmup,
         **{f"{k}_s": round(v, 3) for k, v in median.items()},
         "iteration_s": [round(r["total"], 2) for r in runs],
+        "cpu_s": {k: round(v, 3) for k, v in medians(cpu_runs[warmup:]).items()},
+        "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # 1-minute, before and after
         "own_code_share": round(own / median["total"], 4),
         "network_share": round(1 - own / median["total"], 4),
         **peak,
@@ -303,6 +368,7 @@ def run_once(args: argparse.Namespace) -> dict:
 
 SWEEPABLE = (
     "dtype", "sdpa", "channels_last", "compile", "sequential_views", "vae_checkpointing", "vae_slicing",
+    "encoder",
 )  # fmt: skip
 
 
@@ -313,6 +379,7 @@ def command_of(options: dict, args: argparse.Namespace) -> list[str]:
         "--iterations", str(args.iterations), "--warmup", str(args.warmup), "--size", str(args.size),
         "--frames", str(args.frames), "--device", args.device, "--max-rss-gb", str(args.max_rss_gb),
         "--configs", args.configs, "--sdpa" if options["sdpa"] else "--no-sdpa",
+        "--encoder", options.get("encoder", "vae"),
     ]  # fmt: skip
     for flag in ("channels_last", "vae_checkpointing", "vae_slicing"):
         cmd.append(("--" if options[flag] else "--no-") + flag.replace("_", "-"))
@@ -344,6 +411,10 @@ def variations(base: dict, names: list[str]) -> list[tuple[str, dict]]:
             for dtype in ("fp16", "bf16", "fp32"):
                 if dtype != base["dtype"]:
                     out.append((f"dtype={dtype}", {**base, "dtype": dtype}))
+        elif name == "encoder":
+            for encoder in ENCODERS:
+                if encoder != base["encoder"]:
+                    out.append((f"encoder={encoder}", {**base, "encoder": encoder}))
         else:
             out.append((f"{name}={not base[name]}", {**base, name: not base[name]}))
     return out
@@ -366,7 +437,7 @@ def sweep(args: argparse.Namespace) -> None:
 
     def run(label: str, options: dict) -> dict:
         result = {**run_in_child(options, args), "sweep": label}
-        print(json.dumps(result), flush=True)
+        emit(result, args)
         runs.append((label, result))
         return result
 
@@ -388,27 +459,85 @@ def sweep(args: argparse.Namespace) -> None:
     again = run("base again", base)  # the spread of the two base runs is the noise of one figure
     ok = [(label, r) for label, r in runs if "total_s" in r]
     label, best = min(ok, key=lambda item: item[1]["total_s"]) if ok else (None, {})
-    print(
-        json.dumps(
-            {
-                "bench": "stage_speed_sweep",
-                "stage": args.stage,
-                "device": args.device,
-                "configs": args.configs,
-                "runs": len(runs),
-                "failed": [label for label, r in runs if "total_s" not in r],
-                "best": best.get("options"),
-                "best_run": label,
-                "best_total_s": best.get("total_s"),
-                "best_peak_memory_mb": best.get("peak_memory_mb"),
-                "base_total_s": base_s,
-                "base_again_total_s": again.get("total_s"),
-                "min_gain": args.min_gain,
-                "speedup_over_base": round(base_s / best["total_s"], 2) if base_s and best else None,
-            }
-        ),
-        flush=True,
+    emit(
+        {
+            "bench": "stage_speed_sweep",
+            "stage": args.stage,
+            "device": args.device,
+            "configs": args.configs,
+            "runs": len(runs),
+            "failed": [label for label, r in runs if "total_s" not in r],
+            "best": best.get("options"),
+            "best_run": label,
+            "best_total_s": best.get("total_s"),
+            "best_peak_memory_mb": best.get("peak_memory_mb"),
+            "base_total_s": base_s,
+            "base_again_total_s": again.get("total_s"),
+            "min_gain": args.min_gain,
+            "speedup_over_base": round(base_s / best["total_s"], 2) if base_s and best else None,
+        },
+        args,
     )
+
+
+# ---------------------------------------------------------------- the encoders side by side
+
+# What --compare-encoders reports of each run, and the speed-up issue 18 aims at per stage.
+COMPARED = ("total_s", "encode_s", "unet_s", "vae_backward_s", "peak_rss_mb", "peak_memory_mb", "build_s")
+SPEEDUP_GOAL = {1: 2.0, 2: 1.4}
+
+
+def compare_encoders(args: argparse.Namespace) -> None:
+    """The given combination with the VAE, then with TAESD, each in a fresh process (clean memory
+    numbers); then one line with TAESD's speed-up (VAE s / TAESD s per iteration) and memory ratio."""
+    base = options_of(args)
+    results = {}
+    for encoder in ENCODERS:
+        result = {**run_in_child({**base, "encoder": encoder}, args), "compare": encoder}
+        emit(result, args)
+        results[encoder] = result
+    vae, tiny = results["vae"], results["tiny"]
+    line = {
+        "bench": "stage_speed_encoders",
+        "stage": args.stage,
+        "device": args.device,
+        "configs": args.configs,
+        "size": args.size,
+        **({"frames": args.frames} if args.stage == 2 else {"views": len(STAGE1_VIEWS)}),
+        "options": {k: v for k, v in base.items() if k != "encoder"},
+        **{f"{encoder}_{key}": results[encoder].get(key) for encoder in ENCODERS for key in COMPARED},
+        "failed": [encoder for encoder in ENCODERS if "total_s" not in results[encoder]],
+    }
+    if "total_s" in vae and "total_s" in tiny:
+        speedup = vae["total_s"] / tiny["total_s"]
+        # The UNet's work is the same in both runs: with the VAE run's UNet seconds in the TAESD
+        # run's total, a difference in the machine's load during the two UNet calls drops out.
+        matched = vae["total_s"] / (tiny["total_s"] - tiny["unet_s"] + vae["unet_s"])
+        line.update(
+            speedup=round(speedup, 2),
+            speedup_unet_matched=round(matched, 2),
+            speedup_cpu=round(vae["cpu_s"]["total"] / tiny["cpu_s"]["total"], 2),
+            cpu_total_s={encoder: results[encoder]["cpu_s"]["total"] for encoder in ENCODERS},
+            goal=SPEEDUP_GOAL[args.stage],
+            goal_met=speedup >= SPEEDUP_GOAL[args.stage],
+            encoder_s_vae=round(vae["encode_s"] + vae["vae_backward_s"], 3),
+            encoder_s_tiny=round(tiny["encode_s"] + tiny["vae_backward_s"], 3),
+            load_average={encoder: results[encoder]["load_average"] for encoder in ENCODERS},
+        )
+        if "peak_rss_mb" in vae and "peak_rss_mb" in tiny:
+            line["peak_rss_ratio"] = round(tiny["peak_rss_mb"] / vae["peak_rss_mb"], 3)
+        if "peak_memory_mb" in vae and "peak_memory_mb" in tiny and vae["peak_memory_mb"]:
+            line["peak_memory_ratio"] = round(tiny["peak_memory_mb"] / vae["peak_memory_mb"], 3)
+    emit(line, args)
+
+
+def emit(line: dict, args: argparse.Namespace) -> None:
+    """One JSON line on stdout, and appended to ``--results`` when given."""
+    text = json.dumps(line)
+    print(text, flush=True)
+    if args.results:
+        with open(args.results, "a", encoding="utf-8") as f:
+            f.write(text + "\n")
 
 
 def main() -> None:
@@ -423,6 +552,10 @@ def main() -> None:
                         help="AttnProcessor2_0 (torch SDPA) or the plain AttnProcessor")  # fmt: skip
     parser.add_argument("--compile", action="store_true", help="torch.compile the UNet (first call compiles)")
     parser.add_argument("--sequential-views", action="store_true", help="one view per UNet call")
+    parser.add_argument("--encoder", choices=ENCODERS, default="vae", help="SDS encoder: the VAE or TAESD")
+    parser.add_argument("--compare-encoders", action="store_true",
+                        help="the combination with the VAE, then with TAESD, and their ratios")  # fmt: skip
+    parser.add_argument("--results", default="", help="append every JSON line to this file too")
     parser.add_argument("--frames", type=int, default=24, help="Stage II frames per view")
     parser.add_argument("--size", type=int, default=0, help="render = SDS size (512 Stage I, 256 Stage II)")
     parser.add_argument("--vae-slicing", action=argparse.BooleanOptionalAction, default=None,
@@ -452,8 +585,10 @@ def main() -> None:
         args.size = explicit_size or (512 if stage == 1 else 256)
         if args.sweep:
             sweep(args)
+        elif args.compare_encoders:
+            compare_encoders(args)
         else:
-            print(json.dumps(run_once(args)), flush=True)
+            emit(run_once(args), args)
 
 
 if __name__ == "__main__":

@@ -113,13 +113,14 @@ def test_bad_variant_paths_values_and_names_are_one_sentence_errors():
 
 def test_default_variants_apply_and_those_of_stage_ii_share_the_default_stage_i(tmp_path):
     variants = quality.read_variants(None)
-    assert [v.name for v in variants] == ["default", "thin", "no-augment", "perspective", "strokes-32"]
+    names = ["default", "thin", "no-augment", "perspective", "strokes-32", "tiny-encoder"]
+    assert [v.name for v in variants] == names
     prompts = quality.parse_prompts("a horse | a horse galloping\n")
     jobs = quality.plan(prompts, variants, {"iterations": 5}, tmp_path, motion=True)
     keys = {job.variant.name: job.stage1_key for job in jobs}
     assert keys["no-augment"] == keys["perspective"] == keys["default"]
-    assert len({keys["default"], keys["thin"], keys["strokes-32"]}) == 3
-    assert len({job.run_key for job in jobs}) == 5 and all(j.generate.stage1.iterations == 5 for j in jobs)
+    assert len({keys["default"], keys["thin"], keys["strokes-32"], keys["tiny-encoder"]}) == 4
+    assert len({job.run_key for job in jobs}) == 6 and all(j.generate.stage1.iterations == 5 for j in jobs)
     assert [j.folder for j in jobs][:2] == [tmp_path / "default" / "a-horse", tmp_path / "thin" / "a-horse"]
     picked = quality.select_variants(variants, "perspective,default")
     assert [v.name for v in picked] == ["perspective", "default"]

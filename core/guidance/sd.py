@@ -1,6 +1,8 @@
 """Image score distillation (SDS) on Stable Diffusion, the Stage I prior of 4-Doodle.
 
-Each rendered view I_v is encoded to VAE latents z_v = s_vae * E(2 I_v - 1), noised to
+Each rendered view I_v is encoded to latents z_v = s * E(2 I_v - 1), by the model's VAE encoder
+(its posterior mean, s = its scaling_factor 0.18215) or by TAESD's tiny encoder (``encoder="tiny"``,
+s = its scaling_factor 1.0: TAESD was trained to output the VAE's latents already scaled), noised to
 
     z_t = sqrt(ᾱ_t) z + sqrt(1 - ᾱ_t) ε,        ε ~ N(0, I),  t ~ U[t_min, t_max(step)],
 
@@ -13,8 +15,10 @@ The SDS gradient on the latents (DreamFusion, Poole et al. 2022) is
 
     ∇_z L_SDS = w(t) (ε̂_cfg - ε),               w(t) = 1 - ᾱ_t,
 
-applied through a detached-target MSE so autograd carries it back through the VAE encoder to the
-images and on to the sketch's control points. The UNet is never differentiated.
+applied through a detached-target MSE so autograd carries it back through the encoder to the
+images and on to the sketch's control points: ∂L/∂I_v = J_E(I_v)ᵀ g_v. The UNet is never
+differentiated, and the target g lives in the UNet's latent space whichever encoder is used; only
+the encoder's Jacobian J_E differs between the two.
 """
 
 from __future__ import annotations
@@ -28,9 +32,16 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from diffusers import AutoencoderKL, DDPMScheduler, StableDiffusionPipeline, UNet2DConditionModel
+from diffusers import (
+    AutoencoderKL,
+    AutoencoderTiny,
+    DDPMScheduler,
+    StableDiffusionPipeline,
+    UNet2DConditionModel,
+)
 from diffusers.loaders.single_file_utils import infer_diffusers_model_type
 from safetensors import SafetensorError, safe_open
+from torch.utils.checkpoint import checkpoint
 from transformers import CLIPTextModel, CLIPTokenizer
 
 from ..augment import augment
@@ -38,13 +49,15 @@ from ..cameras import VIEW_NAMES
 from ..devices import auto_on_cpu, resolve_device, resolve_dtype, to_channels_last
 from ..errors import Doodle4DError
 from ..models import first_line, freeze, load_model, locate, use_safetensors
-from ..settings import DEFAULT_IMAGE_MODEL, SDSettings
+from ..settings import DEFAULT_IMAGE_MODEL, DEFAULT_TINY_ENCODER, ENCODERS, SDSettings
 from .base import RNG, GuidanceBase, GuidanceOutput, Views
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_MODEL = DEFAULT_IMAGE_MODEL
 WHAT = "Stable Diffusion"
+TINY_WHAT = "tiny encoder (TAESD)"
+TINY_CLASS = "AutoencoderTiny"
 
 # diffusers' own table still points SD 2.x at the stabilityai repos taken down in Nov 2025.
 SINGLE_FILE_CONFIGS = {
@@ -76,6 +89,43 @@ class SDComponents:
     text_encoder: CLIPTextModel
     tokenizer: CLIPTokenizer
     scheduler: DDPMScheduler
+    tiny_encoder: AutoencoderTiny | None = None  # loaded by the guidance when its encoder is "tiny"
+
+
+def load_tiny_encoder(
+    ref: str, device: torch.device, dtype: torch.dtype, allow_pickle: bool = False
+) -> AutoencoderTiny:
+    """Load a TAESD ``AutoencoderTiny`` (``madebyollin/taesd`` or a folder of it), frozen, on ``device``.
+
+    Its repo is one diffusers model folder (``config.json`` and the weights at the top, no
+    subfolders). The config is read first, so another kind of model is refused before any weights.
+    References, the pickle policy and the error sentences are :mod:`core.models`'.
+    """
+    download = f"`hf download {DEFAULT_TINY_ENCODER} --local-dir <folder>`"
+    source = locate(
+        ref,
+        TINY_WHAT,
+        DEFAULT_TINY_ENCODER,
+        parts=("config.json",),
+        folder_hint=f"point the tiny encoder to a folder made with {download}.",
+    )
+
+    def load(s):
+        found = AutoencoderTiny.load_config(s.ref).get("_class_name")
+        if found != TINY_CLASS:
+            raise Doodle4DError(
+                f"'{s.ref}' is not a tiny encoder (it holds a {found}, not an {TINY_CLASS}): use "
+                f"{DEFAULT_TINY_ENCODER}, or set the encoder to vae."
+            )
+        return AutoencoderTiny.from_pretrained(
+            s.ref, torch_dtype=dtype, use_safetensors=use_safetensors(allow_pickle)
+        )
+
+    encoder = load_model(
+        source, TINY_WHAT, load, allow_pickle=allow_pickle, folder_hint=f"download it again with {download}."
+    )
+    freeze(encoder, device=device)
+    return encoder
 
 
 def load_sd_components(
@@ -246,12 +296,17 @@ def encode_prompt(
 
 
 class FrozenPrior(GuidanceBase):
-    """What image and video SDS share: a frozen UNet, VAE and text encoder, the model's own noise
-    schedule (ᾱ_t), and the VAE's memory knobs."""
+    """What image and video SDS share: a frozen UNet, encoder (the VAE's or TAESD's) and text
+    encoder, the model's own noise schedule (ᾱ_t), and the encoder's memory knobs."""
 
     def adopt(self, components, settings, what: str, kind: str, resolution_hint: str) -> None:
         """Take ``components`` after checking what SDS needs of them; ``what``/``kind``/
-        ``resolution_hint`` word the errors ("SDS", "a Stable Diffusion model", "use 512 ...")."""
+        ``resolution_hint`` word the errors ("SDS", "a Stable Diffusion model", "use 512 ...").
+
+        With ``settings.encoder == "tiny"`` the views are encoded by ``components.tiny_encoder``
+        (loaded from ``settings.tiny_encoder_model`` on the UNet's device and dtype when the
+        components have none) and the VAE is let go; the slicing and checkpointing knobs then
+        apply to the tiny encoder."""
         prediction_type = components.scheduler.config.prediction_type
         if prediction_type not in PREDICTION_TYPES:
             raise Doodle4DError(
@@ -274,12 +329,69 @@ class FrozenPrior(GuidanceBase):
         self.dtype = self.unet.dtype
         self.num_train_timesteps = components.scheduler.config.num_train_timesteps
         self.alphas_cumprod = components.scheduler.alphas_cumprod.to(self.device, torch.float32)  # (T,)
-        if auto_on_cpu(settings.enable_vae_slicing, self.device):
-            self.vae.enable_slicing()
-        if auto_on_cpu(settings.gradient_checkpointing, self.device):
-            self.vae.enable_gradient_checkpointing()
+        self.tiny_encoder: AutoencoderTiny | None = None
+        slicing = auto_on_cpu(settings.enable_vae_slicing, self.device)
+        checkpointing = auto_on_cpu(settings.gradient_checkpointing, self.device)
+        if settings.encoder == "tiny":
+            self.tiny_encoder = self._tiny_encoder(components, settings)
+            self.tiny_slicing, self.tiny_checkpointing = slicing, checkpointing
+            self.vae = None  # SDS never decodes, and TAESD encodes: the VAE's 84 M parameters go
+        else:
+            if slicing:
+                self.vae.enable_slicing()
+            if checkpointing:
+                self.vae.enable_gradient_checkpointing()
         if auto_on_cpu(settings.channels_last, self.device):
-            to_channels_last(self.unet, self.vae)
+            to_channels_last(self.unet, self.vae if self.tiny_encoder is None else self.tiny_encoder)
+
+    def _tiny_encoder(self, components, settings) -> AutoencoderTiny:
+        """The components' tiny encoder, or the one ``settings.tiny_encoder_model`` names, once its
+        latents are shown to be the UNet's: as many channels, the same downscaling as the VAE."""
+        tiny = getattr(components, "tiny_encoder", None)
+        if tiny is None:
+            tiny = load_tiny_encoder(
+                settings.tiny_encoder_model, self.device, self.dtype, settings.allow_pickle
+            )
+        channels, unet_channels = tiny.config.latent_channels, self.unet.config.in_channels
+        scale = 2 ** (len(tiny.config.encoder_block_out_channels) - 1)
+        if channels != unet_channels or scale != self.vae_scale:
+            raise Doodle4DError(
+                f"The tiny encoder '{settings.tiny_encoder_model}' makes {channels}-channel latents "
+                f"1/{scale} of the image size, but the model's UNet takes {unet_channels} channels at "
+                f"1/{self.vae_scale}: use {DEFAULT_TINY_ENCODER} (SD 1.x/2.x and ModelScope) or set "
+                "the encoder to vae."
+            )
+        return tiny
+
+    def encode_pixels(self, x: torch.Tensor) -> torch.Tensor:
+        """z = s · E(2x − 1) for images ``x`` (B, 3, H, W) in [0, 1] at the model's size, with
+        gradients: (B, 4, H/8, W/8) float32.
+
+        The VAE: E is its encoder's posterior mean (not a sample: SDS's own ε already supplies the
+        randomness, and the mean keeps the image → latent map deterministic), s its
+        ``scaling_factor`` (0.18215 for SD and ModelScope). TAESD: E is the tiny encoder, which was
+        distilled to output the VAE's latents *already scaled*, so s is its own ``scaling_factor``,
+        1.0 (diffusers' pipelines multiply by it the same way). Both take [-1, 1]: diffusers'
+        ``EncoderTiny`` shifts it to TAESD's own [0, 1] itself.
+        """
+        x = (2 * x - 1).to(self.dtype)
+        if self.tiny_encoder is None:
+            latents = self.vae.encode(x).latent_dist.mean
+            return latents.float() * self.vae.config.scaling_factor
+        return self._encode_tiny(x).float() * self.tiny_encoder.config.scaling_factor
+
+    def _encode_tiny(self, x: torch.Tensor) -> torch.Tensor:
+        """TAESD latents of ``x`` (B, 3, H, W) in [-1, 1]: one image at a time with slicing, each
+        recomputed in the backward with checkpointing (then only its input is kept)."""
+        # diffusers' own EncoderTiny checkpointing skips its [-1, 1] -> [0, 1] shift (diffusers
+        # 0.43), so it stays off and the whole encode of each slice is checkpointed here instead.
+        chunks = x.split(1) if self.tiny_slicing else (x,)
+        if self.tiny_checkpointing and torch.is_grad_enabled() and x.requires_grad:
+            return torch.cat([checkpoint(self._tiny_latents, chunk, use_reentrant=False) for chunk in chunks])
+        return torch.cat([self._tiny_latents(chunk) for chunk in chunks])
+
+    def _tiny_latents(self, x: torch.Tensor) -> torch.Tensor:
+        return self.tiny_encoder.encode(x).latents
 
     def to_model_size(self, x: torch.Tensor, size: int | None, hint: str) -> torch.Tensor:
         """Images (B, 3, H, W) resized (bilinear) to ``size``², or kept as they are for None (then
@@ -424,15 +536,10 @@ class StableDiffusionGuidance(FrozenPrior):
         return torch.cat([self._view_embeddings[view] for view in views])
 
     def encode_images(self, images: torch.Tensor) -> torch.Tensor:
-        """z = s_vae * mean(E(2 x - 1)) for images in [0, 1], with gradients: (V, 4, h, w) float32.
-
-        The posterior mean, not a sample: SDS's own ε already supplies the randomness, and the
-        mean keeps the image -> latent map deterministic.
-        """
+        """z = s · E(2x − 1) for images (V, 3, H, W) in [0, 1], resized to the model's resolution,
+        with gradients: (V, 4, h, w) float32 (:meth:`FrozenPrior.encode_pixels`: the VAE or TAESD)."""
         x = self.to_model_size(images.to(self.device, torch.float32), self.settings.resolution, "use")
-        x = (2 * x - 1).to(self.dtype)  # (V, 3, size, size)
-        latents = self.vae.encode(x).latent_dist.mean
-        return latents.float() * self.vae.config.scaling_factor
+        return self.encode_pixels(x)  # x: (V, 3, size, size)
 
     @torch.no_grad()
     def predict_noise(self, x_t: torch.Tensor, t: torch.Tensor, views: Sequence[str]) -> torch.Tensor:
@@ -478,11 +585,14 @@ def check_sds_settings(settings, what: str, paper: str, scale: str) -> None:
     error sentences."""
     settings.t_max.validate(f"{what} t_max")
     settings.augment.validate()
+    if settings.encoder not in ENCODERS:
+        raise Doodle4DError(
+            f"The {what} encoder must be one of {', '.join(ENCODERS)}, not {settings.encoder!r}."
+        )
     t_max_low, t_max_high = sorted((settings.t_max.start, settings.t_max.end))
     if not (0.0 <= settings.t_min < t_max_low and t_max_high <= 1.0):
         raise Doodle4DError(
-            f"The {what} timestep range is empty: need 0 <= t_min < t_max_end, t_max_start <= 1 "
-            f"({paper})."
+            f"The {what} timestep range is empty: need 0 <= t_min < t_max_end, t_max_start <= 1 ({paper})."
         )
     if settings.guidance_scale < 0:
         raise Doodle4DError(

@@ -1,9 +1,10 @@
 """Video score distillation (video SDS) on ModelScope text-to-video, the Stage II prior of 4-Doodle.
 
 Stage II renders the animated sketch as two videos, its front and side projections, each K frames
-(paper §3.2–3.3). Every frame I_v^(k) is encoded on its own by the image VAE,
+(paper §3.2–3.3). Every frame I_v^(k) is encoded on its own by the image VAE (or, with
+``encoder="tiny"``, by TAESD, whose latents are the same SD latents already scaled: s = 1),
 
-    z_v^(k) = s_vae * E(2 I_v^(k) - 1),          z_v = [z_v^(1) … z_v^(K)]   (4, K, h, w),
+    z_v^(k) = s * E(2 I_v^(k) - 1),              z_v = [z_v^(1) … z_v^(K)]   (4, K, h, w),
 
 the video latents are noised with one timestep per view,
 
@@ -20,7 +21,8 @@ is optimised as SDS does (DreamFusion): its gradient on the latents is taken to 
     ∇_z L = w(t) (ε̂_cfg - ε),                   w(t) = 1 - ᾱ_t,
 
 the UNet Jacobian dropped, and applied through a detached-target MSE so autograd carries it back
-through the VAE encoder to the frames and on to the motion field. The UNet is never differentiated.
+through the encoder (J_Eᵀ g, the VAE's or TAESD's) to the frames and on to the motion field. The
+UNet is never differentiated.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from diffusers import AutoencoderKL, DDPMScheduler, UNet3DConditionModel
+from diffusers import AutoencoderKL, AutoencoderTiny, DDPMScheduler, UNet3DConditionModel
 from transformers import CLIPTextModel, CLIPTokenizer
 
 from ..augment import augment
@@ -53,6 +55,7 @@ class VideoSDComponents:
     text_encoder: CLIPTextModel
     tokenizer: CLIPTokenizer
     scheduler: DDPMScheduler
+    tiny_encoder: AutoencoderTiny | None = None  # loaded by the guidance when its encoder is "tiny"
 
 
 def check_video_model(ref: str, allow_pickle: bool = False) -> None:
@@ -167,18 +170,16 @@ class VideoSDSGuidance(FrozenPrior):
         self.release_text_encoder()
 
     def encode_frames(self, images: torch.Tensor) -> torch.Tensor:
-        """z = s_vae * mean(E(2 x - 1)) frame by frame, with gradients: (V, 4, K, h, w) float32.
+        """z = s · E(2x − 1) frame by frame, with gradients: (V, 4, K, h, w) float32.
 
-        ``images`` (V, K, 3, H, W) in [0, 1]. The V·K frames are one VAE batch (or one frame at a
-        time with ``enable_vae_slicing``); the result is laid out as the UNet3D wants, (B, C, F, H, W).
-        The posterior mean, not a sample, as in Stage I.
+        ``images`` (V, K, 3, H, W) in [0, 1]. The V·K frames are one encoder batch (or one frame at
+        a time with ``enable_vae_slicing``), by the VAE or TAESD (:meth:`FrozenPrior.encode_pixels`);
+        the result is laid out as the UNet3D wants, (B, C, F, H, W).
         """
         n_views, n_frames = images.shape[:2]
         x = images.to(self.device, torch.float32).flatten(0, 1)  # (V·K, 3, H, W)
         x = self.to_model_size(x, self.settings.resolution, "use a video size that is")
-        x = (2 * x - 1).to(self.dtype)  # (V·K, 3, size, size)
-        latents = self.vae.encode(x).latent_dist.mean.float()  # (V·K, 4, h, w)
-        latents = latents * self.vae.config.scaling_factor
+        latents = self.encode_pixels(x)  # (V·K, 4, h, w)
         return latents.unflatten(0, (n_views, n_frames)).permute(0, 2, 1, 3, 4)  # (V, 4, K, h, w)
 
     @torch.no_grad()
