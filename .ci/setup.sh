@@ -21,7 +21,7 @@ fi
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet "$TORCH"
-.venv/bin/python -m pip install --quiet -e ".[models,dev]"
+.venv/bin/python -m pip install --quiet -e ".[models,dev,cluster]"
 .venv/bin/python -c "import torch, diffusers, transformers, bpy, pytest"
 # Blender 4.5 LTS as a module, without torch (like a stock Blender): the tests run the extension in
 # both 4.5 and 5.0, with .venv's Python as the worker backend.

@@ -61,7 +61,9 @@ ERRORS_LOG = "errors.log"  # OUT/errors.log: the tracebacks of unexpected failur
 EXIT_REFUSED = 2  # nothing ran: a bad argument, prompts file or output folder (argparse's status)
 ENTRY_KEYS = ("prompt", "motion", "seed")
 
+from core import cluster  # noqa: E402  (the batch on Ray: --ray)
 from core.errors import Doodle4DError  # noqa: E402  (after sys.path)
+from core.estimate import RateTracker, format_duration  # noqa: E402  (standard library only)
 from core.files import atomic_path, parse_json, slug, write_atomic  # noqa: E402
 from core.settings import MAX_SEED, OPTION, OPTIONS, Option, default_of, field_of  # noqa: E402
 
@@ -186,6 +188,17 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
     mesh_doc = field_of("generate.mesh").metadata["doc"]
     parser.add_argument("--mesh", default=default_of("generate.mesh"), help=mesh_doc)
+    parser.add_argument(
+        "--init",
+        type=Path,
+        help="start from this sketch's strokes (sketch.json) instead of random ones: Refine them",
+    )
+    parser.add_argument(
+        "--lock",
+        default="",
+        help="with --init: keep these strokes exactly (all, or indices like 0,2,5) and add --add new ones: "
+        "Complete",
+    )
     for option in OPTIONS:
         add_option(parser, option)
     parser.add_argument(
@@ -195,10 +208,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "--resume", action="store_true", help="skip prompts whose folder holds a matching done.json"
     )
     parser.add_argument("--backend-python", default="", help="a Python with torch, when this one has none")
+    cluster.add_arguments(parser)
     args = parser.parse_args(argv)
+    cluster.check_arguments(parser, args)
+    if args.lock and args.init is None:
+        parser.error("--lock names strokes of the --init sketch; give --init sketch.json")
     if args.document is not None:
         if args.mesh or args.no_motion:
             parser.error("--document animates a sketch: it takes neither --mesh nor --no-motion")
+        if args.init is not None:
+            parser.error("--init starts a new sketch and --document animates one: give one of them")
         return args
     if args.prompt is None and args.prompts_file is None and not args.mesh:
         parser.error("give --prompt TEXT, --prompts-file FILE, --mesh FILE or --document FILE")
@@ -248,6 +267,8 @@ def read_entries(args: argparse.Namespace) -> list[PromptEntry]:
         except Doodle4DError as exc:
             raise Refused(str(exc).rstrip(".")) from exc
         return [entry]
+    if args.init is not None:
+        args.start = start_of(args.init, args.lock, args.new_strokes)
     if args.prompts_file is None:
         return [PromptEntry(args.prompt or "", args.motion, args.seed)]
     name = args.prompts_file
@@ -272,6 +293,29 @@ def read_entries(args: argparse.Namespace) -> list[PromptEntry]:
     if not entries:
         raise Refused(f"the prompts file {name} holds no prompts")
     return entries
+
+
+def start_of(path: Path, lock: str, add: int) -> dict:
+    """The strokes ``--init`` starts from and those ``--lock`` keeps, as the worker's generate
+    message carries them (``init_points``, ``locked``; ``add`` new strokes join locked ones);
+    :class:`Refused` with why when the file or the lock is not right."""
+    from core.sketch import SketchDocument, check_start
+
+    try:
+        points = SketchDocument.load(path).control_points
+        if lock.strip().lower() == "all":
+            locked = list(range(len(points)))
+        else:
+            try:
+                locked = [int(part) for part in lock.split(",") if part.strip()]
+            except ValueError:
+                raise Doodle4DError(
+                    f"--lock takes 'all' or stroke indices like 0,2,5, not {short(lock)}."
+                ) from None
+        locked = check_start(len(points), locked, add)
+    except Doodle4DError as exc:
+        raise Refused(str(exc).rstrip(".")) from exc
+    return {"init_points": points.tolist(), "locked": locked}
 
 
 def entry_of(line: str, where: str, args: argparse.Namespace) -> PromptEntry:
@@ -387,11 +431,14 @@ def clear(path: Path) -> None:
 
 # ---------------------------------------------------------------------------------- progress
 class Bars:
-    """One progress bar per stage, fed by progress events: tqdm where it is installed, else (a
-    stock Blender's Python) a line at every tenth of the stage."""
+    """One progress bar per stage, fed by progress events: tqdm where it is installed (its time
+    left is from its own measured rate; ``initial`` keeps a resumed run's jump out of that rate),
+    else (a stock Blender's Python) a line at every tenth of the stage with the time left from the
+    measured rate (core.estimate.RateTracker, as the panel shows it)."""
 
     def __init__(self, name: str) -> None:
         self.name, self.bar, self.stage, self.shown = name, None, None, -1
+        self.rate: RateTracker | None = None
 
     def __call__(self, event: dict) -> None:
         if event["stage"] != self.stage:
@@ -404,16 +451,25 @@ class Bars:
             except ImportError:
                 self.bar = None
             else:
-                self.bar = tqdm(total=event["total"], desc=self.label, unit="it", file=sys.stderr)
+                self.bar = tqdm(
+                    total=event["total"],
+                    initial=event["iteration"],
+                    desc=self.label,
+                    unit="it",
+                    file=sys.stderr,
+                )
+            self.rate = RateTracker(event["total"])
         if self.bar is not None:
             self.bar.update(event["iteration"] - self.bar.n)
             self.bar.set_postfix(loss=f"{event['loss']:.4g}")
             return
+        left = self.rate.update(event["iteration"])
         tenth = 10 * event["iteration"] // event["total"]
         if tenth != self.shown:
             self.shown = tenth
             done, total, loss = event["iteration"], event["total"], event["loss"]
-            print(f"{self.label}: {done}/{total} loss {loss:.4g}", file=sys.stderr, flush=True)
+            eta = "" if left is None else f", about {format_duration(left)} left"
+            print(f"{self.label}: {done}/{total} loss {loss:.4g}{eta}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -465,8 +521,11 @@ class Signals:
 
 
 # ------------------------------------------------------------------------------------- running
-def run_in_process(generate: dict, animate: dict | None, folder: Path, bars: Bars, static=None):
-    """Stage I then II (or, for ``static``, a document given with --document, Stage II alone)."""
+def run_in_process(
+    generate: dict, animate: dict | None, folder: Path, bars: Bars, static=None, start: dict | None = None
+):
+    """Stage I then II (or, for ``static``, a document given with --document, Stage II alone);
+    ``start``: the strokes to start from and those locked (:func:`start_of`)."""
     from core.config import from_dict
     from core.exports import write_outputs
     from core.pipeline import animate as animate_document
@@ -481,19 +540,34 @@ def run_in_process(generate: dict, animate: dict | None, folder: Path, bars: Bar
             from_dict(GenerateRequest, generate),
             None if animate is None else from_dict(AnimateRequest, animate),
             progress=progress,
+            **(start or {}),
         )
     write_outputs(document, folder)
     return document
 
 
-def run_in_worker(generate: dict, animate: dict | None, folder: Path, bars: Bars, python: str, static=None):
+def run_in_worker(
+    generate: dict,
+    animate: dict | None,
+    folder: Path,
+    bars: Bars,
+    python: str,
+    static=None,
+    start: dict | None = None,
+):
     """The same job in a worker process: how a stock Blender (no torch) runs the batch. Whatever
     ends the wait (an error, an interruption) kills the worker and waits for it, so it writes
     nothing more into ``folder``."""
     from core.sketch import SketchDocument
     from operators.worker_client import WorkerJob
 
-    message = {"type": "pipeline", "generate": generate, "animate": animate, "outputs": str(folder)}
+    message = {
+        "type": "pipeline",
+        "generate": generate,
+        "animate": animate,
+        "outputs": str(folder),
+        **(start or {}),
+    }
     if static is not None:
         message = {
             "type": "animate",
@@ -545,9 +619,19 @@ def run_one(
                 f"{partial} appeared while it was being made; is another batch writing to {folder.parent}?"
             ) from None
         if backend is None:
-            document = run_in_process(generate, animate, partial, bars, getattr(args, "static", None))
+            document = run_in_process(
+                generate, animate, partial, bars, getattr(args, "static", None), getattr(args, "start", None)
+            )
         else:
-            document = run_in_worker(generate, animate, partial, bars, backend, getattr(args, "static", None))
+            document = run_in_worker(
+                generate,
+                animate,
+                partial,
+                bars,
+                backend,
+                getattr(args, "static", None),
+                getattr(args, "start", None),
+            )
         bars.close()
         objects = save_blend(document, partial / "scene.blend", folder.name, args.output)
         verify_outputs(partial, objects)
@@ -612,6 +696,7 @@ def entry_record(entry: PromptEntry, args: argparse.Namespace) -> dict:
         "seed": entry.seed,
         "mesh": str(Path(args.mesh).resolve()) if args.mesh else "",
         **({"document": str(Path(args.document).resolve())} if args.document else {}),
+        **({"init": str(Path(args.init).resolve()), "locked": args.start["locked"]} if args.init else {}),
     }
 
 
@@ -857,6 +942,45 @@ def find_backend(args: argparse.Namespace) -> str | None:
     )
 
 
+def ray_backend(args: argparse.Namespace) -> str | None:
+    """For --ray: None when this Python has ray, else the backend Python that drives the cluster."""
+    try:
+        return cluster.driver_python(args)
+    except Doodle4DError as exc:
+        raise Refused(str(exc).rstrip(".")) from exc
+
+
+# -------------------------------------------------------------------------------------- estimate
+def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None:
+    """Each stage's expected time and peak memory per prompt (core.estimate: the benchmarks'
+    table, no torch), and a one-sentence warning when this machine's device has less memory free.
+    The prompts share every setting, so the first one stands for all. Like the progress lines,
+    these are not ``batch.py:`` lines (those report what happened)."""
+    from core.config import from_dict
+    from core.estimate import available_memory, estimate, resolve_device
+    from core.settings import AnimateRequest, GenerateRequest
+
+    generate, animate = requests(entries[0], args)
+    runs = [] if args.document is not None else [from_dict(GenerateRequest, generate)]
+    runs += [] if animate is None else [from_dict(AnimateRequest, animate)]
+    device = resolve_device(args.device)
+    free = available_memory(device)
+    total = 0.0
+    for request in runs:
+        found = estimate(request, device=device, device_memory=free)
+        if found is None:  # a mesh alone: no model
+            continue
+        print(f"Estimate per prompt, {found.summary()}", file=sys.stderr)
+        if found.warning:
+            print(f"Warning: {found.warning}", file=sys.stderr)
+        total += found.total_seconds or 0.0
+    if total and len(entries) > 1:
+        print(
+            f"Estimate: about {format_duration(total * len(entries))} for {len(entries)} prompts",
+            file=sys.stderr,
+        )
+
+
 # -------------------------------------------------------------------------------------- failures
 def failure_message(exc: BaseException, folder: Path, entry: PromptEntry, log: Path) -> str:
     """The one line a failed prompt gets. The project's own errors are their message; any other
@@ -888,7 +1012,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parse_args(argv)  # argparse: usage line, one error line, SystemExit(2)
         try:
             entries = read_entries(args)
-            backend = find_backend(args)
+            backend = find_backend(args) if args.ray is None else ray_backend(args)
             made = prepare_out(args.out)
         except Refused as exc:
             print(f"batch.py: error: {exc}", file=sys.stderr)
@@ -900,6 +1024,9 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 128 + signum
+        print_estimate(args, entries)  # before any weights load
+        if args.ray is not None:  # the prompts as Ray tasks; OUT/ written with this module's helpers
+            return cluster.run_batch(sys.modules[__name__], args, entries, backend, signals, made)
         return run_batch(args, entries, backend, signals, made)
     finally:
         signals.restore()
