@@ -8,11 +8,15 @@ keeps consecutive control points apart, so a stroke never starts degenerate.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
 from .errors import Doodle4DError
 from .settings import MAX_STROKES, InitSettings
+from .sketch import check_start
 
 
 def random_strokes(settings: InitSettings, seed: int) -> torch.Tensor:
@@ -55,6 +59,29 @@ def strokes_from_array(points: np.ndarray | torch.Tensor) -> torch.Tensor:
     if not torch.isfinite(tensor).all():
         raise Doodle4DError("Starting strokes contain NaN or infinite values.")
     return tensor.clone()
+
+
+def starting_strokes(
+    settings: InitSettings,
+    seed: int,
+    given: np.ndarray | torch.Tensor | None = None,
+    locked: Sequence[int] = (),
+    add: int = 0,
+) -> tuple[torch.Tensor, list[int]]:
+    """The strokes a Stage I run starts from, and which of them stay fixed. (N, 4, 3), indices.
+
+    No ``given`` strokes: the random init. Given strokes (an artist's sketch): *Refine* optimises
+    them all; *Complete* locks some (``locked``, indices into ``given``) and, only then, appends
+    ``add`` new random strokes from the init (drawn with ``seed``) for the model to place."""
+    if given is None:
+        if locked:
+            raise Doodle4DError("Strokes can be locked only when the run starts from given strokes.")
+        return random_strokes(settings, seed), []
+    start = strokes_from_array(given)
+    keep = check_start(start.shape[0], locked, add)
+    if keep and add:
+        start = torch.cat([start, random_strokes(dataclasses.replace(settings, num_strokes=add), seed)])
+    return start, keep
 
 
 def _unit_vectors(shape: tuple[int, ...], gen: torch.Generator) -> torch.Tensor:

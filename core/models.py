@@ -4,11 +4,13 @@ policy, for every part of the project that loads a model (image SDS, video SDS, 
 A reference is resolved by :func:`locate` into a :class:`ModelSource` (what it is, and the path or
 id to hand ``from_pretrained``); :func:`load_model` then calls the caller's loader on it and turns
 the libraries' failures (offline, gated, a broken folder) into one :class:`Doodle4DError` sentence
-that says what to do. Hub ids are fetched into the Hugging Face cache (``HF_HUB_OFFLINE`` and
-``HF_HOME`` are honoured). A pickle file (``.ckpt``/``.pt``/``.pth``/``.bin``) can run code when
-loaded: it is refused unless the user allows pickles, and even then callers read it only with
-``torch.load(weights_only=True)``. Standard library only at import; the hub client is imported
-when a load fails.
+that says what to do. Hub ids are fetched into the Hugging Face cache (``HF_HUB_OFFLINE``,
+``HF_HOME`` and ``HF_HUB_CACHE`` are honoured); before a hub id that is not cached yet is fetched,
+the listener set with :func:`on_download` hears of it, so the worker can say "downloading" rather
+than look frozen for the minutes a first download takes. A pickle file
+(``.ckpt``/``.pt``/``.pth``/``.bin``) can run code when loaded: it is refused unless the user
+allows pickles, and even then callers read it only with ``torch.load(weights_only=True)``.
+Standard library only at import; the hub client is imported when a hub id loads or a load fails.
 """
 
 from __future__ import annotations
@@ -28,15 +30,21 @@ SINGLE_FILE_SUFFIXES = (".safetensors", *PICKLE_SUFFIXES)
 
 T = TypeVar("T")
 
+# Told (what, hub id) before a model that is not in the cache is fetched: the worker's one job
+# per process makes one listener per process enough, without threading it through every loader.
+_download_listener: Callable[[str, str], None] | None = None
+
 
 @dataclass(frozen=True)
 class ModelSource:
     """``kind``: ``hub``, ``folder`` or ``file``; ``ref``: what ``from_pretrained`` takes (the
-    id, or the path as a string); ``path``: the local path (None for a hub id)."""
+    id, or the path as a string); ``path``: the local path (None for a hub id); ``parts``: the
+    files a complete copy holds (``locate``'s), which :func:`cached_snapshot` looks for."""
 
     kind: str
     ref: str
     path: Path | None = None
+    parts: tuple[str, ...] = ()
 
 
 def use_safetensors(allow_pickle: bool) -> bool | None:
@@ -96,7 +104,7 @@ def locate(
             )
         return ModelSource("file", str(path), path)
     if REPO_ID.match(ref) and not ref.lower().endswith(SINGLE_FILE_SUFFIXES):
-        return ModelSource("hub", ref)
+        return ModelSource("hub", ref, parts=tuple(parts))
     kind = "model file or folder" if files else f"{what} model folder"
     raise Doodle4DError(
         f"The {kind} '{ref}' does not exist: check the path, or use a hub id such as "
@@ -116,6 +124,13 @@ def load_model(
     """``load(source)`` with the libraries' errors as one sentence each: a gated or unreachable
     hub id, a hub repo without safetensors weights (when pickles are not allowed), a folder that
     does not load. A :class:`Doodle4DError` raised by ``load`` itself passes through."""
+    if (
+        source.kind == "hub"
+        and _download_listener is not None
+        and not hub_offline()
+        and cached_snapshot(source.ref, source.parts) is None
+    ):
+        _download_listener(what, source.ref)
     try:
         return load(source)
     except Doodle4DError:
@@ -146,6 +161,45 @@ def load_model(
             f"diffusers repo?): download it with `hf download {source.ref}` or set the model to a "
             "local folder" + (" / .safetensors file." if what == "Stable Diffusion" else ".")
         ) from err
+
+
+def on_download(listener: Callable[[str, str], None] | None) -> None:
+    """Set (or clear, with None) who is told ``(what, hub id)`` before an uncached model is fetched."""
+    global _download_listener
+    _download_listener = listener
+
+
+def hub_offline() -> bool:
+    """Whether the hub client may not go online (``HF_HUB_OFFLINE``, read when it was imported)."""
+    try:
+        from huggingface_hub import constants
+    except ImportError:
+        return False
+    return bool(constants.HF_HUB_OFFLINE)
+
+
+def cached_snapshot(ref: str, parts: Sequence[str] = (), cache_dir: str | Path | None = None) -> Path | None:
+    """The hub id's snapshot folder in the cache (``cache_dir``, default ``HF_HUB_CACHE``) when it
+    holds weights and every one of ``parts``, each part's folder with its weights; else None.
+    No network: this is how a loader knows, before ``from_pretrained``, that it is about to fetch.
+
+    A folder whose ``config.json`` is there without weights is a download that stopped half way.
+    """
+    try:
+        from huggingface_hub import snapshot_download
+    except ImportError:
+        return None
+    try:
+        folder = Path(snapshot_download(ref, local_files_only=True, cache_dir=cache_dir))
+    except (OSError, ValueError):  # LocalEntryNotFoundError, an incomplete snapshot, a bad id
+        return None
+    if any(not (folder / part).exists() for part in parts):
+        return None
+    model_folders = {folder / Path(part).parent for part in parts if Path(part).name == "config.json"}
+    for sub in model_folders or {folder}:
+        if not any(p.suffix in (".safetensors", ".bin") for p in sub.rglob("*") if p.is_file()):
+            return None
+    return folder
 
 
 def _is_gated(err: BaseException) -> bool:

@@ -8,6 +8,7 @@ it, the stage runs, and the document records every setting used and what ``auto`
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -16,13 +17,15 @@ import torch
 
 from .config import to_dict
 from .devices import release_memory, resolve_device
+from .errors import Doodle4DError
 from .guidance.base import Guidance
 from .guidance.combined import guidance_parts
 from .guidance.registry import build_guidance
+from .initialization import strokes_from_array
 from .loop import CancelToken, Progress, ProgressCallback
 from .mesh import MeshFrame, MeshGuidance
 from .settings import AnimateRequest, GenerateRequest, stage1_settings
-from .sketch import SketchDocument
+from .sketch import SketchDocument, locked_strokes
 from .stage1 import run_stage1
 from .stage2 import run_stage2
 
@@ -34,6 +37,7 @@ def generate(
     cancel: CancelToken | None = None,
     checkpoint: str | Path | None = None,
     init_points: np.ndarray | None = None,
+    locked: Sequence[int] = (),
     guidance: Guidance | None = None,
     mesh: Any = None,
 ) -> tuple[SketchDocument, bool]:
@@ -44,23 +48,40 @@ def generate(
     With a mesh, Stage I runs in the mesh's unit frame (:class:`core.mesh.MeshFrame`): the
     strokes start on its lines, and the document's control points, ``init_points`` and the
     live preview's points are in the mesh's own coordinates (the document records the frame as
-    ``settings["mesh_frame"]``)."""
+    ``settings["mesh_frame"]``).
+
+    ``init_points`` (an artist's strokes, in their own place and size) are refined in a unit
+    frame fitted to them the same way, so a sketch drawn at any scale is seen by the cameras as
+    a generated one is; ``locked`` of them stay exactly as given and ``request.new_strokes`` are
+    added (*Complete*, :func:`core.initialization.starting_strokes`). The document records
+    ``settings["start"]``: how many strokes were given, which were locked, how many added."""
     device = resolve_device(request.device)
     guidance = guidance or build_guidance(request, device, mesh=mesh)
     meshes = [part for part in guidance_parts(guidance) if isinstance(part, MeshGuidance)]
     frame = meshes[0].frame if meshes else None
     settings = stage1_settings(request, has_mesh=bool(meshes))
+    given, keep = None, []
+    if init_points is not None:
+        given = strokes_from_array(init_points).numpy()
+        keep = locked_strokes(locked, len(given))
+        if frame is None:
+            if not np.ptp(given.reshape(-1, 3), axis=0).any():
+                raise Doodle4DError("The given strokes have no extent: all their points coincide.")
+            frame = MeshFrame.fit(given.reshape(-1, 3), STROKE_FRAME_RADIUS)
+        init_points = frame.to_unit(given)
+    elif locked:
+        raise Doodle4DError("Strokes can be locked only when the run starts from given strokes.")
+    elif frame is not None and request.mesh_sketch.init_from_lines:
+        init_points = meshes[0].initial_strokes(settings.init.num_strokes)
     if frame is not None:
-        if init_points is not None:
-            init_points = frame.to_unit(init_points)
-        elif request.mesh_sketch.init_from_lines:
-            init_points = meshes[0].initial_strokes(settings.init.num_strokes)
         progress = _in_frame(progress, frame)
     result = run_stage1(
         guidance,
         settings,
         seed=request.seed,
         init_points=init_points,
+        locked=keep,
+        add_strokes=request.new_strokes if keep else 0,
         device=device,
         progress=progress,
         cancel=cancel,
@@ -71,8 +92,18 @@ def generate(
     if frame is not None:
         result.control_points = frame.from_unit(result.control_points).astype(np.float32)
         recorded["mesh_frame"] = frame.to_dict()
+    if given is not None:
+        # Exactly as the artist drew them, not as the frame's float round trip leaves them.
+        result.control_points[keep] = given[keep]
+        added = len(result.control_points) - len(given)
+        recorded["start"] = {"given": len(given), "locked": keep, "added": added}
     document = result.document(request.prompt, request.seed, recorded)
     return document, result.cancelled
+
+
+# The bounding-sphere radius an artist's strokes are fitted to: a generated sketch's size (its
+# strokes start in a ball of 0.2 and spread to about 0.35 under the default cameras), as a mesh's.
+STROKE_FRAME_RADIUS = 0.35
 
 
 def _in_frame(progress: ProgressCallback | None, frame) -> ProgressCallback | None:
@@ -155,9 +186,11 @@ def pipeline(
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
     mesh: Any = None,
+    init_points: np.ndarray | None = None,
+    locked: Sequence[int] = (),
 ) -> tuple[SketchDocument, bool]:
     """Stage I, then (with ``animate_request``) Stage II. Returns the document and whether it was
-    cancelled. ``mesh`` as for :func:`generate`.
+    cancelled. ``mesh``, ``init_points`` and ``locked`` as for :func:`generate`.
 
     The image model is loaded and the video model checked (reference, folder, UNet class; no
     weights) first, so a wrong model fails in seconds rather than after Stage I; the video model is
@@ -170,7 +203,13 @@ def pipeline(
     if animate_request is not None:
         check_video_model(animate_request.video.model, animate_request.video.allow_pickle)
     document, cancelled = generate(
-        generate_request, guidance=guidance, progress=progress, cancel=cancel, mesh=mesh
+        generate_request,
+        guidance=guidance,
+        progress=progress,
+        cancel=cancel,
+        mesh=mesh,
+        init_points=init_points,
+        locked=locked,
     )
     del guidance
     release_memory(device)

@@ -15,6 +15,8 @@ images, so the loop still does not know which guidance it holds.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 
@@ -52,11 +54,12 @@ def reseed_strokes(
     settings: Stage1Settings,
     total: int,
     generator: torch.Generator,
+    keep: Sequence[int] = (),
 ) -> list[int]:
     """Move the useless strokes (see :class:`ReseedSettings`) to where the ink demand is largest:
     onto the piece of line that wants it most when the guidance draws lines (a mesh's, see
     :meth:`core.mesh.MeshGuidance.reseed_pieces`), else to the best point of the init's ball.
-    Returns their indices."""
+    Strokes in ``keep`` (locked by the artist) are never moved. Returns the moved indices."""
     reseed, raster = settings.reseed, settings.raster
     n, views = points.shape[0], cameras.names
     height, width = cameras.settings.height, cameras.settings.width
@@ -79,6 +82,8 @@ def reseed_strokes(
     for i in (int(k) for k in gains.argsort()):
         if gains[i] >= bar:
             break
+        if i in keep:
+            continue
         # Once one twin is out, the other is no longer useless: ask again without the ones taken.
         if useless and loss(removed + ink[:, i]) - loss(removed) >= bar:
             continue

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from .config import shown
 from .errors import Doodle4DError
 from .files import MAX_JSON_BYTES, parse_json, write_atomic
 from .settings import MAX_SEED
+from .settings import MAX_STROKES as MAX_STROKES_PER_RUN
 
 FORMAT = "doodle4d.sketch"
 VERSION = 1
@@ -287,3 +289,37 @@ def _check_points(value: Any, ndim: int, name: str) -> np.ndarray:
             f"{MAX_COORDINATE:g} (metres, or the mesh's units) are read."
         )
     return array
+
+
+def locked_strokes(locked: Sequence[int], count: int) -> list[int]:
+    """``locked`` checked against ``count`` given strokes: distinct stroke indices, sorted."""
+    keep: list[int] = []
+    for index in locked:
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise Doodle4DError(f"A locked stroke is named by its index (0, 1, …), not {index!r}.")
+        if not 0 <= index < count:
+            raise Doodle4DError(
+                f"Stroke {index} cannot be locked: the sketch has {count} strokes (0 to {count - 1})."
+            )
+        keep.append(int(index))
+    if len(set(keep)) != len(keep):
+        raise Doodle4DError("A stroke is named twice among the locked strokes.")
+    return sorted(keep)
+
+
+def check_start(count: int, locked: Sequence[int], add: int) -> list[int]:
+    """The locked strokes of a run from ``count`` given strokes that adds ``add`` new ones when
+    any is locked (*Complete*), checked as the batch and the panel check them before a run."""
+    keep = locked_strokes(locked, count)
+    added = add if keep else 0
+    if count + added > MAX_STROKES_PER_RUN:
+        raise Doodle4DError(
+            f"{count} given and {added} new strokes are more than the {MAX_STROKES_PER_RUN} a run may "
+            "optimise."
+        )
+    if len(keep) == count + added:
+        raise Doodle4DError(
+            "Every stroke is locked and none is added, so there is nothing to optimise: unlock some "
+            "strokes or add new ones."
+        )
+    return keep

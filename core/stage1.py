@@ -8,6 +8,7 @@ SDS, an image target or a mesh's edges.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ import torch
 
 from .cameras import canonical_cameras
 from .guidance.base import Guidance
-from .initialization import random_strokes, strokes_from_array
+from .initialization import starting_strokes
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
 from .raster import render
 from .reseed import reseed_strokes
@@ -64,6 +65,8 @@ def run_stage1(
     *,
     seed: int = 0,
     init_points: np.ndarray | torch.Tensor | None = None,
+    locked: Sequence[int] = (),
+    add_strokes: int = 0,
     device: torch.device | str = "cpu",
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
@@ -72,7 +75,10 @@ def run_stage1(
 ) -> Stage1Result:
     """Optimise N strokes under ``guidance``.
 
-    ``init_points`` (N, 4, 3) refines given strokes instead of the random init. With
+    ``init_points`` (N, 4, 3) refines given strokes instead of the random init; ``locked``
+    (indices into them) stay exactly as given — no gradient reaches them, re-seeding never moves
+    them — and then ``add_strokes`` new random strokes are appended after the given ones
+    (:func:`core.initialization.starting_strokes`). With
     ``checkpoint``, state is saved every ``checkpoint_every`` iterations and on cancel, and a run
     that finds a checkpoint there resumes from it (:func:`core.loop.optimise`). All randomness
     (the top-view coin, the guidance's timesteps and noise) comes from one generator seeded with
@@ -81,11 +87,14 @@ def run_stage1(
     settings = settings or Stage1Settings()
     settings.validate()
     device = torch.device(device)
-    if init_points is not None:
-        start = strokes_from_array(init_points)
-    else:
-        start = random_strokes(settings.init, seed)
+    start, keep = starting_strokes(settings.init, seed, init_points, locked, add_strokes)
     points = start.to(device).requires_grad_()  # (N, 4, 3)
+    if keep:
+        # Zero gradient for the locked strokes: Adam's moments stay zero, so its step for them is
+        # exactly zero and they come out bit-identical.
+        free = torch.ones(points.shape[0], 1, 1, device=device)
+        free[keep] = 0
+        points.register_hook(lambda grad: grad * free)
     optimizer = torch.optim.Adam([points], lr=settings.lr)
     generator = torch.Generator().manual_seed(int(seed))
     views = list(settings.views)
@@ -112,7 +121,9 @@ def run_stage1(
 
     def after_step(iteration: int) -> None:
         if settings.reseed.due(iteration, total):
-            reseed_strokes(points, optimizer, guidance, used["cameras"], settings, total, generator)
+            reseed_strokes(
+                points, optimizer, guidance, used["cameras"], settings, total, generator, keep=keep
+            )
 
     def load(state: dict) -> None:
         with torch.no_grad():
@@ -125,7 +136,7 @@ def run_stage1(
         optimizer=optimizer,
         generator=generator,
         seed=seed,
-        fingerprint=tuple(points.shape),
+        fingerprint=(*points.shape, *keep),
         state=lambda: {"points": points.detach().cpu()},
         load=load,
         after_step=after_step,

@@ -8,14 +8,17 @@ A stock Blender has no torch, and a long optimisation must never freeze its UI o
 stdin, one JSON object per line — first the request, then optionally a cancel:
     {"type": "probe"}
     {"type": "generate", "request": GenerateRequest, "checkpoint": path|null, "init_points": [[[x,y,z]]]|null,
-     "mesh": {"name": str, "vertices": [[x,y,z]], "faces": [[i,j,k]]}|null}
+     "locked": [i, ...]|null, "mesh": {"name": str, "vertices": [[x,y,z]], "faces": [[i,j,k]]}|null}
     {"type": "animate", "document": SketchDocument, "request": AnimateRequest, "checkpoint": path|null,
      "outputs": folder|null}
     {"type": "pipeline", "generate": GenerateRequest, "animate": AnimateRequest|null, "outputs": folder|null,
-     "mesh": ...|null}
+     "mesh": ...|null, "init_points": ...|null, "locked": ...|null}
     {"type": "export", "document": SketchDocument, "path": file}  (.glb, .usd, .usda, .usdc)
+    {"type": "download", "models": [hub id | folder | file, ...]}
     {"type": "cancel"}
 
+``init_points``: the artist's strokes to start from (*Refine*); ``locked``: indices of those that
+stay exactly as given while ``request.new_strokes`` are added (*Complete*).
 ``mesh``: geometry to sketch instead of the request's mesh file (Sketch Selected Mesh sends the
 active object's evaluated triangles in world space, Blender's axes); the sketch comes back in
 those coordinates.
@@ -28,7 +31,14 @@ stdout, one JSON object per line:
     {"type": "result", "document": SketchDocument, "cancelled": bool}
     {"type": "error", "message": "one sentence for the user"}
     and, for a probe, {"type": "probe", "torch": ..., "cuda": bool, "devices": [...], "diffusers": ...};
-    for an export, {"type": "exported", "path": file} (or an error), without loading torch.
+    for an export, {"type": "exported", "path": file} (or an error), without loading torch;
+    for a download (no torch either), progress events of stage "download" — "iteration"/"total"
+    count the models, with "model": ref, and "bytes"/"bytes_total" (and "files"/"files_total")
+    where the hub client reports them — then {"type": "downloaded", "models": [{"model": ref,
+    "status": "local" | "cached" | "downloaded", "path": folder or file}]} (or an error).
+    A generate, animate or pipeline job whose hub model is not in the cache emits
+    {"type": "progress", "stage": "download", "iteration": 0, "total": 0, "loss": 0.0, "model": ref,
+     "what": "Stable Diffusion" | ...} before that model is fetched (``core.models.on_download``).
 
 Library output that would land on stdout is sent to stderr, so stdout carries only the protocol.
 """
@@ -43,10 +53,12 @@ import traceback
 from typing import IO, Any
 
 from .config import from_dict, shown
+from .download import download_models, progress_event
 from .errors import Doodle4DError
 from .files import parse_json
 from .hub import quiet_model_libraries
 from .loop import CancelToken, Progress
+from .models import on_download
 
 
 def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
@@ -73,6 +85,12 @@ def probe() -> dict[str, Any]:
         "cuda": torch.cuda.is_available(),
         "devices": available_devices(),
     }
+    try:
+        from huggingface_hub import constants
+
+        info["models"] = constants.HF_HUB_CACHE  # where hub ids are cached: the models folder
+    except ImportError:
+        info["models"] = None
     try:
         import diffusers
 
@@ -148,6 +166,7 @@ def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
             cancel=cancel,
             checkpoint=checkpoint,
             init_points=_field(message, "init_points", (list,)),
+            locked=_field(message, "locked", (list,)) or (),
             mesh=mesh_from_message(message),
         )
     elif kind == "pipeline":
@@ -160,6 +179,8 @@ def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
             progress=progress,
             cancel=cancel,
             mesh=mesh_from_message(message),
+            init_points=_field(message, "init_points", (list,)),
+            locked=_field(message, "locked", (list,)) or (),
         )
         if outputs and not cancelled:
             write_outputs(document, outputs)
@@ -207,11 +228,15 @@ def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
         if message.get("type") == "export":
             emit(export(message))
             return 0
+        if message.get("type") == "download":
+            emit(download_models(_field(message, "models", (list,)) or [], emit))
+            return 0
         import torch
 
         emit({"type": "ready", "torch": torch.__version__})
         cancel = CancelToken()
         threading.Thread(target=_watch_for_cancel, args=(stdin, cancel), daemon=True).start()
+        on_download(lambda what, ref: emit(progress_event(ref, 0, 0, what=what)))
         run(message, emit, cancel)
         return 0
     except Doodle4DError as exc:

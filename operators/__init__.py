@@ -21,10 +21,12 @@ def register() -> None:
     bpy.types.TOPBAR_MT_file_export.append(files.menu_export)
     bpy.types.TOPBAR_MT_file_export.append(motion_export.menu_export)
     bpy.types.TOPBAR_MT_file_import.append(files.menu_import)
+    jobs.register_handlers()
 
 
 def unregister() -> None:
     files, jobs, motion_export = _modules()
+    jobs.unregister_handlers()
     bpy.types.TOPBAR_MT_file_import.remove(files.menu_import)
     bpy.types.TOPBAR_MT_file_export.remove(motion_export.menu_export)
     bpy.types.TOPBAR_MT_file_export.remove(files.menu_export)

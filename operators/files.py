@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
+
 import bpy
-from bpy.props import StringProperty
+from bpy.props import CollectionProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..core.config import stroke_radius
@@ -94,15 +96,30 @@ class DOODLE4D_OT_import_sketch(bpy.types.Operator, ImportHelper):
     bl_options = {"REGISTER", "UNDO"}
     filename_ext = ".json"
     filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+    # Several files at once: from the file browser's multi-select, or dropped on the viewport.
+    directory: StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+    files: CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
+
+    def invoke(self, context, event):
+        if self.properties.is_property_set("filepath") or len(self.files):
+            return self.execute(context)  # dropped on the viewport (DOODLE4D_FH_sketch): no browser
+        return ImportHelper.invoke(self, context, event)
 
     def execute(self, context):
+        paths = [os.path.join(self.directory, f.name) for f in self.files if f.name] if self.directory else []
+        imported = 0
+        for path in paths or [self.filepath]:
+            imported += self.import_one(context, path)
+        return {"FINISHED"} if imported else {"CANCELLED"}
+
+    def import_one(self, context, path: str) -> bool:
         try:
-            document = SketchDocument.load(self.filepath)
+            document = SketchDocument.load(path)
         except Doodle4DError as exc:
             self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return False
         settings = context.scene.doodle4d
-        name = document.prompt or bpy.path.display_name_from_filepath(self.filepath)
+        name = document.prompt or bpy.path.display_name_from_filepath(path)
         refusal = documents.too_many_to_key("CURVE", name, document)
         made = objects.build_sketch_objects(
             name,
@@ -118,7 +135,20 @@ class DOODLE4D_OT_import_sketch(bpy.types.Operator, ImportHelper):
         )
         if refusal and document.frames is not None:
             self.report({"WARNING"}, f"Imported {made[0].name} without its motion: {refusal}")
-        return {"FINISHED"}
+        return True
+
+
+class DOODLE4D_FH_sketch(bpy.types.FileHandler):
+    """A 4-Doodle sketch (.json) dropped on the 3D viewport is imported (Blender 4.1+)."""
+
+    bl_idname = "DOODLE4D_FH_sketch"
+    bl_label = "4-Doodle Sketch"
+    bl_import_operator = DOODLE4D_OT_import_sketch.bl_idname
+    bl_file_extensions = ".json"
+
+    @classmethod
+    def poll_drop(cls, context):
+        return context.area is not None and context.area.type == "VIEW_3D"
 
 
 def menu_export(self, context):
@@ -129,4 +159,4 @@ def menu_import(self, context):
     self.layout.operator(DOODLE4D_OT_import_sketch.bl_idname, text="4-Doodle Sketch (.json)")
 
 
-classes = (DOODLE4D_OT_bake, DOODLE4D_OT_export_sketch, DOODLE4D_OT_import_sketch)
+classes = (DOODLE4D_OT_bake, DOODLE4D_OT_export_sketch, DOODLE4D_OT_import_sketch, DOODLE4D_FH_sketch)

@@ -1,41 +1,132 @@
-"""Generate, Sketch Selected Mesh, Animate, Cancel: modal operators that drive the worker process.
+"""Generate (Refine, Complete), Sketch Selected Mesh, Animate, Cancel: modal operators that drive
+the worker process.
 
 The worker (``core/worker.py``) runs the optimisation; these operators only start it, drain its
 messages from a timer on Blender's main thread (the only thread that touches bpy), update the
 live preview and turn the final document into objects. In background mode (``blender -b``) modal
 operators do not run, so the same job runs blocking.
+
+One job runs at a time. Its state is the WindowManager's (``doodle4d_run``: never saved), and it
+belongs to this Blender: loading a file, quitting or disabling the extension stops its worker
+(:func:`stop_active`), so nothing runs on unseen and the next Generate can start.
 """
 
 from __future__ import annotations
 
+import atexit
 import time
 from pathlib import Path
 
 import bpy
 import numpy as np
+from bpy.app.handlers import persistent
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..core.config import stroke_radius, to_dict
 from ..core.errors import Doodle4DError
+from ..core.estimate import RateTracker
 from ..core.settings import OPTION, OPTIONS, build_requests
-from ..core.sketch import SketchDocument
-from ..ui.properties import option_property
+from ..core.sketch import SketchDocument, check_start
+from ..ui.properties import OUTPUTS, option_property
 from . import documents, objects
-from .worker_client import WorkerJob
+from .worker_client import WorkerJob, download_status_text
 
 PREVIEW_EVERY = 5
 CANCEL_GRACE_S = 1.0  # after Esc, how long the worker may take to answer before it is killed
+STOP_WAIT_S = 2.0  # how long a stopped worker may take to exit before it is left to the OS
 _ACTIVE: dict[str, object] = {"operator": None}
+BUSY = "4-Doodle is already running a job: wait for it or cancel it first"
 
 
 def _settings(context):
     return context.scene.doodle4d
 
 
+def run_state(context=None):
+    """The running job's state, on the WindowManager (never saved with the file)."""
+    return (context or bpy.context).window_manager.doodle4d_run
+
+
+def job_running() -> bool:
+    return _ACTIVE["operator"] is not None
+
+
+def _idle(cls) -> bool:
+    """An operator's poll while one job is enforced: False, with the reason, while one runs."""
+    if job_running():
+        cls.poll_message_set(BUSY)
+        return False
+    return True
+
+
+def stop_active(reason: str) -> bool:
+    """Stop the running job, if any, without touching the scene (it may be going away): its worker
+    is killed and waited for (at most ``STOP_WAIT_S``), the run state reset to ``reason``. True when
+    a job was stopped."""
+    operator = _ACTIVE["operator"]
+    if operator is None:
+        return False
+    operator._abandoned = True
+    _ACTIVE["operator"] = None
+    job = operator._job
+    if job is not None:
+        job.kill()
+        try:
+            job.process.wait(timeout=STOP_WAIT_S)
+        except Exception:  # noqa: BLE001  (a worker that will not die must not block Blender)
+            pass
+    try:
+        state = run_state()
+        state.running, state.seconds_left, state.message = False, -1.0, reason
+    except (AttributeError, ReferenceError):  # quitting: the window manager is already gone
+        pass
+    return True
+
+
+_LOAD_STOPPED = "The running 4-Doodle job was stopped because another file was loaded."
+_loaded: dict[str, str] = {}  # what load_pre did, for load_post to show (the file's WM may be new)
+
+
+@persistent
+def _stop_on_load(*_args) -> None:
+    if stop_active(_LOAD_STOPPED):
+        _loaded["message"] = _LOAD_STOPPED
+
+
+@persistent
+def _reset_after_load(*_args) -> None:
+    if not job_running():
+        state = run_state()
+        state.running, state.stage, state.iteration, state.total = False, "", 0, 0
+        state.message = _loaded.pop("message", "")
+
+
+def _stop_on_exit() -> None:
+    stop_active("Blender is quitting.")
+
+
+def register_handlers() -> None:
+    bpy.app.handlers.load_pre.append(_stop_on_load)
+    bpy.app.handlers.load_post.append(_reset_after_load)
+    atexit.register(_stop_on_exit)
+
+
+def unregister_handlers() -> None:
+    stop_active("4-Doodle was disabled.")
+    for handlers, handler in (
+        (bpy.app.handlers.load_pre, _stop_on_load),
+        (bpy.app.handlers.load_post, _reset_after_load),
+    ):
+        if handler in handlers:
+            handlers.remove(handler)
+    atexit.unregister(_stop_on_exit)
+
+
 class _WorkerOperator:
     """What the worker's operators share: start a job, pump its messages, finish or clean up."""
 
     _job: WorkerJob | None = None
+    _abandoned = False  # stopped from outside (a file load): the scene it worked on is gone
 
     def request(self, context) -> dict:
         raise NotImplementedError
@@ -52,18 +143,21 @@ class _WorkerOperator:
     def start(self, context) -> bool:
         from ..preferences import backend_python, package_root
 
-        if _ACTIVE["operator"] is not None:
-            self.report({"ERROR"}, "4-Doodle is already running a job; cancel it first.")
+        if job_running():
+            self.report({"ERROR"}, BUSY + ".")
             return False
         try:
             message = self.request(context)
             self._job = WorkerJob(backend_python(), package_root(), message)
         except (Doodle4DError, RuntimeError) as exc:
             self.report({"ERROR"}, str(exc))
-            _settings(context).message = str(exc)
+            run_state(context).message = str(exc)
             return False
-        state = _settings(context)
+        state = run_state(context)
         state.running, state.iteration, state.loss, state.message = True, 0, 0.0, "starting the worker"
+        state.stage, state.total, state.seconds_left = "", 0, -1.0
+        self._tracker = None  # the time left of the stage running now (core.estimate.RateTracker)
+        self._abandoned = False
         self._cancel_at = None
         self._done = False
         _ACTIVE["operator"] = self
@@ -77,6 +171,8 @@ class _WorkerOperator:
     def pump(self, context) -> bool:
         """Handle the worker's messages; True once the job is over. Whatever goes wrong here,
         the job ends cleanly: the worker is stopped and the operator reports it."""
+        if self._abandoned:
+            return True
         try:
             return self._pump(context)
         except Exception as exc:  # a bug must not leave a worker running and the panel locked
@@ -86,7 +182,7 @@ class _WorkerOperator:
             return True
 
     def _pump(self, context) -> bool:
-        state = _settings(context)
+        state = run_state(context)
         if self._cancel_at is not None and time.monotonic() - self._cancel_at > CANCEL_GRACE_S:
             self._job.kill()  # it did not stop in time: keep what the preview shows
             self._end(context, "Cancelled; the sketch keeps its last preview.", {"WARNING"})
@@ -102,6 +198,12 @@ class _WorkerOperator:
                     message["total"],
                 )
                 state.loss = float(message["loss"])
+                if message["stage"] == "download":  # a model not in the cache: fetched before it runs
+                    state.message = download_status_text(message)
+                if self._tracker is None or self._tracker_stage != state.stage:
+                    self._tracker, self._tracker_stage = RateTracker(state.total), state.stage
+                left = self._tracker.update(state.iteration)
+                state.seconds_left = -1.0 if left is None else left
                 if message.get("control_points") is not None:
                     self.preview(context, message["control_points"])
             elif kind == "result":
@@ -121,8 +223,8 @@ class _WorkerOperator:
         return False
 
     def _end(self, context, text: str, level: set[str]) -> None:
-        state = _settings(context)
-        state.running, state.message = False, text
+        state = run_state(context)
+        state.running, state.seconds_left, state.message = False, -1.0, text
         self.report(level, text)
         _ACTIVE["operator"] = None
         self._done = True
@@ -132,7 +234,7 @@ class _WorkerOperator:
             return {"CANCELLED"}
         while not self.pump(context):  # background mode: block, but never on a dead worker
             time.sleep(0.05)
-        return {"FINISHED"}
+        return {"CANCELLED"} if self._abandoned else {"FINISHED"}
 
     def invoke(self, context, event):
         if bpy.app.background:
@@ -143,7 +245,15 @@ class _WorkerOperator:
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
+    def cancel(self, context):
+        """Blender ends the modal operator itself (a file load, the window closed): stop the job."""
+        if _ACTIVE["operator"] is self:
+            stop_active("The running 4-Doodle job was stopped.")
+
     def modal(self, context, event):
+        if self._abandoned:
+            context.window_manager.event_timer_remove(self._timer)
+            return {"CANCELLED"}
         if event.type == "ESC":
             self.request_cancel()
         if event.type == "TIMER":
@@ -191,9 +301,35 @@ ANIMATE_KEYWORDS = {
 }
 
 
+def selected_sketches(context) -> list:
+    """The selected Curve and Grease Pencil objects, the active one first: the strokes Refine and
+    Complete start from."""
+    selected = [o for o in context.selected_objects if o.type in objects.SKETCH_TYPES]
+    active = context.active_object
+    if active in selected:
+        selected.remove(active)
+        selected.insert(0, active)
+    return selected
+
+
+def starting_strokes(context, start: str, new_strokes: int) -> tuple[list, dict]:
+    """The selected objects and the worker message's ``init_points`` / ``locked`` for Refine (all
+    their strokes optimised) and Complete (all kept exactly, ``new_strokes`` added); hand-drawn
+    strokes are fitted to cubics as Animate fits them, in world space."""
+    sources = selected_sketches(context)
+    if not sources:
+        verb = "refine" if start == "REFINE" else "complete"
+        raise Doodle4DError(f"Select the Curve or Grease Pencil strokes to {verb}.")
+    points = np.concatenate([documents.document_of(obj).control_points for obj in sources])
+    locked = list(range(len(points))) if start == "COMPLETE" else []
+    check_start(len(points), locked, new_strokes)
+    return sources, {"init_points": points.tolist(), "locked": locked}
+
+
 def _stage1_request(op, context) -> dict:
-    """Generate's worker message: the prompt (the operator's, else the panel's) and the panel's
-    mesh file, if one is chosen (then the prompt may be empty)."""
+    """Generate's worker message: the prompt (the operator's, else the panel's), the panel's
+    mesh file, if one is chosen (then the prompt may be empty), and for Refine and Complete the
+    selected strokes."""
     prompt = op.prompt if op.properties.is_property_set("prompt") else _settings(context).prompt
     mesh_file = _settings(context).mesh_file
     mesh = bpy.path.abspath(mesh_file) if mesh_file else ""
@@ -201,9 +337,14 @@ def _stage1_request(op, context) -> dict:
         raise Doodle4DError(
             "The prompt is empty: describe what to draw, for example 'a horse', or choose a mesh file."
         )
-    generate, _ = build_requests(_option_values(op, context, GENERATE_KEYWORDS), prompt=prompt, mesh=mesh)
+    keywords = {**GENERATE_KEYWORDS, "new_strokes": "new_strokes"}
+    generate, _ = build_requests(_option_values(op, context, keywords), prompt=prompt, mesh=mesh)
     generate.stage1.preview_every = PREVIEW_EVERY
-    return {"type": "generate", "request": to_dict(generate)}
+    message = {"type": "generate", "request": to_dict(generate)}
+    if op.start_from != "RANDOM":
+        op._sources, start = starting_strokes(context, op.start_from, generate.new_strokes)
+        message.update(start)
+    return message
 
 
 # Object types whose evaluated geometry ``to_mesh()`` turns into a surface (a curve only with a
@@ -258,16 +399,7 @@ class _SketchOperator(_WorkerOperator):
     guidance_scale: option_property(OPTION["guidance_scale"])
     image_model: option_property(OPTION["image_model"])
     device: option_property(OPTION["device"])
-    output: EnumProperty(
-        name="Output",
-        items=[
-            ("PANEL", "Panel's", "The panel's choice"),
-            ("CURVE", "Curve", ""),
-            ("GPENCIL", "Grease Pencil", ""),
-            ("BOTH", "Both", ""),
-        ],
-        default="PANEL",
-    )
+    output: EnumProperty(name="Output", description="The objects made (unset: the panel's)", items=OUTPUTS)
     size: option_property(OPTION["size"])
     sds_resolution: option_property(OPTION["sds_resolution"])
 
@@ -281,11 +413,12 @@ class _SketchOperator(_WorkerOperator):
 
     def finish(self, context, document: SketchDocument, cancelled: bool) -> None:
         s = _settings(context)
+        from_strokes = bool(getattr(self, "_sources", None))  # Refine/Complete: named by what it came from
         objects.build_sketch_objects(
-            document.prompt or self._name,
+            self._name if from_strokes else (document.prompt or self._name),
             document.control_points,
             document.to_json(),
-            output=s.output if self.output == "PANEL" else self.output,
+            output=self.output if self.properties.is_property_set("output") else s.output,
             depth_colours=s.depth_colours,
             preview=self._preview_obj,
             radius=stroke_radius(document.settings),
@@ -297,18 +430,54 @@ class _SketchOperator(_WorkerOperator):
             self._preview_obj = None
 
 
+START_MODES = [
+    ("RANDOM", "New", "From the paper's random strokes"),
+    (
+        "REFINE",
+        "Refine",
+        "From the selected strokes (Curve or Grease Pencil, drawn by hand or not): all optimised",
+    ),
+    (
+        "COMPLETE",
+        "Complete",
+        "The selected strokes kept exactly as they are, and New Strokes added around them for the "
+        "model to place",
+    ),
+]
+
+
 class DOODLE4D_OT_generate(_SketchOperator, bpy.types.Operator):
-    """Draw a 3D sketch from the prompt (Stage I); Esc cancels and keeps the sketch so far"""
+    """Draw a 3D sketch from the prompt (Stage I), from random strokes or the selected ones; Esc
+    cancels and keeps the sketch so far"""
 
     bl_idname = "doodle4d.generate"
     bl_label = "Generate 3D Sketch"
     bl_options = {"REGISTER", "UNDO"}
 
+    start_from: EnumProperty(name="Start From", items=START_MODES, default="RANDOM")
+    new_strokes: option_property(OPTION["new_strokes"])
+
+    @classmethod
+    def poll(cls, context):
+        return _idle(cls)
+
+    @classmethod
+    def description(cls, context, properties):
+        return {
+            "REFINE": "Refine the selected strokes from the prompt (Stage I); Esc cancels",
+            "COMPLETE": "Keep the selected strokes exactly and let the prompt add New Strokes around "
+            "them (Stage I); Esc cancels",
+        }.get(properties.start_from, cls.__doc__)
+
     def request(self, context) -> dict:
         self._preview_obj = None
+        self._sources = []
         message = _stage1_request(self, context)
         if message["request"]["mesh"]:
             self._name = f"{Path(message['request']['mesh']).stem} Sketch"
+        elif self._sources:
+            verb = "Refined" if self.start_from == "REFINE" else "Completed"
+            self._name = f"{self._sources[0].name} {verb}"
         return message
 
 
@@ -334,7 +503,7 @@ class DOODLE4D_OT_sketch_mesh(_SketchOperator, bpy.types.Operator):
         if obj is None or obj.type not in MESH_TYPES:
             cls.poll_message_set("Select a mesh object: the sketch follows the active object's surface")
             return False
-        return True
+        return _idle(cls)
 
     def request(self, context) -> dict:
         self._preview_obj = None
@@ -369,7 +538,10 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         obj = context.active_object
-        return obj is not None and obj.type in objects.SKETCH_TYPES
+        if obj is None or obj.type not in objects.SKETCH_TYPES:
+            cls.poll_message_set("Select a sketch: a Curve or Grease Pencil object")
+            return False
+        return _idle(cls)
 
     def request(self, context) -> dict:
         s = _settings(context)

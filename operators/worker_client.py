@@ -3,6 +3,10 @@
 Stdlib only (no bpy, no torch): a reader thread turns the worker's stdout lines into messages on a
 queue, which the modal operator drains on Blender's main thread from a timer, so the UI never
 waits on the worker.
+
+Every worker gets Blender's environment plus what :func:`set_environment` supplies: the
+preferences set it (the models folder as ``HF_HUB_CACHE``, ``HF_HUB_OFFLINE`` while Blender's
+online access is off), so Generate, Animate, Export and Check Backend all start the same worker.
 """
 
 from __future__ import annotations
@@ -13,19 +17,46 @@ import queue
 import subprocess
 import threading
 from collections import deque
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
+
+_environment: Callable[[], Mapping[str, str]] = dict
+
+
+def set_environment(source: Callable[[], Mapping[str, str]]) -> None:
+    """Who says, each time a worker starts, what to add to its environment."""
+    global _environment
+    _environment = source
+
+
+def worker_environment(models_folder: str, online: bool) -> dict[str, str]:
+    """What a worker adds to Blender's environment: ``HF_HUB_CACHE`` when a models folder is set
+    (empty: the hub client's default cache), ``HF_HUB_OFFLINE=1`` when going online is not
+    allowed, so no hub id is fetched behind Blender's *Allow Online Access*."""
+    env = {"HF_HUB_CACHE": models_folder} if models_folder else {}
+    if not online:
+        env["HF_HUB_OFFLINE"] = "1"
+    return env
 
 
 class WorkerJob:
     """One worker process running one request.
 
     ``package_root``: the folder that holds ``core/`` (the extension's folder), put on the
-    worker's ``PYTHONPATH`` so ``python -m core.worker`` finds it.
+    worker's ``PYTHONPATH`` so ``python -m core.worker`` finds it. ``env``: added to this
+    process's environment; None: what :func:`set_environment`'s source gives.
     """
 
-    def __init__(self, python: str, package_root: str | Path, request: dict[str, Any]) -> None:
-        env = dict(os.environ, PYTHONPATH=str(package_root), PYTHONUNBUFFERED="1")
+    def __init__(
+        self,
+        python: str,
+        package_root: str | Path,
+        request: dict[str, Any],
+        env: Mapping[str, str] | None = None,
+    ) -> None:
+        extra = _environment() if env is None else env
+        env = {**os.environ, **extra, "PYTHONPATH": str(package_root), "PYTHONUNBUFFERED": "1"}
         env.pop("PYTHONHOME", None)  # Blender's own; the backend Python has its own home
         try:
             self.process = subprocess.Popen(
@@ -96,9 +127,12 @@ class WorkerJob:
         return f"The 4-Doodle worker stopped unexpectedly (exit code {code}): {last}"
 
 
-def probe_backend(python: str, package_root: str | Path, timeout: float = 60.0) -> dict[str, Any]:
-    """Ask a backend Python what it has (torch, CUDA, devices); raises RuntimeError with a message."""
-    job = WorkerJob(python, package_root, {"type": "probe"})
+def probe_backend(
+    python: str, package_root: str | Path, timeout: float = 60.0, env: Mapping[str, str] | None = None
+) -> dict[str, Any]:
+    """Ask a backend Python what it has (torch, CUDA, devices, the models folder it uses); raises
+    RuntimeError with a message."""
+    job = WorkerJob(python, package_root, {"type": "probe"}, env)
     if not job.finished.wait(timeout):
         job.kill()
         raise RuntimeError(f"The backend Python {python!r} did not answer within {timeout:.0f} s.")
@@ -111,3 +145,40 @@ def probe_backend(python: str, package_root: str | Path, timeout: float = 60.0) 
         f"The backend Python {python!r} cannot run 4-Doodle: "
         f"{job.stderr_tail[-1] if job.stderr_tail else 'no answer'}"
     )
+
+
+def _size(count: float) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if count >= scale:
+            return f"{count / scale:.1f} {unit}"
+    return f"{int(count)} B"
+
+
+def download_status_text(message: Mapping[str, Any]) -> str:
+    """What a ``progress`` event of stage ``download`` means, for a status line: "downloading
+    owner/name (model 1 of 2): 1.2 GB of 4.9 GB", or "downloading owner/name …" when the worker
+    only knows that a job's model is being fetched."""
+    model = message.get("model") or "a model"
+    status = message.get("status")
+    k, n = message.get("iteration") or 0, message.get("total") or 0
+    where = f" (model {k} of {n})" if n else ""
+    if status == "local":
+        return f"{model}{where}: already local"
+    if status == "cached":
+        return f"{model}{where}: already in the models folder"
+    done, total = message.get("bytes"), message.get("bytes_total")
+    if total:
+        return f"downloading {model}{where}: {_size(done or 0)} of {_size(total)}"
+    if message.get("files_total"):
+        return f"downloading {model}{where}: file {message.get('files', 0)} of {message['files_total']}"
+    return f"downloading {model}{where} …"
+
+
+def downloaded_text(message: Mapping[str, Any]) -> str:
+    """The ``downloaded`` message as one sentence: what is now there, and how it got there."""
+    said = {"local": "already local", "cached": "already in the models folder", "downloaded": "downloaded"}
+    models = message.get("models") or []
+    if not models:
+        return "No models to download: set the image and video models in the panel."
+    parts = [f"{entry['model']} ({said.get(entry['status'], entry['status'])})" for entry in models]
+    return "Models ready: " + ", ".join(parts) + "."

@@ -45,3 +45,35 @@ def test_cancel_and_killed_worker_leave_a_consistent_scene(tmp_path, blender_pyt
         blender_python, SCRIPTS / "extension_cancel.py", archive, sys.executable, tiny_sd_eps,
         env=blender_env(tmp_path), timeout=600,
     )  # fmt: skip
+
+
+def test_artist_workflow_refine_complete_run_state_presets_drop(tmp_path, blender_python, tiny_sd_eps):
+    """Complete keeps 4 locked strokes bit-identical and adds 8; Refine of a Grease Pencil drawing
+    keeps its count; a file saved during a run reopens ready; loading a file stops the worker
+    within 2 s; Draft/Paper and a saved preset; sub-panels; drag and drop (artist_workflow.py)."""
+    import json
+
+    import numpy as np
+
+    from core.initialization import random_strokes
+    from core.mesh import MeshFrame
+    from core.pipeline import STROKE_FRAME_RADIUS
+    from core.settings import InitSettings
+    from core.sketch import SketchDocument
+
+    rng = np.random.default_rng(5)
+    given = (rng.uniform(-1, 1, (4, 1, 3)) + rng.uniform(-0.4, 0.4, (4, 4, 3)).cumsum(1)) * 2 + [1, -0.5, 0.8]
+    given = given.astype(np.float32)
+    frame = MeshFrame.fit(given.reshape(-1, 3).astype(np.float64), STROKE_FRAME_RADIUS)
+    new_init = frame.from_unit(random_strokes(InitSettings(num_strokes=8), 0).numpy())
+    point = lambda k, i: [0.3 * k + 0.05 * i, 0.1 * i * (k % 2), 0.2 * k - 0.03 * i**2]  # noqa: E731
+    drawn = [[point(k, i) for i in range(6)] for k in range(5)]
+    expected = tmp_path / "expected.json"
+    expected.write_text(json.dumps({"given": given.tolist(), "new_init": new_init.tolist(), "drawn": drawn}))
+    for name, prompt in (("dropped", "a dropped horse"), ("second", "a second horse")):
+        SketchDocument(control_points=given, prompt=prompt).save(tmp_path / f"{name}.json")
+    archive = build.build(tmp_path / "dist")
+    run_blender_script(
+        blender_python, SCRIPTS / "artist_workflow.py", archive, sys.executable, tiny_sd_eps, tmp_path,
+        expected, env=blender_env(tmp_path), timeout=600,
+    )  # fmt: skip

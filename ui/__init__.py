@@ -1,17 +1,18 @@
-"""The sidebar panel and the scene settings it shows."""
+"""The sidebar panel, its presets and the scene settings it shows."""
 
 import bpy
 
-from . import panel, properties
+from . import panel, presets, properties
 
 
 def register() -> None:
     properties.register()
-    for cls in panel.classes:
+    for cls in (*presets.classes, *panel.classes):
         bpy.utils.register_class(cls)
+    presets.write_builtin()
 
 
 def unregister() -> None:
-    for cls in reversed(panel.classes):
+    for cls in reversed((*presets.classes, *panel.classes)):
         bpy.utils.unregister_class(cls)
     properties.unregister()

@@ -1,76 +1,207 @@
-"""The sidebar panel: View3D > Sidebar (N) > 4-Doodle."""
+"""The sidebar panel: View3D > Sidebar (N) > 4-Doodle.
+
+The parent panel holds the presets and what runs now (stage, iteration, loss, time left from the
+measured rate, Cancel); its sub-panels hold the settings, those an artist rarely changes closed
+by default (Blender's ``bl_parent_id`` / ``DEFAULT_CLOSED``)."""
 
 from __future__ import annotations
 
+import functools
+
 import bpy
 
+from ..core.estimate import format_duration
+from .presets import MENU, DOODLE4D_OT_preset_add
 
-class VIEW3D_PT_doodle4d(bpy.types.Panel):
-    bl_label = "4-Doodle"
-    bl_idname = "VIEW3D_PT_doodle4d"
+STAGES = {"stage1": "Stage I", "stage2": "Stage II", "download": "Downloading"}
+
+
+def progress_text(state) -> str:
+    """``Stage I 120/4000 · loss 0.412 · 31 min left``."""
+    text = f"{STAGES.get(state.stage, state.stage)} {state.iteration}/{state.total} · loss {state.loss:.3g}"
+    if state.seconds_left < 0:
+        return text
+    return f"{text} · {format_duration(state.seconds_left)} left"
+
+
+def estimate_lines(s) -> list[tuple[str, bool]]:
+    """The expected time and peak memory of Generate and Animate with the panel's settings, and
+    a warning when the device has less memory (``core.estimate``, from the benchmarks' table):
+    (text, is a warning) lines."""
+    from ..core.settings import OPTIONS
+
+    return _estimate_lines(tuple((option.name, getattr(s, option.name)) for option in OPTIONS))
+
+
+@functools.lru_cache(maxsize=8)
+def _estimate_lines(values: tuple) -> list[tuple[str, bool]]:
+    # Cached by the settings: a draw happens on every redraw, the memory probe reads /proc or
+    # asks nvidia-smi.
+    from ..core.errors import Doodle4DError
+    from ..core.estimate import available_memory, estimate, resolve_device
+    from ..core.settings import build_requests
+
+    try:
+        generate, animate = build_requests(dict(values), prompt="estimate", motion_prompt="estimate")
+    except Doodle4DError as exc:
+        return [(str(exc), True)]
+    memory = available_memory(resolve_device(generate.device))
+    lines = []
+    for request in (generate, animate):
+        found = estimate(request, device_memory=memory)
+        if found is not None:
+            lines.append((found.summary(), False))
+            if found.warning:
+                lines.append((found.warning, True))
+    return lines
+
+
+class _Doodle4DPanel:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "4-Doodle"
 
+
+class VIEW3D_PT_doodle4d(_Doodle4DPanel, bpy.types.Panel):
+    bl_label = "4-Doodle"
+    bl_idname = "VIEW3D_PT_doodle4d"
+
     def draw(self, context):
-        s = context.scene.doodle4d
+        from ..operators.jobs import job_running
+
+        state = context.window_manager.doodle4d_run
+        layout = self.layout
+        row = layout.row(align=True)
+        row.menu(MENU, text=getattr(bpy.types, MENU).bl_label)
+        row.operator(DOODLE4D_OT_preset_add.bl_idname, text="", icon="ADD")
+        row.operator(DOODLE4D_OT_preset_add.bl_idname, text="", icon="REMOVE").remove_active = True
+        if job_running() and state.stage == "download":
+            layout.label(text=state.message, icon="IMPORT")
+        elif job_running() and state.total:
+            text = progress_text(state)
+            if hasattr(layout, "progress"):  # Blender 4.0+
+                layout.progress(factor=state.iteration / state.total, type="BAR", text=text)
+            else:
+                layout.label(text=text)
+        elif job_running():
+            layout.label(text=state.message or "starting", icon="SORTTIME")
+        if job_running():
+            layout.operator("doodle4d.cancel", icon="CANCEL")
+        elif state.message:
+            layout.label(text=state.message, icon="INFO")
+
+
+class _SubPanel(_Doodle4DPanel):
+    bl_parent_id = "VIEW3D_PT_doodle4d"
+
+    def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
-        col = layout.column()
+        self.draw_settings(context, context.scene.doodle4d, layout.column())
+
+    def draw_settings(self, context, s, col) -> None:
+        raise NotImplementedError
+
+
+class VIEW3D_PT_doodle4d_prompt(_SubPanel, bpy.types.Panel):
+    bl_label = "Prompt"
+    bl_idname = "VIEW3D_PT_doodle4d_prompt"
+
+    def draw_settings(self, context, s, col) -> None:
+        from ..operators.jobs import selected_sketches
+
         col.prop(s, "prompt")
         col.prop(s, "motion_prompt")
+        row = col.row(align=True)
+        row.operator("doodle4d.generate", icon="GREASEPENCIL").start_from = "RANDOM"
+        row.operator("doodle4d.animate", icon="PLAY")
+        row = col.row(align=True)
+        row.enabled = bool(selected_sketches(context))  # the strokes to start from
+        row.operator("doodle4d.generate", text="Refine", icon="BRUSH_DATA").start_from = "REFINE"
+        row.operator("doodle4d.generate", text="Complete", icon="ADD").start_from = "COMPLETE"
+
+
+class VIEW3D_PT_doodle4d_sketch(_SubPanel, bpy.types.Panel):
+    bl_label = "Sketch"
+    bl_idname = "VIEW3D_PT_doodle4d_sketch"
+
+    def draw_settings(self, context, s, col) -> None:
+        for name in ("strokes", "stroke_width", "iterations", "seed", "guidance_scale", "new_strokes"):
+            col.prop(s, name)
         col.separator()
-        col.prop(s, "strokes")
-        col.prop(s, "stroke_width")
-        col.prop(s, "iterations")
-        col.prop(s, "motion_iterations")
-        col.prop(s, "frames")
-        col.prop(s, "seed")
-        col.prop(s, "guidance_scale")
-        col.prop(s, "motion_guidance_scale")
-        col.prop(s, "augment")
-        col.separator()
-        col.prop(s, "image_model")
-        col.prop(s, "video_model")
-        col.prop(s, "device")
-        col.prop(s, "precision")
-        col.prop(s, "low_memory")
         col.prop(s, "output")
         col.prop(s, "depth_colours")
-        col.separator()
-        row = layout.row(align=True)
-        row.enabled = not s.running
-        row.operator("doodle4d.generate", icon="GREASEPENCIL")
-        row.operator("doodle4d.animate", icon="PLAY")
+
+
+class VIEW3D_PT_doodle4d_motion(_SubPanel, bpy.types.Panel):
+    bl_label = "Motion"
+    bl_idname = "VIEW3D_PT_doodle4d_motion"
+
+    def draw_settings(self, context, s, col) -> None:
+        for name in ("motion_iterations", "frames", "motion_guidance_scale", "augment", "motion_size"):
+            col.prop(s, name)
+
+
+class VIEW3D_PT_doodle4d_mesh(_SubPanel, bpy.types.Panel):
+    bl_label = "Mesh"
+    bl_idname = "VIEW3D_PT_doodle4d_mesh"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw_settings(self, context, s, col) -> None:
         # A mesh to sketch: a file (Generate reads it, with its up axis) or the active object
         # (Sketch Selected Mesh); no prompt needed, and a prompt guides it too.
-        mesh = layout.column(align=True)
-        mesh.prop(s, "mesh_file")
-        mesh.prop(s, "mesh_up")
-        mesh.prop(s, "mesh_strokes")
-        mesh.prop(s, "mesh_iterations")
-        row = mesh.row()
-        row.enabled = not s.running
-        row.operator("doodle4d.sketch_mesh", icon="OUTLINER_OB_MESH")
-        row = layout.row(align=True)
-        row.operator("doodle4d.cancel", icon="CANCEL")
-        row.operator("doodle4d.bake", icon="KEYFRAME")
-        sub = layout.column(align=True)
-        sub.prop(s, "keep_keys")
-        sub.prop(s, "bake_mode")
-        sub.prop(s, "key_tolerance")
-        sub.prop(s, "start_frame")
-        sub.prop(s, "frame_step")
-        if s.running and s.total:
-            fraction = s.iteration / s.total
-            text = f"{s.stage}: {s.iteration}/{s.total}  loss {s.loss:.4g}"
-            if hasattr(layout, "progress"):  # Blender 4.0+
-                layout.progress(factor=fraction, type="BAR", text=text)
-            else:
-                layout.label(text=text)
-        if s.message:
-            layout.label(text=s.message, icon="INFO")
+        for name in ("mesh_file", "mesh_up", "mesh_strokes", "mesh_iterations"):
+            col.prop(s, name)
+        col.operator("doodle4d.sketch_mesh", icon="OUTLINER_OB_MESH")
 
 
-classes = (VIEW3D_PT_doodle4d,)
+class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
+    bl_label = "Models & Performance"
+    bl_idname = "VIEW3D_PT_doodle4d_models"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw_settings(self, context, s, col) -> None:
+        from ..preferences import download_status
+
+        for name in (
+            "image_model",
+            "video_model",
+            "device",
+            "precision",
+            "low_memory",
+            "size",
+            "sds_resolution",
+        ):
+            col.prop(s, name)
+        col.prop(s, "encoder")
+        if s.encoder == "tiny":
+            col.prop(s, "tiny_encoder_model")
+        for line, warn in estimate_lines(s):
+            col.label(text=line, icon="ERROR" if warn else "TIME")
+        col.operator("doodle4d.download_models", icon="IMPORT")
+        status = download_status()
+        if status:
+            col.label(text=status)
+
+
+class VIEW3D_PT_doodle4d_bake(_SubPanel, bpy.types.Panel):
+    bl_label = "Bake"
+    bl_idname = "VIEW3D_PT_doodle4d_bake"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw_settings(self, context, s, col) -> None:
+        for name in ("keep_keys", "bake_mode", "key_tolerance", "start_frame", "frame_step"):
+            col.prop(s, name)
+        col.operator("doodle4d.bake", icon="KEYFRAME")
+
+
+classes = (
+    VIEW3D_PT_doodle4d,
+    VIEW3D_PT_doodle4d_prompt,
+    VIEW3D_PT_doodle4d_sketch,
+    VIEW3D_PT_doodle4d_motion,
+    VIEW3D_PT_doodle4d_mesh,
+    VIEW3D_PT_doodle4d_models,
+    VIEW3D_PT_doodle4d_bake,
+)

@@ -1,4 +1,6 @@
-"""The panel's settings (stored in the scene, so they travel with the .blend) and the run state.
+"""The panel's settings (stored in the scene, so they travel with the .blend) and the run state
+(on the WindowManager: it belongs to the running Blender and is never saved, so a file saved
+during a run reopens ready to run).
 
 The knobs shared with the batch are made from ``core.settings.OPTIONS``: their defaults,
 descriptions and bounds are the settings dataclasses' own."""
@@ -90,7 +92,16 @@ def text_property(path: str, label: str):
     return StringProperty(name=label, description=field_of(path).metadata["doc"], default=default_of(path))
 
 
-ENUM_ITEMS = {"device": DEVICES, "precision": PRECISIONS, "mesh_up": MESH_UP_AXES}
+ENCODERS = [
+    ("vae", "VAE", "The image model's own VAE encoder: the paper's SDS"),
+    (
+        "tiny",
+        "Tiny (TAESD)",
+        "A tiny encoder with the same latents: about 2x faster per iteration on a CPU, less memory; "
+        "quality with real weights not yet measured",
+    ),
+]
+ENUM_ITEMS = {"device": DEVICES, "precision": PRECISIONS, "mesh_up": MESH_UP_AXES, "encoder": ENCODERS}
 
 # The panel's own settings (what to draw, how the result lands in the scene), then every option of
 # core.settings.OPTIONS, then the run state the operators write and the panel shows.
@@ -122,12 +133,6 @@ _annotations = {
         "around them",
         default=True,
     ),
-    "running": BoolProperty(default=False),
-    "stage": StringProperty(default=""),
-    "iteration": IntProperty(default=0),
-    "total": IntProperty(default=0),
-    "loss": FloatProperty(default=0.0),
-    "message": StringProperty(default=""),
 }
 Doodle4DSettings = type(
     "Doodle4DSettings",
@@ -136,11 +141,28 @@ Doodle4DSettings = type(
 )
 
 
+class Doodle4DRunState(bpy.types.PropertyGroup):
+    """The job this Blender runs now, as the operators write it and the panel shows it
+    (``context.window_manager.doodle4d_run``)."""
+
+    running: BoolProperty(default=False)
+    stage: StringProperty(default="")
+    iteration: IntProperty(default=0)
+    total: IntProperty(default=0)
+    loss: FloatProperty(default=0.0)
+    seconds_left: FloatProperty(default=-1.0, description="Time left in this stage; -1: not known yet")
+    message: StringProperty(default="")
+
+
 def register() -> None:
     bpy.utils.register_class(Doodle4DSettings)
+    bpy.utils.register_class(Doodle4DRunState)
     bpy.types.Scene.doodle4d = bpy.props.PointerProperty(type=Doodle4DSettings)
+    bpy.types.WindowManager.doodle4d_run = bpy.props.PointerProperty(type=Doodle4DRunState)
 
 
 def unregister() -> None:
+    del bpy.types.WindowManager.doodle4d_run
     del bpy.types.Scene.doodle4d
+    bpy.utils.unregister_class(Doodle4DRunState)
     bpy.utils.unregister_class(Doodle4DSettings)

@@ -60,8 +60,8 @@ def run(action: str) -> dict:
     thread.join()
     curves = [o for o in bpy.data.objects if o.type == "CURVE"]
     out = {"error": error, "curves": len(curves)}
-    out["message"] = bpy.context.scene.doodle4d.message
-    out["running"] = bpy.context.scene.doodle4d.running
+    out["message"] = bpy.context.window_manager.doodle4d_run.message
+    out["running"] = bpy.context.window_manager.doodle4d_run.running
     if curves:
         document = json.loads(curves[0]["doodle4d_sketch"])
         points = [

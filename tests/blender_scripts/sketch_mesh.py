@@ -112,7 +112,8 @@ error = attempt(lambda: bpy.ops.doodle4d.sketch_mesh(mesh_iterations=2))
 assert "Wire has no faces" in error and error.count(".") == 1, f"a curve without a surface: {error!r}"
 after = (sorted(o.name for o in bpy.data.objects), len(bpy.data.meshes), len(bpy.data.curves))
 assert after == before, f"the errors changed the scene: {before} -> {after}"
-assert "no faces" in s.message and not s.running, f"panel after the error: {s.message!r}, {s.running}"
+run = bpy.context.window_manager.doodle4d_run
+assert "no faces" in run.message and not run.running, f"panel after the error: {run.message!r}, {run.running}"
 for obj in (empty, wire):
     bpy.data.objects.remove(obj)
 
@@ -192,7 +193,8 @@ s.prompt = ""
 # the operator's 150 iterations.
 matrix, modifiers = cube.matrix_world.copy(), [m.name for m in cube.modifiers]
 result = bpy.ops.doodle4d.sketch_mesh(mesh_iterations=150, device="cpu")
-assert result == {"FINISHED"}, f"Sketch Selected Mesh gave {result}: {s.message}"
+run = bpy.context.window_manager.doodle4d_run
+assert result == {"FINISHED"}, f"Sketch Selected Mesh gave {result}: {run.message}"
 made = [o for o in bpy.data.objects if o is not cube]
 assert [(o.name, o.type) for o in made] == [("Cube Sketch", "CURVE")], f"made {[o.name for o in made]}"
 sketch = made[0]
@@ -236,7 +238,7 @@ bpy.context.view_layer.update()
 tree, surface_vertices = world_surface(imported)
 s.mesh_file, s.mesh_strokes, s.mesh_iterations, s.prompt = obj_path, 24, 150, ""
 result = bpy.ops.doodle4d.generate(device="cpu")
-assert result == {"FINISHED"}, f"Generate with a mesh file gave {result}: {s.message}"
+assert result == {"FINISHED"}, f"Generate with a mesh file gave {result}: {run.message}"
 sketch = bpy.data.objects.get("leaning cone Sketch")
 assert sketch is not None, f"no 'leaning cone Sketch' among {[o.name for o in bpy.data.objects]}"
 points = sampled_points(sketch)

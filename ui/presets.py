@@ -1,0 +1,96 @@
+"""Presets of the panel's settings: Blender's own (``AddPresetBase``), with *Draft* and *Paper*
+built in and the artist's saved beside them.
+
+A preset is a Python file that sets ``scene.doodle4d`` values, as Blender's presets are. The
+built-in ones are written from :data:`BUILTIN` (so their values are declared here once; *Paper*
+is every setting's default, the paper's numbers) into the extension's user folder when the
+extension registers; the artist's go where Blender puts every preset
+(``scripts/presets/doodle4d``). The menu lists both.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+from bl_operators.presets import AddPresetBase
+
+from ..core.settings import OPTION
+
+SUBDIR = "doodle4d"
+MENU = "DOODLE4D_MT_presets"
+# What a preset sets: how much and how long, never what (the prompts, the mesh, the models) nor
+# where it runs (device, precision).
+PRESET_OPTIONS = (
+    "strokes",
+    "stroke_width",
+    "iterations",
+    "guidance_scale",
+    "new_strokes",
+    "motion_iterations",
+    "frames",
+    "motion_guidance_scale",
+    "augment",
+    "size",
+    "sds_resolution",
+    "motion_size",
+)
+PAPER = {name: OPTION[name].default for name in PRESET_OPTIONS}
+# A first look in minutes rather than hours: a fifth of Stage I's iterations, a fifth of Stage II's
+# with two thirds of the frames, Stage I rendered at half size (the model still sees its own
+# resolution); everything else as the paper.
+DRAFT = {**PAPER, "iterations": 800, "motion_iterations": 200, "frames": 16, "size": 256}
+BUILTIN = {"Draft": DRAFT, "Paper": PAPER}
+
+
+def preset_text(values: dict) -> str:
+    """A preset file as ``AddPresetBase`` writes one."""
+    lines = ["import bpy", "doodle4d = bpy.context.scene.doodle4d", ""]
+    lines += [f"doodle4d.{name} = {value!r}" for name, value in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def builtin_folder(create: bool = False) -> Path:
+    package = __package__.rpartition(".")[0]
+    return Path(bpy.utils.extension_path_user(package, path=f"presets/{SUBDIR}", create=create))
+
+
+def builtin_path(name: str) -> Path:
+    return builtin_folder() / f"{name}.py"
+
+
+def write_builtin() -> None:
+    """The built-in presets' files, written again at every start so they follow this version."""
+    folder = builtin_folder(create=True)
+    for name, values in BUILTIN.items():
+        (folder / f"{name}.py").write_text(preset_text(values), encoding="utf-8")
+
+
+class DOODLE4D_MT_presets(bpy.types.Menu):
+    bl_label = "Presets"
+    bl_idname = MENU
+    preset_subdir = SUBDIR
+    preset_operator = "script.execute_preset"
+
+    def draw(self, context):
+        self.path_menu(
+            [str(builtin_folder()), *bpy.utils.preset_paths(SUBDIR)],
+            self.preset_operator,
+            props_default={"menu_idname": self.bl_idname},
+            filter_ext=lambda ext: ext.lower() == ".py",
+            add_operator=DOODLE4D_OT_preset_add.bl_idname,
+        )
+
+
+class DOODLE4D_OT_preset_add(AddPresetBase, bpy.types.Operator):
+    """Save the panel's settings as a preset (or, with the minus, remove the chosen one)"""
+
+    bl_idname = "doodle4d.preset_add"
+    bl_label = "Add 4-Doodle Preset"
+    preset_menu = MENU
+    preset_subdir = SUBDIR
+    preset_defines = ["doodle4d = bpy.context.scene.doodle4d"]
+    preset_values = [f"doodle4d.{name}" for name in PRESET_OPTIONS]
+
+
+classes = (DOODLE4D_MT_presets, DOODLE4D_OT_preset_add)
