@@ -76,6 +76,7 @@ class Recorder:
 
     def operator(self, idname, **_):
         self.log["operators"].append(idname)
+        return Recorder(self.log)  # the button's properties, which a panel may set
 
     def __getattr__(self, name):
         return lambda *args, **kwargs: Recorder(self.log)
@@ -119,7 +120,9 @@ for obj in (empty, wire):
 
 # The panel draws only what exists: the mesh rows and the Sketch Selected Mesh button among them.
 log = {"props": [], "operators": []}
-panel.VIEW3D_PT_doodle4d.draw(type("Panel", (), {"layout": Recorder(log)})(), bpy.context)
+for cls in panel.classes:  # the panel and its sub-panels
+    attributes = {"layout": Recorder(log), "draw_settings": getattr(cls, "draw_settings", None)}
+    cls.draw(type("Panel", (), attributes)(), bpy.context)
 missing = [name for name in log["props"] if name not in s.bl_rna.properties]
 assert not missing, f"the panel draws properties that do not exist: {missing}"
 for idname in log["operators"]:
