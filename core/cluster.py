@@ -385,6 +385,11 @@ def _worker_died() -> tuple[type, ...]:
     )
 
 
+def ray_error(key: Any, attempts: int, message: str) -> dict:
+    """The error event of a prompt that Ray itself could not finish (no traceback of ours)."""
+    return {"type": "error", "key": key, "attempts": attempts, "message": message, "traceback": ""}
+
+
 def _first_line(exc: BaseException, limit: int = 120) -> str:
     """``Type: message`` on one line, cut at ``limit`` characters (Ray's messages run long)."""
     text = " ".join(str(exc).split())
@@ -571,25 +576,12 @@ class RayCluster:
                             f"its Ray worker died in each of its {attempt} attempts (the last: "
                             f"{_first_line(exc)}); see that node's Ray logs (out of memory?)"
                         )
-                        yield {
-                            "type": "error",
-                            "key": key,
-                            "attempts": attempt,
-                            "message": message,
-                            "traceback": "",
-                        }
+                        yield ray_error(key, attempt, message)
                     continue
                 except ray.exceptions.RayError as exc:  # e.g. the code or its packages missing on that node
                     del running[ref]
                     idle.append(worker)
-                    message = f"Ray could not run it: {_first_line(exc, 400)}"
-                    yield {
-                        "type": "error",
-                        "key": key,
-                        "attempts": attempt,
-                        "message": message,
-                        "traceback": "",
-                    }
+                    yield ray_error(key, attempt, f"Ray could not run it: {_first_line(exc, 400)}")
                     continue
                 yield {**event, "key": key, "attempts": attempt}
 

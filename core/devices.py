@@ -6,13 +6,12 @@ user error (wrong GPU index, CUDA build missing), reported with what *is* availa
 
 from __future__ import annotations
 
-import functools
 import gc
-from pathlib import Path
 
 import torch
 
 from .errors import Doodle4DError
+from .estimate import cpu_has_native_bf16  # torch-free, so the estimate in Blender uses it too
 
 DTYPES: dict[str, torch.dtype] = {
     "fp32": torch.float32,
@@ -52,22 +51,6 @@ def resolve_device(name: str = "auto") -> torch.device:
             f"Device '{name}' is not available on this machine: choose auto or one of {', '.join(available)}."
         )
     return device
-
-
-@functools.cache
-def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
-    """Whether this CPU multiplies bf16 in hardware: x86 AVX512-BF16 or AMX-BF16 in /proc/cpuinfo.
-
-    Elsewhere (macOS, Windows, ARM) it answers False, so ``auto`` stays fp32 there: bf16 without
-    hardware support is emulated and can be slower than fp32.
-    """
-    try:
-        text = Path(cpuinfo).read_text()
-    except OSError:
-        return False
-    lines = [line for line in text.splitlines() if line.startswith("flags")]
-    flags = set(lines[0].split(":", 1)[1].split()) if lines else set()
-    return bool({"avx512_bf16", "amx_bf16"} & flags)
 
 
 def default_dtype(device: torch.device) -> torch.dtype:

@@ -405,11 +405,15 @@ def hardware(device: str, cpuinfo: str = "/proc/cpuinfo") -> str | None:
     return None
 
 
-# Copied from core.devices.cpu_has_native_bf16 (that module imports torch, which Blender's Python
-# lacks); tests/test_estimate.py checks the two agree.
+# Here, not in core.devices (which imports torch): Blender's Python calls the estimate, and
+# core.devices' precision choice imports this one.
 @functools.cache
 def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
-    """Whether this CPU multiplies bf16 in hardware: x86 AVX512-BF16 or AMX-BF16 in /proc/cpuinfo."""
+    """Whether this CPU multiplies bf16 in hardware: x86 AVX512-BF16 or AMX-BF16 in /proc/cpuinfo.
+
+    Elsewhere (macOS, Windows, ARM) it answers False, so ``auto`` stays fp32 there: bf16 without
+    hardware support is emulated and can be slower than fp32.
+    """
     try:
         text = Path(cpuinfo).read_text()
     except OSError:

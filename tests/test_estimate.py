@@ -264,13 +264,14 @@ def test_the_device_is_found_without_torch(monkeypatch):
 
 
 @pytest.mark.slow
-def test_the_copied_bf16_check_agrees_with_core_devices(bf16_cpu, tmp_path):
-    from core.devices import cpu_has_native_bf16
+def test_the_bf16_check_is_the_one_core_devices_uses(bf16_cpu, tmp_path):
+    from core import devices
 
     plain = tmp_path / "plain"
     plain.write_text("flags\t: fpu sse avx2\n")
-    for path in (bf16_cpu, str(plain), str(tmp_path / "missing"), "/proc/cpuinfo"):
-        assert est.cpu_has_native_bf16(path) == cpu_has_native_bf16(path), path
+    assert devices.cpu_has_native_bf16 is est.cpu_has_native_bf16
+    assert est.cpu_has_native_bf16(bf16_cpu)
+    assert not est.cpu_has_native_bf16(str(plain)) and not est.cpu_has_native_bf16(str(tmp_path / "missing"))
 
 
 # ---------------------------------------------------------------------------------- time left
