@@ -27,5 +27,8 @@ fi
 # both 4.5 and 5.0, with .venv's Python as the worker backend.
 [ -x .venv45/bin/python ] || "$PYTHON" -m venv .venv45
 .venv45/bin/python -m pip install --quiet "bpy==4.5.*" numpy
+# the project itself without its dependencies (no torch, as in a stock Blender): the Blender-side
+# test scripts import doodle4d.operators from it
+.venv45/bin/python -m pip install --quiet --no-deps -e .
 .venv45/bin/python -c "import bpy, sys; sys.exit(bpy.app.version[:2] != (4, 5))"
 echo "$want" > "$stamp"

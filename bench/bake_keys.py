@@ -26,16 +26,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
 import bpy
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from operators import objects, rig  # noqa: E402  (bpy and numpy only, as the batch imports them)
+from doodle4d.operators import objects, rig  # (bpy and numpy only, as the batch imports them)
 
 START, STEP = 1, 3  # 8 fps motion on a 24 fps scene, as the batch bakes it
 

@@ -28,20 +28,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
+import bpy
 import numpy as np
+from doodle4d.core.config.recorded import stroke_radius
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.operators import objects
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import bpy  # noqa: E402
-
-from core.config import stroke_radius  # noqa: E402
-from core.sketch import SketchDocument  # noqa: E402
-from operators import objects  # noqa: E402
 
 DEFAULT_STROKES = (2000, 8000, 20000)
 DEFAULT_RESULTS = ROOT / "bench" / "results" / "blender_import_cpu.jsonl"

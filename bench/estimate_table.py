@@ -34,11 +34,10 @@ import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from doodle4d.core.config.estimate import MOTION_VIEWS, TABLE_PATH
+from doodle4d.core.files import write_atomic
 
-from core.estimate import MOTION_VIEWS, TABLE_PATH  # noqa: E402
-from core.files import write_atomic  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 RESULTS = ROOT / "bench" / "results"
 ABOUT = (

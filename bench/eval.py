@@ -16,12 +16,8 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import evaluation  # noqa: E402  (bench/evaluation.py, beside this script)
-
-from core.errors import Doodle4DError  # noqa: E402
+import evaluation  # (bench/evaluation.py, beside this script)
+from doodle4d.core.errors import Doodle4DError
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,12 +37,11 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from core.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
-from core.errors import Doodle4DError
-from core.models import load_model, locate
-from core.raster import RasterSettings, render
-from core.sketch import SketchDocument
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras
+from doodle4d.core.models.loading import load_model, locate
+from doodle4d.core.render.raster import RasterSettings, render
 
 DEFAULT_CLIP = "openai/clip-vit-base-patch32"
 DEFAULT_XCLIP = "microsoft/xclip-base-patch32"
@@ -382,7 +381,7 @@ def sketch_files(folder: str | Path) -> list[Path]:
 def _settings_of(document: SketchDocument, size: int, line_width: float | None) -> tuple:
     """The document's Stage I camera (at ``size``²) and stroke width (a fraction of the image
     height, so the same at every size), so views look as SDS saw them."""
-    from core.exports import document_camera, document_raster
+    from doodle4d.core.document.exports import document_camera, document_raster
 
     camera = document_camera(document, size)
     raster = document_raster(document)

@@ -39,11 +39,11 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from core.loop import CancelToken
-from core.settings import Stage1Settings, Stage2Settings
-from core.stage1 import run_stage1
-from core.stage2 import MotionField, run_stage2
+from doodle4d.core.config.requests import Stage2Settings
+from doodle4d.core.config.settings import Stage1Settings
+from doodle4d.core.optim.loop import CancelToken
+from doodle4d.core.optim.stage1 import run_stage1
+from doodle4d.core.optim.stage2 import MotionField, run_stage2
 
 ENCODERS = ("encode_images", "encode_frames")
 OWN = ("motion", "render", "render_backward", "motion_backward", "step")  # the project's own code

@@ -31,19 +31,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from core.exports import write_views_png  # noqa: E402
-from core.mesh import (  # noqa: E402
-    bezier_points,
-    feature_edges,
-    load_mesh,
-    sketch_precision,
-    sketch_recall,
-)
-from core.pipeline import generate  # noqa: E402
-from core.settings import build_requests, default_of, set_path  # noqa: E402
+from doodle4d.core.config.requests import build_requests, default_of, set_path
+from doodle4d.core.document.exports import write_views_png
+from doodle4d.core.mesh.lines import feature_edges
+from doodle4d.core.mesh.loading import load_mesh
+from doodle4d.core.mesh.metrics import bezier_points, sketch_precision, sketch_recall
+from doodle4d.core.optim.pipeline import generate
 
 SHARED_MESHES = Path(__file__).resolve().parents[2] / "shared" / "meshes"
 PRIMITIVES = ("cube", "octahedron", "tetrahedron", "torus")

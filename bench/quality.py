@@ -54,21 +54,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from doodle4d.core.config.fields import from_dict, to_dict
+from doodle4d.core.config.requests import OPTION, AnimateRequest, GenerateRequest, build_requests, set_path
+from doodle4d.core.config.settings import DEFAULT_IMAGE_MODEL, DEFAULT_VIDEO_MODEL
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.files import slug as folder_slug
 
-from bench import evaluation  # noqa: E402
-from core.config import from_dict, to_dict  # noqa: E402
-from core.errors import Doodle4DError  # noqa: E402
-from core.files import slug as folder_slug  # noqa: E402
-from core.settings import (  # noqa: E402
-    DEFAULT_IMAGE_MODEL,
-    DEFAULT_VIDEO_MODEL,
-    OPTION,
-    AnimateRequest,
-    GenerateRequest,
-    build_requests,
-    set_path,
-)
+from bench import evaluation
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_PROMPTS = HERE / "quality_prompts.txt"
@@ -383,7 +375,7 @@ def resume(jobs: Sequence[Job]) -> tuple[int, int]:
     finished run; one made with its Stage I request only (an animation of other motion settings,
     or the static sketch a run saved before its Stage II) is its Stage I. Returns how many of
     each were taken."""
-    from core.sketch import SketchDocument
+    from doodle4d.core.document.sketch import SketchDocument
 
     finished = statics = 0
     for job in jobs:
@@ -424,9 +416,9 @@ class Priors:
         return self.components
 
     def image(self, request: GenerateRequest) -> Any:
-        from core.devices import resolve_device, resolve_dtype
-        from core.guidance.registry import prior_knobs
-        from core.guidance.sd import StableDiffusionGuidance, load_sd_components
+        from doodle4d.core.guidance.registry import prior_knobs
+        from doodle4d.core.guidance.sd import StableDiffusionGuidance, load_sd_components
+        from doodle4d.core.models.devices import resolve_device, resolve_dtype
 
         device = resolve_device(request.device)
         settings = dataclasses.replace(request.image, **prior_knobs(request, device))
@@ -447,9 +439,9 @@ class Priors:
         return StableDiffusionGuidance(settings, request.prompt, components=components)
 
     def video(self, request: AnimateRequest) -> Any:
-        from core.devices import resolve_device, resolve_dtype
-        from core.guidance.registry import prior_knobs
-        from core.guidance.video import VideoSDSGuidance, load_video_components
+        from doodle4d.core.guidance.registry import prior_knobs
+        from doodle4d.core.guidance.video import VideoSDSGuidance, load_video_components
+        from doodle4d.core.models.devices import resolve_device, resolve_dtype
 
         device = resolve_device(request.device)
         settings = dataclasses.replace(request.video, **prior_knobs(request, device))
@@ -465,7 +457,7 @@ class Priors:
     def release(self) -> None:
         if self.key is None:
             return
-        from core.devices import release_memory
+        from doodle4d.core.models.devices import release_memory
 
         device = self.components.unet.device
         self.components = self.key = None
@@ -491,9 +483,9 @@ def run_jobs(jobs: Sequence[Job], priors: Priors, verbose: bool = True) -> dict[
     """Stage I of every job (one run per distinct Stage I request; each static sketch is saved
     into its folder at once, so ``--resume`` keeps it if Stage II fails), then Stage II of every
     job (one run per distinct pair of requests), each finished run's outputs into its folder."""
-    from core.exports import write_outputs
-    from core.guidance.video import check_video_model
-    from core.pipeline import animate, generate
+    from doodle4d.core.document.exports import write_outputs
+    from doodle4d.core.guidance.video import check_video_model
+    from doodle4d.core.optim.pipeline import animate, generate
 
     todo = [job for job in jobs if job.document is None]
     for model in dict.fromkeys(job.animate.video.model for job in todo if job.animate is not None):
@@ -654,9 +646,8 @@ def render_cells(document: Any, views: Sequence[str], cell: int) -> list[Any]:
     motion cell all frames of that motion view, the first light blue and the last black."""
     import numpy as np
     import torch
-
-    from core.cameras import MOTION_VIEWS
-    from core.exports import document_camera, document_raster
+    from doodle4d.core.document.exports import document_camera, document_raster
+    from doodle4d.core.geometry.cameras import MOTION_VIEWS
 
     camera, raster = document_camera(document, cell), document_raster(document)
     static = [v for v in views if v not in MOTION_CELLS]
@@ -806,7 +797,7 @@ def main(argv: list[str] | None = None) -> int:
         import transformers
 
         transformers.logging.set_verbosity_error()
-        from core.devices import resolve_device
+        from doodle4d.core.models.devices import resolve_device
 
         prompts = read_prompts(args.prompts)[: args.limit or None]
         variants = select_variants(read_variants(args.variants), args.only)

@@ -18,14 +18,10 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import torch  # noqa: E402
-
-from core.cameras import CameraSettings, canonical_cameras  # noqa: E402
-from core.raster import RasterSettings, render  # noqa: E402
+import torch
+from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
+from doodle4d.core.render.raster import RasterSettings, render
 
 VIEWS = ["front", "left", "right", "back"]
 

@@ -37,7 +37,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 BATCH = ROOT / "doodle4d_addon" / "batch.py"
 RESULTS = ROOT / "bench" / "results" / "ray_batch_cpu.jsonl"
 PROMPTS = ("a horse", "a cat", "a dog", "a bird")

@@ -15,17 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
+from doodle4d.core.config.requests import SDSettings
+from doodle4d.core.config.settings import CameraSettings, Stage1Settings
+from doodle4d.core.guidance.sd import StableDiffusionGuidance
 
-import torch  # noqa: E402
-
-from bench.laps import medians, own_seconds, time_stage1  # noqa: E402
-from core.guidance.sd import StableDiffusionGuidance  # noqa: E402
-from core.settings import CameraSettings, SDSettings, Stage1Settings  # noqa: E402
+from bench.laps import medians, own_seconds, time_stage1
 
 # The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
 # bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but

@@ -16,19 +16,17 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
+from doodle4d.core.config.requests import Stage2Settings, VideoSDSettings
+from doodle4d.core.config.settings import CameraSettings, InitSettings
+from doodle4d.core.geometry.initialization import random_strokes
+from doodle4d.core.guidance.video import VideoSDSGuidance
 
-import torch  # noqa: E402
-
-from bench.laps import medians, own_seconds, time_stage2  # noqa: E402
-from core.guidance.video import VideoSDSGuidance  # noqa: E402
-from core.initialization import random_strokes  # noqa: E402
-from core.settings import CameraSettings, InitSettings, Stage2Settings, VideoSDSettings  # noqa: E402
+from bench.laps import medians, own_seconds, time_stage2
 
 # The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
 # bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but

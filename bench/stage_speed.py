@@ -60,36 +60,26 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import torch  # noqa: E402
-from diffusers import (  # noqa: E402
+import torch
+from diffusers import (
     AutoencoderKL,
     AutoencoderTiny,
     DDPMScheduler,
     UNet2DConditionModel,
     UNet3DConditionModel,
 )
-from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0  # noqa: E402
-from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer  # noqa: E402
+from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0
+from doodle4d.core.config.estimate import hardware
+from doodle4d.core.config.requests import SDSettings, Stage2Settings, VideoSDSettings
+from doodle4d.core.config.settings import ENCODERS, CameraSettings, InitSettings, Schedule, Stage1Settings
+from doodle4d.core.geometry.initialization import random_strokes
+from doodle4d.core.guidance.sd import SDComponents, StableDiffusionGuidance
+from doodle4d.core.guidance.video import VideoSDComponents, VideoSDSGuidance
+from doodle4d.core.models.devices import auto_on_cpu
+from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
 
-from bench import real_configs as rc  # noqa: E402
-from bench.laps import medians, own_seconds, time_stage1, time_stage2  # noqa: E402
-from core.devices import auto_on_cpu  # noqa: E402
-from core.estimate import hardware  # noqa: E402
-from core.guidance.sd import SDComponents, StableDiffusionGuidance  # noqa: E402
-from core.guidance.video import VideoSDComponents, VideoSDSGuidance  # noqa: E402
-from core.initialization import random_strokes  # noqa: E402
-from core.settings import (  # noqa: E402
-    ENCODERS,
-    CameraSettings,
-    InitSettings,
-    Schedule,
-    SDSettings,
-    Stage1Settings,
-    Stage2Settings,
-    VideoSDSettings,
-)
+from bench import real_configs as rc
+from bench.laps import medians, own_seconds, time_stage1, time_stage2
 
 DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 STAGE1_VIEWS = ["front", "left", "right", "back"]

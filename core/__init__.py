@@ -1,5 +1,6 @@
 """4-Doodle core: everything numeric, with no dependency on Blender.
 
-This package imports only itself relatively, so it works both as ``<extension>.core`` inside the
-Blender extension and as a top-level ``core`` package in the worker process and in tests.
+It imports itself only relatively, so the same modules run as ``<extension>.core`` inside Blender
+and as ``doodle4d.core`` in the worker, the batch and the tests. Its rooms (sub-packages) are listed
+in docs/architecture.md.
 """

@@ -65,9 +65,9 @@ from typing import IO, Any
 
 from .errors import Doodle4DError
 from .files import parse_json, write_atomic
+from .worker.launch import module_command, package_folder
 
 LOCAL = "local"  # --ray alone: a Ray started on this machine for the batch (ray.init's own word)
-ROOT = Path(__file__).resolve().parents[1]  # the folder that holds core/ (and operators/)
 POLL_SECONDS = 0.25  # how long the driver waits for an event before it looks at signals again
 
 
@@ -310,13 +310,13 @@ class PromptWorker:
         Stage II alone), the files written into ``folder / "out"``."""
         import ray
 
-        from .config import from_dict
-        from .exports import write_outputs
-        from .hub import quiet_model_libraries
-        from .pipeline import animate as animate_document
-        from .pipeline import pipeline
-        from .settings import AnimateRequest, GenerateRequest
-        from .sketch import SketchDocument
+        from .config.fields import from_dict
+        from .config.requests import AnimateRequest, GenerateRequest
+        from .document.exports import write_outputs
+        from .document.sketch import SketchDocument
+        from .models.hub import quiet_model_libraries
+        from .optim.pipeline import animate as animate_document
+        from .optim.pipeline import pipeline
 
         quiet_model_libraries()
         self.cache.install()
@@ -411,6 +411,7 @@ class RayCluster:
         self.workers: list = []
         self.connected = False
         self.stdout = None
+        self.staging: list[Path] = []  # copies of the code for ray.init to upload, removed on close
 
     def __enter__(self) -> RayCluster:
         self.connect()
@@ -467,12 +468,16 @@ class RayCluster:
             self.connected = False
         if self.stdout is not None:
             sys.stdout, self.stdout = self.stdout, None
+        for staging in self.staging:
+            shutil.rmtree(staging, ignore_errors=True)
+        self.staging = []
 
     def runtime_env(self) -> dict:
-        """The code the workers run, shipped with them (no shared filesystem): core/, and the
-        operators that build the .blend when the workers do."""
-        modules = [str(ROOT / "core")] + ([str(ROOT / "operators")] if self.build_blend else [])
-        return {"py_modules": modules, "excludes": ["__pycache__", "*.pyc"]}
+        """The code the workers run, shipped with them (no shared filesystem): the package, with the
+        operators that build the .blend when the workers do (a checkout's is staged as the zip)."""
+        staging = Path(tempfile.mkdtemp(prefix="doodle4d-code-"))
+        self.staging.append(staging)
+        return {"py_modules": [str(package_folder(staging))], "excludes": ["__pycache__", "*.pyc"]}
 
     def start_workers(self, prompts: int) -> dict:
         """One worker per GPU (``gpus_per_prompt`` each) or, on a cluster without GPUs, per CPU; at
@@ -606,11 +611,10 @@ class RelayCluster:
         self.stderr_tail: deque[str] = deque(maxlen=20)
 
     def __enter__(self) -> RelayCluster:
-        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-        env.pop("PYTHONHOME", None)  # Blender's own; the backend Python has its own home
+        command, env = module_command(self.python, RELAY_MODULE)
         try:
             self.process = subprocess.Popen(
-                [self.python, "-m", RELAY_MODULE],
+                command,
                 env=env,
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
@@ -827,7 +831,7 @@ def write_result(
     """A prompt's files from the cluster into ``folder``, written whole or not at all, with the
     steps of the local batch's run_one: a fresh ``.<folder>.partial/``, the ``.blend`` built (here,
     unless the worker did), every file verified, ``done.json`` last, then renamed into place."""
-    from .sketch import SketchDocument
+    from .document.sketch import SketchDocument
 
     start = time.perf_counter()
     partial = folder.with_name(f".{folder.name}.partial")

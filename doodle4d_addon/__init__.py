@@ -1,13 +1,15 @@
 """4-Doodle for Blender: text to 3D sketches that move.
 
-In the built extension this file is the package's ``__init__.py``; ``core``, ``operators`` and
-``ui`` sit beside it as subpackages (see ``build.py``). ``blender -c doodle4d ARGS`` runs the
-headless batch (``batch.py``, the same arguments as ``blender -b --python batch.py -- ARGS``).
+This folder is the package ``doodle4d``: in the built extension its files are the zip's root, with
+``core``, ``operators`` and ``ui`` beside them as subpackages (see ``build.py``); in the repository
+setuptools' ``package-dir`` nests the same folders under the same name (``pyproject.toml``). So the
+worker (``python -m doodle4d.core.worker``), the batch (``python -m doodle4d.batch``), ``blender -c
+doodle4d ARGS`` (the batch, as ``blender -b --python batch.py -- ARGS``) and the tests import each
+module once, under one name.
+
+Importing the package needs no bpy (the worker's Python has none): Blender's parts are imported
+when Blender registers the extension.
 """
-
-import bpy
-
-from . import operators, preferences, ui
 
 _cli_handle = None
 
@@ -15,7 +17,7 @@ _cli_handle = None
 def _cli(argv: list[str]) -> int:
     import os
 
-    from . import batch
+    from . import batch, preferences
 
     if "--backend-python" not in argv and not os.environ.get("DOODLE4D_BACKEND_PYTHON"):
         configured = preferences.backend_python()
@@ -24,6 +26,10 @@ def _cli(argv: list[str]) -> int:
 
 
 def register() -> None:
+    import bpy
+
+    from . import operators, preferences, ui
+
     global _cli_handle
     for cls in preferences.classes:
         bpy.utils.register_class(cls)
@@ -34,6 +40,10 @@ def register() -> None:
 
 
 def unregister() -> None:
+    import bpy
+
+    from . import operators, preferences, ui
+
     global _cli_handle
     if _cli_handle is not None:
         bpy.utils.unregister_cli_command(_cli_handle)

@@ -1,8 +1,9 @@
 """Headless batch: text (or a mesh) → 3D sketch (Stage I) → motion (Stage II) → Blender files.
 
-    .venv/bin/python doodle4d_addon/batch.py --prompt "a horse" --motion "a horse galloping" --out out
-    .venv/bin/python doodle4d_addon/batch.py --prompts-file prompts.jsonl --out out
-    .venv/bin/python doodle4d_addon/batch.py --mesh cube.obj --out out      # no model, no motion
+    .venv/bin/python -m doodle4d.batch --prompt "a horse" --motion "a horse galloping" --out out
+    .venv/bin/python -m doodle4d.batch --prompts-file prompts.jsonl --out out
+    .venv/bin/python -m doodle4d.batch --mesh cube.obj --out out      # no model, no motion
+    blender -b --python doodle4d_addon/batch.py -- --prompt "a horse" --out out   # as a file
 
 It runs in-process and so needs a Python with torch *and* the ``bpy`` module (the project's
 ``.venv`` has both). Per prompt it writes, in ``OUT/<folder>/``: ``sketch.json`` (the document,
@@ -34,6 +35,25 @@ A prompts file holds one prompt per line, or JSON lines such as
 
 from __future__ import annotations
 
+if __name__ == "__main__" and not __package__:
+    # Run as a file (``blender -b --python .../batch.py -- ARGS``, ``python .../batch.py ARGS``):
+    # import the package this file belongs to from where it lies (the extension's folder, or the
+    # repository's folders laid out as the zip lays them out), then run its batch.
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    _here = Path(__file__).resolve().parent
+    _rooms = [_here] if (_here / "core").is_dir() else [_here, _here.parent]
+    _spec = importlib.util.spec_from_file_location(
+        "doodle4d", _here / "__init__.py", submodule_search_locations=[str(p) for p in _rooms]
+    )
+    sys.modules["doodle4d"] = _package = importlib.util.module_from_spec(_spec)
+    _spec.loader.exec_module(_package)
+    from doodle4d import batch as _batch
+
+    sys.exit(_batch.main())
+
 import argparse
 import json
 import math
@@ -49,11 +69,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-# The folder that holds core/: the repository (batch.py in doodle4d_addon/) or, inside the installed
-# extension (``blender -c doodle4d``), the extension's own folder.
-ROOT = next(p for p in Path(__file__).resolve().parents if (p / "core" / "__init__.py").is_file())
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from .core import cluster  # the batch on Ray: --ray
+from .core.config.estimate import RateTracker, format_duration  # standard library only
+from .core.config.requests import OPTION, OPTIONS, Option, default_of, field_of
+from .core.config.settings import MAX_SEED
+from .core.errors import Doodle4DError
+from .core.files import atomic_path, parse_json, slug, write_atomic
 
 SCENE_FPS = 24
 MARKER = "done.json"  # written last into a prompt's folder: the folder is complete
@@ -61,11 +82,6 @@ ERRORS_LOG = "errors.log"  # OUT/errors.log: the tracebacks of unexpected failur
 EXIT_REFUSED = 2  # nothing ran: a bad argument, prompts file or output folder (argparse's status)
 ENTRY_KEYS = ("prompt", "motion", "seed")
 
-from core import cluster  # noqa: E402  (the batch on Ray: --ray)
-from core.errors import Doodle4DError  # noqa: E402  (after sys.path)
-from core.estimate import RateTracker, format_duration  # noqa: E402  (standard library only)
-from core.files import atomic_path, parse_json, slug, write_atomic  # noqa: E402
-from core.settings import MAX_SEED, OPTION, OPTIONS, Option, default_of, field_of  # noqa: E402
 
 
 @dataclass
@@ -252,7 +268,7 @@ def read_entries(args: argparse.Namespace) -> list[PromptEntry]:
     """The batch's prompts; a prompts file is read and checked whole (every line, as its requests
     would be built) before anything runs, so a bad line refuses the file: :class:`Refused`."""
     if args.document is not None:
-        from core.sketch import SketchDocument
+        from .core.document.sketch import SketchDocument
 
         try:
             args.static = SketchDocument.load(args.document)
@@ -299,7 +315,7 @@ def start_of(path: Path, lock: str, add: int) -> dict:
     """The strokes ``--init`` starts from and those ``--lock`` keeps, as the worker's generate
     message carries them (``init_points``, ``locked``; ``add`` new strokes join locked ones);
     :class:`Refused` with why when the file or the lock is not right."""
-    from core.sketch import SketchDocument, check_start
+    from .core.document.sketch import SketchDocument, check_start
 
     try:
         points = SketchDocument.load(path).control_points
@@ -353,8 +369,8 @@ def entry_of(line: str, where: str, args: argparse.Namespace) -> PromptEntry:
 def requests(entry: PromptEntry, args: argparse.Namespace) -> tuple[dict, dict | None]:
     """The entry's requests (core.settings, built from the options as the panel builds them), as
     the worker protocol's plain dicts."""
-    from core.config import to_dict
-    from core.settings import build_requests
+    from .core.config.fields import to_dict
+    from .core.config.requests import build_requests
 
     values = {option.name: getattr(args, option.name) for option in OPTIONS}
     values["seed"] = entry.seed
@@ -526,11 +542,11 @@ def run_in_process(
 ):
     """Stage I then II (or, for ``static``, a document given with --document, Stage II alone);
     ``start``: the strokes to start from and those locked (:func:`start_of`)."""
-    from core.config import from_dict
-    from core.exports import write_outputs
-    from core.pipeline import animate as animate_document
-    from core.pipeline import pipeline
-    from core.settings import AnimateRequest, GenerateRequest
+    from .core.config.fields import from_dict
+    from .core.config.requests import AnimateRequest, GenerateRequest
+    from .core.document.exports import write_outputs
+    from .core.optim.pipeline import animate as animate_document
+    from .core.optim.pipeline import pipeline
 
     progress = lambda event: bars(event.to_dict())  # noqa: E731
     if static is not None:
@@ -558,8 +574,8 @@ def run_in_worker(
     """The same job in a worker process: how a stock Blender (no torch) runs the batch. Whatever
     ends the wait (an error, an interruption) kills the worker and waits for it, so it writes
     nothing more into ``folder``."""
-    from core.sketch import SketchDocument
-    from operators.worker_client import WorkerJob
+    from .core.document.sketch import SketchDocument
+    from .operators.worker_client import WorkerJob
 
     message = {
         "type": "pipeline",
@@ -576,7 +592,7 @@ def run_in_worker(
             "outputs": str(folder),
         }
     try:
-        job = WorkerJob(python, ROOT, message)
+        job = WorkerJob(python, message)
     except RuntimeError as exc:
         raise PromptFailed(str(exc)) from exc
     try:
@@ -758,8 +774,8 @@ def save_blend(document, path: Path, name: str, output: str) -> list[str]:
     saves a truncated file), so the file is read back and checked: :class:`PromptFailed`."""
     import bpy
 
-    from core.config import stroke_radius
-    from operators import objects
+    from .core.config.recorded import stroke_radius
+    from .operators import objects
 
     with quiet_stdout():
         bpy.ops.wm.read_homefile(use_empty=True)
@@ -804,7 +820,7 @@ def save_alembic(document, path: Path, step: int, curves: list) -> None:
     reduction once scene.blend is saved, so the file holds the frames themselves."""
     import bpy
 
-    from operators import objects, rig
+    from .operators import objects, rig
 
     if not curves:
         return
@@ -956,9 +972,9 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
     table, no torch), and a one-sentence warning when this machine's device has less memory free.
     The prompts share every setting, so the first one stands for all. Like the progress lines,
     these are not ``batch.py:`` lines (those report what happened)."""
-    from core.config import from_dict
-    from core.estimate import available_memory, estimate, resolve_device
-    from core.settings import AnimateRequest, GenerateRequest
+    from .core.config.estimate import available_memory, estimate, resolve_device
+    from .core.config.fields import from_dict
+    from .core.config.requests import AnimateRequest, GenerateRequest
 
     generate, animate = requests(entries[0], args)
     runs = [] if args.document is not None else [from_dict(GenerateRequest, generate)]
@@ -1035,7 +1051,7 @@ def main(argv: list[str] | None = None) -> int:
 def run_batch(
     args: argparse.Namespace, entries: list[PromptEntry], backend: str | None, signals: Signals, made: list
 ) -> int:
-    from core.hub import quiet_model_libraries
+    from .core.models.hub import quiet_model_libraries
 
     summary: dict = {"settings": {k: str(v) for k, v in vars(args).items()}, "prompts": []}
     failures = 0

@@ -40,11 +40,6 @@ DOWNLOAD_OFFLINE = (
 _RUNNING: dict[str, bpy.types.Operator | None] = {"install": None, "download": None}
 
 
-def package_root() -> Path:
-    """The folder that holds ``core/`` (the extension's own folder)."""
-    return Path(__file__).resolve().parent
-
-
 def _prefs(context=None):
     return (context or bpy.context).preferences.addons[PACKAGE].preferences
 
@@ -172,7 +167,7 @@ class DOODLE4D_OT_check_backend(bpy.types.Operator):
     def execute(self, context):
         prefs = _prefs(context)
         try:
-            info = probe_backend(backend_python(), package_root())
+            info = probe_backend(backend_python())
         except RuntimeError as exc:
             prefs.backend_status = str(exc)
             self.report({"ERROR"}, str(exc))
@@ -268,7 +263,7 @@ class DOODLE4D_OT_download_models(_SteppedOperator, bpy.types.Operator):
             )
             return False
         try:
-            self._job = WorkerJob(backend_python(), package_root(), {"type": "download", "models": models})
+            self._job = WorkerJob(backend_python(), {"type": "download", "models": models})
         except RuntimeError as exc:
             self.report({"ERROR"}, str(exc))
             return False

@@ -10,8 +10,8 @@ import math
 import bpy
 import numpy as np
 
+from ..core.document.sketch import SketchDocument
 from ..core.errors import Doodle4DError
-from ..core.sketch import SketchDocument
 from . import objects, rig
 from .strokes import fit_cubic
 

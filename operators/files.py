@@ -8,9 +8,9 @@ import bpy
 from bpy.props import CollectionProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..core.config import stroke_radius
+from ..core.config.recorded import stroke_radius
+from ..core.document.sketch import SketchDocument
 from ..core.errors import Doodle4DError
-from ..core.sketch import SketchDocument
 from ..ui.properties import BAKE_MODES, key_tolerance_property
 from . import documents, objects
 

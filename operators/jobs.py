@@ -22,11 +22,12 @@ import numpy as np
 from bpy.app.handlers import persistent
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
-from ..core.config import stroke_radius, to_dict
+from ..core.config.estimate import RateTracker
+from ..core.config.fields import to_dict
+from ..core.config.recorded import stroke_radius
+from ..core.config.requests import OPTION, OPTIONS, build_requests
+from ..core.document.sketch import SketchDocument, check_start
 from ..core.errors import Doodle4DError
-from ..core.estimate import RateTracker
-from ..core.settings import OPTION, OPTIONS, build_requests
-from ..core.sketch import SketchDocument, check_start
 from ..ui.properties import OUTPUTS, option_property
 from . import documents, objects
 from .worker_client import WorkerJob, download_status_text
@@ -141,14 +142,14 @@ class _WorkerOperator:
         """Undo what the preview made, after an error."""
 
     def start(self, context) -> bool:
-        from ..preferences import backend_python, package_root
+        from ..preferences import backend_python
 
         if job_running():
             self.report({"ERROR"}, BUSY + ".")
             return False
         try:
             message = self.request(context)
-            self._job = WorkerJob(backend_python(), package_root(), message)
+            self._job = WorkerJob(backend_python(), message)
         except (Doodle4DError, RuntimeError) as exc:
             self.report({"ERROR"}, str(exc))
             run_state(context).message = str(exc)

@@ -13,8 +13,8 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
+from ..core.document.interchange import write_motion
 from ..core.errors import Doodle4DError
-from ..core.interchange import write_motion
 from . import documents, objects
 from .worker_client import WorkerJob
 
@@ -29,10 +29,10 @@ EXPORT_TIMEOUT_S = 120
 
 def export_through_worker(document, path: str) -> None:
     """The export done by the backend Python, for a Blender whose Python lacks the libraries."""
-    from ..preferences import backend_python, package_root
+    from ..preferences import backend_python
 
     job = WorkerJob(
-        backend_python(), package_root(), {"type": "export", "document": document.to_dict(), "path": path}
+        backend_python(), {"type": "export", "document": document.to_dict(), "path": path}
     )
     deadline = time.monotonic() + EXPORT_TIMEOUT_S
     while time.monotonic() < deadline:

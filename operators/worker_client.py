@@ -12,14 +12,14 @@ online access is off), so Generate, Animate, Export and Check Backend all start 
 from __future__ import annotations
 
 import json
-import os
 import queue
 import subprocess
 import threading
 from collections import deque
 from collections.abc import Callable, Mapping
-from pathlib import Path
 from typing import Any
+
+from ..core.worker.launch import module_command
 
 _environment: Callable[[], Mapping[str, str]] = dict
 
@@ -43,26 +43,22 @@ def worker_environment(models_folder: str, online: bool) -> dict[str, str]:
 class WorkerJob:
     """One worker process running one request.
 
-    ``package_root``: the folder that holds ``core/`` (the extension's folder), put on the
-    worker's ``PYTHONPATH`` so ``python -m core.worker`` finds it. ``env``: added to this
-    process's environment; None: what :func:`set_environment`'s source gives.
+    The worker is ``python -m doodle4d.core.worker`` (:func:`core.worker.launch.module_command`:
+    the package this file belongs to, found the same way in the extension and in the repository).
+    ``env``: added to this process's environment; None: what :func:`set_environment`'s source gives.
     """
 
     def __init__(
         self,
         python: str,
-        package_root: str | Path,
         request: dict[str, Any],
         env: Mapping[str, str] | None = None,
     ) -> None:
-        extra = _environment() if env is None else env
-        env = {**os.environ, **extra, "PYTHONPATH": str(package_root), "PYTHONUNBUFFERED": "1"}
-        env.pop("PYTHONHOME", None)  # Blender's own; the backend Python has its own home
+        command, base = module_command(python, "core.worker")
         try:
             self.process = subprocess.Popen(
-                [python, "-m", "core.worker"],
-                cwd=str(package_root),
-                env=env,
+                command,
+                env={**base, **(_environment() if env is None else env)},
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
@@ -128,11 +124,11 @@ class WorkerJob:
 
 
 def probe_backend(
-    python: str, package_root: str | Path, timeout: float = 60.0, env: Mapping[str, str] | None = None
+    python: str, timeout: float = 60.0, env: Mapping[str, str] | None = None
 ) -> dict[str, Any]:
     """Ask a backend Python what it has (torch, CUDA, devices, the models folder it uses); raises
     RuntimeError with a message."""
-    job = WorkerJob(python, package_root, {"type": "probe"}, env)
+    job = WorkerJob(python, {"type": "probe"}, env)
     if not job.finished.wait(timeout):
         job.kill()
         raise RuntimeError(f"The backend Python {python!r} did not answer within {timeout:.0f} s.")

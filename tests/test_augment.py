@@ -10,8 +10,11 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
-from core.augment import (
+from doodle4d.core.config.settings import AugmentSettings, Schedule
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import CameraSettings
+from doodle4d.core.optim.loop import CancelToken, Progress
+from doodle4d.core.render.augment import (
     augment,
     crop_matrix,
     draw_crop,
@@ -20,10 +23,6 @@ from core.augment import (
     perspective_matrix,
     warp,
 )
-from core.cameras import CameraSettings
-from core.errors import Doodle4DError
-from core.loop import CancelToken, Progress
-from core.settings import AugmentSettings, Schedule
 
 ON = AugmentSettings(enabled=True)  # LiveSketch's: perspective 0.5 with p = 1, crop 0.4–1, ratio 1
 
@@ -230,7 +229,7 @@ def test_a_bad_layout_is_a_callers_bug():
 
 @pytest.mark.models
 def test_image_sds_with_augmentation_gives_finite_nonzero_image_gradients(tiny_sd_eps: Path):
-    from core.guidance.sd import SDSettings, StableDiffusionGuidance, load_sd_components
+    from doodle4d.core.guidance.sd import SDSettings, StableDiffusionGuidance, load_sd_components
 
     components = load_sd_components(str(tiny_sd_eps), torch.device("cpu"), torch.float32)
 
@@ -251,7 +250,7 @@ def test_image_sds_with_augmentation_gives_finite_nonzero_image_gradients(tiny_s
 
 @pytest.mark.models
 def test_video_sds_with_augmentation_gives_finite_nonzero_frame_gradients(tiny_t2v_eps: Path):
-    from core.guidance.video import VideoSDSettings, VideoSDSGuidance, load_video_components
+    from doodle4d.core.guidance.video import VideoSDSettings, VideoSDSGuidance, load_video_components
 
     components = load_video_components(str(tiny_t2v_eps), torch.device("cpu"), torch.float32)
 
@@ -279,9 +278,9 @@ def _sketch(n: int = 6) -> torch.Tensor:
 def test_stage2_with_augmentation_resumes_bit_identically(
     tiny_t2v_eps: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ):
-    import core.guidance.video
-    from core.guidance.video import VideoSDSettings, VideoSDSGuidance
-    from core.stage2 import Stage2Settings, run_stage2
+    import doodle4d.core.guidance.video as video_module
+    from doodle4d.core.guidance.video import VideoSDSettings, VideoSDSGuidance
+    from doodle4d.core.optim.stage2 import Stage2Settings, run_stage2
 
     warped: list[bool] = []  # per guidance call: did the clips change?
 
@@ -290,7 +289,7 @@ def test_stage2_with_augmentation_resumes_bit_identically(
         warped.append(not torch.equal(out, images))
         return out
 
-    monkeypatch.setattr(core.guidance.video, "augment", spy)
+    monkeypatch.setattr(video_module, "augment", spy)
     video = VideoSDSettings(model=str(tiny_t2v_eps), resolution=64, device="cpu")
     guidance = VideoSDSGuidance(video, "a horse galloping")
     assert guidance.settings.augment.enabled  # the default for video SDS

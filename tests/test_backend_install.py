@@ -15,9 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-import build
-from operators.backend_install import (
+from doodle4d.operators.backend_install import (
     BACKEND_REQUIREMENTS,
     TORCH_INDEX,
     BackendInstall,
@@ -26,7 +24,9 @@ from operators.backend_install import (
     torch_pip_args,
     venv_python,
 )
-from operators.worker_client import worker_environment
+from doodle4d.operators.worker_client import worker_environment
+
+import build
 from tests.conftest import run_blender_script
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,11 +13,11 @@ from xml.etree import ElementTree
 import numpy as np
 import pytest
 import trimesh
+from doodle4d.core.document.interchange import glb_frames
+from doodle4d.core.document.sketch import SketchDocument
 from PIL import Image
 from pxr import Usd, UsdGeom
 
-from core.interchange import glb_frames
-from core.sketch import SketchDocument
 from tests.conftest import run_blender_script
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -266,12 +266,7 @@ def test_extension_cli_command_runs_the_batch(tmp_path, blender_python):
 
 
 def test_precision_and_low_memory_reach_both_requests(monkeypatch):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("doodle4d_batch", BATCH)  # no bpy: not the package
-    batch = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "doodle4d_batch", batch)  # its dataclasses look themselves up
-    spec.loader.exec_module(batch)
+    from doodle4d import batch  # importing the package needs no bpy
 
     args = batch.parse_args(["--prompt", "a horse", "--precision", "bf16", "--low-memory"])
     generate, animate = batch.requests(batch.read_entries(args)[0], args)

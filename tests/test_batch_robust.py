@@ -13,7 +13,6 @@ sentence. Real subprocess batch runs (mesh runs: no model, no network), real fil
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -51,10 +50,8 @@ def leftovers(out: Path) -> list[Path]:
 
 
 def load_batch(monkeypatch):
-    spec = importlib.util.spec_from_file_location("doodle4d_batch", BATCH)  # no bpy: not the package
-    batch = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "doodle4d_batch", batch)  # its dataclasses look themselves up
-    spec.loader.exec_module(batch)
+    from doodle4d import batch  # importing the package needs no bpy
+
     return batch
 
 
@@ -268,12 +265,8 @@ def test_resume_skips_a_complete_folder_without_running(tmp_path, finished_cube)
 
 # ------------------------------------------------------------------- 2. any exception, one line
 INJECT = """
-import importlib.util, sys
-sys.path.insert(0, {root!r})
-spec = importlib.util.spec_from_file_location("doodle4d_batch", {batch!r})
-batch = importlib.util.module_from_spec(spec)
-sys.modules["doodle4d_batch"] = batch
-spec.loader.exec_module(batch)
+import sys
+from doodle4d import batch
 import {module} as target
 original, calls = target.{name}, []
 def broken(*args, **kwargs):  # a fault no check of the project knows of
@@ -308,7 +301,7 @@ def test_an_unexpected_exception_is_one_line_and_the_batch_goes_on(tmp_path, cub
     prompts = mesh_prompts(tmp_path, 1, 2)
     args = ("--prompts-file", str(prompts), "--mesh", str(cube), "--out", str(out), *MESH)
     result = run_with_fault(
-        tmp_path, "core.exports", "write_glb", 'RuntimeError("injected fault")', [1], *args
+        tmp_path, "doodle4d.core.document.exports", "write_glb", 'RuntimeError("injected fault")', [1], *args
     )
     assert result.returncode == 1, result.stderr[-3000:]
     assert "Traceback" not in result.stderr
@@ -335,7 +328,7 @@ def test_an_exception_on_the_blender_side_fails_each_prompt_alone(tmp_path, cube
     prompts = mesh_prompts(tmp_path, 1, 2)
     args = ("--prompts-file", str(prompts), "--mesh", str(cube), "--out", str(out), *MESH)
     result = run_with_fault(
-        tmp_path, "operators.objects", "build_sketch_objects", "MemoryError()", [1, 2], *args
+        tmp_path, "doodle4d.operators.objects", "build_sketch_objects", "MemoryError()", [1, 2], *args
     )
     assert result.returncode == 1, result.stderr[-3000:]
     assert "Traceback" not in result.stderr

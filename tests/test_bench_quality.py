@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from doodle4d.core.config.requests import build_requests
+from doodle4d.core.errors import Doodle4DError
 
 from bench import quality
-from core.errors import Doodle4DError
-from core.settings import build_requests
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "quality.py"
@@ -127,8 +127,8 @@ def test_default_variants_apply_and_those_of_stage_ii_share_the_default_stage_i(
 
 
 def test_resume_takes_finished_runs_and_stage_i_results_made_with_the_same_requests(tmp_path):
-    from core.config import to_dict
-    from core.sketch import SketchDocument
+    from doodle4d.core.config.fields import to_dict
+    from doodle4d.core.document.sketch import SketchDocument
 
     prompts = quality.parse_prompts("a horse | a horse galloping\na cat\na dog\na fish\n")
     (variant,) = quality.read_variants(None)[:1]
@@ -157,7 +157,7 @@ def test_resume_takes_finished_runs_and_stage_i_results_made_with_the_same_reque
 
 
 def test_contact_sheet_cells_are_the_views_and_the_motion_drawn_first_blue_last_black():
-    from core.sketch import SketchDocument
+    from doodle4d.core.document.sketch import SketchDocument
 
     rng = np.random.default_rng(0)
     points = rng.uniform(-0.25, 0.25, (4, 4, 3))

@@ -6,9 +6,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from PIL import Image
-
-from core.cameras import (
+from doodle4d.core.config.fields import to_dict
+from doodle4d.core.config.requests import AnimateRequest, Stage2Settings
+from doodle4d.core.document.exports import write_motion_gifs
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import (
     MOTION_VIEWS,
     PLANE_AXES,
     SHARED_AXIS,
@@ -17,12 +20,8 @@ from core.cameras import (
     motion_camera_settings,
     motion_cameras,
 )
-from core.config import to_dict
-from core.errors import Doodle4DError
-from core.exports import write_motion_gifs
-from core.raster import rasterize, render
-from core.settings import AnimateRequest, Stage2Settings
-from core.sketch import SketchDocument
+from doodle4d.core.render.raster import rasterize, render
+from PIL import Image
 
 SETTINGS = CameraSettings(width=200, height=100)
 

@@ -2,9 +2,14 @@
 
 import pytest
 import torch
-
-from core.devices import available_devices, cpu_has_native_bf16, default_dtype, resolve_device, resolve_dtype
-from core.errors import Doodle4DError
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.models.devices import (
+    available_devices,
+    cpu_has_native_bf16,
+    default_dtype,
+    resolve_device,
+    resolve_dtype,
+)
 
 NO_ACCELERATOR = not torch.cuda.is_available() and not torch.backends.mps.is_available()
 

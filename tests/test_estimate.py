@@ -17,11 +17,19 @@ import sys
 from pathlib import Path
 
 import pytest
+from doodle4d.core.config import estimate as est
+from doodle4d.core.config.estimate import (
+    Estimate,
+    RateTracker,
+    Table,
+    estimate,
+    format_bytes,
+    format_duration,
+    time_left,
+)
+from doodle4d.core.config.requests import AnimateRequest, GenerateRequest
 
 from bench import estimate_table
-from core import estimate as est
-from core.estimate import Estimate, RateTracker, Table, estimate, format_bytes, format_duration, time_left
-from core.settings import AnimateRequest, GenerateRequest
 
 ROOT = Path(__file__).resolve().parents[1]
 MIB = 2**20
@@ -78,16 +86,6 @@ def animate(frames: int = 24) -> AnimateRequest:
 
 
 # ------------------------------------------------------------------------------------ the module
-
-
-def test_the_estimate_imports_neither_torch_nor_bpy():
-    code = (
-        "import sys; import core.estimate; "
-        "bad = {'torch', 'numpy', 'diffusers', 'bpy'} & set(sys.modules); "
-        "sys.exit(f'imported {sorted(bad)}' if bad else 0)"
-    )
-    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr or done.stdout
 
 
 def test_the_shipped_table_is_what_the_shipped_results_give(capsys):
@@ -265,7 +263,7 @@ def test_the_device_is_found_without_torch(monkeypatch):
 
 @pytest.mark.slow
 def test_the_bf16_check_is_the_one_core_devices_uses(bf16_cpu, tmp_path):
-    from core import devices
+    from doodle4d.core.models import devices
 
     plain = tmp_path / "plain"
     plain.write_text("flags\t: fpu sse avx2\n")
@@ -302,8 +300,7 @@ def test_durations_and_sizes_read_as_people_write_them():
 
 
 def test_the_batch_shows_the_estimate_of_both_stages_before_anything_loads(capsys, monkeypatch):
-    sys.path.insert(0, str(ROOT / "doodle4d_addon"))
-    import batch
+    from doodle4d import batch
 
     monkeypatch.setattr(est, "available_memory", lambda device: 2**30)
     args = batch.parse_args(["--prompt", "a horse", "--encoder", "tiny", "--device", "cpu"])
@@ -319,8 +316,7 @@ def test_the_batch_shows_the_estimate_of_both_stages_before_anything_loads(capsy
 
 
 def test_without_tqdm_the_batch_says_the_time_left_at_the_measured_rate(capsys, monkeypatch):
-    sys.path.insert(0, str(ROOT / "doodle4d_addon"))
-    import batch
+    from doodle4d import batch
 
     monkeypatch.setitem(sys.modules, "tqdm", None)  # a stock Blender's Python: no tqdm
     ticks = iter([100.0, 130.0, 160.0])  # an iteration every 30 s

@@ -19,10 +19,10 @@ import huggingface_hub
 import numpy as np
 import pytest
 import torch
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.core.errors import Doodle4DError
 
 from bench import evaluation
-from core.errors import Doodle4DError
-from core.sketch import SketchDocument
 
 ROOT = Path(__file__).resolve().parents[1]
 CHAT_TEMPLATE = (

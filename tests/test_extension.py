@@ -54,12 +54,11 @@ def test_artist_workflow_refine_complete_run_state_presets_drop(tmp_path, blende
     import json
 
     import numpy as np
-
-    from core.initialization import random_strokes
-    from core.mesh import MeshFrame
-    from core.pipeline import STROKE_FRAME_RADIUS
-    from core.settings import InitSettings
-    from core.sketch import SketchDocument
+    from doodle4d.core.config.settings import InitSettings
+    from doodle4d.core.document.sketch import SketchDocument
+    from doodle4d.core.geometry.initialization import random_strokes
+    from doodle4d.core.mesh.loading import MeshFrame
+    from doodle4d.core.optim.pipeline import STROKE_FRAME_RADIUS
 
     rng = np.random.default_rng(5)
     given = (rng.uniform(-1, 1, (4, 1, 3)) + rng.uniform(-0.4, 0.4, (4, 4, 3)).cumsum(1)) * 2 + [1, -0.5, 0.8]

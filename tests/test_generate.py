@@ -5,24 +5,21 @@ from __future__ import annotations
 import weakref
 from pathlib import Path
 
+import doodle4d.core.optim.pipeline as pipeline_module
 import pytest
 import torch
-
-import core.pipeline as pipeline_module
-from core.devices import default_dtype
-from core.errors import Doodle4DError
-from core.guidance.registry import build_guidance
-from core.pipeline import pipeline
-from core.settings import (
+from doodle4d.core.config.requests import (
     AnimateRequest,
-    CameraSettings,
     GenerateRequest,
-    InitSettings,
     SDSettings,
-    Stage1Settings,
     Stage2Settings,
     VideoSDSettings,
 )
+from doodle4d.core.config.settings import CameraSettings, InitSettings, Stage1Settings
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.guidance.registry import build_guidance
+from doodle4d.core.models.devices import default_dtype
+from doodle4d.core.optim.pipeline import pipeline
 
 pytestmark = [pytest.mark.models]
 

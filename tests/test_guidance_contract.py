@@ -17,8 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import torch
-
-from core.guidance.base import Guidance, GuidanceOutput
+from doodle4d.core.guidance.base import Guidance, GuidanceOutput
 
 # --- How each guidance is built: the one place to adapt when a constructor changes ---------------
 # A factory takes the pytest request (for the tiny model fixtures of conftest.py) and returns
@@ -41,8 +40,8 @@ def _random(*shape: int, seed: int = 0) -> torch.Tensor:
 
 def _target_images(views: list[str], size: int = TARGET_SIZE) -> dict[str, torch.Tensor]:
     """view → (size, size) ink of strokes that sit in front of every camera."""
-    from core.cameras import CameraSettings, canonical_cameras
-    from core.raster import RasterSettings, render
+    from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
+    from doodle4d.core.render.raster import RasterSettings, render
 
     strokes = 0.3 * (2 * _random(6, 4, 3, seed=1) - 1)  # (6, 4, 3)
     cameras = canonical_cameras(views, CameraSettings(width=size, height=size))
@@ -52,7 +51,7 @@ def _target_images(views: list[str], size: int = TARGET_SIZE) -> dict[str, torch
 
 def stable_diffusion(fixture: str) -> Callable[[pytest.FixtureRequest], Built]:
     def build(request: pytest.FixtureRequest) -> Built:
-        from core.guidance.sd import SDSettings, StableDiffusionGuidance
+        from doodle4d.core.guidance.sd import SDSettings, StableDiffusionGuidance
 
         folder = request.getfixturevalue(fixture)
         settings = SDSettings(model=str(folder), device="cpu", dtype="fp32", resolution=64)
@@ -64,7 +63,7 @@ def stable_diffusion(fixture: str) -> Callable[[pytest.FixtureRequest], Built]:
 
 def video_sds(fixture: str) -> Callable[[pytest.FixtureRequest], Built]:
     def build(request: pytest.FixtureRequest) -> Built:
-        from core.guidance.video import VideoSDSettings, VideoSDSGuidance
+        from doodle4d.core.guidance.video import VideoSDSettings, VideoSDSGuidance
 
         folder = request.getfixturevalue(fixture)
         settings = VideoSDSettings(model=str(folder), device="cpu", dtype="fp32", resolution=64)
@@ -76,15 +75,15 @@ def video_sds(fixture: str) -> Callable[[pytest.FixtureRequest], Built]:
 
 
 def image_target(request: pytest.FixtureRequest) -> Built:
-    from core.cameras import VIEW_NAMES
-    from core.guidance.targets import ImageTargetGuidance
+    from doodle4d.core.geometry.cameras import VIEW_NAMES
+    from doodle4d.core.guidance.targets import ImageTargetGuidance
 
     guidance = ImageTargetGuidance(_target_images(list(VIEW_NAMES)))
     return guidance, _random(len(IMAGE_VIEWS), 3, TARGET_SIZE, TARGET_SIZE), IMAGE_VIEWS
 
 
 def video_target(request: pytest.FixtureRequest) -> Built:
-    from core.guidance.video_targets import VideoTargetGuidance
+    from doodle4d.core.guidance.video_targets import VideoTargetGuidance
 
     frames = [_target_images(MOTION_VIEWS) for _ in range(FRAMES)]
     targets = {view: torch.stack([f[view] for f in frames]) for view in MOTION_VIEWS}  # (K, H, W)
@@ -94,10 +93,9 @@ def video_target(request: pytest.FixtureRequest) -> Built:
 
 def mesh(request: pytest.FixtureRequest) -> Built:
     import trimesh
-
-    from core.cameras import CameraSettings
-    from core.mesh import MeshGuidance
-    from core.raster import RasterSettings
+    from doodle4d.core.geometry.cameras import CameraSettings
+    from doodle4d.core.guidance.mesh import MeshGuidance
+    from doodle4d.core.render.raster import RasterSettings
 
     camera = CameraSettings(width=TARGET_SIZE, height=TARGET_SIZE)
     guidance = MeshGuidance(trimesh.creation.box(), camera=camera, raster=RasterSettings.from_sigma(12, 512))
@@ -105,7 +103,7 @@ def mesh(request: pytest.FixtureRequest) -> Built:
 
 
 def combined_targets(request: pytest.FixtureRequest) -> Built:
-    from core.guidance.combined import CombinedGuidance
+    from doodle4d.core.guidance.combined import CombinedGuidance
 
     target, images, views = image_target(request)
     edges, _, _ = mesh(request)
@@ -114,7 +112,7 @@ def combined_targets(request: pytest.FixtureRequest) -> Built:
 
 def combined_sd_and_mesh(request: pytest.FixtureRequest) -> Built:
     """A mesh's edges plus text SDS, the combination the product offers."""
-    from core.guidance.combined import CombinedGuidance
+    from doodle4d.core.guidance.combined import CombinedGuidance
 
     sds, images, views = stable_diffusion("tiny_sd_eps")(request)
     edges, _, _ = mesh(request)
@@ -265,13 +263,13 @@ def test_a_view_count_other_than_the_image_count_is_refused(case: Case, change: 
 def test_drives_its_stage_loop_for_two_iterations(case: Case):
     """Stage I for (V, 3, H, W) guidances, Stage II for video ones; the guidance's own terms reach
     every progress event."""
-    from core.cameras import CameraSettings
+    from doodle4d.core.geometry.cameras import CameraSettings
 
     events = []
     size = case.images.shape[-1]
     camera = CameraSettings(width=size, height=size)
     if case.is_video:
-        from core.stage2 import Stage2Settings, run_stage2
+        from doodle4d.core.optim.stage2 import Stage2Settings, run_stage2
 
         static = 0.3 * (2 * _random(4, 4, 3, seed=2) - 1)  # (N, 4, 3)
         settings = Stage2Settings(iterations=2, num_frames=case.images.shape[1], camera=camera)
@@ -279,7 +277,7 @@ def test_drives_its_stage_loop_for_two_iterations(case: Case):
         points = result.frames
         assert points.shape == (case.images.shape[1], 4, 4, 3)
     else:
-        from core.stage1 import Stage1Settings, run_stage1
+        from doodle4d.core.optim.stage1 import Stage1Settings, run_stage1
 
         settings = Stage1Settings(iterations=2, views=tuple(case.views), camera=camera)
         result = run_stage1(case.guidance, settings, seed=0, progress=events.append)

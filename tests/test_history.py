@@ -8,17 +8,16 @@ import json
 import numpy as np
 import pytest
 import torch
+from doodle4d.core.config.settings import Stage1Settings
+from doodle4d.core.document.exports import write_loss_plot, write_outputs
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
+from doodle4d.core.guidance.targets import ImageTargetGuidance
+from doodle4d.core.optim.loop import CancelToken, Progress
+from doodle4d.core.optim.stage1 import run_stage1
+from doodle4d.core.render.raster import RasterSettings, render
 from PIL import Image
-
-from core.cameras import CameraSettings, canonical_cameras
-from core.errors import Doodle4DError
-from core.exports import write_loss_plot, write_outputs
-from core.guidance.targets import ImageTargetGuidance
-from core.loop import CancelToken, Progress
-from core.raster import RasterSettings, render
-from core.settings import Stage1Settings
-from core.sketch import SketchDocument
-from core.stage1 import run_stage1
 
 VIEWS = ["front", "left", "right", "back", "top"]
 

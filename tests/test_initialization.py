@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 import torch
-
-from core.errors import Doodle4DError
-from core.initialization import InitSettings, random_strokes, strokes_from_array
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.initialization import InitSettings, random_strokes, strokes_from_array
 
 
 def test_shape_and_reproducibility():

@@ -7,9 +7,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from doodle4d.core.document.interchange import (
+    TUBE_SAMPLES,
+    bezier_samples,
+    glb_frames,
+    tube_rings,
+    write_glb,
+    write_usd,
+)
+from doodle4d.core.document.sketch import SketchDocument
 
-from core.interchange import TUBE_SAMPLES, bezier_samples, glb_frames, tube_rings, write_glb, write_usd
-from core.sketch import SketchDocument
 from tests.conftest import run_blender_script
 
 ROOT = Path(__file__).resolve().parents[1]

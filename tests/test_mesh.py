@@ -13,45 +13,32 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-
-from core.cameras import CameraSettings, canonical_cameras
-from core.config import stroke_radius
-from core.errors import Doodle4DError
-from core.exports import document_camera
-from core.guidance.targets import ImageTargetGuidance
-from core.loop import Progress
-from core.mesh import (
-    MeshFrame,
-    MeshGuidance,
-    bezier_points,
+from doodle4d.core.config.recorded import stroke_radius
+from doodle4d.core.config.requests import GenerateRequest, build_requests, stage1_settings
+from doodle4d.core.config.settings import InitSettings, MeshSettings, PlateauSettings, Stage1Settings
+from doodle4d.core.document.exports import document_camera
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
+from doodle4d.core.guidance.mesh import MeshGuidance
+from doodle4d.core.guidance.targets import ImageTargetGuidance
+from doodle4d.core.mesh.lines import (
     chains,
     contour_pairs,
     cover_with_strokes,
     feature_lines,
     interpolating_cubic,
     join_polylines,
-    load_mesh,
-    mesh_from_arrays,
     outline,
     outline_pairs,
     projection_mask,
-    sketch_precision,
-    sketch_recall,
-    to_blender_axes,
 )
-from core.pipeline import generate
-from core.raster import RasterSettings, render
-from core.settings import (
-    GenerateRequest,
-    InitSettings,
-    MeshSettings,
-    PlateauSettings,
-    Stage1Settings,
-    build_requests,
-    stage1_settings,
-)
-from core.stage1 import run_stage1
-from core.worker import mesh_from_message
+from doodle4d.core.mesh.loading import MeshFrame, load_mesh, mesh_from_arrays, to_blender_axes
+from doodle4d.core.mesh.metrics import bezier_points, sketch_precision, sketch_recall
+from doodle4d.core.optim.loop import Progress
+from doodle4d.core.optim.pipeline import generate
+from doodle4d.core.optim.stage1 import run_stage1
+from doodle4d.core.render.raster import RasterSettings, render
+from doodle4d.core.worker.service import mesh_from_message
 
 
 def l_shape() -> trimesh.Trimesh:
@@ -409,7 +396,7 @@ class _InkGuidance:
     layout = "video"
 
     def __call__(self, images, views, *, step, total, generator=None):
-        from core.guidance.base import GuidanceOutput
+        from doodle4d.core.guidance.base import GuidanceOutput
 
         loss = images[0].mean() - images[1].mean()
         return GuidanceOutput(loss=loss, terms={"ink": float(loss.detach())})
@@ -418,9 +405,9 @@ class _InkGuidance:
 def test_a_sketch_of_a_mesh_moves_in_its_unit_frame_and_comes_back_in_the_meshs_units():
     """Stage II sees the mesh sketch in the unit frame its defaults are made for, and its frames
     (and live preview) come back in the mesh's units, starting at the static sketch."""
-    from core.pipeline import animate
-    from core.settings import AnimateRequest, Stage2Settings
-    from core.sketch import SketchDocument
+    from doodle4d.core.config.requests import AnimateRequest, Stage2Settings
+    from doodle4d.core.document.sketch import SketchDocument
+    from doodle4d.core.optim.pipeline import animate
 
     frame = MeshFrame(center=(100.0, 20.0, -5.0), scale=30.0)
     unit = cover_with_strokes([np.array([[-0.3, 0, -0.2], [0.3, 0.1, 0.25]])], 6)

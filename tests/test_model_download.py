@@ -17,10 +17,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from doodle4d.core.models.download import _Reporter, files_to_fetch, progress_event
+from doodle4d.core.models.loading import cached_snapshot, load_model, locate, on_download
+from doodle4d.operators.worker_client import WorkerJob, download_status_text, downloaded_text
 
-from core.download import _Reporter, files_to_fetch, progress_event
-from core.models import cached_snapshot, load_model, locate, on_download
-from operators.worker_client import WorkerJob, download_status_text, downloaded_text
 from tests.test_worker import generate_request, run_to_end
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,9 +139,10 @@ def test_a_model_repo_without_model_index_fetches_its_top_level():
 
 # --- Progress, as the hub client's bars report it and as the status line says it ------------------
 def test_the_hub_clients_byte_bars_become_progress_events(monkeypatch):
-    import core.download
+    import doodle4d.core.models.download as download_module
 
-    monkeypatch.setattr(core.download, "REPORT_EVERY_S", 0.0)
+
+    monkeypatch.setattr(download_module, "REPORT_EVERY_S", 0.0)
     events: list[dict] = []
     reporter = _Reporter("owner/name", 1, 2, events.append, bytes_total=1000)
     bar_class = reporter.bar_class()
@@ -225,7 +226,7 @@ def test_a_job_is_told_before_an_uncached_hub_model_is_fetched(tmp_path, monkeyp
 def download(tmp_path: Path, models: list[str], **env: str) -> list[dict]:
     env = {"HF_HUB_CACHE": str(tmp_path / "cache"), "HF_HUB_OFFLINE": "1", **env}
     return run_to_end(
-        WorkerJob(sys.executable, ROOT, {"type": "download", "models": models}, env), timeout=120
+        WorkerJob(sys.executable, {"type": "download", "models": models}, env), timeout=120
     )
 
 
@@ -269,7 +270,7 @@ def test_an_uncached_hub_id_offline_fails_in_one_sentence_and_a_cached_one_is_th
 def test_a_cached_hub_id_loads_offline_through_the_hub_path(tmp_path, tiny_sd_eps):
     cache_entry(tmp_path / "cache", "test-owner/tiny-sd", copy=tiny_sd_eps)
     env = {"HF_HUB_CACHE": str(tmp_path / "cache"), "HF_HUB_OFFLINE": "1"}
-    seen = run_to_end(WorkerJob(sys.executable, ROOT, generate_request(Path("test-owner/tiny-sd"), 2), env))
+    seen = run_to_end(WorkerJob(sys.executable, generate_request(Path("test-owner/tiny-sd"), 2), env))
     assert [m["type"] for m in seen] == ["ready", "progress", "progress", "result", "exit"], seen[-2:]
     assert all(m["stage"] != "download" for m in seen if m["type"] == "progress")
 
@@ -283,7 +284,7 @@ def test_a_job_with_an_uncached_hub_model_says_downloading_before_it_fetches(tmp
         "HF_HUB_OFFLINE": "0",
         "HF_ENDPOINT": "http://127.0.0.1:9",
     }
-    seen = run_to_end(WorkerJob(sys.executable, ROOT, generate_request(Path("nobody/not-cached"), 2), env))
+    seen = run_to_end(WorkerJob(sys.executable, generate_request(Path("nobody/not-cached"), 2), env))
     kinds = [m["type"] for m in seen]
     assert kinds == ["ready", "progress", "error", "exit"], seen
     notice = seen[1]

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from doodle4d.core.document.interchange import TUBE_SAMPLES, bezier_samples, glb_frames, tube_rings
+from doodle4d.core.document.sketch import SketchDocument
 
 import build
-from core.interchange import TUBE_SAMPLES, bezier_samples, glb_frames, tube_rings
-from core.sketch import SketchDocument
 from tests.conftest import run_blender_script
 from tests.test_interchange import moving_sketch
 
@@ -24,9 +24,8 @@ pytestmark = pytest.mark.blender
 
 
 def test_export_motion_writes_files_other_tools_read(tmp_path, blender_python):
+    from doodle4d.core.config.recorded import stroke_radius
     from pxr import Usd, UsdGeom
-
-    from core.config import stroke_radius
 
     document = moving_sketch(strokes=5, frames=6)
     sketch = document.save(tmp_path / "moving.json")

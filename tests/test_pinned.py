@@ -9,14 +9,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from doodle4d.core.config.fields import to_dict
+from doodle4d.core.config.requests import AnimateRequest, Stage2Settings, VideoSDSettings
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import CameraSettings
+from doodle4d.core.optim.pipeline import animate
+from doodle4d.operators.worker_client import WorkerJob
 
-from core.cameras import CameraSettings
-from core.config import to_dict
-from core.errors import Doodle4DError
-from core.pipeline import animate
-from core.settings import AnimateRequest, Stage2Settings, VideoSDSettings
-from core.sketch import SketchDocument
-from operators.worker_client import WorkerJob
 from tests.test_worker import run_to_end
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,7 +75,7 @@ def test_pins_need_the_same_frames(tiny_t2v_eps):
 def test_the_worker_keeps_a_documents_pins(tiny_t2v_eps):
     document = edited_document(pinned=[5])
     message = {"type": "animate", "document": document.to_dict(), "request": to_dict(request(tiny_t2v_eps))}
-    seen = run_to_end(WorkerJob(sys.executable, ROOT, message))
+    seen = run_to_end(WorkerJob(sys.executable, message))
     result = SketchDocument.from_dict(next(m for m in seen if m["type"] == "result")["document"])
     assert result.pinned == [5] and np.abs(result.frames[5] - document.frames[5]).max() < 1e-4
 

@@ -4,9 +4,8 @@ import math
 
 import pytest
 import torch
-
-from core.cameras import CameraSettings, canonical_cameras
-from core.raster import RasterSettings, depth_cue_rgb, rasterize, rasterize_dense, render
+from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
+from doodle4d.core.render.raster import RasterSettings, depth_cue_rgb, rasterize, rasterize_dense, render
 
 FIVE = ["front", "left", "right", "back", "top"]
 

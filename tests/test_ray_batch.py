@@ -26,8 +26,8 @@ from pathlib import Path
 
 import pytest
 import trimesh
+from doodle4d.core.cluster import ClusterSettings
 
-from core.cluster import ClusterSettings
 from tests.conftest import BPY45, run_blender_script
 from tests.test_batch import BATCH, ENV, ROOT, check_outputs, run_batch
 from tests.test_batch_robust import Running, leftovers, load_batch, said

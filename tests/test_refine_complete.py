@@ -13,24 +13,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from core import worker
-from core.errors import Doodle4DError
-from core.initialization import random_strokes, starting_strokes
-from core.mesh import mesh_from_arrays
-from core.pipeline import generate
-from core.settings import (
+from doodle4d.core.config.requests import GenerateRequest, SDSettings
+from doodle4d.core.config.settings import (
     CameraSettings,
-    GenerateRequest,
     InitSettings,
     MeshSettings,
     RasterSettings,
     ReseedSettings,
-    SDSettings,
     Stage1Settings,
 )
-from core.sketch import locked_strokes
-from core.stage1 import run_stage1
+from doodle4d.core.document.sketch import locked_strokes
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.initialization import random_strokes, starting_strokes
+from doodle4d.core.mesh.loading import mesh_from_arrays
+from doodle4d.core.optim.pipeline import generate
+from doodle4d.core.optim.stage1 import run_stage1
+from doodle4d.core.worker import service as worker
 
 
 def hand_drawn(count: int, seed: int = 3, scale: float = 2.0, offset=(1.0, -0.5, 0.8)) -> np.ndarray:
@@ -111,7 +109,7 @@ class InkGuidance:
     """A guidance whose loss pulls ink towards the top-left: every stroke gets a gradient."""
 
     def __call__(self, images, views, *, step, total, generator):
-        from core.guidance.base import GuidanceOutput
+        from doodle4d.core.guidance.base import GuidanceOutput
 
         height, width = images.shape[-2:]
         weight = torch.linspace(1, 0, width).expand(height, width) + torch.linspace(1, 0, height)[:, None]
@@ -147,10 +145,10 @@ def mesh_request(**changes) -> GenerateRequest:
 
 @pytest.mark.parametrize("keep", [[], [0, 1]])
 def test_re_seeding_moves_useless_strokes_unless_they_are_locked(keep):
-    from core.cameras import canonical_cameras
-    from core.guidance.registry import build_guidance
-    from core.reseed import reseed_strokes
-    from core.settings import stage1_settings
+    from doodle4d.core.config.requests import stage1_settings
+    from doodle4d.core.geometry.cameras import canonical_cameras
+    from doodle4d.core.guidance.registry import build_guidance
+    from doodle4d.core.optim.reseed import reseed_strokes
 
     request = mesh_request(stage1=tiny_stage1())
     guidance = build_guidance(request, torch.device("cpu"), mesh=BOX)
@@ -214,7 +212,7 @@ def test_refine_with_a_tiny_model_changes_the_strokes_and_keeps_their_count(tiny
 def test_the_worker_takes_locked_strokes_and_names_a_wrong_lock(tiny_sd_eps: Path):
     given = hand_drawn(3)
     request = image_request(tiny_sd_eps, new_strokes=2)
-    from core.config import to_dict
+    from doodle4d.core.config.fields import to_dict
 
     message = {"type": "generate", "request": to_dict(request), "init_points": given.tolist(), "locked": [2]}
     out = io.StringIO()
@@ -233,7 +231,7 @@ def test_the_worker_takes_locked_strokes_and_names_a_wrong_lock(tiny_sd_eps: Pat
 
 
 def write_sketch(path: Path, points: np.ndarray) -> Path:
-    from core.sketch import SketchDocument
+    from doodle4d.core.document.sketch import SketchDocument
 
     SketchDocument(control_points=points, prompt="my drawing").save(path)
     return path
@@ -242,7 +240,8 @@ def write_sketch(path: Path, points: np.ndarray) -> Path:
 @pytest.mark.models
 @pytest.mark.slow
 def test_batch_completes_a_sketch_with_its_locked_strokes_and_resume_knows_the_lock(tmp_path, tiny_sd_eps):
-    from core.sketch import SketchDocument
+    from doodle4d.core.document.sketch import SketchDocument
+
     from tests.test_batch import run_batch
 
     given = hand_drawn(4)

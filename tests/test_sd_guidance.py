@@ -9,12 +9,11 @@ import huggingface_hub.constants
 import pytest
 import torch
 from diffusers import DDPMScheduler
-
-from core.augment import augment
-from core.cameras import VIEW_NAMES
-from core.config import from_dict, to_dict
-from core.errors import Doodle4DError
-from core.guidance.sd import (
+from doodle4d.core.config.fields import from_dict, to_dict
+from doodle4d.core.config.settings import AugmentSettings, Schedule
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import VIEW_NAMES
+from doodle4d.core.guidance.sd import (
     SINGLE_FILE_CONFIGS,
     SDComponents,
     SDSettings,
@@ -22,7 +21,8 @@ from core.guidance.sd import (
     epsilon_from_prediction,
     load_sd_components,
 )
-from core.settings import AugmentSettings, Schedule
+from doodle4d.core.render.augment import augment
+
 from tests.tiny_models import IMAGE_SIZE, save_ldm_single_file, save_tiny_sd
 
 CPU = torch.device("cpu")

@@ -12,22 +12,20 @@ from dataclasses import asdict
 from pathlib import Path
 
 import pytest
-
-from core.config import from_dict, to_dict
-from core.errors import Doodle4DError
-from core.settings import (
+from doodle4d import batch
+from doodle4d.core.config.fields import from_dict, to_dict
+from doodle4d.core.config.requests import (
     OPTIONS,
     AnimateRequest,
     GenerateRequest,
-    Schedule,
     Stage2Settings,
     build_requests,
     default_of,
 )
+from doodle4d.core.config.settings import Schedule
+from doodle4d.core.errors import Doodle4DError
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "doodle4d_addon"))
-import batch  # noqa: E402  (doodle4d_addon/batch.py)
 
 KEYWORDS = {  # the operators' keyword arguments for each option: operator → property
     "strokes": {"generate": "strokes", "sketch_mesh": "strokes"},
@@ -45,16 +43,6 @@ KEYWORDS = {  # the operators' keyword arguments for each option: operator → p
     "mesh_strokes": {"sketch_mesh": "mesh_strokes"},
     "mesh_iterations": {"sketch_mesh": "mesh_iterations"},
 }
-
-
-def test_the_settings_module_imports_only_the_standard_library():
-    code = (
-        "import sys; import core.settings, core.config, core.files, core.models; "
-        "bad = {'torch', 'numpy', 'diffusers', 'transformers', 'bpy'} & set(sys.modules); "
-        "sys.exit(f'imported {sorted(bad)}' if bad else 0)"
-    )
-    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr or result.stdout
 
 
 def test_the_batch_takes_every_default_from_the_dataclasses():

@@ -5,9 +5,8 @@ import os
 
 import numpy as np
 import pytest
-
-from core.errors import Doodle4DError
-from core.sketch import FORMAT, VERSION, SketchDocument
+from doodle4d.core.document.sketch import FORMAT, VERSION, SketchDocument
+from doodle4d.core.errors import Doodle4DError
 
 
 def make_doc(animated: bool = True) -> SketchDocument:

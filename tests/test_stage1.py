@@ -5,15 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
-from core.cameras import CameraSettings
-from core.errors import Doodle4DError
-from core.guidance.base import GuidanceOutput
-from core.guidance.sd import SDSettings, StableDiffusionGuidance
-from core.initialization import InitSettings
-from core.loop import CancelToken, Progress
-from core.mesh import mesh_from_arrays
-from core.stage1 import Stage1Settings, geometric_loss, run_stage1
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import CameraSettings
+from doodle4d.core.geometry.initialization import InitSettings
+from doodle4d.core.guidance.base import GuidanceOutput
+from doodle4d.core.guidance.sd import SDSettings, StableDiffusionGuidance
+from doodle4d.core.mesh.loading import mesh_from_arrays
+from doodle4d.core.optim.loop import CancelToken, Progress
+from doodle4d.core.optim.stage1 import Stage1Settings, geometric_loss, run_stage1
 
 ITERATIONS = 8
 
@@ -47,7 +46,7 @@ def test_end_to_end_with_tiny_sd(sd_guidance):
     previews = [e.iteration for e in events if e.control_points is not None]
     assert previews == [3, 6, 8]
     assert np.array_equal(events[-1].control_points, result.control_points)
-    from core.initialization import random_strokes
+    from doodle4d.core.geometry.initialization import random_strokes
 
     start = random_strokes(InitSettings(), 3).numpy()
     assert not np.allclose(start, result.control_points)  # the guidance moved the strokes

@@ -12,15 +12,16 @@ import math
 import numpy as np
 import pytest
 import torch
-
-from core.cameras import CameraSettings, canonical_cameras
-from core.errors import Doodle4DError
-from core.guidance.targets import ImageTargetGuidance
-from core.initialization import InitSettings
-from core.mesh import MeshGuidance, feature_edges, load_mesh, mesh_from_arrays
-from core.raster import RasterSettings, render
-from core.settings import MeshSettings, ReseedSettings, Schedule, Stage1Settings
-from core.stage1 import run_stage1
+from doodle4d.core.config.settings import MeshSettings, ReseedSettings, Schedule, Stage1Settings
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
+from doodle4d.core.geometry.initialization import InitSettings
+from doodle4d.core.guidance.mesh import MeshGuidance
+from doodle4d.core.guidance.targets import ImageTargetGuidance
+from doodle4d.core.mesh.lines import feature_edges
+from doodle4d.core.mesh.loading import load_mesh, mesh_from_arrays
+from doodle4d.core.optim.stage1 import run_stage1
+from doodle4d.core.render.raster import RasterSettings, render
 
 VIEWS5 = ["front", "left", "right", "back", "top"]
 

@@ -9,16 +9,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-
-from core.cameras import motion_cameras
-from core.errors import Doodle4DError
-from core.guidance.video import VideoSDSettings, VideoSDSGuidance
-from core.guidance.video_targets import VideoTargetGuidance
-from core.loop import CancelToken, Progress
-from core.raster import RasterSettings, render
-from core.settings import FWHM_PER_SIGMA, Schedule
-from core.sketch import SketchDocument
-from core.stage2 import (
+from doodle4d.core.config.settings import FWHM_PER_SIGMA, Schedule
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.geometry.cameras import motion_cameras
+from doodle4d.core.guidance.video import VideoSDSettings, VideoSDSGuidance
+from doodle4d.core.guidance.video_targets import VideoTargetGuidance
+from doodle4d.core.optim.loop import CancelToken, Progress
+from doodle4d.core.optim.stage2 import (
     MotionField,
     Stage2Settings,
     axis_angle_matrix,
@@ -26,6 +24,7 @@ from core.stage2 import (
     run_stage2,
     smoothness_loss,
 )
+from doodle4d.core.render.raster import RasterSettings, render
 
 
 def test_recombination_is_eq_6_to_9():

@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 import torch
 from diffusers import AutoencoderTiny
-
-from core.errors import Doodle4DError
-from core.settings import ENCODERS, GenerateRequest, SDSettings, VideoSDSettings
+from doodle4d.core.config.requests import GenerateRequest, SDSettings, VideoSDSettings
+from doodle4d.core.config.settings import ENCODERS
+from doodle4d.core.errors import Doodle4DError
 
 CPU = torch.device("cpu")
 VIEWS = ["front", "left", "back"]
@@ -72,14 +72,14 @@ def taesd(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def sd_guidance(folder: Path, **settings):
-    from core.guidance.sd import StableDiffusionGuidance
+    from doodle4d.core.guidance.sd import StableDiffusionGuidance
 
     knobs = {"model": str(folder), "device": "cpu", "dtype": "fp32", "resolution": SIZE, **settings}
     return StableDiffusionGuidance(SDSettings(**knobs), "a horse")
 
 
 def video_guidance(folder: Path, **settings):
-    from core.guidance.video import VideoSDSGuidance
+    from doodle4d.core.guidance.video import VideoSDSGuidance
 
     knobs = {"model": str(folder), "device": "cpu", "dtype": "fp32", **settings}
     knobs["augment"] = knobs.get("augment") or VideoSDSettings().augment
@@ -108,7 +108,7 @@ def test_the_encoder_is_a_setting_of_both_priors_off_by_default():
 
 @pytest.mark.models
 def test_the_tiny_encoder_loads_from_a_diffusers_folder_frozen(taesd: Path):
-    from core.guidance.sd import load_tiny_encoder
+    from doodle4d.core.guidance.sd import load_tiny_encoder
 
     tiny = load_tiny_encoder(str(taesd), CPU, torch.bfloat16)
     assert isinstance(tiny, AutoencoderTiny) and tiny.dtype == torch.bfloat16
@@ -118,7 +118,7 @@ def test_the_tiny_encoder_loads_from_a_diffusers_folder_frozen(taesd: Path):
 
 @pytest.mark.models
 def test_a_wrong_tiny_encoder_reference_is_one_sentence(tmp_path: Path, tiny_sd_eps: Path):
-    from core.guidance.sd import load_tiny_encoder
+    from doodle4d.core.guidance.sd import load_tiny_encoder
 
     with pytest.raises(Doodle4DError, match="No tiny encoder .TAESD. model is set: enter a hub id such as"):
         load_tiny_encoder("", CPU, torch.float32)
@@ -155,11 +155,11 @@ def test_a_tiny_encoder_with_other_latents_is_refused(tmp_path: Path, tiny_sd_ep
 
 @pytest.mark.models
 def test_the_gradient_reaches_the_control_points_through_taesd(tiny_sd_eps: Path, taesd: Path):
-    from core.cameras import canonical_cameras
-    from core.initialization import random_strokes
-    from core.raster import render
-    from core.settings import CameraSettings, InitSettings, RasterSettings, Stage1Settings
-    from core.stage1 import run_stage1
+    from doodle4d.core.config.settings import CameraSettings, InitSettings, RasterSettings, Stage1Settings
+    from doodle4d.core.geometry.cameras import canonical_cameras
+    from doodle4d.core.geometry.initialization import random_strokes
+    from doodle4d.core.optim.stage1 import run_stage1
+    from doodle4d.core.render.raster import render
 
     guidance = sd_guidance(tiny_sd_eps, encoder="tiny", tiny_encoder_model=str(taesd))
     assert guidance.vae is None and isinstance(guidance.tiny_encoder, AutoencoderTiny)
@@ -176,9 +176,10 @@ def test_the_gradient_reaches_the_control_points_through_taesd(tiny_sd_eps: Path
 
 @pytest.mark.models
 def test_the_gradient_reaches_the_motion_through_taesd(tiny_t2v_eps: Path, taesd: Path):
-    from core.initialization import random_strokes
-    from core.settings import CameraSettings, InitSettings, Stage2Settings
-    from core.stage2 import run_stage2
+    from doodle4d.core.config.requests import Stage2Settings
+    from doodle4d.core.config.settings import CameraSettings, InitSettings
+    from doodle4d.core.geometry.initialization import random_strokes
+    from doodle4d.core.optim.stage2 import run_stage2
 
     guidance = video_guidance(tiny_t2v_eps, encoder="tiny", tiny_encoder_model=str(taesd))
     assert guidance.vae is None
@@ -222,7 +223,7 @@ def test_the_image_gradient_is_the_encoders_jacobian_times_the_sds_target(tiny_s
 @pytest.mark.parametrize("encoder", ENCODERS)
 @pytest.mark.models
 def test_the_frames_gradient_is_the_encoders_jacobian_times_the_sds_target(tiny_t2v_eps, taesd, encoder):
-    from core.settings import AugmentSettings
+    from doodle4d.core.config.settings import AugmentSettings
 
     guidance = video_guidance(
         tiny_t2v_eps, encoder=encoder, tiny_encoder_model=str(taesd), augment=AugmentSettings(enabled=False)

@@ -16,15 +16,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-
-from core.config import from_dict, to_dict
-from core.errors import Doodle4DError
-from core.files import atomic_path, parse_json, write_atomic
-from core.initialization import strokes_from_array
-from core.mesh import MAX_MESH_FACES, load_mesh, mesh_from_arrays
-from core.settings import MAX_SEED, AnimateRequest, GenerateRequest, build_requests
-from core.sketch import MAX_FRAME_STROKES, MAX_STROKES, SketchDocument
-from core.worker import main as worker_main
+from doodle4d.core.config.fields import from_dict, to_dict
+from doodle4d.core.config.requests import AnimateRequest, GenerateRequest, build_requests
+from doodle4d.core.config.settings import MAX_SEED
+from doodle4d.core.document.sketch import MAX_FRAME_STROKES, MAX_STROKES, SketchDocument
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.files import atomic_path, parse_json, write_atomic
+from doodle4d.core.geometry.initialization import strokes_from_array
+from doodle4d.core.mesh.loading import MAX_MESH_FACES, load_mesh, mesh_from_arrays
+from doodle4d.core.worker.service import main as worker_main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -271,8 +271,8 @@ def test_a_hostile_first_line_still_gets_an_error_line_from_the_worker(text):
 
 
 def test_a_hostile_line_after_the_request_does_not_kill_the_cancel_watcher():
-    from core.loop import CancelToken
-    from core.worker import _watch_for_cancel
+    from doodle4d.core.optim.loop import CancelToken
+    from doodle4d.core.worker.service import _watch_for_cancel
 
     token = CancelToken()
     stream = io.StringIO(HOSTILE["deep arrays"] + "\n" + "9" * 5000 + '\n{"type": "cancel"}\n' + "{}\n")
@@ -285,7 +285,7 @@ def test_the_worker_process_answers_hostile_input_on_stdout_and_only_there():
     """Through a real process: stdout carries exactly one error line, no traceback anywhere."""
     for line in (HOSTILE["deep objects"], '{"type": "generate", "request": {"prompt": 7}}'):
         result = subprocess.run(
-            [sys.executable, "-m", "core.worker"],
+            [sys.executable, "-m", "doodle4d.core.worker"],
             input=line + "\n",
             cwd=ROOT,
             capture_output=True,

@@ -8,18 +8,18 @@ from pathlib import Path
 import huggingface_hub.constants
 import pytest
 import torch
-
-from core.augment import augment
-from core.config import from_dict, to_dict
-from core.devices import default_dtype
-from core.errors import Doodle4DError
-from core.guidance.video import (
+from doodle4d.core.config.fields import from_dict, to_dict
+from doodle4d.core.config.settings import AugmentSettings, Schedule
+from doodle4d.core.errors import Doodle4DError
+from doodle4d.core.guidance.video import (
     VideoSDComponents,
     VideoSDSettings,
     VideoSDSGuidance,
     load_video_components,
 )
-from core.settings import AugmentSettings, Schedule
+from doodle4d.core.models.devices import default_dtype
+from doodle4d.core.render.augment import augment
+
 from tests.tiny_models import IMAGE_SIZE
 
 CPU = torch.device("cpu")

@@ -8,25 +8,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from core.config import to_dict
-from core.settings import (
+from doodle4d.core.config.fields import to_dict
+from doodle4d.core.config.requests import (
     AnimateRequest,
     GenerateRequest,
-    InitSettings,
     SDSettings,
-    Stage1Settings,
     Stage2Settings,
     VideoSDSettings,
 )
-from core.sketch import SketchDocument
-from operators.worker_client import WorkerJob, probe_backend
+from doodle4d.core.config.settings import InitSettings, Stage1Settings
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.operators.worker_client import WorkerJob, probe_backend
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def generate_request(model: Path, iterations: int = 3, strokes: int = 5) -> dict:
-    from core.cameras import CameraSettings
+    from doodle4d.core.geometry.cameras import CameraSettings
 
     request = GenerateRequest(
         prompt="a horse",
@@ -60,13 +58,13 @@ def run_to_end(job: WorkerJob, timeout: float = 300, on_message=None) -> list[di
 
 @pytest.mark.slow
 def test_probe():
-    info = probe_backend(sys.executable, ROOT)
+    info = probe_backend(sys.executable)
     assert info["torch"] and info["devices"][-1] == "cpu" and info["cuda"] in (False, True)
 
 
 @pytest.mark.models
 def test_generate_streams_progress_then_a_result(tiny_sd_eps):
-    job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps))
+    job = WorkerJob(sys.executable, generate_request(tiny_sd_eps))
     seen = run_to_end(job)
     kinds = [m["type"] for m in seen]
     assert kinds == ["ready", "progress", "progress", "progress", "result", "exit"], kinds
@@ -79,7 +77,7 @@ def test_generate_streams_progress_then_a_result(tiny_sd_eps):
 
 @pytest.mark.models
 def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
-    from core.cameras import CameraSettings
+    from doodle4d.core.geometry.cameras import CameraSettings
 
     static = SketchDocument(np.random.default_rng(0).normal(size=(3, 4, 3)) * 0.1, prompt="a cat")
     request = AnimateRequest(
@@ -89,7 +87,7 @@ def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
         stage2=Stage2Settings(iterations=2, num_frames=4, camera=CameraSettings(width=64, height=64)),
     )
     message = {"type": "animate", "document": static.to_dict(), "request": to_dict(request)}
-    seen = run_to_end(WorkerJob(sys.executable, ROOT, message))
+    seen = run_to_end(WorkerJob(sys.executable, message))
     result = next(m for m in seen if m["type"] == "result")
     document = SketchDocument.from_dict(result["document"])
     assert document.num_frames == 4 and document.motion_prompt == "a cat jumping"
@@ -98,7 +96,7 @@ def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
 
 @pytest.mark.models
 def test_cancel_mid_run_returns_a_consistent_result(tiny_sd_eps):
-    job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps, iterations=500))
+    job = WorkerJob(sys.executable, generate_request(tiny_sd_eps, iterations=500))
 
     def cancel_after_first(message: dict) -> None:
         if message["type"] == "progress" and message["iteration"] == 1:
@@ -114,7 +112,7 @@ def test_cancel_mid_run_returns_a_consistent_result(tiny_sd_eps):
 
 @pytest.mark.models
 def test_killed_worker_is_reported(tiny_sd_eps):
-    job = WorkerJob(sys.executable, ROOT, generate_request(tiny_sd_eps, iterations=500))
+    job = WorkerJob(sys.executable, generate_request(tiny_sd_eps, iterations=500))
 
     def kill_after_first(message: dict) -> None:
         if message["type"] == "progress":
@@ -129,11 +127,11 @@ def test_killed_worker_is_reported(tiny_sd_eps):
 @pytest.mark.slow
 def test_errors_come_back_as_one_sentence(tmp_path):
     request = generate_request(tmp_path / "missing-model")
-    seen = run_to_end(WorkerJob(sys.executable, ROOT, request))
+    seen = run_to_end(WorkerJob(sys.executable, request))
     error = next(m for m in seen if m["type"] == "error")
     assert "does not exist" in error["message"] and "\n" not in error["message"]
     bad = {"type": "generate", "request": {"no_such_setting": 1}}
-    error = next(m for m in run_to_end(WorkerJob(sys.executable, ROOT, bad)) if m["type"] == "error")
+    error = next(m for m in run_to_end(WorkerJob(sys.executable, bad)) if m["type"] == "error")
     assert "Unknown setting 'request.no_such_setting'" in error["message"]
 
 
@@ -141,4 +139,4 @@ def test_missing_backend_python_is_a_clear_error(tmp_path):
     import pytest
 
     with pytest.raises(RuntimeError, match="cannot be started"):
-        WorkerJob(str(tmp_path / "no-python"), ROOT, {"type": "probe"})
+        WorkerJob(str(tmp_path / "no-python"), {"type": "probe"})

@@ -10,7 +10,7 @@ import functools
 
 import bpy
 
-from ..core.estimate import format_duration
+from ..core.config.estimate import format_duration
 from .presets import MENU, DOODLE4D_OT_preset_add
 
 STAGES = {"stage1": "Stage I", "stage2": "Stage II", "download": "Downloading"}
@@ -28,7 +28,7 @@ def estimate_lines(s) -> list[tuple[str, bool]]:
     """The expected time and peak memory of Generate and Animate with the panel's settings, and
     a warning when the device has less memory (``core.estimate``, from the benchmarks' table):
     (text, is a warning) lines."""
-    from ..core.settings import OPTIONS
+    from ..core.config.requests import OPTIONS
 
     return _estimate_lines(tuple((option.name, getattr(s, option.name)) for option in OPTIONS))
 
@@ -37,9 +37,9 @@ def estimate_lines(s) -> list[tuple[str, bool]]:
 def _estimate_lines(values: tuple) -> list[tuple[str, bool]]:
     # Cached by the settings: a draw happens on every redraw, the memory probe reads /proc or
     # asks nvidia-smi.
+    from ..core.config.estimate import available_memory, estimate, resolve_device
+    from ..core.config.requests import build_requests
     from ..core.errors import Doodle4DError
-    from ..core.estimate import available_memory, estimate, resolve_device
-    from ..core.settings import build_requests
 
     try:
         generate, animate = build_requests(dict(values), prompt="estimate", motion_prompt="estimate")

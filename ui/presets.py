@@ -15,7 +15,7 @@ from pathlib import Path
 import bpy
 from bl_operators.presets import AddPresetBase
 
-from ..core.settings import OPTION
+from ..core.config.requests import OPTION
 
 SUBDIR = "doodle4d"
 MENU = "DOODLE4D_MT_presets"

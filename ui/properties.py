@@ -10,7 +10,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..core.settings import OPTIONS, Option, default_of, field_of
+from ..core.config.requests import OPTIONS, Option, default_of, field_of
 from ..operators.rig import DEFAULT_KEY_TOLERANCE
 
 DEVICES = [

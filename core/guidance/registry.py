@@ -16,8 +16,8 @@ from typing import Any
 
 import torch
 
+from ..config.requests import AnimateRequest, GenerateRequest
 from ..errors import Doodle4DError
-from ..settings import AnimateRequest, GenerateRequest
 from .base import Guidance
 
 Factory = Callable[[Any, torch.device, dict[str, Any]], "tuple[Guidance, float] | None"]
@@ -71,7 +71,8 @@ def _mesh(request: GenerateRequest, device: torch.device, inputs: dict) -> tuple
     mesh = inputs.get("mesh")
     if mesh is None and not request.mesh:
         return None
-    from ..mesh import MeshGuidance, load_mesh
+    from ..mesh.loading import load_mesh
+    from .mesh import MeshGuidance
 
     settings = request.mesh_sketch
     settings.validate()

@@ -44,12 +44,13 @@ from safetensors import SafetensorError, safe_open
 from torch.utils.checkpoint import checkpoint
 from transformers import CLIPTextModel, CLIPTokenizer
 
-from ..augment import augment
-from ..cameras import VIEW_NAMES
-from ..devices import auto_on_cpu, resolve_device, resolve_dtype, to_channels_last
+from ..config.requests import SDSettings
+from ..config.settings import DEFAULT_IMAGE_MODEL, DEFAULT_TINY_ENCODER, ENCODERS
 from ..errors import Doodle4DError
-from ..models import first_line, freeze, load_model, locate, use_safetensors
-from ..settings import DEFAULT_IMAGE_MODEL, DEFAULT_TINY_ENCODER, ENCODERS, SDSettings
+from ..geometry.cameras import VIEW_NAMES
+from ..models.devices import auto_on_cpu, resolve_device, resolve_dtype, to_channels_last
+from ..models.loading import first_line, freeze, load_model, locate, use_safetensors
+from ..render.augment import augment
 from .base import RNG, GuidanceBase, GuidanceOutput, Views
 
 logger = logging.getLogger(__name__)

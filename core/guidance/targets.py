@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ..config.settings import Schedule
 from ..errors import Doodle4DError
-from ..settings import Schedule
 from .base import RNG, GuidanceBase, GuidanceOutput, Views
 
 

@@ -33,11 +33,12 @@ import torch
 from diffusers import AutoencoderKL, AutoencoderTiny, DDPMScheduler, UNet3DConditionModel
 from transformers import CLIPTextModel, CLIPTokenizer
 
-from ..augment import augment
-from ..devices import resolve_device, resolve_dtype
+from ..config.requests import VideoSDSettings
+from ..config.settings import DEFAULT_VIDEO_MODEL
 from ..errors import Doodle4DError
-from ..models import freeze, load_model, locate, pickled_only, use_safetensors
-from ..settings import DEFAULT_VIDEO_MODEL, VideoSDSettings
+from ..models.devices import resolve_device, resolve_dtype
+from ..models.loading import freeze, load_model, locate, pickled_only, use_safetensors
+from ..render.augment import augment
 from .base import RNG, GuidanceOutput, Views
 from .sd import MODEL_PARTS, FrozenPrior, check_sds_settings, detached_target_loss, load_common_parts
 

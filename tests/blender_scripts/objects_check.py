@@ -15,11 +15,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 from bpy_extras import anim_utils
-
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))  # the ``operators`` package: its __init__ imports only bpy
-
-from operators import objects, strokes  # noqa: E402
+from doodle4d.operators import objects, strokes  # the installed project (both venvs)
 
 N, K, START, STEP, SAMPLES = 5, 6, 1, 3, 16
 GP_BUILD_FRAME = 50  # the animated Grease Pencil object is built here, outside the baked span

@@ -26,7 +26,7 @@ assert MODULE in bpy.context.preferences.addons, f"{MODULE} not enabled after in
 objects = importlib.import_module(f"{MODULE}.operators.objects")
 documents = importlib.import_module(f"{MODULE}.operators.documents")
 rig = importlib.import_module(f"{MODULE}.operators.rig")
-SketchDocument = importlib.import_module(f"{MODULE}.core.sketch").SketchDocument
+SketchDocument = importlib.import_module(f"{MODULE}.core.document.sketch").SketchDocument
 
 N, K = 16, 24
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))

@@ -10,8 +10,8 @@ import gc
 
 import torch
 
-from .errors import Doodle4DError
-from .estimate import cpu_has_native_bf16  # torch-free, so the estimate in Blender uses it too
+from ..config.estimate import cpu_has_native_bf16  # torch-free, so the estimate in Blender uses it too
+from ..errors import Doodle4DError
 
 DTYPES: dict[str, torch.dtype] = {
     "fp32": torch.float32,

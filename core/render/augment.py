@@ -37,7 +37,7 @@ import math
 
 import torch
 
-from .settings import AugmentSettings
+from ..config.settings import AugmentSettings
 
 CROP_TRIES = 10
 

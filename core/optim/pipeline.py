@@ -15,17 +15,18 @@ from typing import Any
 import numpy as np
 import torch
 
-from .config import to_dict
-from .devices import release_memory, resolve_device
-from .errors import Doodle4DError
-from .guidance.base import Guidance
-from .guidance.combined import guidance_parts
-from .guidance.registry import build_guidance
-from .initialization import strokes_from_array
+from ..config.fields import to_dict
+from ..config.requests import AnimateRequest, GenerateRequest, stage1_settings
+from ..document.sketch import SketchDocument, locked_strokes
+from ..errors import Doodle4DError
+from ..geometry.initialization import strokes_from_array
+from ..guidance.base import Guidance
+from ..guidance.combined import guidance_parts
+from ..guidance.mesh import MeshGuidance
+from ..guidance.registry import build_guidance
+from ..mesh.loading import MeshFrame
+from ..models.devices import release_memory, resolve_device
 from .loop import CancelToken, Progress, ProgressCallback
-from .mesh import MeshFrame, MeshGuidance
-from .settings import AnimateRequest, GenerateRequest, stage1_settings
-from .sketch import SketchDocument, locked_strokes
 from .stage1 import run_stage1
 from .stage2 import run_stage2
 
@@ -196,7 +197,7 @@ def pipeline(
     weights) first, so a wrong model fails in seconds rather than after Stage I; the video model is
     loaded only once Stage I's models are released, so a run needs the larger stage's memory, not
     the sum (README "Speed and memory")."""
-    from .guidance.video import check_video_model
+    from ..guidance.video import check_video_model
 
     device = resolve_device(generate_request.device)
     guidance = build_guidance(generate_request, device, mesh=mesh)

@@ -39,9 +39,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import Doodle4DError
-from .files import parse_json
-from .settings import AnimateRequest, GenerateRequest, stage1_settings
+from ..errors import Doodle4DError
+from ..files import parse_json
+from .requests import AnimateRequest, GenerateRequest, stage1_settings
 
 TABLE_PATH = Path(__file__).with_name("estimate_table.json")
 STAGES = {1: "Stage I", 2: "Stage II"}

@@ -26,13 +26,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from .cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, motion_cameras
-from .errors import Doodle4DError
-from .guidance.base import Guidance
+from ..config.requests import Stage2Settings
+from ..document.sketch import SketchDocument
+from ..errors import Doodle4DError
+from ..geometry.cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, motion_cameras
+from ..guidance.base import Guidance
+from ..render.raster import render
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
-from .raster import render
-from .settings import Stage2Settings
-from .sketch import SketchDocument
 
 STAGE = "stage2"
 

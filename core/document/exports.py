@@ -17,14 +17,14 @@ import numpy as np
 import torch
 from PIL import Image
 
-from .cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
-from .config import recorded_settings
-from .errors import Doodle4DError
-from .files import atomic_path, write_atomic
+from ..config.recorded import recorded_settings
+from ..config.requests import Stage2Settings
+from ..errors import Doodle4DError
+from ..files import atomic_path, write_atomic
+from ..geometry.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
+from ..mesh.loading import MeshFrame
+from ..render.raster import RasterSettings, depth_cue_rgb, render
 from .interchange import write_glb, write_usd
-from .mesh import MeshFrame
-from .raster import RasterSettings, depth_cue_rgb, render
-from .settings import Stage2Settings
 from .sketch import SketchDocument
 
 PREVIEW_VIEWS = ("front", "left", "right", "back")

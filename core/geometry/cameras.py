@@ -34,8 +34,9 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from .errors import Doodle4DError
-from .settings import CameraSettings, Stage2Settings
+from ..config.requests import Stage2Settings
+from ..config.settings import CameraSettings
+from ..errors import Doodle4DError
 
 # Eye direction (unit, from the target) and screen-up axis of each canonical view.
 _VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {

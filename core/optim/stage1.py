@@ -16,14 +16,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from .cameras import canonical_cameras
-from .guidance.base import Guidance
-from .initialization import starting_strokes
+from ..config.settings import Stage1Settings
+from ..document.sketch import SketchDocument
+from ..geometry.cameras import canonical_cameras
+from ..geometry.initialization import starting_strokes
+from ..guidance.base import Guidance
+from ..render.raster import render
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
-from .raster import render
 from .reseed import reseed_strokes
-from .settings import Stage1Settings
-from .sketch import SketchDocument
 
 STAGE = "stage1"
 

@@ -17,8 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from .errors import Doodle4DError
-from .models import REPO_ID, cached_snapshot, first_line, hub_offline
+from ..errors import Doodle4DError
+from .loading import REPO_ID, cached_snapshot, first_line, hub_offline
 
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".ckpt", ".pt", ".pth", ".onnx", ".msgpack", ".h5", ".pb", ".gguf")
 LOADED_WEIGHTS = (".safetensors", ".bin")  # what from_pretrained reads, in order of preference

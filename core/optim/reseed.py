@@ -20,10 +20,10 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from .guidance.base import Guidance
-from .guidance.combined import guidance_parts
-from .raster import bezier_basis, render
-from .settings import Stage1Settings
+from ..config.settings import Stage1Settings
+from ..guidance.base import Guidance
+from ..guidance.combined import guidance_parts
+from ..render.raster import bezier_basis, render
 
 
 def _probe(guidance: Guidance, images: torch.Tensor, views: list[str], total: int, generator):

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import torch
 from torch.utils.checkpoint import checkpoint
 
-from .cameras import Cameras
-from .settings import RasterSettings
+from ..config.settings import RasterSettings
+from ..geometry.cameras import Cameras
 
 
 @dataclass

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import stroke_radius
-from .errors import Doodle4DError
-from .files import atomic_path, write_atomic
+from ..config.recorded import stroke_radius
+from ..errors import Doodle4DError
+from ..files import atomic_path, write_atomic
 from .sketch import SketchDocument
 
 TUBE_SAMPLES, TUBE_SIDES = 24, 6

@@ -52,13 +52,13 @@ import threading
 import traceback
 from typing import IO, Any
 
-from .config import from_dict, shown
-from .download import download_models, progress_event
-from .errors import Doodle4DError
-from .files import parse_json
-from .hub import quiet_model_libraries
-from .loop import CancelToken, Progress
-from .models import on_download
+from ..config.fields import from_dict, shown
+from ..errors import Doodle4DError
+from ..files import parse_json
+from ..models.download import download_models, progress_event
+from ..models.hub import quiet_model_libraries
+from ..models.loading import on_download
+from ..optim.loop import CancelToken, Progress
 
 
 def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
@@ -76,7 +76,7 @@ def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
 def probe() -> dict[str, Any]:
     import torch
 
-    from .devices import available_devices
+    from ..models.devices import available_devices
 
     info: dict[str, Any] = {
         "type": "probe",
@@ -107,7 +107,7 @@ def mesh_from_message(message: dict[str, Any]):
     if data is None:
         return None
 
-    from .mesh import mesh_from_arrays
+    from ..mesh.loading import mesh_from_arrays
 
     if not isinstance(data, dict) or "vertices" not in data or "faces" not in data:
         raise Doodle4DError("The mesh sent to the worker needs vertices and faces; update the extension.")
@@ -134,8 +134,8 @@ def request_from(cls: type, data: Any, where: str):
 def export(message: dict[str, Any]) -> dict[str, Any]:
     """Write the message's document as the file its ``path`` names (the formats of
     :mod:`core.interchange`), for a Blender whose Python lacks pxr or pygltflib."""
-    from .interchange import write_motion
-    from .sketch import SketchDocument
+    from ..document.interchange import write_motion
+    from ..document.sketch import SketchDocument
 
     path = _field(message, "path", (str,))
     if not path:
@@ -148,10 +148,10 @@ def export(message: dict[str, Any]) -> dict[str, Any]:
 
 def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
     """Carry out one request, emitting protocol messages."""
-    from .exports import write_outputs
-    from .pipeline import animate, generate, pipeline
-    from .settings import AnimateRequest, GenerateRequest
-    from .sketch import SketchDocument
+    from ..config.requests import AnimateRequest, GenerateRequest
+    from ..document.exports import write_outputs
+    from ..document.sketch import SketchDocument
+    from ..optim.pipeline import animate, generate, pipeline
 
     def progress(event: Progress) -> None:
         emit(event.to_dict())

@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .errors import Doodle4DError
-from .files import atomic_path
+from ..errors import Doodle4DError
+from ..files import atomic_path
 
 
 @dataclass

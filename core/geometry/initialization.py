@@ -14,9 +14,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from .errors import Doodle4DError
-from .settings import MAX_STROKES, InitSettings
-from .sketch import check_start
+from ..config.settings import MAX_STROKES, InitSettings
+from ..document.sketch import check_start
+from ..errors import Doodle4DError
 
 
 def random_strokes(settings: InitSettings, seed: int) -> torch.Tensor:

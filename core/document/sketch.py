@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from .config import shown
-from .errors import Doodle4DError
-from .files import MAX_JSON_BYTES, parse_json, write_atomic
-from .settings import MAX_SEED
-from .settings import MAX_STROKES as MAX_STROKES_PER_RUN
+from ..config.fields import shown
+from ..config.settings import MAX_SEED
+from ..config.settings import MAX_STROKES as MAX_STROKES_PER_RUN
+from ..errors import Doodle4DError
+from ..files import MAX_JSON_BYTES, parse_json, write_atomic
 
 FORMAT = "doodle4d.sketch"
 VERSION = 1
@@ -216,8 +216,9 @@ def _check_settings(settings: Any) -> None:
     """The parts of a document's settings that previews, exports and Blender read (Stage I's and
     Stage II's camera and strokes, a mesh sketch's frame), checked as a request's are: the field
     that is wrong is named. Keys this version does not read are kept as they are."""
-    from .config import from_dict, known_fields
-    from .settings import Stage1Settings, Stage2Settings
+    from ..config.fields import from_dict, known_fields
+    from ..config.requests import Stage2Settings
+    from ..config.settings import Stage1Settings
 
     if not isinstance(settings, dict):
         raise Doodle4DError(f"The sketch's settings must be an object, not {type(settings).__name__}.")

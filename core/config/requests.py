@@ -1,0 +1,437 @@
+"""Every setting of a run, declared once: the stages' and priors' settings and the two requests.
+
+Standard library only (dataclasses), so Blender's own Python (no torch), the batch, the worker and
+the tests all build, read and write them the same way. ``core.config.to_dict``/``from_dict`` are
+their only (de)serialisation. Settings nest instead of copying each other: the video prior renders
+at the size and frame count of :class:`Stage2Settings`, and a request holds the settings of its
+stage and of its prior.
+
+The knobs an artist or a pipeline sets are listed once in :data:`OPTIONS` (name, where it lives in
+a request, and its label, description and bounds, read from the field's metadata); the panel's
+properties and the batch's command-line options are made from that table, so a default, a
+description or a bound changes in one line here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..errors import Doodle4DError
+from .settings import (
+    DEFAULT_IMAGE_MODEL,
+    DEFAULT_TINY_ENCODER,
+    DEFAULT_VIDEO_MODEL,
+    DEVICES,
+    ENCODERS,
+    MAX_FRAMES,
+    MAX_IMAGE_SIZE,
+    MAX_ITERATIONS,
+    MAX_PROMPT_CHARS,
+    MAX_SEED,
+    MAX_STROKES,
+    MAX_VIDEO_SIZE,
+    PRECISIONS,
+    AugmentSettings,
+    CameraSettings,
+    MeshSettings,
+    RasterSettings,
+    Schedule,
+    Stage1Settings,
+    _positive_int,
+    setting,
+)
+
+
+@dataclass
+class SDSettings:
+    """Stage I image-SDS settings, with the paper's defaults.
+
+    ``model``: a hub id, a local diffusers folder, or one ``.safetensors`` (or, with
+    ``allow_pickle``, ``.ckpt``) file. ``single_file_config``: the diffusers folder or hub id
+    whose configs describe a single file (architecture, scheduler, prediction type); empty means
+    guess SD 1.5 / SD 2.1 from the checkpoint's keys.
+    ``t_min`` and the ``t_max`` schedule: t ~ U[t_min, t_max(step)] as fractions of the
+    scheduler's ``num_train_timesteps``; t_max decays linearly from 0.8 to 0.6 over the run.
+    ``resolution``: images are resized (bilinear) to this square size before the VAE.
+    ``enable_vae_slicing`` encodes the views one at a time (lower peak memory in the forward);
+    ``gradient_checkpointing`` recomputes the VAE encoder in the backward instead of storing
+    its activations (the UNet never needs it: it runs without gradients).
+    ``channels_last``: channels-last convolution weights for the UNet and VAE. For these three,
+    ``None`` is auto: on for the CPU, off on CUDA/MPS (``core.devices.auto_on_cpu``).
+    ``augment``: LiveSketch's augmentation of each view before SDS (off by default for images).
+    ``encoder``: what encodes the views for SDS: ``vae`` (the model's own VAE encoder) or ``tiny``
+    (``tiny_encoder_model``, a TAESD ``AutoencoderTiny``: a few times faster forward and backward;
+    its latents are already in the UNet's scaled space, so only the encoder's Jacobian changes).
+    Off by default until real weights show the quality holds (README "Speed and memory").
+    ``device`` and ``dtype`` are the request's ``device`` and ``precision`` in a run.
+    """
+
+    model: str = setting(
+        DEFAULT_IMAGE_MODEL, doc="Stable Diffusion: hub id, diffusers folder or .safetensors file"
+    )
+    single_file_config: str = ""
+    guidance_scale: float = setting(
+        7.5, doc="Classifier-free guidance scale of Stage I", min=0.0, soft_max=50.0
+    )
+    t_min: float = 0.02
+    t_max: Schedule = field(default_factory=lambda: Schedule(0.8, 0.6))
+    resolution: int = setting(
+        512, doc="Image size the Stable Diffusion model sees", min=8, max=MAX_IMAGE_SIZE
+    )
+    device: str = "auto"
+    dtype: str = "auto"
+    allow_pickle: bool = False
+    view_prompt: str = "A {view} view of {prompt}"
+    negative_prompt: str = ""
+    enable_vae_slicing: bool | None = None
+    gradient_checkpointing: bool | None = None
+    channels_last: bool | None = None
+    augment: AugmentSettings = field(default_factory=AugmentSettings)
+    encoder: str = setting(
+        "vae",
+        doc="What encodes the rendered views for SDS: vae (the model's own) or tiny (TAESD, faster)",
+        choices=ENCODERS,
+    )
+    tiny_encoder_model: str = setting(
+        DEFAULT_TINY_ENCODER, doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder"
+    )
+
+
+@dataclass
+class VideoSDSettings:
+    """Stage II video-SDS settings, with the paper's / LiveSketch's defaults.
+
+    ``model``: a hub id or a local diffusers folder of a text-to-video model with a
+    UNet3DConditionModel (ModelScope); it is not published as a single file, so files are refused.
+    ``t_min`` and the ``t_max`` schedule: t ~ U[t_min, t_max(step)] as fractions of
+    ``num_train_timesteps``; t_max decays linearly from LiveSketch's 0.95 to Stage I's final 0.6
+    (the paper: Stage II "follows similar progressive strategies"), so large moves are settled
+    early and detail late. ``augment``: LiveSketch's clip augmentation, on by default.
+    The frames are those Stage II renders (:class:`Stage2Settings` ``num_frames`` and camera);
+    ``resolution`` resizes them (bilinear) before the VAE, ``None`` keeps their own size.
+    ``batch_views``: all views and both CFG branches in ONE UNet call of batch 2V; False runs
+    one view at a time (batch 2), the same result with a lower peak memory.
+    ``enable_vae_slicing`` encodes the V·K frames one at a time (lower peak memory in the forward);
+    ``gradient_checkpointing`` recomputes the VAE encoder in the backward instead of storing its
+    activations for all V·K frames. ``allow_pickle``: accept ``.bin`` weights in the folder.
+    ``channels_last``: channels-last weights for the 2D convolutions of the UNet3D and VAE. For
+    slicing, checkpointing and channels-last ``None`` is auto: on for the CPU, off on CUDA/MPS.
+    ``encoder`` and ``tiny_encoder_model`` as for :class:`SDSettings` (TAESD encodes the frames one
+    by one, as the VAE does).
+    """
+
+    model: str = setting(DEFAULT_VIDEO_MODEL, doc="Text-to-video model: hub id or diffusers folder")
+    guidance_scale: float = setting(
+        30.0, doc="Classifier-free guidance scale of Stage II", min=0.0, soft_max=100.0
+    )
+    t_min: float = 0.05
+    t_max: Schedule = field(default_factory=lambda: Schedule(0.95, 0.6))
+    resolution: int | None = None
+    device: str = "auto"
+    dtype: str = "auto"
+    negative_prompt: str = ""
+    batch_views: bool = True
+    enable_vae_slicing: bool | None = None
+    gradient_checkpointing: bool | None = None
+    channels_last: bool | None = None
+    allow_pickle: bool = False
+    augment: AugmentSettings = setting(
+        doc="Warp each clip (random perspective and crop) before video SDS, as LiveSketch does",
+        factory=lambda: AugmentSettings(enabled=True),
+    )
+    encoder: str = setting(
+        "vae",
+        doc="What encodes the rendered views for SDS: vae (the model's own) or tiny (TAESD, faster)",
+        choices=ENCODERS,
+    )
+    tiny_encoder_model: str = setting(
+        DEFAULT_TINY_ENCODER, doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder"
+    )
+
+
+# -------------------------------------------------------------------------------------- Stage II
+
+
+@dataclass
+class Stage2Settings:
+    """The paper's Stage II defaults (§4.1: Adam lr 1e-4, 1000 iterations; 24 frames as in
+    LiveSketch). ``lambda_smooth``, the ``alpha`` and ``local_ramp`` schedules are not given in the
+    paper: α(s) = 1 − exp(−5 s) lets motion reach full amplitude after about half the run; the
+    local deformation joins after half the run (so turns are learnt as turns) and ramps up
+    linearly; λ_s = 0.1 is untuned (no real video model could be run here) and worth adjusting
+    per prompt. ``loop`` makes the time encoding periodic, so the last frame flows into the first.
+
+    The front and side videos are the paper's plane projections (eq. 4-5): the ``camera`` is
+    orthographic by default, so a stroke moving in depth leaves a view unchanged. With
+    ``ortho_half_extent`` unset, the frame is fitted to the static sketch once per run (the same
+    extent for every frame and both views; :func:`core.cameras.motion_cameras`), with
+    ``frame_margin`` of room around it so the motion stays in frame. A perspective camera
+    (``orthographic=False``) is still available.
+
+    Re-animating around an animator's keys (a document's ``pinned`` frames,
+    :func:`core.stage2.run_stage2` ``pins``): the field is first fitted to the current animation
+    for ``warm_start_iterations`` (Adam, MSE), the pinned frames are rendered as the animator set
+    them, and ``pin_weight`` · Σ‖field frame − pin‖² keeps the field's own frames at the pins, so
+    the frames around them follow; α and the local ramp are 1 (the motion already exists)."""
+
+    iterations: int = setting(1000, doc="Stage II iterations", min=1, max=MAX_ITERATIONS)
+    lr: float = 1e-4
+    num_frames: int = setting(24, doc="Animation frames", min=2, soft_max=48, max=MAX_FRAMES)
+    fps: float = 8.0
+    lambda_smooth: float = 0.1
+    alpha: Schedule = field(default_factory=lambda: Schedule(0.0, 1.0, "exp", rate=5.0))
+    local_ramp: Schedule = field(default_factory=lambda: Schedule(0.0, 1.0, start_at=0.5))
+    loop: bool = False
+    hidden: int = 128
+    time_frequencies: int = 4
+    global_motion: bool = True
+    local_motion: bool = True
+    local_weight: float = 1.0
+    preview_every: int = 10
+    checkpoint_every: int = 100
+    frame_margin: float = 0.25
+    pin_weight: float = 100.0
+    warm_start_iterations: int = 200
+    camera: CameraSettings = setting(
+        doc="Stage II video size in pixels",
+        factory=lambda: CameraSettings(width=256, height=256, orthographic=True),
+        min=1,
+        max=MAX_VIDEO_SIZE,
+    )
+    raster: RasterSettings = field(default_factory=RasterSettings)
+
+    def validate(self) -> None:
+        _positive_int(self.iterations, "The number of Stage II iterations")
+        if isinstance(self.num_frames, bool) or not isinstance(self.num_frames, int) or self.num_frames < 2:
+            raise Doodle4DError(f"An animation needs at least 2 frames, not {self.num_frames!r}.")
+        if self.lr <= 0:
+            raise Doodle4DError(f"The learning rate must be positive, not {self.lr}.")
+        if not (self.global_motion or self.local_motion):
+            raise Doodle4DError("Turn on global motion, local motion or both.")
+        if max(self.camera.width, self.camera.height) > MAX_VIDEO_SIZE:
+            raise Doodle4DError(
+                f"The Stage II video size must be at most {MAX_VIDEO_SIZE} pixels, "
+                f"not {self.camera.width}×{self.camera.height}."
+            )
+        self.camera.validate()
+        self.alpha.validate("alpha")
+        self.local_ramp.validate("local ramp")
+        self.raster.validate()
+        if (
+            self.pin_weight < 0
+            or isinstance(self.warm_start_iterations, bool)
+            or self.warm_start_iterations < 0
+        ):
+            raise Doodle4DError("The pin weight and the warm-start iterations must be 0 or more.")
+        if self.frame_margin < 0:
+            raise Doodle4DError(f"The frame margin must be 0 or more, not {self.frame_margin}.")
+
+
+# -------------------------------------------------------------------------------------- requests
+
+
+@dataclass
+class GenerateRequest:
+    """Stage I: ``prompt`` drives image SDS with the ``image`` prior; ``mesh`` adds (or, without a
+    prompt, is) the weight-free mesh guidance, as ``mesh_sketch`` says (:class:`MeshSettings`).
+
+    ``precision`` is the diffusion model's dtype (see ``core.devices.default_dtype``);
+    ``low_memory`` encodes the views one at a time and recomputes the VAE encoder in the backward
+    on every device (on the CPU it is so by default: it costs no time there; README "Models").
+    ``device`` and ``precision`` override the prior's own ``device`` and ``dtype``."""
+
+    prompt: str = setting("", doc="What to draw, e.g. 'a horse'", max_chars=MAX_PROMPT_CHARS)
+    seed: int = setting(0, doc="Random seed", min=0, max=MAX_SEED)
+    device: str = setting("auto", doc="auto: CUDA, then Apple MPS, then the CPU", choices=DEVICES)
+    precision: str = setting(
+        "auto",
+        doc="Model dtype (auto: fp16 on CUDA, bf16 on a CPU with bf16 in hardware, else fp32)",
+        choices=PRECISIONS,
+    )
+    low_memory: bool = setting(
+        False, doc="VAE slicing and checkpointing (on for the CPU anyway) and Stage II views one at a time"
+    )
+    mesh: str = setting("", doc="A mesh (OBJ/PLY/STL/GLB/glTF/OFF) to abstract into strokes")
+    new_strokes: int = setting(
+        8,
+        doc="Complete: new strokes added around the locked ones (only when some strokes are locked)",
+        min=0,
+        soft_max=64,
+        max=MAX_STROKES,
+    )
+    stage1: Stage1Settings = field(default_factory=Stage1Settings)
+    mesh_sketch: MeshSettings = field(default_factory=MeshSettings)
+    image: SDSettings = field(default_factory=SDSettings)
+
+    def validate(self) -> None:
+        """Every field's type and bounds (``core.config.check_fields``), then each stage's checks."""
+        from .fields import check_fields
+
+        check_fields(self, "generate")
+        self.stage1.validate()
+        self.mesh_sketch.validate()
+
+
+@dataclass
+class AnimateRequest:
+    """Stage II for an existing sketch: ``motion_prompt`` under the ``video`` prior.
+
+    ``device``, ``precision`` and ``low_memory`` as for :class:`GenerateRequest`; ``low_memory``
+    also runs the two views through the video model one at a time."""
+
+    motion_prompt: str = setting(
+        "", doc="How it moves, e.g. 'a horse galloping' (empty: the prompt)", max_chars=MAX_PROMPT_CHARS
+    )
+    seed: int = setting(0, doc="Random seed", min=0, max=MAX_SEED)
+    device: str = "auto"
+    precision: str = "auto"
+    low_memory: bool = False
+    stage2: Stage2Settings = field(default_factory=Stage2Settings)
+    video: VideoSDSettings = field(default_factory=VideoSDSettings)
+
+    def validate(self) -> None:
+        """Every field's type and bounds (``core.config.check_fields``), then Stage II's checks."""
+        from .fields import check_fields
+
+        check_fields(self, "animate")
+        self.stage2.validate()
+
+
+def stage1_settings(request: GenerateRequest, has_mesh: bool | None = None) -> Stage1Settings:
+    """The Stage I settings a run of ``request`` uses: Stage I's own, or for a mesh alone a copy
+    with the mesh run's strokes, iterations, re-seeding and plateau stop (:class:`MeshSettings`).
+    A mesh alone: a mesh (its file, or ``has_mesh`` when the mesh comes as geometry), no prompt."""
+    if not (bool(request.mesh) if has_mesh is None else has_mesh) or request.prompt.strip():
+        return request.stage1
+    mesh = request.mesh_sketch
+    return dataclasses.replace(
+        request.stage1,
+        iterations=mesh.iterations,
+        init=dataclasses.replace(request.stage1.init, num_strokes=mesh.strokes),
+        reseed=dataclasses.replace(mesh.reseed),
+        plateau=dataclasses.replace(mesh.plateau),
+    )
+
+
+# ------------------------------------------------------------------------ the options users set
+
+
+@dataclass(frozen=True)
+class Option:
+    """One knob of the panel and the batch: ``name`` (the panel property, the batch's
+    ``--flag``), and the request fields it sets (``generate.``/``animate.`` dotted paths; the
+    first one's default, description and bounds are the option's)."""
+
+    name: str
+    label: str
+    paths: tuple[str, ...]
+    flag: str = ""
+
+    @property
+    def cli(self) -> str:
+        return self.flag or "--" + self.name.replace("_", "-")
+
+    @property
+    def default(self) -> Any:
+        return default_of(self.paths[0])
+
+    @property
+    def meta(self) -> Mapping[str, Any]:
+        return field_of(self.paths[0]).metadata
+
+    @property
+    def doc(self) -> str:
+        return str(self.meta.get("doc", ""))
+
+
+OPTIONS: tuple[Option, ...] = (
+    Option("strokes", "Strokes", ("generate.stage1.init.num_strokes",)),
+    Option("iterations", "Iterations", ("generate.stage1.iterations",), "--iters"),
+    Option("motion_iterations", "Motion Iterations", ("animate.stage2.iterations",), "--motion-iters"),
+    Option("frames", "Frames", ("animate.stage2.num_frames",)),
+    Option("seed", "Seed", ("generate.seed", "animate.seed")),
+    Option("guidance_scale", "Guidance", ("generate.image.guidance_scale",)),
+    Option("motion_guidance_scale", "Motion Guidance", ("animate.video.guidance_scale",)),
+    Option("image_model", "Image Model", ("generate.image.model",)),
+    Option("video_model", "Video Model", ("animate.video.model",)),
+    Option("size", "Render Size", ("generate.stage1.camera.width", "generate.stage1.camera.height")),
+    Option("sds_resolution", "Model Resolution", ("generate.image.resolution",)),
+    Option("new_strokes", "New Strokes", ("generate.new_strokes",), "--add"),
+    Option("mesh_strokes", "Mesh Strokes", ("generate.mesh_sketch.strokes",)),
+    Option("mesh_iterations", "Mesh Iterations", ("generate.mesh_sketch.iterations",), "--mesh-iters"),
+    Option("mesh_up", "Mesh Up Axis", ("generate.mesh_sketch.up",)),
+    Option(
+        "stroke_width",
+        "Stroke Width",
+        ("generate.stage1.raster.line_width", "animate.stage2.raster.line_width"),
+    ),
+    Option("augment", "Augment Frames", ("animate.video.augment.enabled",)),
+    Option("motion_size", "Video Size", ("animate.stage2.camera.width", "animate.stage2.camera.height")),
+    Option("encoder", "SDS Encoder", ("generate.image.encoder", "animate.video.encoder")),
+    Option(
+        "tiny_encoder_model",
+        "Tiny Encoder Model",
+        ("generate.image.tiny_encoder_model", "animate.video.tiny_encoder_model"),
+    ),
+    Option("device", "Device", ("generate.device", "animate.device")),
+    Option("precision", "Precision", ("generate.precision", "animate.precision")),
+    Option("low_memory", "Low Memory", ("generate.low_memory", "animate.low_memory")),
+)
+OPTION = {option.name: option for option in OPTIONS}
+REQUESTS = {"generate": GenerateRequest, "animate": AnimateRequest}
+
+
+def field_of(path: str) -> dataclasses.Field:
+    """The dataclass field at ``generate.stage1.init.num_strokes``; a field with no metadata of its
+    own (``camera.width``) takes its parent's (the camera's, "render size")."""
+    root, *names = path.split(".")
+    cls: Any = REQUESTS[root]
+    found = parent = None
+    for name in names:
+        found = {f.name: f for f in dataclasses.fields(cls)}[name]
+        if found.metadata:
+            parent = found
+        cls = typing.get_type_hints(cls)[name]
+    assert found is not None
+    return found if found.metadata or parent is None else parent
+
+
+def default_of(path: str) -> Any:
+    """The declared default at a dotted path, e.g. ``default_of("animate.stage2.num_frames")`` → 24."""
+    root, *names = path.split(".")
+    value: Any = REQUESTS[root]()
+    for name in names:
+        value = getattr(value, name)
+    return value
+
+
+def set_path(request: Any, path: str, value: Any) -> None:
+    """Set the field at ``path`` (without its ``generate.``/``animate.`` root) on ``request``."""
+    *parents, name = path.split(".")
+    target = request
+    for parent in parents:
+        target = getattr(target, parent)
+    setattr(target, name, value)
+
+
+def build_requests(
+    values: Mapping[str, Any], *, prompt: str = "", motion_prompt: str = "", mesh: str = ""
+) -> tuple[GenerateRequest, AnimateRequest]:
+    """Both requests from option values (``{"strokes": 8, ...}``; options not given keep their
+    defaults), as the panel and the batch build them."""
+    unknown = sorted(set(values) - set(OPTION))
+    if unknown:
+        raise Doodle4DError(f"Unknown option {unknown[0]!r}; known: {', '.join(OPTION)}.")
+    requests = {"generate": GenerateRequest(prompt=prompt, mesh=mesh), "animate": AnimateRequest()}
+    requests["animate"].motion_prompt = motion_prompt
+    for name, value in values.items():
+        for path in OPTION[name].paths:
+            root, rest = path.split(".", 1)
+            set_path(requests[root], rest, value)
+    requests["generate"].validate()
+    requests["animate"].validate()
+    return requests["generate"], requests["animate"]

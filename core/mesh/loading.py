@@ -1,0 +1,185 @@
+"""Weight-free Stage I guidance from a mesh: abstract it into N 3D strokes (3Doodle's task).
+
+The targets are what a few strokes can follow: per view, the mesh's outer silhouette (the edges
+between a face turned to the camera and one turned away that lie on the outline of the mesh's
+projection), and the strongest feature lines (chains of edges whose faces meet at more than a
+crease angle, ranked by length × angle). They are drawn as straight strokes with the same
+cameras and rasterizer as the sketch; those images are the targets of an
+:class:`ImageTargetGuidance`. The strokes start on those lines (:meth:`MeshGuidance.initial_strokes`).
+No model and no download are involved.
+
+The mesh is sketched in a unit frame (centred, bounding sphere of radius ``fit_radius``), where
+the cameras and the init of Stage I are made; :class:`MeshFrame` maps the sketch back onto the
+mesh in its own coordinates.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config.recorded import frame_scale
+from ..config.settings import DEFAULT_UP, MESH_UP_AXES
+from ..document.sketch import MAX_COORDINATE
+from ..errors import Doodle4DError
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
+# The largest mesh read (a 2M-triangle scan takes about a minute to read and line up; more is a
+# film asset to decimate first) and the coordinates a sketch document holds (core.sketch).
+MAX_MESH_FACES = 2_000_000
+MAX_MESH_FILE_BYTES = 1 << 30
+MIN_MESH_EXTENT = 1e-6
+
+
+def to_blender_axes(vertices: np.ndarray, up: str = "y") -> np.ndarray:
+    """A file's vertices in Blender's axes: Y-up (x, y, z) → (x, −z, y), as Blender's OBJ importer
+    reads by default and its glTF importer always; Z-up unchanged."""
+    if up not in MESH_UP_AXES or up == "auto":
+        raise Doodle4DError(f"The mesh's up axis must be one of {', '.join(MESH_UP_AXES)}, not {up!r}.")
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if up == "z":
+        return vertices.copy()
+    return np.stack([vertices[:, 0], -vertices[:, 2], vertices[:, 1]], axis=1)
+
+
+def load_mesh(path: str | os.PathLike[str], up: str = "auto"):
+    """Load a triangle mesh with trimesh (scenes are flattened into one mesh, their node
+    transforms applied), in Blender's axes (:func:`to_blender_axes` with the file's ``up``;
+    ``auto``: as Blender's importer of the format reads it by default, :data:`DEFAULT_UP`)."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise Doodle4DError(f"There is no mesh file at {path}.")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise Doodle4DError(
+            f"{path.name} is not a mesh file 4-Doodle reads; use one of {', '.join(MESH_SUFFIXES)}."
+        )
+    if path.stat().st_size > MAX_MESH_FILE_BYTES:
+        raise Doodle4DError(
+            f"The mesh {path.name} is {path.stat().st_size:,} bytes; at most {MAX_MESH_FILE_BYTES:,} are "
+            "read: decimate it first (Blender's Decimate modifier)."
+        )
+    try:
+        loaded = trimesh.load(path, force="mesh", process=True)
+    except Exception as exc:  # trimesh raises many kinds for a broken file
+        raise Doodle4DError(f"The mesh {path.name} cannot be read ({exc}).") from exc
+    loaded = _checked(loaded, path.name)
+    loaded.vertices = to_blender_axes(
+        loaded.vertices, DEFAULT_UP[path.suffix.lower()] if up == "auto" else up
+    )
+    return loaded
+
+
+def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray):
+    """A mesh from vertices (V, 3) and triangle faces (F, 3), e.g. taken from a Blender object."""
+    import trimesh
+
+    try:
+        vertices = np.asarray(vertices, dtype=np.float64)
+        faces = np.asarray(faces)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise Doodle4DError(f"The mesh is not lists of vertex coordinates and triangles ({exc}).") from exc
+    if vertices.ndim != 2 or vertices.shape[-1] != 3:
+        raise Doodle4DError(f"Mesh vertices must have shape (V, 3), not {vertices.shape}.")
+    if faces.size == 0:
+        raise Doodle4DError("The mesh has no faces; mesh guidance needs a surface.")
+    if faces.dtype.kind not in "iu":
+        raise Doodle4DError("Mesh faces must be whole-number vertex indices.")
+    if faces.ndim != 2 or faces.shape[-1] != 3 or faces.min() < 0 or faces.max() >= len(vertices):
+        raise Doodle4DError("Mesh faces must be (F, 3) triangles indexing the vertices.")
+    if len(faces) > MAX_MESH_FACES:
+        raise Doodle4DError(
+            f"The mesh has {len(faces):,} triangles; at most {MAX_MESH_FACES:,} are read: decimate it first."
+        )
+    faces = faces.astype(np.int64)
+    _check_vertices(vertices[np.unique(faces)], "The mesh")  # before trimesh's merge overflows
+    return _checked(trimesh.Trimesh(vertices=vertices, faces=faces, process=True), "The mesh")
+
+
+def _checked(mesh, name: str):
+    if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
+        raise Doodle4DError(f"{name} has no faces; mesh guidance needs a surface, not points or lines.")
+    if len(mesh.faces) > MAX_MESH_FACES:
+        raise Doodle4DError(
+            f"{name} has {len(mesh.faces):,} triangles; at most {MAX_MESH_FACES:,} are read: decimate it "
+            "first (Blender's Decimate modifier)."
+        )
+    _check_vertices(mesh.vertices[np.unique(mesh.faces)], name)
+    return mesh
+
+
+def _check_vertices(vertices: np.ndarray, name: str) -> None:
+    if not np.isfinite(vertices).all():
+        raise Doodle4DError(f"{name} has NaN or infinite vertex coordinates.")
+    reach = float(np.abs(vertices).max())
+    if reach > MAX_COORDINATE:
+        raise Doodle4DError(
+            f"{name} reaches {reach:.3g} from the origin; 4-Doodle reads meshes within {MAX_COORDINATE:g} "
+            "units: scale it down or move it nearer the origin."
+        )
+    extent = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    if extent < MIN_MESH_EXTENT * max(1.0, reach):
+        raise Doodle4DError(
+            f"{name} is {extent:.3g} units across, too small to sketch (its vertices all but coincide): "
+            "scale it up."
+        )
+
+
+@dataclass(frozen=True)
+class MeshFrame:
+    """The unit frame a mesh is sketched in: mesh point = ``center`` + ``scale`` × unit point."""
+
+    center: tuple[float, float, float]
+    scale: float
+
+    @classmethod
+    def fit(cls, vertices: np.ndarray, radius: float = 0.35) -> MeshFrame:
+        """Centred on the bounding box centre, scaled so the bounding sphere has ``radius``."""
+        vertices = np.asarray(vertices, dtype=np.float64)
+        lo, hi = vertices.min(0), vertices.max(0)
+        centre = (lo + hi) / 2
+        extent = float(np.linalg.norm(vertices - centre, axis=1).max())
+        if not extent > 0:
+            raise Doodle4DError("The mesh has no extent: all its vertices coincide.")
+        return cls(tuple(float(c) for c in centre), extent / radius)
+
+    def to_unit(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, dtype=np.float64) - np.asarray(self.center)) / self.scale
+
+    def from_unit(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(points, dtype=np.float64) * self.scale + np.asarray(self.center)
+
+    def to_dict(self) -> dict:
+        return {"center": list(self.center), "scale": self.scale}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> MeshFrame:
+        return cls(tuple(float(c) for c in data["center"]), float(data["scale"]))
+
+    @classmethod
+    def recorded(cls, settings: Any) -> MeshFrame | None:
+        """The frame a document's settings record (``settings["mesh_frame"]``), or None for a
+        sketch that is not of a mesh; the scale read as :func:`core.config.frame_scale` reads it."""
+        data = settings.get("mesh_frame") if isinstance(settings, dict) else None
+        if not isinstance(data, dict):
+            return None
+        return cls(tuple(float(c) for c in data.get("center", (0.0, 0.0, 0.0))), frame_scale(settings))
+
+    def unit_mesh(self, mesh):
+        """A copy of ``mesh`` in this frame's unit coordinates."""
+        mesh = mesh.copy()
+        mesh.vertices = self.to_unit(mesh.vertices)
+        return mesh
+
+
+def normalized(mesh, radius: float = 0.35):
+    """A copy in its unit frame (:class:`MeshFrame`): centred on its bounding box centre and
+    scaled so its bounding sphere has ``radius``."""
+    return MeshFrame.fit(mesh.vertices, radius).unit_mesh(mesh)
+
+

@@ -1,0 +1,3 @@
+"""Rendering: the differentiable stroke rasterizer (``raster``) and the image augmentation
+in front of the priors (``augment``).
+"""

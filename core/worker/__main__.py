@@ -1,0 +1,7 @@
+"""``python -m doodle4d.core.worker``: the worker process (see ``service``)."""
+
+import sys
+
+from .service.service import main
+
+sys.exit(main())
