@@ -417,7 +417,8 @@ class Priors:
 
     def image(self, request: GenerateRequest) -> Any:
         from doodle4d.core.guidance.registry import prior_knobs
-        from doodle4d.core.guidance.sd import StableDiffusionGuidance, load_sd_components
+        from doodle4d.core.guidance.sd import StableDiffusionGuidance
+        from doodle4d.core.guidance.sd_loading import load_sd_components
         from doodle4d.core.models.devices import resolve_device, resolve_dtype
 
         device = resolve_device(request.device)

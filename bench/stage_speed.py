@@ -73,7 +73,8 @@ from doodle4d.core.config.estimate import hardware
 from doodle4d.core.config.requests import SDSettings, Stage2Settings, VideoSDSettings
 from doodle4d.core.config.settings import ENCODERS, CameraSettings, InitSettings, Schedule, Stage1Settings
 from doodle4d.core.geometry.initialization import random_strokes
-from doodle4d.core.guidance.sd import SDComponents, StableDiffusionGuidance
+from doodle4d.core.guidance.sd import StableDiffusionGuidance
+from doodle4d.core.guidance.sd_loading import SDComponents
 from doodle4d.core.guidance.video import VideoSDComponents, VideoSDSGuidance
 from doodle4d.core.models.devices import auto_on_cpu
 from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer

@@ -24,26 +24,19 @@ import bpy
 import numpy as np
 
 from . import rig
+from .object_data import DOCUMENT_PROPERTY, colour_material, enum_value, ink_material, plain, point_arrays
+from .pencil import GP_LAYER_NAME, bake_grease_pencil_frames, build_grease_pencil_object
 from .strokes import (
-    RGBA,
     Colours,
     Strokes,
     as_strokes,
     colour_hex,
-    colours_from_flat,
-    frame_numbers,
-    rgba,
-    sampled_positions,
     spline_point_values,
     stroke_colours,
 )
 
-DOCUMENT_PROPERTY = "doodle4d_sketch"
 SKETCH_TYPES = ("CURVE", "GREASEPENCIL")  # the object types a sketch can be read from
 OUTPUTS = ("CURVE", "GPENCIL", "BOTH")  # which objects a sketch is made as
-GP_RADIUS_PROPERTY = "doodle4d_gp_radius"
-GP_COLOURS_PROPERTY = "doodle4d_gp_colours"
-GP_LAYER_NAME = "Strokes"
 
 # Speed: a sketch may hold tens of thousands of strokes, so everything below writes Blender data in
 # bulk (``foreach_set`` on a spline's points, a drawing's attributes, an F-curve's keys) and never
@@ -54,82 +47,6 @@ GP_LAYER_NAME = "Strokes"
 
 
 # --- materials ------------------------------------------------------------------------------------
-
-
-def _set_surface_colour(material: bpy.types.Material, rgba: Sequence[float]) -> None:
-    """Colour a mesh/curve material in the viewport and in renders.
-
-    ``diffuse_color`` is what Solid view shows and what a node-less material renders (4.5 default);
-    a 5.0 material always has a node tree with a Principled BSDF, whose Base Color is what renders, so
-    both are set. ``use_nodes`` is left alone: it is deprecated in 5.0.
-    """
-    material.diffuse_color = tuple(rgba)
-    if material.node_tree is not None:
-        for node in material.node_tree.nodes:
-            if node.type == "BSDF_PRINCIPLED":
-                node.inputs["Base Color"].default_value = tuple(rgba)
-
-
-def ink_material(name: str = "4-Doodle Ink", colour: Sequence[float] = (0.0, 0.0, 0.0)) -> bpy.types.Material:
-    """A material for Curve strokes, black unless told (shared by all sketches: looked up by name)."""
-    material = bpy.data.materials.get(name)
-    if material is None:
-        material = bpy.data.materials.new(name)
-        _set_surface_colour(material, rgba(colour))
-    return material
-
-
-def _colour_material(colour: Sequence[float]) -> bpy.types.Material:
-    """A Curve-stroke material of one colour, named by its hex code so equal colours share it."""
-    return ink_material(f"4-Doodle Ink #{colour_hex(colour)}", rgba(colour)[:3])
-
-
-def _enum_value(struct: type[bpy.types.bpy_struct], prop: str, identifier: str) -> int:
-    """The integer behind an enum item: what ``foreach_set`` writes for an enum property (as
-    ``bpy_extras.anim_utils`` does for keyframe interpolation, on 4.5 and 5.0 alike)."""
-    items = struct.bl_rna.properties[prop].enum_items
-    if identifier not in items:
-        raise ValueError(f"{prop} must be one of {', '.join(items.keys())}, not {identifier!r}")
-    return items[identifier].value
-
-
-def _plain(values):
-    """Nested lists from an array (a numpy array's ``tolist``, far faster than reading it element by
-    element), anything else as it is; no numpy import, so this works in a stock Blender."""
-    tolist = getattr(values, "tolist", None)
-    return tolist() if callable(tolist) else values
-
-
-def _point_arrays(stroke: Sequence[Sequence[float]]) -> tuple[list[float], list[float], list[float]]:
-    """co, handle_left and handle_right of a stroke's two spline points, 6 floats each (both points
-    in a row): the layout ``foreach_set`` takes on a two-point spline's ``bezier_points``."""
-    first, last = spline_point_values(stroke)
-    return (
-        [*first["co"], *last["co"]],
-        [*first["handle_left"], *last["handle_left"]],
-        [*first["handle_right"], *last["handle_right"]],
-    )
-
-
-def gp_ink_material(name: str = "4-Doodle GP Ink") -> bpy.types.Material:
-    """A black stroke-only Grease Pencil material (shared by all sketches).
-
-    A Grease Pencil object draws nothing with a plain material: it needs the material's Grease Pencil
-    style, which ``materials.create_gpencil_data`` adds (same call on 4.5 and 5.0). Per-stroke colours
-    come from the points' vertex colours, whose alpha mixes them over this black.
-    """
-    material = bpy.data.materials.get(name)
-    if material is None or material.grease_pencil is None:
-        material = bpy.data.materials.new(name)
-        bpy.data.materials.create_gpencil_data(material)
-        style = material.grease_pencil
-        style.color = (0.0, 0.0, 0.0, 1.0)
-        style.show_stroke = True
-        style.show_fill = False
-    return material
-
-
-# --- Curve objects --------------------------------------------------------------------------------
 
 
 def build_curve_object(
@@ -150,7 +67,7 @@ def build_curve_object(
     gives each spline a material of its colour; materials are shared by colour, so re-building a
     sketch adds none. By default every stroke uses the one black ink.
     """
-    control_points = as_strokes(_plain(control_points))
+    control_points = as_strokes(plain(control_points))
     per_stroke = stroke_colours(colours, control_points)
     curve = bpy.data.curves.new(name, type="CURVE")
     curve.dimensions = "3D"
@@ -165,20 +82,20 @@ def build_curve_object(
         for colour in per_stroke:
             key = colour_hex(colour)
             if key not in by_hex:
-                material = _colour_material(colour)
+                material = colour_material(colour)
                 if material.name not in slots:
                     slots[material.name] = len(curve.materials)
                     curve.materials.append(material)
                 by_hex[key] = slots[material.name]
             indices.append(by_hex[key])
-    free = [_enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")] * 2
+    free = [enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")] * 2
     splines = curve.splines
     for stroke in control_points:  # a handful of bulk writes per stroke, none per point
         points = splines.new("BEZIER").bezier_points
         points.add(1)
         points.foreach_set("handle_left_type", free)
         points.foreach_set("handle_right_type", free)
-        co, handle_left, handle_right = _point_arrays(stroke)
+        co, handle_left, handle_right = point_arrays(stroke)
         points.foreach_set("co", co)
         points.foreach_set("handle_left", handle_left)
         points.foreach_set("handle_right", handle_right)
@@ -208,8 +125,8 @@ def set_curve_points(obj: bpy.types.Object, control_points: Strokes) -> None:
     A two-point spline with FREE handles (what :func:`build_curve_object` makes) is written in bulk;
     any other spline point by point, through the RNA update that recomputes its non-free handles.
     """
-    free = _enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")
-    strokes = _world_to_local(obj, as_strokes(_plain(control_points)))
+    free = enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")
+    strokes = _world_to_local(obj, as_strokes(plain(control_points)))
     for spline, stroke in zip(obj.data.splines, strokes, strict=True):
         points = spline.bezier_points
         if len(points) == 2:
@@ -217,7 +134,7 @@ def set_curve_points(obj: bpy.types.Object, control_points: Strokes) -> None:
             points.foreach_get("handle_left_type", left)
             points.foreach_get("handle_right_type", right)
             if left == right == [free] * 2:
-                co, handle_left, handle_right = _point_arrays(stroke)
+                co, handle_left, handle_right = point_arrays(stroke)
                 points.foreach_set("co", co)
                 points.foreach_set("handle_left", handle_left)
                 points.foreach_set("handle_right", handle_right)
@@ -330,7 +247,7 @@ def _add_keys(fcurve: bpy.types.FCurve, times, values, cyclic: bool, interpolati
     keys.add(count)
     keys.foreach_set("co", [float(c) for key in zip(times, values, strict=True) for c in key])
     keys.foreach_set("interpolation", [interpolation] * count)
-    auto = _enum_value(bpy.types.Keyframe, "handle_left_type", "AUTO_CLAMPED")
+    auto = enum_value(bpy.types.Keyframe, "handle_left_type", "AUTO_CLAMPED")
     keys.foreach_set("handle_left_type", [auto] * count)
     keys.foreach_set("handle_right_type", [auto] * count)
     if cyclic and count > 1 and not len(fcurve.modifiers):
@@ -380,7 +297,7 @@ def _write_channels(
         path, axis = channels[c]
         made[c] = fcurves.new(path, index=axis)
     added = 0
-    settle = interpolation == _enum_value(bpy.types.Keyframe, "interpolation", "BEZIER")
+    settle = interpolation == enum_value(bpy.types.Keyframe, "interpolation", "BEZIER")
     for c in keep:
         if plan.constant[c]:
             times, values = plan.times[:1], plan.constant_value[c : c + 1]
@@ -395,7 +312,7 @@ def _write_channels(
 def _write_spline_values(curve: bpy.types.Curve, values) -> None:
     """Every spline point's co and handles from per-stroke channel values (N, 18), handles FREE (so
     what is keyed on them is what shows), in bulk."""
-    free = [_enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")] * 2
+    free = [enum_value(bpy.types.BezierSplinePoint, "handle_left_type", "FREE")] * 2
     for spline, stroke in zip(curve.splines, values, strict=True):
         points = spline.bezier_points
         points.foreach_set("handle_left_type", free)
@@ -474,14 +391,14 @@ def bake_curve_frames(
     if mode not in BAKE_MODES:
         raise ValueError(f"mode must be one of {', '.join(BAKE_MODES)}, not {mode!r}")
     curve = obj.data
-    frames = np.asarray(_plain(frames), dtype=np.float64)
+    frames = np.asarray(plain(frames), dtype=np.float64)
     count = len(curve.splines)
     if frames.ndim != 4 or len(frames) == 0 or frames.shape[1:] != (count, 4, 3):
         raise ValueError("the frames must hold one stroke per spline of the curve")
-    rest = frames[0] if rest is None else np.asarray(_plain(rest), dtype=np.float64)
+    rest = frames[0] if rest is None else np.asarray(plain(rest), dtype=np.float64)
     if rest.shape != (count, 4, 3):
         raise ValueError("the rest strokes must hold one stroke per spline of the curve")
-    keyed = _enum_value(bpy.types.Keyframe, "interpolation", interpolation)
+    keyed = enum_value(bpy.types.Keyframe, "interpolation", interpolation)
     exact = interpolation != "BEZIER" or key_tolerance <= 0
     tolerance = 0.0 if exact else float(key_tolerance) * rig.sketch_size(rest)
     k = len(frames)
@@ -542,138 +459,6 @@ def bake_curve_frames(
 
 
 # --- Grease Pencil v3 objects ---------------------------------------------------------------------
-
-
-def _grease_pencil_datablocks() -> bpy.types.BlendDataGreasePencils:
-    """Where Grease Pencil v3 data lives: ``bpy.data.grease_pencils_v3`` in 4.3–4.5 (where
-    ``grease_pencils`` still holds the legacy v2 type, which has no drawings), ``bpy.data.grease_pencils``
-    from 5.0 on (v2 gone)."""
-    if hasattr(bpy.data, "grease_pencils_v3"):
-        return bpy.data.grease_pencils_v3
-    return bpy.data.grease_pencils
-
-
-def _attribute(drawing: bpy.types.GreasePencilDrawing, name: str, data_type: str) -> bpy.types.Attribute:
-    """A point attribute of a drawing, added when missing (a fresh drawing holds only ``position``)."""
-    attribute = drawing.attributes.get(name)
-    if attribute is None:
-        attribute = drawing.attributes.new(name, data_type, "POINT")
-    return attribute
-
-
-def _fill_drawing(
-    drawing: bpy.types.GreasePencilDrawing,
-    control_points: Strokes,
-    samples: int,
-    radius: float,
-    colours: list[RGBA] | None,
-) -> None:
-    """Replace a drawing's strokes with one ``samples``-point stroke per Bézier stroke.
-
-    Positions, radii and vertex colours are written through the attribute API with ``foreach_set``
-    (one call per attribute, not one RNA access per point), which both 4.5 and 5.0 have.
-    """
-    if len(drawing.strokes):
-        drawing.remove_strokes()
-    if not control_points:
-        return
-    drawing.add_strokes([samples] * len(control_points))
-    positions = sampled_positions(control_points, samples)
-    _attribute(drawing, "position", "FLOAT_VECTOR").data.foreach_set("vector", positions)
-    radii = [float(radius)] * (samples * len(control_points))
-    _attribute(drawing, "radius", "FLOAT").data.foreach_set("value", radii)
-    if colours is not None:
-        flat = [c for colour in colours for _ in range(samples) for c in colour]
-        _attribute(drawing, "vertex_color", "FLOAT_COLOR").data.foreach_set("color", flat)
-    drawing.tag_positions_changed()
-
-
-def _gp_layer(obj: bpy.types.Object) -> bpy.types.GreasePencilLayer:
-    """The sketch's layer of a Grease Pencil object (made when missing)."""
-    layers = obj.data.layers
-    return layers.get(GP_LAYER_NAME) or layers.new(GP_LAYER_NAME)
-
-
-def _replace_frame(layer: bpy.types.GreasePencilLayer, frame_number: int) -> bpy.types.GreasePencilFrame:
-    """A fresh frame at ``frame_number``; any frame already there is removed first, so re-baking never
-    stacks two drawings on one frame number (``frames.new`` refuses an occupied one)."""
-    if any(frame.frame_number == frame_number for frame in layer.frames):
-        layer.frames.remove(frame_number)
-    return layer.frames.new(frame_number)
-
-
-def build_grease_pencil_object(
-    name: str,
-    control_points: Strokes,
-    document_json: str,
-    collection: bpy.types.Collection | None = None,
-    samples_per_stroke: int = 16,
-    radius: float = 0.005,
-    colours: Colours | str | None = None,
-) -> bpy.types.Object:
-    """A Grease Pencil v3 object drawing the sketch: layer "Strokes", one frame at the scene's current
-    frame, one ``samples_per_stroke``-point stroke per Bézier stroke.
-
-    Grease Pencil is how Blender users draw and animate line art, with per-point radius and vertex
-    colour; a Curve object is the better source for editing the Béziers. ``radius`` is the stroke
-    radius in scene units. ``colours`` (one (r, g, b[, a]) per stroke, or ``"depth"`` for
-    :func:`strokes.depth_cue_colours`) become the points' vertex colours over the black GP ink. The
-    radius and the colours are stored on the object, so :func:`bake_grease_pencil_frames` draws every
-    frame alike; the document JSON is stored as on the Curve object.
-    """
-    control_points = as_strokes(_plain(control_points))
-    per_stroke = stroke_colours(colours, control_points)
-    data = _grease_pencil_datablocks().new(name)
-    data.materials.append(gp_ink_material())
-    obj = bpy.data.objects.new(name, data)
-    obj[DOCUMENT_PROPERTY] = document_json
-    obj[GP_RADIUS_PROPERTY] = float(radius)
-    if per_stroke is not None:
-        obj[GP_COLOURS_PROPERTY] = [c for colour in per_stroke for c in colour]
-    layer = _gp_layer(obj)
-    scene = bpy.context.scene
-    frame = layer.frames.new(scene.frame_current if scene is not None else 1)
-    _fill_drawing(frame.drawing, control_points, samples_per_stroke, radius, per_stroke)
-    (collection or scene.collection).objects.link(obj)
-    return obj
-
-
-def bake_grease_pencil_frames(
-    obj: bpy.types.Object,
-    frames: Sequence[Strokes],
-    start_frame: int = 1,
-    frame_step: int = 1,
-    samples_per_stroke: int = 16,
-    colours: Colours | str | None = None,
-) -> list[int]:
-    """Draw each of the K frames (K, N, 4, 3) as its own drawing at ``start_frame + k * frame_step``
-    on the object's "Strokes" layer; returns those frame numbers.
-
-    A frame already at one of those numbers is replaced (re-baking never duplicates); frames at other
-    numbers are kept (a Grease Pencil drawing holds until the next frame, so a kept frame past the
-    baked span still shows from there on). Strokes get the radius and colours stored at build time,
-    unless ``colours`` is given (``"depth"`` recomputes the depth cue for each frame). The scene's frame
-    range is set to the baked span, as :func:`bake_curve_frames` does.
-    """
-    if len(frames) == 0:
-        raise ValueError("no frames to bake")
-    layer = _gp_layer(obj)
-    radius = float(obj.get(GP_RADIUS_PROPERTY, 0.005))
-    frames = [as_strokes(_plain(frame)) for frame in _plain(frames)]
-    numbers = frame_numbers(len(frames), start_frame, frame_step)
-    for number, strokes in zip(numbers, frames, strict=True):
-        if colours is None:
-            per_stroke = colours_from_flat(obj.get(GP_COLOURS_PROPERTY), len(strokes))
-        else:
-            per_stroke = stroke_colours(colours, strokes)
-        _fill_drawing(_replace_frame(layer, number).drawing, strokes, samples_per_stroke, radius, per_stroke)
-    scene = bpy.context.scene
-    scene.frame_start = start_frame
-    scene.frame_end = numbers[-1]
-    return numbers
-
-
-# --- one sketch, its objects ----------------------------------------------------------------------
 
 
 def document_loops(document_json: str) -> bool:

@@ -229,7 +229,9 @@ def test_a_bad_layout_is_a_callers_bug():
 
 @pytest.mark.models
 def test_image_sds_with_augmentation_gives_finite_nonzero_image_gradients(tiny_sd_eps: Path):
-    from doodle4d.core.guidance.sd import SDSettings, StableDiffusionGuidance, load_sd_components
+    from doodle4d.core.config.requests import SDSettings
+    from doodle4d.core.guidance.sd import StableDiffusionGuidance
+    from doodle4d.core.guidance.sd_loading import load_sd_components
 
     components = load_sd_components(str(tiny_sd_eps), torch.device("cpu"), torch.float32)
 

@@ -51,7 +51,8 @@ def _target_images(views: list[str], size: int = TARGET_SIZE) -> dict[str, torch
 
 def stable_diffusion(fixture: str) -> Callable[[pytest.FixtureRequest], Built]:
     def build(request: pytest.FixtureRequest) -> Built:
-        from doodle4d.core.guidance.sd import SDSettings, StableDiffusionGuidance
+        from doodle4d.core.config.requests import SDSettings
+        from doodle4d.core.guidance.sd import StableDiffusionGuidance
 
         folder = request.getfixturevalue(fixture)
         settings = SDSettings(model=str(folder), device="cpu", dtype="fp32", resolution=64)

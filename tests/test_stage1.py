@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from doodle4d.core.config.requests import SDSettings
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import CameraSettings
 from doodle4d.core.geometry.initialization import InitSettings
 from doodle4d.core.guidance.base import GuidanceOutput
-from doodle4d.core.guidance.sd import SDSettings, StableDiffusionGuidance
+from doodle4d.core.guidance.sd import StableDiffusionGuidance
 from doodle4d.core.mesh.loading import mesh_from_arrays
 from doodle4d.core.optim.loop import CancelToken, Progress
 from doodle4d.core.optim.stage1 import Stage1Settings, geometric_loss, run_stage1

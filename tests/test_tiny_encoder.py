@@ -108,7 +108,7 @@ def test_the_encoder_is_a_setting_of_both_priors_off_by_default():
 
 @pytest.mark.models
 def test_the_tiny_encoder_loads_from_a_diffusers_folder_frozen(taesd: Path):
-    from doodle4d.core.guidance.sd import load_tiny_encoder
+    from doodle4d.core.guidance.sd_loading import load_tiny_encoder
 
     tiny = load_tiny_encoder(str(taesd), CPU, torch.bfloat16)
     assert isinstance(tiny, AutoencoderTiny) and tiny.dtype == torch.bfloat16
@@ -118,7 +118,7 @@ def test_the_tiny_encoder_loads_from_a_diffusers_folder_frozen(taesd: Path):
 
 @pytest.mark.models
 def test_a_wrong_tiny_encoder_reference_is_one_sentence(tmp_path: Path, tiny_sd_eps: Path):
-    from doodle4d.core.guidance.sd import load_tiny_encoder
+    from doodle4d.core.guidance.sd_loading import load_tiny_encoder
 
     with pytest.raises(Doodle4DError, match="No tiny encoder .TAESD. model is set: enter a hub id such as"):
         load_tiny_encoder("", CPU, torch.float32)

@@ -40,7 +40,8 @@ from ..models.devices import resolve_device, resolve_dtype
 from ..models.loading import freeze, load_model, locate, pickled_only, use_safetensors
 from ..render.augment import augment
 from .base import RNG, GuidanceOutput, Views
-from .sd import MODEL_PARTS, FrozenPrior, check_sds_settings, detached_target_loss, load_common_parts
+from .sd import FrozenPrior, check_sds_settings, detached_target_loss
+from .sd_loading import MODEL_PARTS, load_common_parts
 
 WHAT = "text-to-video"
 VIDEO_UNET_CLASS = "UNet3DConditionModel"

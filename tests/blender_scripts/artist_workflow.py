@@ -25,6 +25,7 @@ bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
 bpy.context.preferences.addons[MODULE].preferences.backend_python = python
 jobs = sys.modules[MODULE + ".operators.jobs"]
 objects = sys.modules[MODULE + ".operators.objects"]
+pencil = sys.modules[MODULE + ".operators.pencil"]
 documents = sys.modules[MODULE + ".operators.documents"]
 presets = sys.modules[MODULE + ".ui.presets"]
 expected = json.loads(Path(expected_path).read_text())
@@ -104,7 +105,7 @@ assert "nothing to optimise" in error and len(bpy.data.objects) == 1, (error, li
 
 # --- Refine a hand-drawn Grease Pencil drawing ------------------------------------------------------
 fresh()
-data = objects._grease_pencil_datablocks().new("Drawing")
+data = pencil._grease_pencil_datablocks().new("Drawing")
 drawing_obj = bpy.data.objects.new("Drawing", data)
 bpy.context.scene.collection.objects.link(drawing_obj)
 drawing = data.layers.new("Lines").frames.new(bpy.context.scene.frame_current).drawing
