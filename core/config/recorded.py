@@ -11,7 +11,7 @@ from .fields import T, from_dict, known_fields
 
 def recorded_settings(recorded: Any, cls: type[T], *path: str) -> T:
     """The ``cls`` settings a document recorded at ``path`` of its settings dict (e.g. ``"motion",
-    "stage2"``, as ``core.pipeline.recorded_settings`` writes them), so previews, exports, metrics
+    "stage2"``, as ``core.optim.pipeline.settings_record`` writes them), so previews, exports, metrics
     and Blender's objects see the sketch as its guidance did. Keys this version does not know (an
     older document's, e.g. ``stroke_width``) are left out; a document with none, or with values
     this version refuses, gets the defaults."""

@@ -61,9 +61,10 @@ def generate(
     meshes = [part for part in guidance_parts(guidance) if isinstance(part, MeshGuidance)]
     frame = meshes[0].frame if meshes else None
     settings = stage1_settings(request, has_mesh=bool(meshes))
-    given, keep = None, []
+    given, keep, exact = None, [], None
     if init_points is not None:
         given = strokes_from_array(init_points).numpy()
+        exact = _as_given(init_points)
         keep = locked_strokes(locked, len(given))
         if frame is None:
             if not np.ptp(given.reshape(-1, 3), axis=0).any():
@@ -88,18 +89,27 @@ def generate(
         cancel=cancel,
         checkpoint=checkpoint,
     )
-    recorded = recorded_settings(request, device, guidance)
+    recorded = settings_record(request, device, guidance)
     recorded["stage1"] = to_dict(settings)
     if frame is not None:
         result.control_points = frame.from_unit(result.control_points).astype(np.float32)
         recorded["mesh_frame"] = frame.to_dict()
     if given is not None:
-        # Exactly as the artist drew them, not as the frame's float round trip leaves them.
-        result.control_points[keep] = given[keep]
+        # Exactly as the artist drew them, at the precision given (a float64 file's locked strokes
+        # stay float64), not as the optimisation's float32 or the frame's round trip leaves them.
+        result.control_points = result.control_points.astype(np.result_type(result.control_points, exact))
+        result.control_points[keep] = exact[keep]
         added = len(result.control_points) - len(given)
         recorded["start"] = {"given": len(given), "locked": keep, "added": added}
     document = result.document(request.prompt, request.seed, recorded)
     return document, result.cancelled
+
+
+def _as_given(points: Any) -> np.ndarray:
+    """The starting strokes as numbers at the precision they came in (float32 or float64; other
+    kinds, e.g. ints or lists, as float64), for the locked ones to come back bit for bit."""
+    array = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
+    return array if array.dtype in (np.float32, np.float64) else array.astype(np.float64)
 
 
 # The bounding-sphere radius an artist's strokes are fitted to: a generated sketch's size (its
@@ -159,14 +169,15 @@ def animate(
     )
     if frame is not None:
         result.frames = frame.from_unit(result.frames).astype(np.float32)
-    if pins:  # exactly as the animator set them, not as a float32 round trip leaves them
+    if pins:  # exactly as the animator set them, at their precision, not as float32 leaves them
+        result.frames = result.frames.astype(np.result_type(result.frames, document.frames))
         result.frames[document.pinned] = document.frames[document.pinned]
-    settings = recorded_settings(request, device, guidance)
+    settings = settings_record(request, device, guidance)
     fps = request.stage2.fps
     return result.document(document, request.motion_prompt, settings, fps, document.pinned), result.cancelled
 
 
-def recorded_settings(
+def settings_record(
     request: GenerateRequest | AnimateRequest, device: torch.device, guidance: Guidance
 ) -> dict:
     """What a document records of its run: the request, the device it ran on and, for a model
