@@ -15,6 +15,15 @@ from ..ui.properties import BAKE_MODES, key_tolerance_property
 from . import documents, objects
 
 
+def sketch_selected(cls, context) -> bool:
+    """An operator's poll for a sketch: a Curve or Grease Pencil object is active, else the reason."""
+    obj = context.active_object
+    if obj is None or obj.type not in objects.SKETCH_TYPES:
+        cls.poll_message_set("Select a sketch: a Curve or Grease Pencil object")
+        return False
+    return True
+
+
 class DOODLE4D_OT_bake(bpy.types.Operator):
     """Bake the sketch's motion into keyframes (replaces earlier baked keys, one undo step)"""
 
@@ -31,7 +40,10 @@ class DOODLE4D_OT_bake(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         obj = context.active_object
-        return obj is not None and objects.DOCUMENT_PROPERTY in obj
+        if obj is None or objects.DOCUMENT_PROPERTY not in obj:
+            cls.poll_message_set("Select a 4-Doodle sketch (made by Generate or Import) to bake its motion")
+            return False
+        return True
 
     def execute(self, context):
         settings = context.scene.doodle4d
@@ -74,8 +86,7 @@ class DOODLE4D_OT_export_sketch(bpy.types.Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        return obj is not None and obj.type in objects.SKETCH_TYPES
+        return sketch_selected(cls, context)
 
     def execute(self, context):
         try:

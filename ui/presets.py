@@ -82,6 +82,22 @@ class DOODLE4D_MT_presets(bpy.types.Menu):
         )
 
 
+MAX_PRESET_NAME = 64
+
+
+def preset_name_problem(name: str) -> str | None:
+    """Why ``name`` cannot be a new preset's name (one sentence), or None when it can."""
+    if not name.strip():
+        return "Give the preset a name."
+    if any(not character.isprintable() for character in name):
+        return "A preset's name cannot hold a line break, a tab or another control character."
+    if len(name) > MAX_PRESET_NAME:
+        return f"A preset's name is at most {MAX_PRESET_NAME} characters ({len(name)} given)."
+    if name.strip().casefold() in {builtin.casefold() for builtin in BUILTIN}:
+        return f"'{name.strip()}' is a built-in preset; choose another name."
+    return None
+
+
 class DOODLE4D_OT_preset_add(AddPresetBase, bpy.types.Operator):
     """Save the panel's settings as a preset (or, with the minus, remove the chosen one)"""
 
@@ -91,6 +107,15 @@ class DOODLE4D_OT_preset_add(AddPresetBase, bpy.types.Operator):
     preset_subdir = SUBDIR
     preset_defines = ["doodle4d = bpy.context.scene.doodle4d"]
     preset_values = [f"doodle4d.{name}" for name in PRESET_OPTIONS]
+
+    def execute(self, context):
+        if not self.remove_active:
+            problem = preset_name_problem(self.name)
+            if problem:
+                self.report({"ERROR"}, problem)
+                return {"CANCELLED"}
+            self.name = self.name.strip()
+        return super().execute(context)
 
 
 classes = (DOODLE4D_MT_presets, DOODLE4D_OT_preset_add)

@@ -137,7 +137,7 @@ def document_camera(document: SketchDocument, size: int) -> CameraSettings:
     Stage I saw it."""
     camera = recorded_settings(document.settings, CameraSettings, "stage1", "camera")
     camera = replace(camera, width=size, height=size)
-    frame = MeshFrame.recorded(document.settings)
+    frame = MeshFrame.recorded(document.settings) or _frame_if_out_of_view(document, camera)
     if frame is None:
         return camera
     half = None if camera.ortho_half_extent is None else camera.ortho_half_extent * frame.scale
@@ -148,6 +148,24 @@ def document_camera(document: SketchDocument, size: int) -> CameraSettings:
         near=camera.near * frame.scale,
         ortho_half_extent=half,
     )
+
+
+# A sketch whose bounding sphere leaves this ball around the camera's target (a generated one stays
+# well inside: its init ball is 0.2) is framed as an artist's strokes are (a document exported from
+# Blender after its object was moved far away, with no recorded mesh frame).
+VIEW_BALL_RADIUS = 1.0
+
+
+def _frame_if_out_of_view(document: SketchDocument, camera: CameraSettings) -> MeshFrame | None:
+    points = document.control_points.reshape(-1, 3)
+    if document.frames is not None:
+        points = np.concatenate([points, document.frames.reshape(-1, 3)])
+    lo, hi = points.min(0), points.max(0)
+    centre = (lo + hi) / 2
+    radius = float(np.linalg.norm(points - centre, axis=1).max())
+    if np.linalg.norm(centre - np.asarray(camera.target)) + radius <= VIEW_BALL_RADIUS or not radius > 0:
+        return None
+    return MeshFrame.fit(points)
 
 
 def document_raster(document: SketchDocument, stage: str = "stage1") -> RasterSettings:
