@@ -26,6 +26,7 @@ from ..config.recorded import frame_scale
 from ..config.settings import DEFAULT_UP, MESH_UP_AXES
 from ..document.sketch import MAX_COORDINATE
 from ..errors import Doodle4DError
+from .declared import declared_triangles
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 # The largest mesh read (a 2M-triangle scan takes about a minute to read and line up; more is a
@@ -50,8 +51,6 @@ def load_mesh(path: str | os.PathLike[str], up: str = "auto"):
     """Load a triangle mesh with trimesh (scenes are flattened into one mesh, their node
     transforms applied), in Blender's axes (:func:`to_blender_axes` with the file's ``up``;
     ``auto``: as Blender's importer of the format reads it by default, :data:`DEFAULT_UP`)."""
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise Doodle4DError(f"There is no mesh file at {path}.")
@@ -64,15 +63,33 @@ def load_mesh(path: str | os.PathLike[str], up: str = "auto"):
             f"The mesh {path.name} is {path.stat().st_size:,} bytes; at most {MAX_MESH_FILE_BYTES:,} are "
             "read: decimate it first (Blender's Decimate modifier)."
         )
-    try:
-        loaded = trimesh.load(path, force="mesh", process=True)
-    except Exception as exc:  # trimesh raises many kinds for a broken file
-        raise Doodle4DError(f"The mesh {path.name} cannot be read ({exc}).") from exc
+    declared = declared_triangles(path, MAX_MESH_FACES)
+    if declared is not None and declared > MAX_MESH_FACES:
+        raise Doodle4DError(
+            f"The mesh {path.name} has more than {MAX_MESH_FACES:,} triangles; at most {MAX_MESH_FACES:,} "
+            "are read: decimate it first (Blender's Decimate modifier)."
+        )
+    loaded = _load(path, process=True)
+    if declared is not None and len(getattr(loaded, "faces", ())) < declared:
+        # trimesh's processing drops the faces of NaN or infinite vertices without a word: look at
+        # the file's own numbers before they are cleaned away
+        raw = _load(path, process=False)
+        if hasattr(raw, "faces") and len(raw.faces):
+            _check_vertices(raw.vertices[np.unique(raw.faces)], f"The mesh {path.name}")
     loaded = _checked(loaded, path.name)
     loaded.vertices = to_blender_axes(
         loaded.vertices, DEFAULT_UP[path.suffix.lower()] if up == "auto" else up
     )
     return loaded
+
+
+def _load(path: Path, process: bool):
+    import trimesh
+
+    try:
+        return trimesh.load(path, force="mesh", process=process)
+    except Exception as exc:  # trimesh raises many kinds for a broken file
+        raise Doodle4DError(f"The mesh {path.name} cannot be read ({exc}).") from exc
 
 
 def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray):
