@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import struct
-import time
 
 import pytest
 import trimesh
@@ -58,17 +57,16 @@ def test_an_ascii_stl_and_polygon_obj_are_counted_by_their_faces(tmp_path):
     assert declared_triangles(obj, 1) == 2  # stops counting once over the bound
 
 
-def test_a_binary_stl_header_of_millions_is_refused_in_moments(tmp_path):
+def test_a_binary_stl_header_of_millions_is_refused_in_moments(tmp_path, monkeypatch):
     """The issue's case: 2.5 million triangles, refused from the 84-byte header (the file is sparse)."""
     path = tmp_path / "scan.stl"
     count = 2_500_000
     with open(path, "wb") as handle:
         handle.write(b"\0" * 80 + struct.pack("<I", count))
         handle.truncate(84 + 50 * count)
-    start = time.perf_counter()
+    monkeypatch.setattr(trimesh, "load", lambda *a, **k: pytest.fail("trimesh.load ran"))
     with pytest.raises(Doodle4DError, match="has more than 2,000,000 triangles"):
         load_mesh(path)
-    assert time.perf_counter() - start < 5  # not a timing claim: 22 s before, a guard against a full read
 
 
 def test_a_gltf_that_only_claims_its_size_is_refused_from_its_accessors(tmp_path, small_bound):

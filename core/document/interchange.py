@@ -130,6 +130,23 @@ def _flat(points: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------- glTF
 
 
+# The largest GLB written: building one takes about six times its size in memory (the tubes in
+# float64, their float32 copy, the blob and the file's bytes; 850 MB took 5.3 GB), and glTF's length
+# field holds 4 GiB. The largest run (1024 strokes × 240 frames) makes 408 MiB; a bigger document
+# (one imported, within the document's bounds) is refused before anything is built.
+MAX_GLB_BYTES = 512 << 20
+
+
+def glb_bytes(strokes: int, frames: int) -> int:
+    """The size of the binary buffer :func:`write_glb` makes for ``strokes`` × ``frames``, known
+    before anything is built: the tube's positions once and one morph target per further frame
+    (12 bytes a vertex each), its triangles' indices, the animation's times and weights."""
+    vertices = strokes * TUBE_SAMPLES * TUBE_SIDES
+    indices = strokes * tube_faces(1).size * 4
+    animation = (frames * 4 + frames * (frames - 1) * 4) if frames > 1 else 0
+    return 12 * vertices * frames + indices + animation
+
+
 def write_glb(document: SketchDocument, path: str | Path, radius: float | None = None) -> Path:
     """The sketch as tube meshes in a binary glTF, animated by morph targets when it moves.
     ``radius`` (metres) defaults to half the document's stroke width at its Stage I camera's
@@ -141,6 +158,13 @@ def write_glb(document: SketchDocument, path: str | Path, radius: float | None =
     if radius is None:
         radius = stroke_radius(document.settings)
     frames = document.frames if document.frames is not None else document.control_points[None]
+    size = glb_bytes(document.num_strokes, len(frames))
+    if size > MAX_GLB_BYTES:
+        raise Doodle4DError(
+            f"The animated GLB of {document.num_strokes:,} strokes × {len(frames)} frames would be "
+            f"{size / 2**20:,.0f} MiB; 4-Doodle writes at most {MAX_GLB_BYTES / 2**20:,.0f} MiB: write USD "
+            "instead, or fewer strokes or frames."
+        )
     rings = tube_rings(bezier_samples(frames, TUBE_SAMPLES), radius)  # (K, N, S, sides, 3)
     vertices = rings.reshape(len(frames), -1, 3) @ Z_UP_TO_Y_UP.T
     vertices = vertices.astype(np.float32)  # (K, V, 3) in glTF's Y-up axes
