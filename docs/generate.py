@@ -47,6 +47,7 @@ LIMITS = {
     "MAX_VIDEO_SIZE": "Stage II video size, pixels",
     "MAX_SEED": "seed (what Blender's integer properties hold)",
     "MAX_PROMPT_CHARS": "prompt and motion prompt, characters",
+    "MAX_MODEL_REF_CHARS": "a model reference (hub id, folder, file), characters",
 }
 # The two halves of the page: the settings a request holds, by the stage that reads them.
 GROUPS = {"generate": "Stage I: `GenerateRequest` and what it holds", "animate": "Stage II: `AnimateRequest`"}

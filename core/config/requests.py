@@ -30,6 +30,7 @@ from .settings import (
     MAX_FRAMES,
     MAX_IMAGE_SIZE,
     MAX_ITERATIONS,
+    MAX_MODEL_REF_CHARS,
     MAX_PROMPT_CHARS,
     MAX_SEED,
     MAX_STROKES,
@@ -71,7 +72,9 @@ class SDSettings:
     """
 
     model: str = setting(
-        DEFAULT_IMAGE_MODEL, doc="Stable Diffusion: hub id, diffusers folder or .safetensors file"
+        DEFAULT_IMAGE_MODEL,
+        doc="Stable Diffusion: hub id, diffusers folder or .safetensors file",
+        max_chars=MAX_MODEL_REF_CHARS,
     )
     single_file_config: str = ""
     guidance_scale: float = setting(
@@ -97,7 +100,9 @@ class SDSettings:
         choices=ENCODERS,
     )
     tiny_encoder_model: str = setting(
-        DEFAULT_TINY_ENCODER, doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder"
+        DEFAULT_TINY_ENCODER,
+        doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder",
+        max_chars=MAX_MODEL_REF_CHARS,
     )
 
 
@@ -124,7 +129,11 @@ class VideoSDSettings:
     by one, as the VAE does).
     """
 
-    model: str = setting(DEFAULT_VIDEO_MODEL, doc="Text-to-video model: hub id or diffusers folder")
+    model: str = setting(
+        DEFAULT_VIDEO_MODEL,
+        doc="Text-to-video model: hub id or diffusers folder",
+        max_chars=MAX_MODEL_REF_CHARS,
+    )
     guidance_scale: float = setting(
         30.0, doc="Classifier-free guidance scale of Stage II", min=0.0, soft_max=100.0
     )
@@ -149,7 +158,9 @@ class VideoSDSettings:
         choices=ENCODERS,
     )
     tiny_encoder_model: str = setting(
-        DEFAULT_TINY_ENCODER, doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder"
+        DEFAULT_TINY_ENCODER,
+        doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder",
+        max_chars=MAX_MODEL_REF_CHARS,
     )
 
 

@@ -38,6 +38,7 @@ MAX_IMAGE_SIZE = 4096
 MAX_VIDEO_SIZE = 1024
 MAX_SEED = 2**31 - 1  # what Blender's integer properties hold
 MAX_PROMPT_CHARS = 1000
+MAX_MODEL_REF_CHARS = 4096  # a hub id, a folder or a file: the longest path the system opens
 PRECISIONS = ("auto", "fp32", "fp16", "bf16")
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+from ..config.fields import shown
 from ..errors import Doodle4DError
 
 REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
@@ -76,6 +77,13 @@ def locate(
             + (", a local diffusers folder or a .safetensors file." if files else " or a local folder.")
         )
     path = Path(ref).expanduser()
+    try:
+        path.is_dir() and path.is_file()  # what the system says of the name, before it is used
+    except OSError as exc:  # e.g. a name longer than a folder's entries may be
+        raise Doodle4DError(
+            f"The {what} model '{shown(ref)}' is neither a hub id nor a path this system opens "
+            f"({exc.strerror}): set it to a hub id such as {default} or a local folder."
+        ) from exc
     if path.is_dir():
         missing = [name for name in parts if not (path / name).exists()]
         if missing:
