@@ -67,7 +67,8 @@ class SDSettings:
     ``encoder``: what encodes the views for SDS: ``vae`` (the model's own VAE encoder) or ``tiny``
     (``tiny_encoder_model``, a TAESD ``AutoencoderTiny``: a few times faster forward and backward;
     its latents are already in the UNet's scaled space, so only the encoder's Jacobian changes).
-    Off by default until real weights show the quality holds (README "Speed and memory").
+    Off by default until real weights show the quality holds (docs/performance.md, "What the
+    defaults are, and why").
     ``device`` and ``dtype`` are the request's ``device`` and ``precision`` in a run.
     """
 
@@ -252,7 +253,7 @@ class GenerateRequest:
 
     ``precision`` is the diffusion model's dtype (see ``core.devices.default_dtype``);
     ``low_memory`` encodes the views one at a time and recomputes the VAE encoder in the backward
-    on every device (on the CPU it is so by default: it costs no time there; README "Models").
+    on every device (on the CPU it is so by default: it costs no time there; docs/performance.md).
     ``device`` and ``precision`` override the prior's own ``device`` and ``dtype``."""
 
     prompt: str = setting("", doc="What to draw, e.g. 'a horse'", max_chars=MAX_PROMPT_CHARS)

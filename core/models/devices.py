@@ -58,7 +58,7 @@ def default_dtype(device: torch.device) -> torch.dtype:
 
     fp16 on CUDA halves memory and is what SD checkpoints are usually run in. On a CPU with bf16 in
     hardware, bf16: at real size Stage I ran 2.0x (sweep) to 3.4x (tuned) faster than in fp32,
-    with half the model memory (``bench/stage_speed.py``, README "Models"); on other CPUs fp32,
+    with half the model memory (``bench/stage_speed.py``, docs/performance.md); on other CPUs fp32,
     whose kernels are the fast ones there. fp32 on MPS, where fp16 SD attention is fragile.
     """
     if device.type == "cuda":
@@ -82,7 +82,7 @@ def auto_on_cpu(setting: bool | None, device: torch.device) -> bool:
     """An on/off speed or memory knob whose ``None`` (auto) means on for the CPU only.
 
     Used for channels-last weights, VAE slicing and VAE gradient checkpointing. On this project's
-    CPU, at real model size (bench/stage_speed.py, README "Models"), channels-last halved a Stage I
+    CPU, at real model size (bench/stage_speed.py, docs/performance.md), channels-last halved a Stage I
     iteration, and slicing plus checkpointing halved its memory (9.9 → 4.6 GB) at no measurable cost
     in time. On CUDA and MPS none of them is measured here, so auto leaves them off there.
     """

@@ -207,7 +207,7 @@ def pipeline(
     The image model is loaded and the video model checked (reference, folder, UNet class; no
     weights) first, so a wrong model fails in seconds rather than after Stage I; the video model is
     loaded only once Stage I's models are released, so a run needs the larger stage's memory, not
-    the sum (README "Speed and memory")."""
+    the sum (docs/performance.md, "What a run needs")."""
     from ..guidance.video import check_video_model
 
     device = resolve_device(generate_request.device)
