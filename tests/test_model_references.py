@@ -31,3 +31,13 @@ def test_a_name_the_system_will_not_open_is_one_sentence(ref):
     message = str(caught.value)
     assert len(message) < 400 and "\n" not in message, message
     assert message.startswith("The Stable Diffusion model '") and "neither a hub id nor a path" in message
+
+
+@pytest.mark.parametrize("ref", ["owner/" + "b" * 5000, "a" * 300, "o" * 97 + "/name"])
+def test_a_download_of_a_name_no_hub_holds_is_one_short_sentence(ref):
+    from doodle4d.core.models.download import download_models
+
+    with pytest.raises(Doodle4DError) as caught:
+        download_models([ref], lambda event: None)
+    message = str(caught.value)
+    assert "neither a local folder or file nor a hub id" in message and len(message) < 300, message

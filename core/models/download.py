@@ -17,6 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from ..config.fields import shown
+from ..config.settings import MAX_MODEL_REF_CHARS
 from ..errors import Doodle4DError
 from .loading import REPO_ID, cached_snapshot, first_line, hub_offline
 
@@ -89,12 +91,16 @@ def _fetch(ref: str, k: int, n: int, emit: Emit) -> tuple[str, str]:
     if not ref:
         raise Doodle4DError("A model to download is empty: set the image and video models in the panel.")
     path = Path(ref).expanduser()
-    if path.exists():
+    try:
+        exists = len(ref) <= MAX_MODEL_REF_CHARS and path.exists()
+    except OSError:  # a name the system will not open (too long a component): not a local model
+        exists = False
+    if exists:
         emit(progress_event(ref, k, n, status="local"))
         return "local", str(path)
     if not REPO_ID.match(ref):
         raise Doodle4DError(
-            f"The model '{ref}' is neither a local folder or file nor a hub id (owner/name): "
+            f"The model '{shown(ref)}' is neither a local folder or file nor a hub id (owner/name): "
             "fix it in the panel."
         )
     if hub_offline():
