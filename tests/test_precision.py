@@ -41,6 +41,7 @@ def request() -> GenerateRequest:
     return GenerateRequest(mesh_sketch=MeshSettings(strokes=8, iterations=3), stage1=tiny_stage1())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("offset", [1e5, -3.3e4, 0.0])
 def test_float64_locked_strokes_come_back_bit_for_bit(offset):
     given = far_strokes(6, offset, np.float64)
@@ -52,6 +53,7 @@ def test_float64_locked_strokes_come_back_bit_for_bit(offset):
     assert np.array_equal(again.control_points[[0, 2, 5]], given[[0, 2, 5]])
 
 
+@pytest.mark.slow
 def test_float32_input_keeps_its_float32_values_and_lists_are_read_as_float64():
     given = far_strokes(4, 100.0, np.float32)
     document, _ = generate(request(), init_points=given, locked=[1], mesh=BOX)
