@@ -1,4 +1,7 @@
-"""Settings dataclasses to and from JSON-ready dicts (nested dataclasses included)."""
+"""The settings a document recorded, read back for what shows it (previews, exports, metrics,
+Blender's objects): at a path of its settings dict, defaults where it records none or what this
+version refuses; and the stroke width and frame scale they imply.
+"""
 
 from __future__ import annotations
 

@@ -1,24 +1,6 @@
-"""Image score distillation (SDS) on Stable Diffusion, the Stage I prior of 4-Doodle.
-
-Each rendered view I_v is encoded to latents z_v = s * E(2 I_v - 1), by the model's VAE encoder
-(its posterior mean, s = its scaling_factor 0.18215) or by TAESD's tiny encoder (``encoder="tiny"``,
-s = its scaling_factor 1.0: TAESD was trained to output the VAE's latents already scaled), noised to
-
-    z_t = sqrt(ᾱ_t) z + sqrt(1 - ᾱ_t) ε,        ε ~ N(0, I),  t ~ U[t_min, t_max(step)],
-
-and the frozen UNet, conditioned on the view prompt y_v = "A {view} view of {prompt}", predicts
-the noise with classifier-free guidance
-
-    ε̂_cfg = ε̂(z_t; ∅, t) + s (ε̂(z_t; y_v, t) - ε̂(z_t; ∅, t)).
-
-The SDS gradient on the latents (DreamFusion, Poole et al. 2022) is
-
-    ∇_z L_SDS = w(t) (ε̂_cfg - ε),               w(t) = 1 - ᾱ_t,
-
-applied through a detached-target MSE so autograd carries it back through the encoder to the
-images and on to the sketch's control points: ∂L/∂I_v = J_E(I_v)ᵀ g_v. The UNet is never
-differentiated, and the target g lives in the UNet's latent space whichever encoder is used; only
-the encoder's Jacobian J_E differs between the two.
+"""The parts of a Stable Diffusion model the SDS guidance needs (VAE, UNet, text encoder and
+tokenizer, scheduler; or TAESD's tiny encoder), loaded through the project's one loader from a hub
+id, a diffusers folder or a single ``.safetensors`` checkpoint (its config guessed from its keys).
 """
 
 from __future__ import annotations
