@@ -2,6 +2,6 @@
 
 import sys
 
-from .service.service import main
+from .service import main
 
 sys.exit(main())
