@@ -5,7 +5,14 @@ import math
 import pytest
 import torch
 from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
-from doodle4d.core.render.raster import RasterSettings, depth_cue_rgb, rasterize, rasterize_dense, render
+from doodle4d.core.render.raster import (
+    RasterSettings,
+    _Footprint,
+    depth_cue_rgb,
+    rasterize,
+    rasterize_dense,
+    render,
+)
 
 FIVE = ["front", "left", "right", "back", "top"]
 
@@ -215,3 +222,112 @@ def test_the_gradient_repeats_bit_for_bit():
 
     first = gradient()
     assert all(torch.equal(gradient(), first) for _ in range(20))
+
+
+@pytest.mark.parametrize("sigma", [1.0, 1.5, 2.7, 3.38, 6.7631, 13.2])
+def test_footprint_holds_every_pixel_within_sigma_of_a_sample(sigma):
+    """The fast path adds a sample's ink only to its footprint's pixels: every pixel whose centre
+    lies within σ of the sample must be one of them, wherever the sample lies in its pixel."""
+    foot = _Footprint.build(sigma)
+    offsets = range(foot.low, foot.low + foot.size)
+    held = {(oy, ox) for oy in offsets for ox in offsets}
+    # a kept sample lies within σ of the image: its footprint stays inside the canvas's margin
+    assert math.floor(-sigma - foot.shift) + foot.low >= -foot.pad
+    assert math.ceil(sigma - foot.shift) - 1 + foot.low + foot.size - 1 < foot.pad
+    assert foot.size <= 2 * math.ceil(sigma + 0.5) - 1  # never more than the square before
+    gen = torch.Generator().manual_seed(0)
+    for x, y in torch.rand(400, 2, generator=gen, dtype=torch.float64).tolist() + [[0.0, 0.0], [0.5, 0.5]]:
+        position = (100 + x, 100 + y)
+        base = [math.floor(c - foot.shift) for c in position]
+        near = {
+            (py - base[1], px - base[0])
+            for py in range(80, 120)
+            for px in range(80, 120)
+            if (px + 0.5 - position[0]) ** 2 + (py + 0.5 - position[1]) ** 2 < sigma**2
+        }
+        assert near <= held
+
+
+def crossing_strokes(n: int, seed: int) -> torch.Tensor:
+    """Strokes through the middle of the frame, so that they cross and the ink goes above 1."""
+    gen = torch.Generator().manual_seed(seed)
+    ends = (torch.rand(n, 2, 3, generator=gen, dtype=torch.float64) * 2 - 1) * 0.35
+    fractions = torch.tensor([0.0, 1 / 3, 2 / 3, 1.0], dtype=torch.float64)[None, :, None]
+    bend = torch.randn(n, 4, 3, generator=gen, dtype=torch.float64) * 0.02
+    return ends[:, :1] + fractions * (ends[:, 1:] - ends[:, :1]) + bend  # (N, 4, 3)
+
+
+@pytest.mark.parametrize("sigma", [2.7, 6.7631])  # 6.76 px: the default width at 512²
+def test_fast_equals_dense_for_image_and_depth_gradients(sigma):
+    """The fused backward against autograd through the dense reference, for a loss on the
+    saturated image (ink above 1 where strokes cross) and on the depth map together."""
+    cams = canonical_cameras(FIVE[:4], CameraSettings(width=48, height=40)).to("cpu", torch.float64)
+    settings = RasterSettings.from_sigma(sigma, 40)
+    target = torch.rand(4, 40, 48, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    grads, outputs = [], []
+    for dense in (False, True):
+        points = crossing_strokes(6, seed=3).requires_grad_()
+        out = render(points, cams, settings, with_depth=True, dense=dense)
+        (((out.image - target) ** 2).sum() + (out.depth * target).sum()).backward()
+        grads.append(points.grad)
+        outputs.append(out)
+    fast, dense = outputs
+    assert fast.ink.max() > 1.5  # the clamp's gradient is exercised
+    assert (fast.image - dense.image).abs().max() < 1e-10
+    assert (fast.depth - dense.depth).abs().max() < 1e-9
+    assert grads[0].abs().max() > 0
+    assert torch.allclose(grads[0], grads[1], atol=1e-9, rtol=1e-7)
+
+
+def test_unsaturated_image_gradient_equals_dense():
+    cams = canonical_cameras(["front", "left"], CameraSettings(width=32, height=32)).to("cpu", torch.float64)
+    settings = RasterSettings.from_sigma(2.0, 32, saturate=False)
+    grads = []
+    for dense in (False, True):
+        points = crossing_strokes(4, seed=5).requires_grad_()
+        out = render(points, cams, settings, dense=dense)
+        ((out.image - 0.3) ** 2 + out.ink).sum().backward()  # both outputs carry a gradient
+        grads.append(points.grad)
+    assert torch.allclose(grads[0], grads[1], atol=1e-9, rtol=1e-7)
+
+
+def test_strokes_outside_every_view_draw_nothing_and_have_zero_gradient():
+    cams = canonical_cameras(["front", "right"], CameraSettings(width=16, height=16))
+    points = (random_strokes(3, seed=1).float() + 40.0).requires_grad_()  # far outside the frame
+    out = render(points, cams, with_depth=True)
+    assert (out.image == 1).all() and (out.ink == 0).all() and (out.depth == 0).all()
+    (out.image.sum() + out.depth.sum()).backward()
+    assert (points.grad == 0).all()
+
+
+@pytest.mark.slow
+def test_the_image_and_gradient_repeat_bit_for_bit_with_depth():
+    """20 repeats of a render with depth and two threads: the same bits every time, the images, the
+    depth maps and the gradient alike (the canvas adds run in one fixed order)."""
+    torch.set_num_threads(max(2, torch.get_num_threads()))
+    cams = canonical_cameras(FIVE[:4], CameraSettings(width=96, height=96))
+    strokes = crossing_strokes(24, seed=8).float()
+    target = torch.rand(4, 96, 96, generator=torch.Generator().manual_seed(3))
+    settings = RasterSettings.from_sigma(6.0, 96)
+
+    def run() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        points = strokes.clone().requires_grad_()
+        out = render(points, cams, settings, with_depth=True)
+        (((out.image - target) ** 2).sum() + out.depth.mean()).backward()
+        return out.image.detach(), out.depth.detach(), points.grad
+
+    first = run()
+    for _ in range(20):
+        assert all(torch.equal(a, b) for a, b in zip(run(), first, strict=True))
+
+
+def test_a_retained_graph_gives_the_same_gradient_again():
+    """The backward reuses the forward's canvas for ∂L/∂ink; a second backward through a retained
+    graph must not see what the first one left there."""
+    cams = canonical_cameras(["front", "right"], CameraSettings(width=32, height=32))
+    points = crossing_strokes(5, seed=4).float().requires_grad_()
+    out = render(points, cams, RasterSettings.from_sigma(2.5, 32), with_depth=True)
+    loss = ((out.image - 0.5) ** 2).sum() + out.depth.mean()
+    (first,) = torch.autograd.grad(loss, points, retain_graph=True)
+    (second,) = torch.autograd.grad(loss, points)
+    assert first.abs().max() > 0 and torch.equal(first, second)

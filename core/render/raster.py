@@ -16,12 +16,14 @@ divided by its centre value 16σ/15, so a stroke's centre line has ink 1. The im
 white, ``1 − clamp(ink, 0, 1)``.
 
 The fast path splats each sample onto the few pixels inside its kernel support (w is zero beyond σ)
-with one ``index_add``; :func:`rasterize_dense` compares every pixel with every sample and is the
-oracle in tests and the baseline in ``bench/raster.py``. Both share :func:`sample_curves`.
+with ``index_add`` in a fixed order, in one fused autograd Function whose backward gathers the
+image gradient over the same footprints; :func:`rasterize_dense` compares every pixel with every
+sample and is the oracle in tests. Both share :func:`sample_curves`.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -93,16 +95,19 @@ def sample_curves(
         count = counts[stroke].to(points.dtype)
         t = (local.to(points.dtype) + 0.5) / count  # (S,)
         basis, deriv = bezier_basis(t)  # (S, 4) each
+        coefficients = torch.stack([basis, deriv], 1)  # (S, 2, 4)
+    if depth is not None:  # depth rides along as a third coordinate: one gather, one product
+        flat = torch.cat([flat, depth.reshape(b * n, 4, 1)], -1)  # (B·N, 4, 3)
     # index_select, not flat[stroke]: advanced indexing's backward on the CPU adds the repeated
     # indices with parallel atomics in a varying order, so a seeded run would not repeat bit for bit.
-    control = flat.index_select(0, stroke)  # (S, 4, 2)
-    position = torch.einsum("sk,skc->sc", basis, control)
-    velocity = torch.einsum("sk,skc->sc", deriv, control)
+    control = flat.index_select(0, stroke)  # (S, 4, 2 or 3)
+    curve = torch.bmm(coefficients, control)  # (S, 2, 2 or 3): c(t) and c'(t)
+    position, velocity = curve[:, 0, :2], curve[:, 1, :2]
     # sqrt(|v|² + ε) keeps the gradient finite for a degenerate stroke (all points equal).
     weight = torch.sqrt((velocity**2).sum(-1) + 1e-12) / count
     sample_depth = None
     if depth is not None:
-        sample_depth = (basis * depth.reshape(b * n, 4).index_select(0, stroke)).sum(-1)
+        sample_depth = curve[:, 0, 2]
         if near is not None:
             weight = weight * (sample_depth > near).to(weight.dtype)
     return CurveSamples(stroke // n, position, weight, sample_depth)
@@ -124,6 +129,153 @@ def _finish(
     return RasterOutput(ink=ink, image=1 - (ink.clamp(0, 1) if saturate else ink), depth=depth)
 
 
+@dataclass(frozen=True)
+class _Footprint:
+    """The pixels a sample's kernel can reach, the same for every sample: the ``size`` × ``size``
+    offsets ``low … low + size − 1`` (rows and columns) from ``base = ⌊position − shift⌋``, every
+    pixel whose centre base + o + ½ can lie within σ of a position in that cell. ``shift`` (0 or ½)
+    is the grid origin that needs the fewer offsets: 14 × 14 instead of 15 × 15 at σ ≈ 6.8. A
+    square, not the disk inside it: one dense block per sample costs fewer tensor operations, and
+    its corners add exact zeros."""
+
+    sigma: float
+    shift: float
+    low: int
+    size: int
+    pad: int  # canvas margin, so that every footprint of a kept sample lies inside the canvas
+
+    @staticmethod
+    @functools.lru_cache(maxsize=32)
+    def build(sigma: float) -> _Footprint:
+        options = []
+        for shift in (0.0, 0.5):
+            # the least |centre − position| along one axis over the cell, below σ
+            offsets = [
+                o
+                for o in range(math.floor(shift - 0.5 - sigma), math.ceil(sigma + 0.5 + shift) + 1)
+                if max(0.0, o - 0.5 - shift, shift - 0.5 - o) < sigma
+            ]
+            options.append(_Footprint(sigma, shift, offsets[0], len(offsets), math.ceil(2 * sigma) + 3))
+        return min(options, key=lambda f: f.size)
+
+
+@functools.lru_cache(maxsize=64)
+def _canvas_offsets(foot: _Footprint, width: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """(K, K) flat offsets of a footprint's pixels on a canvas ``width`` pixels wide."""
+    offsets = torch.arange(foot.low, foot.low + foot.size)
+    return (offsets[:, None] * width + offsets).to(device, dtype)
+
+
+class _Splat(torch.autograd.Function):
+    """Eq. 1 on the canvas, fused: every sample's kernel over its footprint, added into the images.
+
+    With r = √(ℓ·15/(16σ)) for arc-length element ℓ and u = 1 − d²/σ² = u_y + u_x split by axis,
+    a sample adds C = max(0, r·u)² = ℓ·w(d)/(16σ/15) to each footprint pixel, so the canvas is the
+    normalised ink. The gradient needs, per sample, only the sums over the footprint's rows and
+    columns of H = (∂L/∂ink)·max(0, r·u):
+
+        ∂L/∂p_x = 4r/σ² · Σ_x T_x d_x,     ∂L/∂ℓ = Σ H·r·u / ℓ = (Σ_y T_y r·u_y + Σ_x T_x r·u_x) / ℓ,
+
+    d_x the pixel centre minus the sample, T_y and T_x the row and column sums of H. The kernel
+    max(0, r·u) is kept for the backward, which reads ∂L/∂ink in whole footprint rows (a gather of
+    rows, not of pixels). The adds into the canvas run in one fixed order (``index_add`` on the CPU
+    is a serial loop), so the image and the gradient repeat bit for bit.
+    """
+
+    @staticmethod
+    def forward(ctx, position, weight, depth, image, foot: _Footprint, shape, saturate):
+        ctx.set_materialize_grads(False)
+        b, height, width = shape
+        pad = foot.pad
+        rows, cols = height + 2 * pad, width + 2 * pad
+        index_type = torch.int32 if b * rows * cols < 2**31 else torch.int64
+        base = (position - foot.shift).floor()  # (S, 2)
+        origin = (image * rows + base[:, 1].long() + pad) * cols + base[:, 0].long() + pad  # (S,)
+        offsets = torch.arange(foot.low, foot.low + foot.size, device=position.device).to(position.dtype)
+        lead = base + 0.5 - position  # (S, 2): the centre of the pixel at offset 0 minus the sample
+        dx, dy = lead[:, 0:1] + offsets, lead[:, 1:2] + offsets  # (S, K) each
+        r = (weight * (15 / (16 * foot.sigma))).sqrt()[:, None]  # (S, 1)
+        q = r / foot.sigma**2
+        ux, uy = -q * dx**2, r - q * dy**2  # (S, K) each: r·u = u_y + u_x
+        kernel = (uy[:, :, None] + ux[:, None, :]).clamp_(min=0)  # (S, K, K): max(0, r·u)
+        contribution = kernel.square().view(-1)
+        grid = _canvas_offsets(foot, cols, position.device, index_type)
+        index = (origin.to(index_type)[:, None, None] + grid).view(-1)  # (S·K·K,)
+        canvas = position.new_zeros(b, rows, cols)
+        canvas.view(-1).index_add_(0, index, contribution)
+        inside = (slice(None), slice(pad, pad + height), slice(pad, pad + width))
+        ink = canvas[inside].contiguous()
+        picture = torch.rsub(ink, 1)
+        if saturate:
+            picture.clamp_(min=0)  # ink ≥ 0, so 1 − clamp(ink, 0, 1) = max(0, 1 − ink)
+        outputs = (ink, picture)
+        depth_canvas = None
+        if depth is not None:
+            depth_canvas = position.new_zeros(b, rows, cols)
+            depth_canvas.view(-1).index_add_(
+                0, index, contribution.view_as(kernel).mul_(depth[:, None, None]).view(-1)
+            )
+            outputs += (depth_canvas[inside].contiguous(),)
+        ctx.foot, ctx.saturate, ctx.padded = foot, saturate, (rows, cols)
+        ctx.canvases = (canvas, depth_canvas)  # reused for ∂L/∂ink: no fresh pages to fault in
+        ctx.save_for_backward(origin, dx, dy, ux, uy, q, weight, depth, kernel, ink)
+        return outputs
+
+    @staticmethod
+    def backward(ctx, grad_ink, grad_image, grad_depth=None):
+        origin, dx, dy, ux, uy, q, weight, depth, kernel, ink = ctx.saved_tensors
+        sign, grad = _canvas_gradient(ctx, ctx.canvases[0], ink, grad_ink, grad_image)
+        h = _gather_rows(ctx, origin, grad)  # (S, K, K) ∂L/∂ink over every footprint
+        depth_grad = None
+        if grad_depth is not None and depth is not None:
+            h_depth = _gather_rows(
+                ctx, origin, _canvas_gradient(ctx, ctx.canvases[1], ink, grad_depth, None)[1]
+            )
+            depth_grad = (h_depth * kernel.square()).sum((1, 2))
+            h.mul_(sign).add_(h_depth.mul_(depth[:, None, None]))
+            sign = 1.0
+        h.mul_(kernel)
+        row_sums, col_sums = h.sum(2), h.sum(1)  # (S, K) each
+        grad_x = (col_sums * dx).sum(1) * q[:, 0]
+        grad_y = (row_sums * dy).sum(1) * q[:, 0]
+        grad_position = torch.stack([grad_x, grad_y], 1).mul_(4 * sign)
+        grad_weight = ((row_sums * uy).sum(1) + (col_sums * ux).sum(1)).div_(weight).mul_(sign)
+        return grad_position, grad_weight, depth_grad, None, None, None, None
+
+
+def _canvas_gradient(ctx, grad, ink, grad_ink, grad_image) -> tuple[float, torch.Tensor]:
+    """∂L/∂ink written over the padded canvas ``grad`` (zero in the margin; its old contents are
+    not read, so a retained graph can run backward again), up to the returned sign: the image is
+    1 − clamp(ink, 0, 1), whose gradient passes where ink ≤ 1 (the ink is never below 0)."""
+    pad, (rows, cols) = ctx.foot.pad, ctx.padded
+    grad[:, :pad].zero_()
+    grad[:, rows - pad :].zero_()
+    grad[:, pad : rows - pad, :pad].zero_()
+    grad[:, pad : rows - pad, cols - pad :].zero_()
+    inside = grad[:, pad : rows - pad, pad : cols - pad]
+    if grad_image is None:
+        if grad_ink is None:
+            inside.zero_()
+        else:
+            inside.copy_(grad_ink)
+        return 1.0, grad
+    if ctx.saturate:  # a 0/1 mask as floats in place, cheaper than a boolean one and where()
+        torch.le(ink, 1, out=inside).mul_(grad_image)
+    else:
+        inside.copy_(grad_image)
+    if grad_ink is not None:
+        inside.sub_(grad_ink)
+    return -1.0, grad
+
+
+def _gather_rows(ctx, origin: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """(S, K, K): the padded canvas ``grad`` over every sample's footprint, read as whole rows."""
+    size, flat = ctx.foot.size, grad.view(-1)
+    canvas_rows = flat.as_strided((flat.numel() - size + 1, size), (1, 1))  # overlapping rows
+    firsts = _canvas_offsets(ctx.foot, ctx.padded[1], origin.device, origin.dtype)[:, 0]  # (K,)
+    return canvas_rows.index_select(0, (origin[:, None] + firsts).view(-1)).view(-1, size, size)
+
+
 def rasterize(
     points: torch.Tensor,
     height: int,
@@ -135,9 +287,9 @@ def rasterize(
 ) -> RasterOutput:
     """Render B images of N projected strokes each: ``points`` (B, N, 4, 2) pixels.
 
-    Each sample's kernel covers the pixels whose centres lie within σ of it: offsets
-    −(M−1)…(M−1) from ⌊sample⌋ with M = ⌈σ + ½⌉. Samples whose support misses the image are
-    culled first, then all contributions land in the images with a single ``index_add``.
+    Each sample's kernel covers a fixed square footprint of pixels around ⌊sample⌋ (every pixel
+    whose centre can lie within σ of it). Samples whose support misses the image are culled
+    first, then :class:`_Splat` adds all contributions into the images and gives their gradient.
     """
     settings = settings or RasterSettings()
     sigma = settings.sigma(height)
@@ -152,28 +304,19 @@ def rasterize(
             & (pos[:, 1] < height + sigma)
             & (weight > 0)
         )
-    pos, weight, image = pos[keep], weight[keep], samples.image[keep]
-    reach = math.ceil(sigma + 0.5) - 1
-    offsets = torch.arange(-reach, reach + 1, device=pos.device)  # (K,)
-    with torch.no_grad():
-        base = pos.detach().floor().long()  # (S, 2)
-        cols = base[:, 0:1] + offsets  # (S, K)
-        rows = base[:, 1:2] + offsets  # (S, K)
-        col_ok = (cols >= 0) & (cols < width)
-        row_ok = (rows >= 0) & (rows < height)
-        flat_index = (image[:, None, None] * height + rows[:, :, None]) * width + cols[:, None, :]
-        ok = row_ok[:, :, None] & col_ok[:, None, :]  # (S, K, K): rows × cols
-        flat_index = torch.where(ok, flat_index, b * height * width).reshape(-1)
-    dx2 = (cols.to(pos.dtype) + 0.5 - pos[:, 0:1]) ** 2  # (S, K)
-    dy2 = (rows.to(pos.dtype) + 0.5 - pos[:, 1:2]) ** 2  # (S, K)
-    contribution = _kernel(dy2[:, :, None] + dx2[:, None, :], sigma) * weight[:, None, None]
-    canvas = points.new_zeros(b * height * width + 1)  # the last slot swallows off-image pixels
-    ink = canvas.index_add(0, flat_index, contribution.reshape(-1))[:-1].view(b, height, width)
-    depth_sum = None
-    if with_depth and samples.depth is not None:
-        weighted = contribution * samples.depth[keep][:, None, None]
-        depth_sum = canvas.index_add(0, flat_index, weighted.reshape(-1))[:-1].view(b, height, width)
-    return _finish(ink, depth_sum, sigma, settings.saturate)
+    image_index, sample_depth = samples.image, samples.depth if with_depth else None
+    if not bool(keep.all()):  # most sketches lie in every view: nothing to gather then
+        kept = keep.nonzero().squeeze(1)  # (S',)
+        pos, weight, image_index = (t.index_select(0, kept) for t in (pos, weight, image_index))
+        sample_depth = None if sample_depth is None else sample_depth.index_select(0, kept)
+    outputs = _Splat.apply(
+        pos, weight, sample_depth, image_index, _Footprint.build(sigma), (b, height, width), settings.saturate
+    )
+    ink, image = outputs[0], outputs[1]
+    depth_map = None
+    if sample_depth is not None:
+        depth_map = torch.where(ink > 1e-6, outputs[2] / ink.clamp_min(1e-6), torch.zeros_like(ink))
+    return RasterOutput(ink=ink, image=image, depth=depth_map)
 
 
 def rasterize_dense(
