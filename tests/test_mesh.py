@@ -21,6 +21,8 @@ from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
 from doodle4d.core.guidance.mesh import MeshGuidance
 from doodle4d.core.guidance.targets import ImageTargetGuidance
+from doodle4d.core.mesh import cache
+from doodle4d.core.mesh.cache import cache_stats, lines_cached
 from doodle4d.core.mesh.lines import (
     chains,
     contour_pairs,
@@ -39,6 +41,8 @@ from doodle4d.core.optim.pipeline import generate
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.render.raster import RasterSettings, render
 from doodle4d.core.worker.service import mesh_from_message
+
+from tests.helpers import run_blender_script
 
 
 def l_shape() -> trimesh.Trimesh:
@@ -118,12 +122,22 @@ def test_frame_maps_the_unit_frame_onto_the_mesh_and_back():
 def test_a_mesh_only_request_takes_the_mesh_runs_counts():
     request = GenerateRequest(mesh="cow.obj")
     mesh_run = stage1_settings(request)
-    assert (mesh_run.iterations, mesh_run.init.num_strokes) == (800, 32)
-    assert (mesh_run.reseed.every, mesh_run.reseed.until) == (100, 0.5) and mesh_run.plateau.window == 50
+    assert (mesh_run.iterations, mesh_run.init.num_strokes) == (180, 32)
+    assert (mesh_run.reseed.every, mesh_run.reseed.until) == (50, 0.5) and mesh_run.plateau.window == 30
     assert mesh_run.reseed.until <= mesh_run.plateau.after  # re-seeding ends before a stop can come
+    assert (mesh_run.camera.width, mesh_run.camera.height) == (256, 256)  # Stage I's 512² halved
     with_prompt = stage1_settings(GenerateRequest(mesh="cow.obj", prompt="a cow"))
     assert (with_prompt.iterations, with_prompt.init.num_strokes, with_prompt.plateau.window) == (4000, 16, 0)
-    assert stage1_settings(GenerateRequest(), has_mesh=True).iterations == 800
+    assert with_prompt == GenerateRequest().stage1  # the text path's settings, untouched
+    assert stage1_settings(GenerateRequest(), has_mesh=True).iterations == 180
+
+
+def test_a_mesh_alone_renders_at_most_its_render_size_and_keeps_the_aspect():
+    wide = CameraSettings(width=1024, height=512)
+    assert (MeshSettings().camera(wide).width, MeshSettings().camera(wide).height) == (256, 128)
+    small = CameraSettings(width=128, height=96)
+    assert MeshSettings().camera(small) == small  # smaller than the cap: as asked
+    assert MeshSettings(render_size=512).camera(CameraSettings()) == CameraSettings()
 
 
 @pytest.mark.slow
@@ -234,6 +248,36 @@ def test_chains_join_edges_and_polylines_join_across_gaps():
     joined = join_polylines(pieces, gap=0.2)  # the gaps are 0.14
     assert len(joined) == 1 and len(joined[0]) == 89
     assert len(join_polylines(pieces, gap=0.1)) == 2  # only the closing gap, 0, is under 0.1
+
+
+def _join_by_rescanning(polylines: list[np.ndarray], gap: float) -> list[np.ndarray]:
+    """The greedy rule of :func:`join_polylines` as its definition reads, every distance again
+    for each join: the reference its incremental update must match."""
+    lines = [np.asarray(p, dtype=np.float64) for p in polylines]
+    while len(lines) > 1:
+        ends = np.stack([np.stack([p[0], p[-1]]) for p in lines]).reshape(-1, 3)
+        d = np.linalg.norm(ends[:, None] - ends[None], axis=-1)
+        owner = np.repeat(np.arange(len(lines)), 2)
+        d[owner[:, None] == owner[None]] = np.inf
+        i, j = divmod(int(d.argmin()), len(ends))
+        if d[i, j] > gap:
+            break
+        a = lines[owner[i]] if i % 2 else lines[owner[i]][::-1]
+        b = lines[owner[j]] if j % 2 == 0 else lines[owner[j]][::-1]
+        lines = [p for n, p in enumerate(lines) if n not in (owner[i], owner[j])] + [np.concatenate([a, b])]
+    return lines
+
+
+def test_joining_polylines_matches_the_greedy_rule_ties_and_all():
+    """Pieces on a coarse grid, so many ends coincide (ties at distance 0, as a silhouette's
+    pieces meet at shared vertices): the same lines, in the same order, as rescanning gives."""
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        pieces = list(rng.integers(0, 4, size=(rng.integers(1, 25), rng.integers(2, 4), 3)) * 0.1)
+        gap = float(rng.choice([0.0, 0.1, 0.15, 1.0]))
+        fast, reference = join_polylines(pieces, gap), _join_by_rescanning(pieces, gap)
+        assert len(fast) == len(reference)
+        assert all(np.array_equal(a, b) for a, b in zip(fast, reference, strict=True))
 
 
 def test_interpolating_cubic_passes_through_its_points_and_strokes_cover_the_lines():
@@ -353,6 +397,62 @@ def test_a_run_stops_once_its_loss_plateaus():
     assert run_stage1(guidance, settings, init_points=start).iterations_done == 60
 
 
+# --- The line cache: a second run of the same mesh skips the line extraction ----------------------
+
+
+def test_a_second_guidance_of_the_same_mesh_finds_its_lines_and_targets_cached():
+    cache.clear()
+    box, camera = trimesh.creation.box(), CameraSettings(width=48, height=48)
+    first = MeshGuidance(box, camera, RasterSettings())
+    again = MeshGuidance(box.copy(), camera, RasterSettings())  # the same content, another object
+    assert not first.cache_hit and again.cache_hit
+    assert again.lines is first.lines and again.targets["front"].equal(first.targets["front"])
+    assert cache_stats() == {"hits": 1, "misses": 1, "entries": 1}
+
+
+def test_an_edited_mesh_or_a_changed_line_setting_misses_the_cache():
+    cache.clear()
+    box, camera = trimesh.creation.box(), CameraSettings(width=48, height=48)
+    MeshGuidance(box, camera, RasterSettings())
+    edited = box.copy()
+    edited.vertices[0] += 0.2
+    assert not MeshGuidance(edited, camera, RasterSettings()).cache_hit
+    assert not MeshGuidance(box, camera, RasterSettings(), MeshSettings(crease_deg=50.0)).cache_hit
+    assert not MeshGuidance(box, camera, RasterSettings(), MeshSettings(feature_lines=3)).cache_hit
+    assert not MeshGuidance(box, CameraSettings(width=64, height=64), RasterSettings()).cache_hit
+    # What does not decide the lines (the run's strokes, iterations, blur) shares them.
+    assert MeshGuidance(box, camera, RasterSettings(), MeshSettings(strokes=8, iterations=7)).cache_hit
+
+
+def test_a_second_run_on_an_unchanged_mesh_file_skips_the_extraction_and_draws_the_same(tmp_path):
+    cache.clear()
+    path = tmp_path / "shape.obj"
+    l_shape().export(path)
+    request, _ = build_requests({"mesh_iterations": 6, "size": 48}, mesh=str(path))
+    mesh = load_mesh(path)
+    assert not lines_cached(mesh, request)
+    first, _ = generate(request)
+    assert lines_cached(load_mesh(path), request)  # a fresh load of the same file: the same content
+    second, _ = generate(request)
+    assert cache_stats()["hits"] == 1 and np.array_equal(first.control_points, second.control_points)
+    request.mesh_sketch.min_line = 0.2  # a line setting changed: extracted again
+    assert not lines_cached(mesh, request)
+
+
+@pytest.mark.slow
+def test_the_fast_defaults_still_draw_a_small_mesh_faithfully(tmp_path):
+    """At the mesh path's defaults (256² views, at most 180 iterations, the plateau stop) the
+    L-shaped block is drawn on its surface and around its outline."""
+    path = tmp_path / "shape.obj"
+    l_shape().export(path)
+    request, _ = build_requests({}, mesh=str(path))
+    document, _ = generate(request)
+    mesh = load_mesh(path)
+    assert len(document.history["stage1"]["loss"]) <= 180
+    assert sketch_precision(document.control_points, mesh) < 0.005  # measured: 0.25 %
+    assert min(sketch_recall(document.control_points, mesh).values()) > 0.97  # 1.0 measured
+
+
 def test_mesh_from_arrays_refuses_what_is_not_a_surface():
     with pytest.raises(Doodle4DError, match="no faces"):
         mesh_from_arrays(np.zeros((3, 3)), np.zeros((0, 3), dtype=np.int64))
@@ -367,8 +467,6 @@ def test_load_mesh_orients_files_as_blenders_importers_do(tmp_path, blender_pyth
     (the position of an extreme vertex) Blender gives it, so the sketch overlays the import."""
     import json
     from pathlib import Path
-
-    from tests.conftest import run_blender_script
 
     shape = l_shape()
     shape.apply_scale(10.0)

@@ -1,15 +1,7 @@
-"""Every setting of a run, declared once: the stages' and priors' settings and the two requests.
-
-Standard library only (dataclasses), so Blender's own Python (no torch), the batch, the worker and
-the tests all build, read and write them the same way. ``core.config.to_dict``/``from_dict`` are
-their only (de)serialisation. Settings nest instead of copying each other: the video prior renders
-at the size and frame count of :class:`Stage2Settings`, and a request holds the settings of its
-stage and of its prior.
-
-The knobs an artist or a pipeline sets are listed once in :data:`OPTIONS` (name, where it lives in
-a request, and its label, description and bounds, read from the field's metadata); the panel's
-properties and the batch's command-line options are made from that table, so a default, a
-description or a bound changes in one line here.
+"""The priors' settings (Stable Diffusion, the video model), Stage II's, and the two requests that
+bundle a run (:class:`GenerateRequest`, :class:`AnimateRequest`); :data:`OPTIONS`, the one table of
+the knobs an artist or a pipeline sets (the panel's properties and the batch's flags are made from
+it, so a default, a description or a bound changes in one line). Standard library only.
 """
 
 from __future__ import annotations
@@ -315,7 +307,8 @@ class AnimateRequest:
 
 def stage1_settings(request: GenerateRequest, has_mesh: bool | None = None) -> Stage1Settings:
     """The Stage I settings a run of ``request`` uses: Stage I's own, or for a mesh alone a copy
-    with the mesh run's strokes, iterations, re-seeding and plateau stop (:class:`MeshSettings`).
+    with the mesh run's strokes, iterations, re-seeding, plateau stop and render size
+    (:class:`MeshSettings`).
     A mesh alone: a mesh (its file, or ``has_mesh`` when the mesh comes as geometry), no prompt."""
     if not (bool(request.mesh) if has_mesh is None else has_mesh) or request.prompt.strip():
         return request.stage1
@@ -326,6 +319,7 @@ def stage1_settings(request: GenerateRequest, has_mesh: bool | None = None) -> S
         init=dataclasses.replace(request.stage1.init, num_strokes=mesh.strokes),
         reseed=dataclasses.replace(mesh.reseed),
         plateau=dataclasses.replace(mesh.plateau),
+        camera=mesh.camera(request.stage1.camera),
     )
 
 

@@ -1,15 +1,8 @@
-"""Every setting of a run, declared once: the stages' and priors' settings and the two requests.
-
-Standard library only (dataclasses), so Blender's own Python (no torch), the batch, the worker and
-the tests all build, read and write them the same way. ``core.config.to_dict``/``from_dict`` are
-their only (de)serialisation. Settings nest instead of copying each other: the video prior renders
-at the size and frame count of :class:`Stage2Settings`, and a request holds the settings of its
-stage and of its prior.
-
-The knobs an artist or a pipeline sets are listed once in :data:`OPTIONS` (name, where it lives in
-a request, and its label, description and bounds, read from the field's metadata); the panel's
-properties and the batch's command-line options are made from that table, so a default, a
-description or a bound changes in one line here.
+"""The settings every stage shares and Stage I's, declared once: bounds (``MAX_*``), schedules,
+cameras, strokes (raster), augmentation, init, re-seeding, the plateau stop, Stage I and the mesh
+path. Standard library only (dataclasses), so Blender's own Python, the batch, the worker and the
+tests build, read and write them the same way; ``core.config.fields`` is their only
+(de)serialisation.
 """
 
 from __future__ import annotations
@@ -364,13 +357,16 @@ class MeshSettings:
     strokes on those lines (pieces of equal length along chains joined across gaps under
     ``join_gap`` of the diagonal) instead of the paper's random ball.
 
-    A mesh alone (no prompt) runs ``strokes`` strokes for at most ``iterations`` iterations and
-    stops early once the loss plateaus (``plateau``, checked once the ``blur`` has ended), with
-    ``reseed`` (every 100 iterations in the first half, while no plateau can end the run; a
+    A mesh alone (no prompt) runs ``strokes`` strokes for at most ``iterations`` iterations, on
+    views of at most ``render_size`` pixels a side (the strokes start on the lines, so a short
+    run at a quarter of the pixels fits them: the loss is flat at the first plateau checks), and
+    stops early once the loss plateaus (``plateau``, checked from the end of the ``blur`` on),
+    with ``reseed`` (every 50 iterations in the first half, while no plateau can end the run; a
     stroke is put back on the piece of line, out of ``reseed_pieces``, that most wants ink) and the
-    coarse-to-fine ``blur`` (σ as a fraction of the height); with a prompt, the
-    prompt's strokes, iterations and schedules (Stage I's) apply. ``weight`` weighs the mesh loss
-    against image SDS when both run."""
+    coarse-to-fine ``blur`` (σ as a fraction of the height). Its lines and targets are kept per
+    mesh content and line settings (:mod:`core.mesh.cache`), so a second run skips extracting
+    them. With a prompt, the prompt's strokes, iterations, render size and schedules (Stage I's)
+    apply. ``weight`` weighs the mesh loss against image SDS when both run."""
 
     up: str = setting(
         "auto", doc="Up axis of a mesh file (auto: as Blender's importer of its format)", choices=MESH_UP_AXES
@@ -379,10 +375,16 @@ class MeshSettings:
         32, doc="Strokes of a sketch of a mesh alone (no prompt)", min=1, soft_max=128, max=MAX_STROKES
     )
     iterations: int = setting(
-        800,
+        180,
         doc="Most iterations of a sketch of a mesh alone; it stops once the loss plateaus",
         min=1,
         max=MAX_ITERATIONS,
+    )
+    render_size: int = setting(
+        256,
+        doc="Most pixels a side of a mesh alone's views are rendered at (Stage I's size when smaller)",
+        min=16,
+        max=MAX_IMAGE_SIZE,
     )
     crease_deg: float = 40.0
     feature_lines: int = 24
@@ -390,11 +392,20 @@ class MeshSettings:
     shared_lines: bool = True
     init_from_lines: bool = True
     join_gap: float = 0.03
-    reseed: ReseedSettings = field(default_factory=lambda: ReseedSettings(every=100, start=0.1, until=0.5))
+    reseed: ReseedSettings = field(default_factory=lambda: ReseedSettings(every=50, start=0.1, until=0.5))
     reseed_pieces: int = 128
     blur: Schedule = field(default_factory=lambda: Schedule(0.05, 0.0, end_at=0.5))
-    plateau: PlateauSettings = field(default_factory=lambda: PlateauSettings(window=50, after=0.5))
+    plateau: PlateauSettings = field(default_factory=lambda: PlateauSettings(window=30, after=0.5))
     weight: float = 1.0
+
+    def camera(self, stage1: CameraSettings) -> CameraSettings:
+        """Stage I's cameras at most ``render_size`` pixels a side (the aspect kept): the line
+        width and the blur are fractions of the height, so a smaller view draws the same sketch."""
+        scale = min(1.0, self.render_size / max(stage1.width, stage1.height))
+        if scale == 1.0:
+            return stage1
+        size = {"width": max(1, round(stage1.width * scale)), "height": max(1, round(stage1.height * scale))}
+        return dataclasses.replace(stage1, **size)
 
     def validate(self) -> None:
         if self.up not in MESH_UP_AXES:
@@ -403,6 +414,7 @@ class MeshSettings:
             )
         _positive_int(self.strokes, "The number of mesh strokes")
         _positive_int(self.iterations, "The number of mesh iterations")
+        _positive_int(self.render_size, "The mesh render size")
         if not 0 < self.crease_deg < 180:
             raise Doodle4DError(f"The crease angle must be between 0° and 180°, not {self.crease_deg}.")
         if (
@@ -414,5 +426,3 @@ class MeshSettings:
         self.plateau.validate()
         self.reseed.validate()
         self.blur.validate("mesh blur")
-
-

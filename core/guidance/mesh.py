@@ -21,9 +21,11 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from ..config.requests import stage1_settings
 from ..config.settings import MeshSettings
 from ..errors import Doodle4DError
 from ..geometry.cameras import VIEW_NAMES, CameraSettings, canonical_cameras
+from ..mesh import cache
 from ..mesh.lines import (
     chains,
     cover_with_strokes,
@@ -36,6 +38,10 @@ from ..mesh.lines import (
 from ..mesh.loading import MeshFrame
 from ..render.raster import RasterSettings, render
 from .targets import ImageTargetGuidance
+
+# The mesh settings that decide the lines (the rest of the key is the cameras, raster and frame).
+LINE_SETTINGS = ("crease_deg", "feature_lines", "min_line", "join_gap", "shared_lines")
+SIDE_VIEWS = ("front", "left", "back", "right")
 
 
 class MeshGuidance(ImageTargetGuidance):
@@ -60,10 +66,45 @@ class MeshGuidance(ImageTargetGuidance):
         self.settings = settings or MeshSettings()
         self.frame = MeshFrame.fit(mesh.vertices, fit_radius)
         self.mesh = self.frame.unit_mesh(mesh)
+        key = cache.cache_key(mesh, self._decided_by(self.settings, camera, raster, fit_radius, views))
+        entry = cache.lookup(key)
+        self.cache_hit = entry is not None
+        if entry is None:
+            entry = self._extract(camera, raster, views)
+            cache.store(key, entry)
+        self.features, self.outlines, self.lines = entry.features, entry.outlines, entry.lines
+        super().__init__(dict(entry.targets), levels=levels, blur=self.settings.blur)
+
+    @staticmethod
+    def _decided_by(settings: MeshSettings, camera, raster, fit_radius, views) -> dict:
+        """What decides the lines and the targets: the key of :mod:`core.mesh.cache`."""
+        lines = {name: getattr(settings, name) for name in LINE_SETTINGS}
+        return {
+            "lines": lines,
+            "camera": camera,
+            "raster": raster,
+            "radius": fit_radius,
+            "views": list(views),
+        }
+
+    @classmethod
+    def is_cached(cls, mesh, request) -> bool:
+        """Whether a run of ``request`` on ``mesh`` would find its lines and targets cached."""
+        camera = stage1_settings(request, has_mesh=True).camera
+        decided = cls._decided_by(request.mesh_sketch, camera, request.stage1.raster, 0.35, VIEW_NAMES)
+        return cache.contains(cache.cache_key(mesh, decided))
+
+    def _extract(
+        self, camera: CameraSettings, raster: RasterSettings, views: Sequence[str]
+    ) -> cache.MeshLines:
+        """Feature lines, outer silhouettes, shared lines and the target views, from the mesh."""
         s = self.settings
         self.features = feature_lines(self.mesh, s.crease_deg, s.feature_lines, s.min_line)
         cameras = canonical_cameras(views, camera)
-        self.outlines = dict(zip(cameras.names, outline_pairs(self.mesh, cameras), strict=True))
+        # Shared lines take the side views' silhouettes only (``_lines``): the top one is not found.
+        seen = [v for v in cameras.names if not s.shared_lines or v in SIDE_VIEWS]
+        outlines = outline_pairs(self.mesh, canonical_cameras(seen, camera)) if seen else []
+        self.outlines = dict(zip(seen, outlines, strict=True))
         feature_pairs = [np.stack([c[:-1], c[1:]], 1) for c in self.features]
         self.lines = self._lines(feature_pairs)
         shared = [np.stack([p[:-1], p[1:]], 1) for p in self.lines]
@@ -81,7 +122,7 @@ class MeshGuidance(ImageTargetGuidance):
             cams = canonical_cameras([name], camera)
             image = render(torch.tensor(strokes, dtype=torch.float32), cams, raster).image[0]
             targets[name] = image.detach()
-        super().__init__(targets, levels=levels, blur=s.blur)
+        return cache.MeshLines(self.features, self.outlines, self.lines, targets)
 
     def _lines(self, feature_pairs: list[np.ndarray]) -> list[np.ndarray]:
         """``lines``: the 3D lines the strokes start on, as unit-frame polylines: the feature
@@ -119,5 +160,3 @@ class MeshGuidance(ImageTargetGuidance):
 
 
 # --- Fidelity: how well a sketch draws a mesh (bench/mesh_speed.py and the tests) -------------------
-
-

@@ -1,4 +1,4 @@
 """Meshes: loading in Blender's axes and the unit frame (``loading``), feature and outline lines
-(``lines``), and how close a sketch lies to a mesh (``metrics``). The mesh's guidance is
-``core.guidance.mesh``.
+(``lines``), how close a sketch lies to a mesh (``metrics``), and the in-process cache of a mesh's
+lines and targets (``cache``). The mesh's guidance is ``core.guidance.mesh``.
 """

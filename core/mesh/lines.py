@@ -1,16 +1,7 @@
-"""Weight-free Stage I guidance from a mesh: abstract it into N 3D strokes (3Doodle's task).
-
-The targets are what a few strokes can follow: per view, the mesh's outer silhouette (the edges
-between a face turned to the camera and one turned away that lie on the outline of the mesh's
-projection), and the strongest feature lines (chains of edges whose faces meet at more than a
-crease angle, ranked by length × angle). They are drawn as straight strokes with the same
-cameras and rasterizer as the sketch; those images are the targets of an
-:class:`ImageTargetGuidance`. The strokes start on those lines (:meth:`MeshGuidance.initial_strokes`).
-No model and no download are involved.
-
-The mesh is sketched in a unit frame (centred, bounding sphere of radius ``fit_radius``), where
-the cameras and the init of Stage I are made; :class:`MeshFrame` maps the sketch back onto the
-mesh in its own coordinates.
+"""The lines a few strokes can follow on a mesh: feature edges (faces meeting at more than a crease
+angle) chained into polylines and ranked by length, the outer silhouette per view (contour edges on
+the outline of the mesh's projection), and strokes laid along them (``cover_with_strokes``: the
+line init of a mesh sketch).
 """
 
 from __future__ import annotations
@@ -78,24 +69,60 @@ def chains(pairs: np.ndarray) -> list[np.ndarray]:
 
 def join_polylines(polylines: Sequence[np.ndarray], gap: float) -> list[np.ndarray]:
     """Polylines whose ends lie within ``gap`` of each other joined into one (nearest ends
-    first, reversing as needed): a mesh's silhouette comes in pieces where its contour zigzags."""
+    first, reversing as needed): a mesh's silhouette comes in pieces where its contour zigzags.
+
+    Greedy: the nearest two ends of different polylines are joined, the joined line goes to the
+    end of the list, again until no two ends are within ``gap``; of equally near pairs, the first
+    in list order. The distances between ends are computed once and updated for each joined line
+    (a few hundred silhouette pieces: milliseconds instead of seconds)."""
     lines = [np.asarray(p, dtype=np.float64) for p in polylines if len(p) >= 2]
-    while len(lines) > 1:
-        ends = np.stack([np.stack([p[0], p[-1]]) for p in lines])  # (L, 2, 3)
-        flat = ends.reshape(-1, 3)
-        d = np.linalg.norm(flat[:, None] - flat[None], axis=-1)
-        owner = np.repeat(np.arange(len(lines)), 2)
-        d[owner[:, None] == owner[None]] = np.inf
-        k = int(d.argmin())
-        i, j = divmod(k, len(flat))
-        if d[i, j] > gap:
+    if len(lines) < 2:
+        return lines
+    ends = np.stack([np.stack([p[0], p[-1]]) for p in lines]).reshape(-1, 3)  # (2L, 3)
+    d = np.linalg.norm(ends[:, None] - ends[None], axis=-1)  # (2L, 2L)
+    owner = np.repeat(np.arange(len(lines)), 2)
+    d[owner[:, None] == owner[None]] = np.inf
+    rank = np.arange(len(lines))  # a slot's place in the list: a joined line goes last
+    slots: list[np.ndarray | None] = list(lines)
+    row_least = d.min(1)  # (2L,) kept up to date, so a join costs O(L), not a scan of all of d
+    while True:
+        i, j = _nearest_ends(d, row_least, rank)
+        if not d[i, j] <= gap:
             break
-        a, b = lines[owner[i]], lines[owner[j]]
+        a, b = slots[i // 2], slots[j // 2]
+        assert a is not None and b is not None
         a = a if i % 2 == 1 else a[::-1]  # a ends where it meets b
         b = b if j % 2 == 0 else b[::-1]  # b starts there
-        joined = np.concatenate([a, b])
-        lines = [p for n, p in enumerate(lines) if n not in (owner[i], owner[j])] + [joined]
-    return lines
+        joined, keep, drop = np.concatenate([a, b]), i // 2, j // 2
+        slots[keep], slots[drop] = joined, None
+        rank[keep] = rank.max() + 1
+        changed = np.array([2 * keep, 2 * keep + 1, 2 * drop, 2 * drop + 1])
+        # Rows whose least distance was to a changed end: it may have gone, so they are rescanned.
+        stale = (d[:, changed] == row_least[:, None]).any(1) & np.isfinite(row_least)
+        d[2 * drop : 2 * drop + 2] = d[:, 2 * drop : 2 * drop + 2] = np.inf
+        ends[2 * keep], ends[2 * keep + 1] = joined[0], joined[-1]
+        new = np.linalg.norm(ends[2 * keep : 2 * keep + 2, None] - ends[None], axis=-1)  # (2, 2L)
+        alive = np.repeat([s is not None for s in slots], 2)
+        new[:, ~alive] = np.inf
+        new[:, 2 * keep : 2 * keep + 2] = np.inf
+        d[2 * keep : 2 * keep + 2], d[:, 2 * keep : 2 * keep + 2] = new, new.T
+        row_least = np.minimum(row_least, d[:, changed].min(1))
+        stale[changed] = True
+        row_least[stale] = d[stale].min(1)
+    order = np.argsort(rank, kind="stable")
+    return [slots[k] for k in order if slots[k] is not None]
+
+
+def _nearest_ends(d: np.ndarray, row_least: np.ndarray, rank: np.ndarray) -> tuple[int, int]:
+    """The pair (i, j) of ends at the least distance (``row_least``: each row's least), the first
+    in list order (by ``rank`` of their slots, then start before end) among equals."""
+    least = row_least.min()
+    if not np.isfinite(least):
+        return 0, 0
+    rows = np.flatnonzero(row_least == least)
+    row = rows[np.argmin(2 * rank[rows // 2] + rows % 2)]
+    cols = np.flatnonzero(d[row] == least)
+    return int(row), int(cols[np.argmin(2 * rank[cols // 2] + cols % 2)])
 
 
 def polyline_length(points: np.ndarray) -> float:
@@ -151,8 +178,8 @@ def projection_mask(mesh, cameras) -> np.ndarray:
         draw = ImageDraw.Draw(image)
         uv = pixels[view].numpy()
         in_front = (depth[view].numpy() > cameras.settings.near)[mesh.faces].all(1)
-        for triangle in uv[mesh.faces[in_front]]:
-            draw.polygon([tuple(p) for p in triangle], fill=1, outline=1)
+        for corners in uv[mesh.faces[in_front]].reshape(-1, 6).tolist():  # x0, y0, x1, y1, x2, y2
+            draw.polygon(corners, fill=1, outline=1)
         masks.append(np.asarray(image, dtype=bool))
     return np.stack(masks)
 
@@ -235,5 +262,3 @@ def cover_with_strokes(polylines: Sequence[np.ndarray], n: int) -> np.ndarray:
             s = length * (j + np.array([0.0, 1 / 3, 2 / 3, 1.0])) / k
             pieces.append(_at_arc(line, s))
     return interpolating_cubic(np.stack(pieces)).astype(np.float32)
-
-

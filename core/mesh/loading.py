@@ -1,16 +1,7 @@
-"""Weight-free Stage I guidance from a mesh: abstract it into N 3D strokes (3Doodle's task).
-
-The targets are what a few strokes can follow: per view, the mesh's outer silhouette (the edges
-between a face turned to the camera and one turned away that lie on the outline of the mesh's
-projection), and the strongest feature lines (chains of edges whose faces meet at more than a
-crease angle, ranked by length × angle). They are drawn as straight strokes with the same
-cameras and rasterizer as the sketch; those images are the targets of an
-:class:`ImageTargetGuidance`. The strokes start on those lines (:meth:`MeshGuidance.initial_strokes`).
-No model and no download are involved.
-
-The mesh is sketched in a unit frame (centred, bounding sphere of radius ``fit_radius``), where
-the cameras and the init of Stage I are made; :class:`MeshFrame` maps the sketch back onto the
-mesh in its own coordinates.
+"""A mesh file read in Blender's axes, checked (faces, finite and bounded vertices, a size worth
+sketching), and the unit frame a mesh is sketched in (:class:`MeshFrame`: centred on its bounding
+box, its bounding sphere of radius 0.35, as a generated sketch); the triangle count is read from the
+file before it is loaded (:mod:`.declared`).
 """
 
 from __future__ import annotations
@@ -198,5 +189,3 @@ def normalized(mesh, radius: float = 0.35):
     """A copy in its unit frame (:class:`MeshFrame`): centred on its bounding box centre and
     scaled so its bounding sphere has ``radius``."""
     return MeshFrame.fit(mesh.vertices, radius).unit_mesh(mesh)
-
-

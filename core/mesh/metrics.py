@@ -1,16 +1,6 @@
-"""Weight-free Stage I guidance from a mesh: abstract it into N 3D strokes (3Doodle's task).
-
-The targets are what a few strokes can follow: per view, the mesh's outer silhouette (the edges
-between a face turned to the camera and one turned away that lie on the outline of the mesh's
-projection), and the strongest feature lines (chains of edges whose faces meet at more than a
-crease angle, ranked by length × angle). They are drawn as straight strokes with the same
-cameras and rasterizer as the sketch; those images are the targets of an
-:class:`ImageTargetGuidance`. The strokes start on those lines (:meth:`MeshGuidance.initial_strokes`).
-No model and no download are involved.
-
-The mesh is sketched in a unit frame (centred, bounding sphere of radius ``fit_radius``), where
-the cameras and the init of Stage I are made; :class:`MeshFrame` maps the sketch back onto the
-mesh in its own coordinates.
+"""How closely a sketch follows a mesh: precision (how near the strokes lie to the surface, as a
+fraction of the bounding-box diagonal) and recall (how much of the mesh's lines some stroke
+passes), on points sampled along the cubic Béziers.
 """
 
 from __future__ import annotations
