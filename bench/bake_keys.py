@@ -17,8 +17,8 @@ as looping), and any sketch documents given with ``--document``
 tests' tiny random text-to-video model, so its motion is smooth but means nothing). Runs in the bpy
 of the Python that runs it (``.venv``: Blender 5.0; ``.venv45``: 4.5):
 
-    .venv/bin/python bench/bake_keys.py --document bench/results/stage2_tiny_horse.json
-    .venv45/bin/python bench/bake_keys.py --motions turn --strokes 4000 --modes rig
+    .venv/bin/python -m bench.bake_keys --document bench/results/stage2_tiny_horse.json
+    .venv45/bin/python -m bench.bake_keys --motions turn --strokes 4000 --modes rig
 """
 
 from __future__ import annotations

@@ -1,12 +1,12 @@
 """Seconds to import a sketch into Blender, by stroke count: ``operators.objects.build_sketch_objects``.
 
-    .venv/bin/python bench/blender_import.py       # 2000, 8000, 20000 strokes; curve, then both
-    .venv45/bin/python bench/blender_import.py     # the same in Blender 4.5
-    .venv/bin/python bench/blender_import.py --strokes 200000 --output curve
-    .venv/bin/python bench/blender_import.py --strokes 2000 --frames 24 --output curve,gpencil
+    .venv/bin/python -m bench.blender_import       # 2000, 8000, 20000 strokes; curve, then both
+    .venv45/bin/python -m bench.blender_import     # the same in Blender 4.5
+    .venv/bin/python -m bench.blender_import --strokes 200000 --output curve
+    .venv/bin/python -m bench.blender_import --strokes 2000 --frames 24 --output curve,gpencil
 
 What is timed is what ``doodle4d.import_sketch`` (``operators/files.py``) and the batch's
-``save_blend`` (``doodle4d_addon/batch.py``) run for a document: ``build_sketch_objects`` with the
+``save_blend`` (``doodle4d_addon/batch/blend.py``) run for a document: ``build_sketch_objects`` with the
 document's control points, its JSON (stored on each object), its frames when it has any (baked as
 keyframes / one drawing per frame) and its stroke radius, from a fresh empty scene
 (``bpy.ops.wm.read_homefile(use_empty=True)``, not timed). ``--output``: ``curve`` (what Import

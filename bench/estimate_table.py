@@ -1,8 +1,8 @@
 """Build the estimate table the product reads (``core/estimate_table.json``) from benchmark lines.
 
-    python bench/estimate_table.py          # bench/results/stage_speed*.jsonl -> core/estimate_table.json
-    python bench/estimate_table.py --check  # exit 1 if the shipped table is not what the results give
-    python bench/estimate_table.py --results a.jsonl b.jsonl --out /tmp/table.json
+    python -m bench.estimate_table          # bench/results/stage_speed*.jsonl -> core/estimate_table.json
+    python -m bench.estimate_table --check  # exit 1 if the shipped table is not what the results give
+    python -m bench.estimate_table --results a.jsonl b.jsonl --out /tmp/table.json
 
 Every line ``bench/stage_speed.py`` printed for a real-size run (``"bench": "stage_speed"``, no
 ``error``; miniature runs only with ``--miniatures``) becomes a row of ``core.estimate``:

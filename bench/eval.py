@@ -4,9 +4,9 @@ motion view, and optionally the VLM rubric (see bench/evaluation.py for the form
 Writes ``metrics.csv`` and ``metrics.md`` (into ``--out``, default the folder itself) and prints
 one JSON line: the mean of every metric, overall and per view.
 
-    python bench/eval.py OUT                                  # CLIP (T2I, I2I) only
-    python bench/eval.py OUT --xclip microsoft/xclip-base-patch32 --vlm Qwen/Qwen2-VL-2B-Instruct
-    python bench/eval.py OUT --clip /models/clip --text "A {view} view of {prompt}"
+    python -m bench.eval OUT                                  # CLIP (T2I, I2I) only
+    python -m bench.eval OUT --xclip microsoft/xclip-base-patch32 --vlm Qwen/Qwen2-VL-2B-Instruct
+    python -m bench.eval OUT --clip /models/clip --text "A {view} view of {prompt}"
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ import json
 import sys
 from pathlib import Path
 
-import evaluation  # (bench/evaluation.py, beside this script)
 from doodle4d.core.errors import Doodle4DError
+
+from bench import evaluation
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -32,10 +32,10 @@ as soon as its Stage I ends; ``--resume`` keeps what a folder already holds that
 same requests: a finished run, or its Stage I alone (e.g. after a Stage II failure, or to try
 other Stage II settings on the same sketches). Exit code 1 with a one-line error on a user error.
 
-    python bench/quality.py --out out/quality                  # the real models, every prompt
-    python bench/quality.py --limit 4 --only default,thin --iters 1000 --motion-iters 250
-    python bench/quality.py --vlm Qwen/Qwen2-VL-7B-Instruct --variants my_variants.json
-    python bench/quality.py --image-model /m/tiny-sd --video-model /m/tiny-t2v --clip /m/clip \\
+    python -m bench.quality --out out/quality                  # the real models, every prompt
+    python -m bench.quality --limit 4 --only default,thin --iters 1000 --motion-iters 250
+    python -m bench.quality --vlm Qwen/Qwen2-VL-7B-Instruct --variants my_variants.json
+    python -m bench.quality --image-model /m/tiny-sd --video-model /m/tiny-t2v --clip /m/clip \\
         --xclip /m/xclip --size 64 --motion-size 64 --frames 4 --iters 3 --motion-iters 2 --limit 2
 """
 

@@ -8,10 +8,10 @@ repeats of the fast path's image and gradient are identical bit for bit; and opt
 reference. Peak memory: CUDA max allocated, or the growth of the process's peak resident set, each
 configuration in a fresh subprocess, the fast path's measured before anything else runs.
 
-    python bench/raster.py --baseline HEAD --dense-repeats 0   # this tree against the last commit
-    python bench/raster.py --baseline HEAD~1 --threads 1       # after committing, against the one before
-    python bench/raster.py --baseline /path/to/raster.py       # any file of core/render/raster.py
-    python bench/raster.py                                     # fast vs the dense reference (minutes)
+    python -m bench.raster --baseline HEAD --dense-repeats 0   # this tree against the last commit
+    python -m bench.raster --baseline HEAD~1 --threads 1       # after committing, against the one before
+    python -m bench.raster --baseline /path/to/raster.py       # any file of core/render/raster.py
+    python -m bench.raster                                     # fast vs the dense reference (minutes)
 """
 
 from __future__ import annotations

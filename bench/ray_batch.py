@@ -19,8 +19,8 @@ shared, and 2 workers can only beat 1 by the cores that are free.
 
 One JSON line per case, printed and appended to RESULTS:
 
-    .venv/bin/python bench/ray_batch.py
-    .venv/bin/python bench/ray_batch.py --iters 80 --motion-iters 20 --results /tmp/ray.jsonl
+    .venv/bin/python -m bench.ray_batch
+    .venv/bin/python -m bench.ray_batch --iters 80 --motion-iters 20 --results /tmp/ray.jsonl
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BATCH = ROOT / "doodle4d_addon" / "batch.py"
+BATCH = ROOT / "doodle4d_addon" / "batch" / "__main__.py"
 RESULTS = ROOT / "bench" / "results" / "ray_batch_cpu.jsonl"
 PROMPTS = ("a horse", "a cat", "a dog", "a bird")
 

@@ -1,7 +1,7 @@
 """Seconds per Stage I iteration, split into render, VAE encode, UNet, backward and optimizer step.
 
-    python bench/stage1_speed.py                         # the tests' tiny SD, built on the fly
-    python bench/stage1_speed.py --model PATH_OR_ID      # any SD model the guidance loads
+    python -m bench.stage1_speed                         # the tests' tiny SD, built on the fly
+    python -m bench.stage1_speed --model PATH_OR_ID      # any SD model the guidance loads
 
 The iterations are ``core.stage1.run_stage1``'s own (the 4 views, the top view turned off so every
 iteration renders the same 4), timed piece by piece through its ``hook`` by ``bench/laps.py``,

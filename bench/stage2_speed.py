@@ -1,7 +1,7 @@
 """Seconds per Stage II iteration and peak memory, through ``core.stage2.run_stage2`` itself.
 
-    python bench/stage2_speed.py                      # the tests' tiny text-to-video model
-    python bench/stage2_speed.py --model PATH_OR_ID   # any ModelScope-layout model
+    python -m bench.stage2_speed                      # the tests' tiny text-to-video model
+    python -m bench.stage2_speed --model PATH_OR_ID   # any ModelScope-layout model
 
 The time per iteration is the median of a real run's iterations (the first ``--warmup`` left out),
 each timed through ``run_stage2``'s ``hook`` by ``bench/laps.py`` and split into motion, render,

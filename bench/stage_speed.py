@@ -1,12 +1,12 @@
 """Seconds per iteration and peak memory of Stage I and Stage II with real-size (random) models.
 
-    python bench/stage_speed.py --stage 1                 # SD 2.1-base sized SDS, 4 views at 512²
-    python bench/stage_speed.py --stage 2 --frames 8      # ModelScope sized video SDS, 2 views
-    python bench/stage_speed.py --stage 1 --dtype bf16 --no-sdpa --sequential-views
-    python bench/stage_speed.py --stage 1 --dtype bf16 --sweep   # each option changed alone, then the winners
-    python bench/stage_speed.py --stage both --sweep --configs tiny --size 64 --frames 2   # the path only
-    python bench/stage_speed.py --stage both --dtype bf16 --compare-encoders --iterations 1   # VAE vs TAESD
-    python bench/stage_speed.py --device cuda --stage both --sweep \
+    python -m bench.stage_speed --stage 1                 # SD 2.1-base sized SDS, 4 views at 512²
+    python -m bench.stage_speed --stage 2 --frames 8      # ModelScope sized video SDS, 2 views
+    python -m bench.stage_speed --stage 1 --dtype bf16 --no-sdpa --sequential-views
+    python -m bench.stage_speed --stage 1 --dtype bf16 --sweep   # each option changed alone, then the winners
+    python -m bench.stage_speed --stage both --sweep --configs tiny --size 64 --frames 2   # the path only
+    python -m bench.stage_speed --stage both --dtype bf16 --compare-encoders --iterations 1   # VAE vs TAESD
+    python -m bench.stage_speed --device cuda --stage both --sweep \
         --results bench/results/stage_speed_sweep_cuda.jsonl    # the day a GPU is lent
 
 The networks are the real architectures (``bench/real_configs.py``: SD 2.1-base UNet, the SD VAE,
@@ -366,7 +366,7 @@ SWEEPABLE = (
 def command_of(options: dict, args: argparse.Namespace) -> list[str]:
     """The command line of one run with ``options`` (as ``options_of`` gives them)."""
     cmd = [
-        sys.executable, __file__, "--stage", str(args.stage), "--dtype", options["dtype"],
+        sys.executable, "-m", "bench.stage_speed", "--stage", str(args.stage), "--dtype", options["dtype"],
         "--iterations", str(args.iterations), "--warmup", str(args.warmup), "--size", str(args.size),
         "--frames", str(args.frames), "--device", args.device, "--max-rss-gb", str(args.max_rss_gb),
         "--configs", args.configs, "--sdpa" if options["sdpa"] else "--no-sdpa",
@@ -384,7 +384,8 @@ def run_in_child(options: dict, args: argparse.Namespace) -> dict:
     """One run in a fresh process (clean memory numbers), with a wall-clock limit."""
     cmd = command_of(options, args)
     try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.run_timeout)
+        root = Path(__file__).resolve().parents[1]  # -m bench.stage_speed: from the repository root
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.run_timeout, cwd=root)
     except subprocess.TimeoutExpired:
         return {"stage": args.stage, "options": options, "error": f"over {args.run_timeout:.0f} s"}
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]

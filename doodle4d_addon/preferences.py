@@ -16,9 +16,16 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, StringProperty
 
+from .core.worker.protocol import Download, Downloaded, Progress, Stage
 from .operators import worker_client
 from .operators.backend_install import LOG_NAME, BackendInstall, install_steps, venv_python
-from .operators.worker_client import WorkerJob, download_status_text, downloaded_text, probe_backend
+from .operators.worker_client import (
+    WorkerFailed,
+    WorkerJob,
+    download_status_text,
+    downloaded_text,
+    probe_backend,
+)
 
 PACKAGE = __package__
 GPU_NAME = "GPU (Metal)" if sys.platform == "darwin" else "GPU (CUDA)"
@@ -173,8 +180,8 @@ class DOODLE4D_OT_check_backend(bpy.types.Operator):
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         prefs.backend_status = (
-            f"torch {info['torch']}, diffusers {info.get('diffusers') or 'missing'}, "
-            f"devices: {', '.join(info['devices'])}, models in {info.get('models') or 'no hub client'}"
+            f"torch {info.torch}, diffusers {info.diffusers or 'missing'}, "
+            f"devices: {', '.join(info.devices)}, models in {info.models or 'no hub client'}"
         )
         self.report({"INFO"}, prefs.backend_status)
         return {"FINISHED"}
@@ -263,7 +270,7 @@ class DOODLE4D_OT_download_models(_SteppedOperator, bpy.types.Operator):
             )
             return False
         try:
-            self._job = WorkerJob(backend_python(), {"type": "download", "models": models})
+            self._job = WorkerJob(backend_python(), Download(models=models))
         except RuntimeError as exc:
             self.report({"ERROR"}, str(exc))
             return False
@@ -273,21 +280,21 @@ class DOODLE4D_OT_download_models(_SteppedOperator, bpy.types.Operator):
 
     def tick(self, context) -> bool:
         prefs = _prefs(context)
-        for message in self._job.poll():
-            kind = message.get("type")
-            if kind == "progress" and message.get("stage") == "download":
+
+        def progress(message: Progress) -> None:
+            if message.stage == Stage.DOWNLOAD:
                 prefs.models_status = download_status_text(message)
                 if bpy.app.background:
                     print(f"4-Doodle: {prefs.models_status}", flush=True)
-            elif kind == "downloaded":
-                self._outcome = ("INFO", downloaded_text(message))
-            elif kind == "error":
-                self._outcome = ("ERROR", message["message"])
-            elif kind == "exit":
-                if self._outcome is None:
-                    self._outcome = ("ERROR", self._job.crash_message(message["code"]))
-                return True
-        return False
+
+        try:
+            answer = self._job.step(progress, answers=(Downloaded.kind,))
+        except WorkerFailed as exc:  # its error, or its exit (after Esc: the outcome is said)
+            self._outcome = self._outcome or ("ERROR", str(exc))
+            return True
+        if answer is not None:
+            self._outcome = ("INFO", downloaded_text(answer))
+        return answer is not None
 
     def modal(self, context, event):
         if event.type == "ESC" and _RUNNING["download"] is self:

@@ -9,38 +9,50 @@ operators do not run, so the same job runs blocking.
 One job runs at a time. Its state is the WindowManager's (``doodle4d_run``: never saved), and it
 belongs to this Blender: loading a file, quitting or disabling the extension stops its worker
 (:func:`stop_active`), so nothing runs on unseen and the next Generate can start.
+
+Sketch Selected Mesh keeps its worker between runs (:func:`warm_worker`, ``keep_alive``): a second
+run on the same mesh finds the mesh's lines in that worker's memory and shows the strokes on them
+at once. The same clean-up stops it; a worker killed on cancel is replaced by the next run.
 """
 
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import time
 from pathlib import Path
 
 import bpy
-import numpy as np
 from bpy.app.handlers import persistent
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..core.config.estimate import RateTracker
 from ..core.config.fields import to_dict
 from ..core.config.recorded import stroke_radius
-from ..core.config.requests import OPTION, OPTIONS, build_requests
-from ..core.document.sketch import SketchDocument, check_start
+from ..core.config.requests import OPTION, build_requests
+from ..core.document.sketch import SketchDocument
 from ..core.errors import Doodle4DError
+from ..core.worker.protocol import Animate, Error, Exit, Generate, Progress, Ready, Result, Stage
 from ..ui.properties import OUTPUTS, option_property
 from . import documents, objects
+from .job_requests import (
+    ANIMATE_KEYWORDS,
+    MESH_TYPES,
+    PREVIEW_EVERY,
+    mesh_of,  # noqa: F401  (read here: jobs.mesh_of)
+    option_values,
+    selected_sketches,  # noqa: F401  (read here by ui.panel)
+    sketch_mesh_request,
+    stage1_request,
+)
+from .job_requests import settings as _settings
 from .worker_client import WorkerJob, download_status_text
 
-PREVIEW_EVERY = 5
 CANCEL_GRACE_S = 1.0  # after Esc, how long the worker may take to answer before it is killed
 STOP_WAIT_S = 2.0  # how long a stopped worker may take to exit before it is left to the OS
 _ACTIVE: dict[str, object] = {"operator": None}
+_WARM: dict[str, WorkerJob | None] = {"job": None}  # Sketch Selected Mesh's worker, kept between runs
 BUSY = "4-Doodle is already running a job: wait for it or cancel it first"
-
-
-def _settings(context):
-    return context.scene.doodle4d
 
 
 def run_state(context=None):
@@ -60,22 +72,43 @@ def _idle(cls) -> bool:
     return True
 
 
-def stop_active(reason: str) -> bool:
-    """Stop the running job, if any, without touching the scene (it may be going away): its worker
-    is killed and waited for (at most ``STOP_WAIT_S``), the run state reset to ``reason``. True when
-    a job was stopped."""
-    operator = _ACTIVE["operator"]
-    if operator is None:
-        return False
-    operator._abandoned = True
-    _ACTIVE["operator"] = None
-    job = operator._job
+def _stop(job: WorkerJob | None) -> None:
     if job is not None:
         job.kill()
         try:
             job.process.wait(timeout=STOP_WAIT_S)
         except Exception:  # noqa: BLE001  (a worker that will not die must not block Blender)
             pass
+
+
+def warm_worker(python: str, request: Generate) -> WorkerJob:
+    """Sketch Selected Mesh's worker: the one kept alive since the last run (so the mesh's lines
+    it extracted are still in its memory, :mod:`core.mesh.cache`), else a new one started with
+    ``keep_alive``. One that died (killed on cancel, crashed) or runs another backend is replaced."""
+    request = dataclasses.replace(request, keep_alive=True)
+    job = _WARM["job"]
+    if job is not None and (job.process.poll() is not None or job.python != python):
+        _stop(job)
+        job = None
+    if job is None:
+        job = _WARM["job"] = WorkerJob(python, request)
+    else:
+        job.send(request)
+    return job
+
+
+def stop_active(reason: str) -> bool:
+    """Stop the running job, if any, without touching the scene (it may be going away): its worker
+    is killed and waited for (at most ``STOP_WAIT_S``), the run state reset to ``reason``; the warm
+    worker of Sketch Selected Mesh goes with it. True when a job was stopped."""
+    _stop(_WARM["job"])
+    _WARM["job"] = None
+    operator = _ACTIVE["operator"]
+    if operator is None:
+        return False
+    operator._abandoned = True
+    _ACTIVE["operator"] = None
+    _stop(operator._job)
     try:
         state = run_state()
         state.running, state.seconds_left, state.message = False, -1.0, reason
@@ -129,11 +162,15 @@ class _WorkerOperator:
     _job: WorkerJob | None = None
     _abandoned = False  # stopped from outside (a file load): the scene it worked on is gone
 
-    def request(self, context) -> dict:
+    def request(self, context) -> Generate | Animate:
         raise NotImplementedError
 
     def preview(self, context, points) -> None:
         raise NotImplementedError
+
+    def worker(self, python: str, request: Generate | Animate) -> WorkerJob:
+        """The worker that runs ``request``: a new one for each run unless an operator keeps one."""
+        return WorkerJob(python, request)
 
     def finish(self, context, document: SketchDocument, cancelled: bool) -> None:
         raise NotImplementedError
@@ -149,7 +186,7 @@ class _WorkerOperator:
             return False
         try:
             message = self.request(context)
-            self._job = WorkerJob(backend_python(), message)
+            self._job = self.worker(backend_python(), message)
         except (Doodle4DError, RuntimeError) as exc:
             self.report({"ERROR"}, str(exc))
             run_state(context).message = str(exc)
@@ -189,39 +226,35 @@ class _WorkerOperator:
             self._end(context, "Cancelled; the sketch keeps its last preview.", {"WARNING"})
             return True
         for message in self._job.poll():
-            kind = message["type"]
-            if kind == "ready":
+            if isinstance(message, Ready):
                 state.message = "running"
-            elif kind == "progress":
-                state.stage, state.iteration, state.total = (
-                    message["stage"],
-                    message["iteration"],
-                    message["total"],
-                )
-                state.loss = float(message["loss"])
-                if message["stage"] == "download":  # a model not in the cache: fetched before it runs
-                    state.message = download_status_text(message)
-                if self._tracker is None or self._tracker_stage != state.stage:
-                    self._tracker, self._tracker_stage = RateTracker(state.total), state.stage
-                left = self._tracker.update(state.iteration)
-                state.seconds_left = -1.0 if left is None else left
-                if message.get("control_points") is not None:
-                    self.preview(context, message["control_points"])
-            elif kind == "result":
-                document = SketchDocument.from_dict(message["document"])
-                self.finish(context, document, message["cancelled"])
-                note = "Cancelled; the sketch so far is kept." if message["cancelled"] else "Done."
+            elif isinstance(message, Progress):
+                self._progress(context, message)
+            elif isinstance(message, Result):
+                document = SketchDocument.from_dict(message.document)
+                self.finish(context, document, message.cancelled)
+                note = "Cancelled; the sketch so far is kept." if message.cancelled else "Done."
                 self._end(context, note, {"INFO"})
                 return True
-            elif kind == "error":
+            elif isinstance(message, Error | Exit):
                 self.discard(context)
-                self._end(context, message["message"], {"ERROR"})
-                return True
-            elif kind == "exit":
-                self.discard(context)
-                self._end(context, self._job.crash_message(message["code"]), {"ERROR"})
+                text = self._job.crash_message(message.code) if isinstance(message, Exit) else message.message
+                self._end(context, text, {"ERROR"})
                 return True
         return False
+
+    def _progress(self, context, message: Progress) -> None:
+        state = run_state(context)
+        state.stage, state.iteration, state.total = message.stage, message.iteration, message.total
+        state.loss = float(message.loss)
+        if message.stage == Stage.DOWNLOAD:  # a model not in the cache: fetched before it runs
+            state.message = download_status_text(message)
+        if self._tracker is None or self._tracker_stage != state.stage:
+            self._tracker, self._tracker_stage = RateTracker(state.total), state.stage
+        left = self._tracker.update(state.iteration)
+        state.seconds_left = -1.0 if left is None else left
+        if message.control_points is not None:
+            self.preview(context, message.control_points)
 
     def _end(self, context, text: str, level: set[str]) -> None:
         state = run_state(context)
@@ -265,127 +298,6 @@ class _WorkerOperator:
                 context.window_manager.event_timer_remove(self._timer)
                 return {"FINISHED"}
         return {"PASS_THROUGH"}
-
-
-def _option_values(op, context, keywords: dict[str, str]) -> dict:
-    """The panel's values of core.settings.OPTIONS, with the operator's keyword arguments (those
-    set by the caller, ``is_property_set``) in place of the panel's: ``keywords`` maps the
-    operator's property names to option names."""
-    s = _settings(context)
-    values = {option.name: getattr(s, option.name) for option in OPTIONS}
-    for prop, name in keywords.items():
-        if op.properties.is_property_set(prop):
-            values[name] = getattr(op, prop)
-    return values
-
-
-GENERATE_KEYWORDS = {
-    name: name
-    for name in (
-        "strokes",
-        "iterations",
-        "seed",
-        "guidance_scale",
-        "image_model",
-        "device",
-        "size",
-        "sds_resolution",
-    )
-}
-ANIMATE_KEYWORDS = {
-    "iterations": "motion_iterations",
-    "frames": "frames",
-    "seed": "seed",
-    "video_model": "video_model",
-    "device": "device",
-    "size": "motion_size",
-}
-
-
-def selected_sketches(context) -> list:
-    """The selected Curve and Grease Pencil objects, the active one first: the strokes Refine and
-    Complete start from."""
-    selected = [o for o in context.selected_objects if o.type in objects.SKETCH_TYPES]
-    active = context.active_object
-    if active in selected:
-        selected.remove(active)
-        selected.insert(0, active)
-    return selected
-
-
-def starting_strokes(context, start: str, new_strokes: int) -> tuple[list, dict]:
-    """The selected objects and the worker message's ``init_points`` / ``locked`` for Refine (all
-    their strokes optimised) and Complete (all kept exactly, ``new_strokes`` added); hand-drawn
-    strokes are fitted to cubics as Animate fits them, in world space."""
-    sources = selected_sketches(context)
-    if not sources:
-        verb = "refine" if start == "REFINE" else "complete"
-        raise Doodle4DError(f"Select the Curve or Grease Pencil strokes to {verb}.")
-    points = np.concatenate([documents.document_of(obj).control_points for obj in sources])
-    locked = list(range(len(points))) if start == "COMPLETE" else []
-    check_start(len(points), locked, new_strokes)
-    return sources, {"init_points": points.tolist(), "locked": locked}
-
-
-def _stage1_request(op, context) -> dict:
-    """Generate's worker message: the prompt (the operator's, else the panel's), the panel's
-    mesh file, if one is chosen (then the prompt may be empty), and for Refine and Complete the
-    selected strokes."""
-    prompt = op.prompt if op.properties.is_property_set("prompt") else _settings(context).prompt
-    mesh_file = _settings(context).mesh_file
-    mesh = bpy.path.abspath(mesh_file) if mesh_file else ""
-    if not prompt.strip() and not mesh:
-        raise Doodle4DError(
-            "The prompt is empty: describe what to draw, for example 'a horse', or choose a mesh file."
-        )
-    keywords = {**GENERATE_KEYWORDS, "new_strokes": "new_strokes"}
-    generate, _ = build_requests(_option_values(op, context, keywords), prompt=prompt, mesh=mesh)
-    generate.stage1.preview_every = PREVIEW_EVERY
-    message = {"type": "generate", "request": to_dict(generate)}
-    if op.start_from != "RANDOM":
-        op._sources, start = starting_strokes(context, op.start_from, generate.new_strokes)
-        message.update(start)
-    return message
-
-
-# Object types whose evaluated geometry ``to_mesh()`` turns into a surface (a curve only with a
-# bevel or extrusion, a text always).
-MESH_TYPES = ("MESH", "CURVE", "SURFACE", "META", "FONT")
-SKETCH_MESH_KEYWORDS = {**GENERATE_KEYWORDS, **{name: name for name in ("mesh_strokes", "mesh_iterations")}}
-
-
-def mesh_of(obj, depsgraph) -> dict:
-    """The worker's ``mesh`` of an object: its evaluated surface (modifiers applied) as triangles,
-    the vertices in world space (``matrix_world`` applied; Blender's axes, Z up)."""
-    if obj is None or obj.type not in MESH_TYPES:
-        raise Doodle4DError("Select a mesh object to sketch: the sketch follows the active object's surface.")
-    evaluated = obj.evaluated_get(depsgraph)
-    mesh = evaluated.to_mesh()
-    try:
-        mesh.calc_loop_triangles()
-        count = len(mesh.loop_triangles)
-        if count == 0:
-            raise Doodle4DError(f"{obj.name} has no faces: a sketch of a mesh needs a surface to follow.")
-        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-        faces = np.empty(count * 3, dtype=np.int32)
-        mesh.loop_triangles.foreach_get("vertices", faces)
-    finally:
-        evaluated.to_mesh_clear()
-    matrix = np.array(evaluated.matrix_world, dtype=np.float64)
-    world = co.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
-    return {"name": obj.name, "vertices": world.tolist(), "faces": faces.reshape(-1, 3).tolist()}
-
-
-def sketch_mesh_request(op, context) -> dict:
-    """The worker message of Sketch Selected Mesh: the active object's world-space surface, and
-    the prompt (the operator's, else the panel's) when there is one; with none, the mesh guides
-    alone, with the mesh run's strokes and iterations."""
-    prompt = op.prompt if op.properties.is_property_set("prompt") else _settings(context).prompt
-    mesh = mesh_of(context.active_object, context.evaluated_depsgraph_get())
-    generate, _ = build_requests(_option_values(op, context, SKETCH_MESH_KEYWORDS), prompt=prompt)
-    generate.stage1.preview_every = PREVIEW_EVERY
-    return {"type": "generate", "request": to_dict(generate), "mesh": mesh}
 
 
 class _SketchOperator(_WorkerOperator):
@@ -470,12 +382,12 @@ class DOODLE4D_OT_generate(_SketchOperator, bpy.types.Operator):
             "them (Stage I); Esc cancels",
         }.get(properties.start_from, cls.__doc__)
 
-    def request(self, context) -> dict:
+    def request(self, context) -> Generate:
         self._preview_obj = None
         self._sources = []
-        message = _stage1_request(self, context)
-        if message["request"]["mesh"]:
-            self._name = f"{Path(message['request']['mesh']).stem} Sketch"
+        message = stage1_request(self, context)
+        if message.request["mesh"]:
+            self._name = f"{Path(message.request['mesh']).stem} Sketch"
         elif self._sources:
             verb = "Refined" if self.start_from == "REFINE" else "Completed"
             self._name = f"{self._sources[0].name} {verb}"
@@ -506,10 +418,13 @@ class DOODLE4D_OT_sketch_mesh(_SketchOperator, bpy.types.Operator):
             return False
         return _idle(cls)
 
-    def request(self, context) -> dict:
+    def worker(self, python: str, request: Generate) -> WorkerJob:
+        return warm_worker(python, request)
+
+    def request(self, context) -> Generate:
         self._preview_obj = None
         message = sketch_mesh_request(self, context)
-        self._name = f"{message['mesh']['name']} Sketch"
+        self._name = f"{message.mesh['name']} Sketch"
         return message
 
 
@@ -544,7 +459,7 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
             return False
         return _idle(cls)
 
-    def request(self, context) -> dict:
+    def request(self, context) -> Animate:
         s = _settings(context)
         self._target = context.active_object
         document = documents.document_of(self._target)
@@ -559,7 +474,7 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
         if not motion.strip():
             raise Doodle4DError("The motion prompt is empty: describe the motion, e.g. 'a horse galloping'.")
         keep = self.keep_keys if self.properties.is_property_set("keep_keys") else s.keep_keys
-        values = _option_values(self, context, ANIMATE_KEYWORDS)
+        values = option_values(self, context, ANIMATE_KEYWORDS)
         if not keep or document.frames is None:
             document.pinned = []
         elif document.pinned:  # the pins are frames of this motion: animate the same frames again
@@ -567,7 +482,7 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
         self._static = document
         _, animate = build_requests(values, motion_prompt=motion)
         animate.stage2.preview_every = PREVIEW_EVERY
-        return {"type": "animate", "document": document.to_dict(), "request": to_dict(animate)}
+        return Animate(document=document.to_dict(), request=to_dict(animate))
 
     def preview(self, context, frames) -> None:
         if self._target.type == "CURVE":

@@ -7,16 +7,16 @@ worker's ``export`` request, which loads no model), so the same menu works in a 
 
 from __future__ import annotations
 
-import time
-
 import bpy
 from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
 from ..core.document.interchange import write_motion
 from ..core.errors import Doodle4DError
-from . import documents, objects
-from .worker_client import WorkerJob
+from ..core.worker.protocol import Export, Exported
+from . import documents
+from .files import sketch_selected
+from .worker_client import WorkerFailed, WorkerJob
 
 FORMATS = (
     ("GLB", "glTF Binary (.glb)", "Tube meshes, a morph target per frame and one weights animation", ".glb"),
@@ -31,23 +31,15 @@ def export_through_worker(document, path: str) -> None:
     """The export done by the backend Python, for a Blender whose Python lacks the libraries."""
     from ..preferences import backend_python
 
-    job = WorkerJob(
-        backend_python(), {"type": "export", "document": document.to_dict(), "path": path}
-    )
-    deadline = time.monotonic() + EXPORT_TIMEOUT_S
-    while time.monotonic() < deadline:
-        for reply in job.poll():
-            if reply["type"] == "exported":
-                return
-            if reply["type"] == "error":
-                raise Doodle4DError(reply["message"])
-            if reply["type"] == "exit":
-                raise Doodle4DError(job.crash_message(reply["code"]))
-        job.finished.wait(0.05)
-    job.kill()
-    raise Doodle4DError(
-        f"The backend did not write {path} in {EXPORT_TIMEOUT_S} s; check it in the preferences."
-    )
+    job = WorkerJob(backend_python(), Export(document=document.to_dict(), path=path))
+    try:
+        job.run_until_done(answers=(Exported.kind,), timeout=EXPORT_TIMEOUT_S)
+    except WorkerFailed as exc:
+        raise Doodle4DError(str(exc)) from exc
+    except TimeoutError:
+        raise Doodle4DError(
+            f"The backend did not write {path} in {EXPORT_TIMEOUT_S} s; check it in the preferences."
+        ) from None
 
 
 class DOODLE4D_OT_export_motion(bpy.types.Operator, ExportHelper):
@@ -63,8 +55,7 @@ class DOODLE4D_OT_export_motion(bpy.types.Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        return obj is not None and obj.type in objects.SKETCH_TYPES
+        return sketch_selected(cls, context)
 
     def check(self, context):
         """Keep the file name's suffix in step with the format chosen (as Blender's exporters do)."""

@@ -1,21 +1,24 @@
 """Shared pytest fixtures, and the guards of the test tiers.
 
-Tiers (markers, registered in pyproject.toml): ``blender`` needs the bpy module or a Blender
-subprocess, ``models`` builds or loads diffusers/transformers models (even tiny ones), ``slow`` is
-anything else over ~2 s. The inner loop is ``pytest -m "not blender and not models and not slow"``.
+Markers (registered in pyproject.toml) say what a test needs and, apart from that, what it costs:
+``blender`` needs the bpy module or a Blender subprocess, ``models`` builds or loads
+diffusers/transformers models (even tiny ones), ``ray`` a local Ray cluster, ``network`` a
+package index or another server; ``slow`` takes over ~2 s, whatever it needs. The inner loop is
+``pytest -m "not blender and not models and not slow"``.
 A test that asks for a tiny model or a Blender Python without its marker fails at setup, and a
 test outside the ``blender`` tier cannot import bpy, so the fast tier stays fast and Blender-free.
-"""
+Helpers that are not fixtures are in ``tests/helpers.py``."""
 
 from __future__ import annotations
 
 import importlib.abc
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+# tests/test_ray_batch.py still imports BPY45 and run_blender_script from here
+from tests.helpers import BLENDER_PYTHONS, BPY45, run_blender_script  # noqa: F401
 
 # --- Tier guards ------------------------------------------------------------------------------------
 # Fixtures that build a model or hand out a Blender Python, and the marker each one needs.
@@ -24,6 +27,8 @@ FIXTURE_TIERS = {
     "tiny_sd_v": "models",
     "tiny_t2v_eps": "models",
     "tiny_t2v_v": "models",
+    "tiny_clip": "models",
+    "tiny_xclip": "models",
     "blender_python": "blender",
 }
 BLENDER_MODULES = {"bpy", "bpy_extras", "bmesh", "mathutils"}
@@ -102,36 +107,44 @@ def tiny_t2v_v(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save_tiny_t2v(tmp_path_factory.mktemp("tiny-t2v") / "v", seed=1, prediction_type="v_prediction")
 
 
-# --- Blender as a Python module: 5.0 (this venv) and 4.5 LTS (.venv45, made by .ci/setup.sh) -------
-ROOT = Path(__file__).resolve().parents[1]
-BPY45 = Path(os.environ.get("DOODLE4D_BPY45_PYTHON", ROOT / ".venv45" / "bin" / "python"))
-BPY45_HINT = (
-    f"no Blender 4.5 module at {BPY45}: run `bash .ci/setup.sh` (it makes .venv45 with bpy 4.5), "
-    "or set DOODLE4D_BPY45_PYTHON to a Python that has bpy 4.5"
-)
-BLENDER_PYTHONS = [
-    pytest.param(Path(sys.executable), id="bpy-5.0"),
-    pytest.param(BPY45, id="bpy-4.5", marks=pytest.mark.skipif(not BPY45.exists(), reason=BPY45_HINT)),
-]
+# --- Tiny CLIP and X-CLIP for bench/evaluation.py (tests/tiny_eval_models.py) ----------------------
+@pytest.fixture(scope="session")
+def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny random CLIP folder (save_pretrained layout)."""
+    from tests.tiny_eval_models import quietly, save_tiny_clip
+
+    return quietly(save_tiny_clip, tmp_path_factory.mktemp("tiny-clip"))
 
 
+@pytest.fixture(scope="session")
+def tiny_xclip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny random X-CLIP folder of 4 frame positions."""
+    from tests.tiny_eval_models import quietly, save_tiny_xclip
+
+    return quietly(save_tiny_xclip, tmp_path_factory.mktemp("tiny-xclip"))
+
+
+# --- Blender Pythons, the extension zip, a mesh ---------------------------------------------------
 @pytest.fixture(params=BLENDER_PYTHONS)
 def blender_python(request: pytest.FixtureRequest) -> Path:
     """A Python whose ``bpy`` is Blender 5.0 or 4.5; the extension tests run in both."""
     return request.param
 
 
-def run_blender_script(
-    python: Path | str, script: Path, *args: object, env: dict | None = None, timeout: float = 300
-) -> subprocess.CompletedProcess:
-    """Run a ``tests/blender_scripts`` script in a fresh process. The script asserts in-process, each
-    check with a message, and prints ``OK`` as its last line once every check has passed; a failing
-    check shows here as its traceback (the assertion's message) from the script's stderr."""
-    result = subprocess.run(
-        [str(python), str(script), *map(str, args)], env=env, capture_output=True, text=True, timeout=timeout
-    )
-    lines = result.stdout.splitlines()
-    assert result.returncode == 0 and lines and lines[-1] == "OK", (
-        f"{script.name} exited with {result.returncode}\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
-    )
-    return result
+@pytest.fixture(scope="session")
+def extension_zip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The installable extension, built once per session by build.py (tests install it, read-only,
+    into their own BLENDER_USER_RESOURCES)."""
+    import build
+
+    return build.build(tmp_path_factory.mktemp("dist"))
+
+
+@pytest.fixture
+def cube(tmp_path: Path) -> Path:
+    """A unit cube as an OBJ file: the batch's mesh input."""
+    import trimesh
+
+    mesh = tmp_path / "cube.obj"
+    trimesh.creation.box().export(mesh)
+    return mesh

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
 
 import pytest
 from doodle4d.operators.backend_install import (
@@ -26,10 +25,8 @@ from doodle4d.operators.backend_install import (
 )
 from doodle4d.operators.worker_client import worker_environment
 
-import build
-from tests.conftest import run_blender_script
+from tests.helpers import ROOT, run_blender_script
 
-ROOT = Path(__file__).resolve().parents[1]
 CU128 = "https://download.pytorch.org/whl/cu128"
 CPU = "https://download.pytorch.org/whl/cpu"
 
@@ -116,11 +113,11 @@ def test_the_worker_gets_the_models_folder_and_goes_offline_with_blender():
 
 
 @pytest.mark.blender
+@pytest.mark.network
 @pytest.mark.slow
-def test_install_backend_and_download_models_in_blender(tmp_path, blender_python):
+def test_install_backend_and_download_models_in_blender(tmp_path, blender_python, extension_zip):
     """Real pip against this machine's package index (a venv with six), the one-sentence failure
     of a missing package, the refusals while online access is off, and Download Models."""
-    archive = build.build(tmp_path / "dist")
     env = dict(
         os.environ,
         BLENDER_USER_RESOURCES=str(tmp_path / "user"),
@@ -130,4 +127,4 @@ def test_install_backend_and_download_models_in_blender(tmp_path, blender_python
     scratch = tmp_path / "scratch"
     scratch.mkdir()
     script = ROOT / "tests" / "blender_scripts" / "backend_install.py"
-    run_blender_script(blender_python, script, archive, sys.executable, scratch, env=env, timeout=600)
+    run_blender_script(blender_python, script, extension_zip, sys.executable, scratch, env=env, timeout=600)

@@ -1,104 +1,17 @@
-"""The headless batch entry, run as a real subprocess with the bpy module: files, errors, exit codes."""
+"""The headless batch entry: files, errors, exit codes. Refusals run ``batch.main`` in process; runs
+that write Blender files or watch stdout run it as a real subprocess with the bpy module."""
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
 import sys
-from pathlib import Path
-from xml.etree import ElementTree
 
-import numpy as np
 import pytest
-import trimesh
-from doodle4d.core.document.interchange import glb_frames
-from doodle4d.core.document.sketch import SketchDocument
-from PIL import Image
-from pxr import Usd, UsdGeom
 
-from tests.conftest import run_blender_script
+from tests.helpers import BATCH, ENV, ROOT, batch_in_process, check_outputs, run_batch, run_blender_script
 
-ROOT = Path(__file__).resolve().parents[1]
-BATCH = ROOT / "doodle4d_addon" / "batch.py"
-ENV = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
-
-
-def run_batch(*args: str, cwd: Path, python: Path | str = sys.executable) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [str(python), str(BATCH), *args], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=600
-    )
-
-
-def check_blend(folder: Path, objects: tuple[str, ...], step: int) -> None:
-    """scene.blend holds ``objects``, the Curve showing sketch.json on frame 1 and, when animated,
-    keyed with its frames at 1, 1 + step, ... (tests/blender_scripts/inspect_blend.py checks it)."""
-    script = ROOT / "tests" / "blender_scripts" / "inspect_blend.py"
-    args = [folder / "scene.blend", folder / "sketch.json", ",".join(objects), step]
-    run_blender_script(sys.executable, script, *args, env=ENV)
-    if "CURVE" in objects:  # scene.abc, read back by Blender's Alembic importer, is the frames too
-        points = np.asarray(json.loads((folder / "sketch.json").read_text())["control_points"]).reshape(-1, 3)
-        bound = 1e-5 * float(np.linalg.norm(points.max(0) - points.min(0))) + 1e-6
-        script = ROOT / "tests" / "blender_scripts" / "alembic_frames.py"
-        args = [folder / "scene.abc", folder / "sketch.json", 1, step, bound]
-        run_blender_script(sys.executable, script, *args, env=ENV)
-
-
-def check_outputs(
-    folder: Path, strokes: int, prompt: str, frames: int = 0, objects: tuple[str, ...] = ("CURVE",)
-) -> SketchDocument:
-    document = SketchDocument.load(folder / "sketch.json")
-    assert document.num_frames == frames
-    assert document.num_strokes == strokes and document.prompt == prompt
-    assert np.isfinite(document.control_points).all()
-    with Image.open(folder / "views.png") as image:
-        assert image.size == (4 * 256, 256) and image.mode == "RGB"
-        assert np.asarray(image).min() < 200  # there are strokes on the white
-    check_blend(folder, objects, step=3)  # keys every 3 frames: 8 fps on a 24 fps scene
-    assert not list(folder.glob("*.partial*")) and not list(folder.parent.glob(".*.partial"))
-    expected = {
-        "sketch.json",
-        "views.png",
-        "loss.png",
-        "scene.blend",
-        "sketch.glb",
-        "sketch.usda",
-        "done.json",
-    }
-    expected |= {f"view_{v}.svg" for v in ("front", "left", "right", "back")}
-    if frames:
-        expected |= {"motion_front.gif", "motion_side.gif"}
-    if "CURVE" in objects:
-        expected.add("scene.abc")
-    assert {p.name for p in folder.iterdir()} == expected
-    for view in ("front", "left", "right", "back"):
-        svg = ElementTree.parse(folder / f"view_{view}.svg").getroot()
-        paths = svg.findall(".//{http://www.w3.org/2000/svg}path")
-        assert len(paths) == strokes and all(
-            p.get("d").startswith("M ") and " C " in p.get("d") for p in paths
-        )
-        animated = svg.findall(".//{http://www.w3.org/2000/svg}animate")
-        assert len(animated) == (strokes if frames else 0)
-    glb = trimesh.load(folder / "sketch.glb", force="mesh")
-    assert len(glb.faces) > 0 and np.isfinite(glb.vertices).all()
-    tubes, times = glb_frames(folder / "sketch.glb")  # animated: one frame of tubes per frame
-    assert len(tubes) == max(frames, 1) and len(times) == (frames if frames else 0)
-    stage = Usd.Stage.Open(str(folder / "sketch.usda"))
-    points = UsdGeom.BasisCurves(stage.GetPrimAtPath("/Sketch/Strokes")).GetPointsAttr()
-    assert points.GetNumTimeSamples() == frames and len(points.Get()) == 4 * strokes
-    marker = json.loads((folder / "done.json").read_text())  # written last: the folder is complete
-    assert marker["files"] == {p.name: p.stat().st_size for p in folder.iterdir() if p.name != "done.json"}
-    assert (marker["prompt"], marker["seed"]) == (prompt, document.seed)
-    stages = {"stage1", "stage2"} if frames else {"stage1"}
-    assert set(document.history) == stages and all(document.history[s]["loss"] for s in stages)
-    with Image.open(folder / "loss.png") as plot:
-        assert plot.size[0] >= 600 and np.asarray(plot.convert("L")).min() < 100
-    if frames:
-        for name in ("motion_front.gif", "motion_side.gif"):
-            with Image.open(folder / name) as gif:
-                assert gif.n_frames == frames and gif.size == (256, 256)
-    return document
+__all__ = ["BATCH", "ENV", "ROOT", "check_outputs", "run_batch"]  # imported by tests/test_ray_batch.py
 
 
 @pytest.mark.blender
@@ -148,12 +61,10 @@ def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_
 
 
 @pytest.mark.blender
-def test_blender_without_torch_runs_the_batch_through_the_worker(tmp_path, blender_python):
+def test_blender_without_torch_runs_the_batch_through_the_worker(tmp_path, blender_python, cube):
     """Blender's own Python has no torch: the batch hands the job to a backend Python."""
-    mesh = tmp_path / "cube.obj"
-    trimesh.creation.box().export(mesh)
     result = run_batch(
-        "--mesh", str(mesh), "--out", str(tmp_path / "out"), "--mesh-strokes", "12", "--mesh-iters", "4",
+        "--mesh", str(cube), "--out", str(tmp_path / "out"), "--mesh-strokes", "12", "--mesh-iters", "4",
         "--size", "64", "--output", "both", "--backend-python", sys.executable, cwd=tmp_path,
         python=blender_python,
     )  # fmt: skip
@@ -176,12 +87,10 @@ def test_no_motion_gives_a_static_sketch(tmp_path, tiny_sd_eps):
 
 
 @pytest.mark.blender
-def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
-    mesh = tmp_path / "cube.obj"
-    trimesh.creation.box().export(mesh)
+def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path, cube):
     result = run_batch(
         "--mesh",
-        str(mesh),
+        str(cube),
         "--out",
         str(tmp_path / "out"),
         "--mesh-strokes",
@@ -217,7 +126,7 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path):
 def test_bad_arguments_exit_2_with_one_line(tmp_path, args, message):
     """A bad argument: argparse's usage, then one error line; a bad file it names: the one line."""
     (tmp_path / "bad.jsonl").write_text('a horse\n{"motion": "no prompt"}\n')
-    result = run_batch(*args, "--out", str(tmp_path / "out"), cwd=tmp_path)
+    result = batch_in_process(*args, "--out", str(tmp_path / "out"), cwd=tmp_path)
     assert result.returncode == 2
     errors = [line for line in result.stderr.splitlines() if "error" in line]
     assert len(errors) == 1 and message in errors[0]
@@ -228,7 +137,7 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, args, message):
 
 @pytest.mark.slow
 def test_failing_prompt_is_reported_and_nothing_is_written(tmp_path):
-    result = run_batch(
+    result = batch_in_process(
         "--prompt", "a horse", "--image-model", str(tmp_path / "nowhere.safetensors"),
         "--out", str(tmp_path / "out"), "--iters", "2", cwd=tmp_path,
     )  # fmt: skip
@@ -239,19 +148,14 @@ def test_failing_prompt_is_reported_and_nothing_is_written(tmp_path):
 
 
 @pytest.mark.blender
-def test_extension_cli_command_runs_the_batch(tmp_path, blender_python):
+def test_extension_cli_command_runs_the_batch(tmp_path, blender_python, cube, extension_zip):
     """`blender -c doodle4d ARGS`: the handler the extension registers, with the backend Python
     from its preferences. (The Blender binary is not available here; the bpy module is.)"""
-    import build
-
-    mesh = tmp_path / "cube.obj"
-    trimesh.creation.box().export(mesh)
-    archive = build.build(tmp_path / "dist")
     env = dict(ENV, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
     script = ROOT / "tests" / "blender_scripts" / "cli_command.py"
     args = [
         "--mesh",
-        str(mesh),
+        str(cube),
         "--out",
         str(tmp_path / "out"),
         "--mesh-strokes",
@@ -261,7 +165,7 @@ def test_extension_cli_command_runs_the_batch(tmp_path, blender_python):
         "--size",
         "64",
     ]
-    run_blender_script(blender_python, script, archive, sys.executable, *args, env=env, timeout=600)
+    run_blender_script(blender_python, script, extension_zip, sys.executable, *args, env=env, timeout=600)
     check_outputs(tmp_path / "out" / "cube", 12, "")
 
 

@@ -1,5 +1,6 @@
 """The headless batch under hostile conditions: nothing lost, nothing corrupted, every bad input one
-sentence. Real subprocess batch runs (mesh runs: no model, no network), real files, a real tmpfs.
+sentence. Real batch runs (mesh runs: no model, no network), real files, a real tmpfs: refusals and model
+failures run ``batch.main`` in process, runs that write Blender files or take signals a subprocess.
 
 1. a full disk or a bad output folder: nothing half written is marked done, --resume redoes it;
 2. any exception in one prompt is that prompt's one line (traceback in OUT/errors.log);
@@ -14,52 +15,38 @@ sentence. Real subprocess batch runs (mesh runs: no model, no network), real fil
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 import trimesh
 
-from tests.test_batch import BATCH, ENV, ROOT, check_outputs, run_batch
+from tests.helpers import (
+    BATCH,
+    ENV,
+    MESH,
+    ROOT,
+    Running,
+    batch_in_process,
+    check_outputs,
+    leftovers,
+    load_batch,
+    run_batch,
+    said,
+)
 
-MESH = ("--mesh-strokes", "4", "--mesh-iters", "10", "--size", "64")
 LONG = ("--mesh-strokes", "4", "--mesh-iters", "300", "--size", "64")  # ~30 s before it plateaus
 PAGE = 4096
-
-
-def said(stderr: str) -> list[str]:
-    """The batch's own lines on stderr (the progress bars' lines start otherwise)."""
-    return [line for line in stderr.splitlines() if line.startswith("batch.py:")]
 
 
 def pages(size: int) -> int:
     """The bytes a file of ``size`` bytes takes on a tmpfs."""
     return -(-size // PAGE) * PAGE
-
-
-def leftovers(out: Path) -> list[Path]:
-    """Hidden partial or old folders (and half-written files) the batch should never leave."""
-    return sorted(out.glob(".*.partial")) + sorted(out.glob(".*.old")) + sorted(out.glob("*/*.partial*"))
-
-
-def load_batch(monkeypatch):
-    from doodle4d import batch  # importing the package needs no bpy
-
-    return batch
-
-
-@pytest.fixture
-def cube(tmp_path) -> Path:
-    mesh = tmp_path / "cube.obj"
-    trimesh.creation.box().export(mesh)
-    return mesh
 
 
 @pytest.fixture(scope="module")
@@ -198,7 +185,7 @@ def test_a_bad_output_folder_is_refused_before_anything_runs(tmp_path, tmpfs, cu
         out = tmpfs("disk", 64)
         fill(out, 0)
     before = sorted(p.name for p in tmp_path.rglob("*"))
-    result = run_batch("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
+    result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
     assert result.returncode == 2
     assert said(result.stderr) == result.stderr.splitlines()  # one line, nothing else: no Stage I
     (line,) = said(result.stderr)
@@ -343,7 +330,6 @@ def test_an_exception_on_the_blender_side_fails_each_prompt_alone(tmp_path, cube
 
 
 @pytest.mark.models
-@pytest.mark.slow
 def test_a_model_folder_with_a_bad_scheduler_config_fails_each_prompt_in_one_line(tmp_path, tiny_sd_eps):
     """The probe's example: a string where the scheduler config wants a number."""
     model = tmp_path / "model"
@@ -351,7 +337,7 @@ def test_a_model_folder_with_a_bad_scheduler_config_fails_each_prompt_in_one_lin
     config = model / "scheduler" / "scheduler_config.json"
     config.write_text(json.dumps({**json.loads(config.read_text()), "num_train_timesteps": "1000"}))
     (tmp_path / "prompts.txt").write_text("a horse\na cat\n")
-    result = run_batch(
+    result = batch_in_process(
         "--prompts-file", "prompts.txt", "--image-model", str(model), "--no-motion", "--out", "out",
         "--strokes", "4", "--iters", "2", "--size", "64", "--sds-resolution", "64", cwd=tmp_path,
     )  # fmt: skip
@@ -437,7 +423,7 @@ def test_a_horse_and_A_Horse_do_not_share_a_folder(tmp_path, tiny_sd_eps):
 )
 def test_out_of_range_options_are_refused_naming_the_flag_and_the_limit(tmp_path, args, message):
     base = [] if "--prompt" in args else ["--prompt", "a horse"]
-    result = run_batch(*base, *args, "--out", str(tmp_path / "out"), cwd=tmp_path)
+    result = batch_in_process(*base, *args, "--out", str(tmp_path / "out"), cwd=tmp_path)
     assert result.returncode == 2
     lines = result.stderr.splitlines()
     assert lines[0].startswith("usage: batch.py ") and "Traceback" not in result.stderr
@@ -489,7 +475,7 @@ def test_the_limits_themselves_are_accepted(monkeypatch):
 )
 def test_a_bad_prompts_file_is_refused_whole_in_one_line(tmp_path, lines, message):
     (tmp_path / "prompts.jsonl").write_text("\n".join(lines) + "\n")
-    result = run_batch("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
+    result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
     assert result.returncode == 2
     assert "Traceback" not in result.stderr and "Stage I" not in result.stderr
     (line,) = result.stderr.splitlines()  # one line: nothing ran
@@ -513,7 +499,7 @@ def test_prompts_file_entries_that_are_fine(tmp_path, monkeypatch):
 
 def test_an_unreadable_prompts_file_is_one_line(tmp_path):
     (tmp_path / "prompts.jsonl").write_bytes(b'{"prompt": "caf\xe9"}\n')  # not UTF-8
-    result = run_batch("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
+    result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
     assert result.returncode == 2
     (line,) = result.stderr.splitlines()
     assert line.startswith("batch.py: error: cannot read the prompts file prompts.jsonl: ")
@@ -542,44 +528,6 @@ def test_links_in_the_output_folder_are_never_followed(tmp_path, finished_cube, 
 
 
 # ------------------------------------------------------------------------------------- 7. signals
-class Running:
-    """The batch as a subprocess whose stderr is read as it comes."""
-
-    def __init__(self, *args: str, cwd: Path) -> None:
-        self.stdout = open(cwd / "batch.stdout", "w+")  # noqa: SIM115
-        self.process = subprocess.Popen(
-            [sys.executable, str(BATCH), *args], cwd=cwd, env=ENV, stdout=self.stdout, stderr=subprocess.PIPE
-        )
-        self.chunks: list[bytes] = []
-        self.reader = threading.Thread(target=self._read, daemon=True)
-        self.reader.start()
-
-    def _read(self) -> None:
-        while chunk := os.read(self.process.stderr.fileno(), 65536):
-            self.chunks.append(chunk)
-
-    @property
-    def stderr(self) -> str:
-        return b"".join(self.chunks).decode("utf-8", "replace")
-
-    def wait_for(self, text: str, timeout: float = 300) -> None:
-        deadline = time.monotonic() + timeout
-        while text not in self.stderr:
-            assert self.process.poll() is None, f"the batch ended before {text!r}: {self.stderr[-2000:]}"
-            assert time.monotonic() < deadline, f"no {text!r} within {timeout} s: {self.stderr[-2000:]}"
-            time.sleep(0.05)
-
-    def finish(self, timeout: float = 120) -> int:
-        try:
-            code = self.process.wait(timeout)
-        finally:
-            if self.process.poll() is None:
-                self.process.kill()
-            self.reader.join(10)
-            self.stdout.close()
-        return code
-
-
 def children(pid: int) -> list[tuple[int, str]]:
     """The processes whose parent is ``pid``, with their command lines."""
     found = []

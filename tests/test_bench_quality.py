@@ -8,7 +8,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,10 +18,9 @@ from doodle4d.core.config.requests import build_requests
 from doodle4d.core.errors import Doodle4DError
 
 from bench import quality
+from tests.helpers import ENV, ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "bench" / "quality.py"
-ENV = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+SCRIPT = ("-m", "bench.quality")  # run from the repository root, as the docs say
 
 
 # ------------------------------------------------------------------------------ the prompt file
@@ -190,17 +188,6 @@ def tiny_arguments(sd: Path, t2v: Path, clip: Path, xclip: Path, out: Path, cell
     ]  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def eval_models(tmp_path_factory) -> tuple[Path, Path]:
-    import transformers
-
-    from tests.test_evaluation import save_tiny_clip, save_tiny_xclip
-
-    transformers.logging.set_verbosity_error()
-    folder = tmp_path_factory.mktemp("tiny-eval")
-    return save_tiny_clip(folder / "clip"), save_tiny_xclip(folder / "xclip")
-
-
 def cells(sheet: np.ndarray, prompts: int, groups: int, views: int, cell: int) -> np.ndarray:
     """The sheet's cells as (prompts, groups, views, cell, cell, 3)."""
     out = np.empty((prompts, groups, views, cell, cell, 3), dtype=sheet.dtype)
@@ -215,16 +202,16 @@ def cells(sheet: np.ndarray, prompts: int, groups: int, views: int, cell: int) -
 
 @pytest.mark.models
 @pytest.mark.slow
-def test_two_prompts_two_variants_end_to_end(tmp_path, tiny_sd_eps, tiny_t2v_eps, eval_models):
+def test_two_prompts_two_variants_end_to_end(tmp_path, tiny_sd_eps, tiny_t2v_eps, tiny_clip, tiny_xclip):
     from PIL import Image
 
     variants = tmp_path / "variants.json"
     wide = {"stroke_width": 0.03, "animate.stage2.camera.orthographic": False}
     variants.write_text(json.dumps([{"name": "base", "set": {}}, {"name": "wide", "set": wide}]))
     out, cell = tmp_path / "out", 64
-    args = tiny_arguments(tiny_sd_eps, tiny_t2v_eps, *eval_models, out, cell)
+    args = tiny_arguments(tiny_sd_eps, tiny_t2v_eps, tiny_clip, tiny_xclip, out, cell)
     done = subprocess.run(
-        [sys.executable, str(SCRIPT), "--limit", "2", "--variants", str(variants), *args],
+        [sys.executable, *SCRIPT, "--limit", "2", "--variants", str(variants), *args],
         capture_output=True, text=True, timeout=300, cwd=ROOT, env=ENV,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
@@ -268,7 +255,7 @@ def test_two_prompts_two_variants_end_to_end(tmp_path, tiny_sd_eps, tiny_t2v_eps
     # Other Stage II settings over the same folder with --resume: every Stage I is kept.
     again = [*args[: args.index("--motion-iters") + 1], "3", *args[args.index("--motion-iters") + 2 :]]
     done = subprocess.run(
-        [sys.executable, str(SCRIPT), "--limit", "2", "--variants", str(variants), "--resume", *again],
+        [sys.executable, *SCRIPT, "--limit", "2", "--variants", str(variants), "--resume", *again],
         capture_output=True, text=True, timeout=300, cwd=ROOT, env=ENV,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]

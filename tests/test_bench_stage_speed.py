@@ -7,21 +7,21 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
+from tests.helpers import ROOT
+
 pytestmark = [pytest.mark.models]
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "bench" / "stage_speed.py"
+SCRIPT = ("-m", "bench.stage_speed")  # run from the repository root, as the docs say
 PIECES_1 = ("render", "encode", "unet", "vae_backward", "render_backward", "step")
 PIECES_2 = ("motion", *PIECES_1, "motion_backward")
 
 
 def run(*args: str) -> list[dict]:
     done = subprocess.run(
-        [sys.executable, str(SCRIPT), "--configs", "tiny", "--size", "64", "--iterations", "1", *args],
+        [sys.executable, *SCRIPT, "--configs", "tiny", "--size", "64", "--iterations", "1", *args],
         capture_output=True, text=True, timeout=600, cwd=ROOT,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]

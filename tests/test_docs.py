@@ -69,7 +69,8 @@ def test_a_changed_result_makes_the_performance_page_stale(tmp_path: Path):
     (tmp_path / "docs").mkdir()
     shutil.copy(ROOT / "docs" / "performance.md", tmp_path / "docs")
     results = tmp_path / "bench" / "results" / "mesh_speed_cpu.jsonl"
-    results.write_text(results.read_text().replace('"seconds": 16.52', '"seconds": 99.04'))
+    teapot = re.compile(r'("mesh": "teapot", "faces": 6320, "seconds": )[0-9.]+')
+    results.write_text(teapot.sub(r"\g<1>99.04", results.read_text()))
     page = generate.performance_page(tmp_path)
     assert page != committed("performance.md")
     assert "| teapot | 6,320 | 99.0 |" in page

@@ -30,8 +30,8 @@ from doodle4d.core.config.estimate import (
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest
 
 from bench import estimate_table
+from tests.helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 MIB = 2**20
 CPU_OPTIONS = {  # the CPU defaults, as bench/stage_speed.py prints them
     "dtype": "bf16", "sdpa": True, "channels_last": True, "compile": False, "sequential_views": False,
@@ -320,7 +320,8 @@ def test_without_tqdm_the_batch_says_the_time_left_at_the_measured_rate(capsys, 
 
     monkeypatch.setitem(sys.modules, "tqdm", None)  # a stock Blender's Python: no tqdm
     ticks = iter([100.0, 130.0, 160.0])  # an iteration every 30 s
-    monkeypatch.setattr(batch, "RateTracker", functools.partial(RateTracker, clock=lambda: next(ticks)))
+    clock = functools.partial(RateTracker, clock=lambda: next(ticks))
+    monkeypatch.setattr(batch.progress, "RateTracker", clock)
     bars = batch.Bars("a-horse")
     for iteration in (1, 2, 3):  # a tenth of the stage each
         bars({"stage": "stage1", "iteration": iteration, "total": 10, "loss": 0.5})
@@ -342,7 +343,7 @@ def test_the_estimate_from_two_miniature_runs_is_within_30_percent_of_a_third(tm
 
     def run(frames: int) -> dict:
         options = ["--configs", "tiny", "--stage", "2", "--size", "64", "--iterations", "1"]
-        cmd = [sys.executable, str(ROOT / "bench" / "stage_speed.py"), *options, "--frames", str(frames)]
+        cmd = [sys.executable, "-m", "bench.stage_speed", *options, "--frames", str(frames)]
         cmd += ["--results", str(results)]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
         assert done.returncode == 0, done.stderr[-2000:]

@@ -15,7 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-import huggingface_hub
+import huggingface_hub.constants
 import numpy as np
 import pytest
 import torch
@@ -23,73 +23,19 @@ from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.core.errors import Doodle4DError
 
 from bench import evaluation
+from tests.helpers import ROOT
+from tests.tiny_eval_models import (
+    byte_tokenizer,
+    clip_image_processor,
+    tiny_configs,
+)
 
-ROOT = Path(__file__).resolve().parents[1]
 CHAT_TEMPLATE = (
     "{% for m in messages %}<s>{{ m['role'] }}: "
     "{% if m['content'] is string %}{{ m['content'] }}{% else %}{% for c in m['content'] %}"
     "{% if c['type'] == 'image' %}<image>{% else %}{{ c['text'] }}{% endif %}{% endfor %}{% endif %}\n"
     "{% endfor %}{% if add_generation_prompt %}assistant: {% endif %}"
 )
-
-
-def _tokenizer(folder: Path, max_length: int = 32):
-    from transformers import CLIPTokenizer
-
-    from tests.tiny_models import write_tiny_clip_tokenizer
-
-    write_tiny_clip_tokenizer(folder)
-    return CLIPTokenizer.from_pretrained(folder, model_max_length=max_length)
-
-
-def _byte_tokenizer():
-    """A byte-level BPE tokenizer without merges (one token per byte) that decodes exactly what it
-    encoded, as real VLM tokenizers do (CLIP's inserts spaces: "4.5" comes back as "4 . 5")."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast
-
-    from tests.tiny_models import _bytes_to_unicode
-
-    backend = Tokenizer(models.BPE(vocab={c: i for i, c in enumerate(_bytes_to_unicode())}, merges=[]))
-    backend.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    backend.decoder = decoders.ByteLevel()
-    return PreTrainedTokenizerFast(
-        tokenizer_object=backend,
-        bos_token="<s>",
-        eos_token="</s>",
-        pad_token="</s>",
-        additional_special_tokens=["<image>"],
-        model_max_length=1024,
-    )
-
-
-def _configs(tokenizer) -> tuple[dict, dict]:
-    text = dict(
-        vocab_size=len(tokenizer),
-        hidden_size=32,
-        intermediate_size=37,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        max_position_embeddings=32,
-        bos_token_id=tokenizer.bos_token_id,
-        eos_token_id=tokenizer.eos_token_id,
-        pad_token_id=tokenizer.pad_token_id,
-    )
-    vision = dict(
-        hidden_size=32,
-        intermediate_size=37,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        image_size=32,
-        patch_size=8,
-    )
-    return text, vision
-
-
-def _image_processor():
-    from transformers import CLIPImageProcessor
-
-    return CLIPImageProcessor(size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32})
 
 
 @pytest.fixture(scope="module")
@@ -100,44 +46,6 @@ def quiet():
     transformers.logging.set_verbosity_error()
     yield
     transformers.logging.set_verbosity(before)
-
-
-def save_tiny_clip(folder: Path) -> Path:
-    """A tiny random CLIP in save_pretrained layout."""
-    from transformers import CLIPConfig, CLIPModel, CLIPProcessor
-
-    tokenizer = _tokenizer(folder / "tok")
-    text, vision = _configs(tokenizer)
-    torch.manual_seed(0)
-    CLIPModel(CLIPConfig(text_config=text, vision_config=vision, projection_dim=16)).save_pretrained(folder)
-    CLIPProcessor(image_processor=_image_processor(), tokenizer=tokenizer).save_pretrained(folder)
-    return folder
-
-
-def save_tiny_xclip(folder: Path) -> Path:
-    """A tiny random X-CLIP of 4 frame positions."""
-    from transformers import XCLIPConfig, XCLIPModel, XCLIPProcessor
-
-    tokenizer = _tokenizer(folder / "tok")
-    text, vision = _configs(tokenizer)
-    vision.update(mit_hidden_size=16, mit_intermediate_size=24, mit_num_attention_heads=2, num_frames=4)
-    config = XCLIPConfig(
-        text_config=text, vision_config=vision, projection_dim=16, prompt_num_attention_heads=2
-    )
-    torch.manual_seed(1)
-    XCLIPModel(config).save_pretrained(folder)
-    XCLIPProcessor(image_processor=_image_processor(), tokenizer=tokenizer).save_pretrained(folder)
-    return folder
-
-
-@pytest.fixture(scope="module")
-def tiny_clip(tmp_path_factory, quiet) -> Path:
-    return save_tiny_clip(tmp_path_factory.mktemp("tiny-clip"))
-
-
-@pytest.fixture(scope="module")
-def tiny_xclip(tmp_path_factory, quiet) -> Path:
-    return save_tiny_xclip(tmp_path_factory.mktemp("tiny-xclip"))
 
 
 @pytest.fixture(scope="module")
@@ -153,8 +61,8 @@ def tiny_vlm(tmp_path_factory, quiet) -> Path:
     )
 
     folder = tmp_path_factory.mktemp("tiny-vlm")
-    tokenizer = _byte_tokenizer()
-    text, vision = _configs(tokenizer)
+    tokenizer = byte_tokenizer()
+    text, vision = tiny_configs(tokenizer)
     text.update(num_key_value_heads=2, max_position_embeddings=1024)
     config = LlavaConfig(
         vision_config=CLIPVisionConfig(**vision),
@@ -166,7 +74,7 @@ def tiny_vlm(tmp_path_factory, quiet) -> Path:
     torch.manual_seed(2)
     LlavaForConditionalGeneration(config).save_pretrained(folder)
     LlavaProcessor(
-        image_processor=_image_processor(),
+        image_processor=clip_image_processor(),
         tokenizer=tokenizer,
         chat_template=CHAT_TEMPLATE,
         patch_size=8,
@@ -357,7 +265,8 @@ def test_cli_writes_tables_and_prints_one_json_line(batch_folder, tiny_clip, tmp
     result = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "bench" / "eval.py"),
+            "-m",
+            "bench.eval",
             str(batch_folder),
             "--clip",
             str(tiny_clip),
@@ -367,6 +276,7 @@ def test_cli_writes_tables_and_prints_one_json_line(batch_folder, tiny_clip, tmp
         capture_output=True,
         text=True,
         timeout=120,
+        cwd=ROOT,  # python -m bench.eval, from the repository root
         env={"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"},
     )
     assert result.returncode == 0, result.stderr[-2000:]

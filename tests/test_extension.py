@@ -13,10 +13,8 @@ from pathlib import Path
 
 import pytest
 
-import build
-from tests.conftest import run_blender_script
+from tests.helpers import ROOT, run_blender_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "tests" / "blender_scripts"
 
 pytestmark = [pytest.mark.blender, pytest.mark.models]
@@ -26,28 +24,32 @@ def blender_env(tmp_path: Path) -> dict:
     return dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), OMP_NUM_THREADS="1")
 
 
-def test_generate_animate_bake_save_reload(tmp_path, blender_python, tiny_sd_eps, tiny_t2v_eps):
+def test_generate_animate_bake_save_reload(
+    tmp_path, blender_python, tiny_sd_eps, tiny_t2v_eps, extension_zip
+):
     """Errors leave no object behind; Generate makes a Curve and a Grease Pencil object holding the
     document; Animate + Bake key the document's frames at the panel's start and step, re-baking
     replaces the keys; save/reload and export/import keep the document and the motion."""
-    archive = build.build(tmp_path / "dist")
-    args = [archive, sys.executable, tiny_sd_eps, tiny_t2v_eps, tmp_path]
+    args = [extension_zip, sys.executable, tiny_sd_eps, tiny_t2v_eps, tmp_path]
     run_blender_script(
         blender_python, SCRIPTS / "extension_e2e.py", *args, env=blender_env(tmp_path), timeout=600
     )
 
 
-def test_cancel_and_killed_worker_leave_a_consistent_scene(tmp_path, blender_python, tiny_sd_eps):
+def test_cancel_and_killed_worker_leave_a_consistent_scene(
+    tmp_path, blender_python, tiny_sd_eps, extension_zip
+):
     """Cancel keeps the sketch so far (matching its document); a killed worker is reported, its
     half-made preview removed, and Blender carries on."""
-    archive = build.build(tmp_path / "dist")
     run_blender_script(
-        blender_python, SCRIPTS / "extension_cancel.py", archive, sys.executable, tiny_sd_eps,
+        blender_python, SCRIPTS / "extension_cancel.py", extension_zip, sys.executable, tiny_sd_eps,
         env=blender_env(tmp_path), timeout=600,
     )  # fmt: skip
 
 
-def test_artist_workflow_refine_complete_run_state_presets_drop(tmp_path, blender_python, tiny_sd_eps):
+def test_artist_workflow_refine_complete_run_state_presets_drop(
+    tmp_path, blender_python, tiny_sd_eps, extension_zip
+):
     """Complete keeps 4 locked strokes bit-identical and adds 8; Refine of a Grease Pencil drawing
     keeps its count; a file saved during a run reopens ready; loading a file stops the worker
     within 2 s; Draft/Paper and a saved preset; sub-panels; drag and drop (artist_workflow.py)."""
@@ -71,8 +73,7 @@ def test_artist_workflow_refine_complete_run_state_presets_drop(tmp_path, blende
     expected.write_text(json.dumps({"given": given.tolist(), "new_init": new_init.tolist(), "drawn": drawn}))
     for name, prompt in (("dropped", "a dropped horse"), ("second", "a second horse")):
         SketchDocument(control_points=given, prompt=prompt).save(tmp_path / f"{name}.json")
-    archive = build.build(tmp_path / "dist")
     run_blender_script(
-        blender_python, SCRIPTS / "artist_workflow.py", archive, sys.executable, tiny_sd_eps, tmp_path,
+        blender_python, SCRIPTS / "artist_workflow.py", extension_zip, sys.executable, tiny_sd_eps, tmp_path,
         expected, env=blender_env(tmp_path), timeout=600,
     )  # fmt: skip

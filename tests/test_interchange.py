@@ -3,8 +3,6 @@ animated GLB in pygltflib and in Blender's own glTF importer (5.0 and 4.5)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from doodle4d.core.document.interchange import (
@@ -17,25 +15,9 @@ from doodle4d.core.document.interchange import (
 )
 from doodle4d.core.document.sketch import SketchDocument
 
-from tests.conftest import run_blender_script
+from tests.helpers import ROOT, moving_sketch, run_blender_script
 
-ROOT = Path(__file__).resolve().parents[1]
 RADIUS = 0.005
-
-
-def moving_sketch(strokes: int = 16, frames: int = 24) -> SketchDocument:
-    """A sketch turning about Z and rising, with one stroke collapsed to a point (no direction)."""
-    rng = np.random.default_rng(3)
-    control = rng.uniform(-0.3, 0.3, size=(strokes, 4, 3))
-    control[0] = control[0, :1]
-    turns = []
-    for k in range(frames):
-        a = 0.05 * k
-        rotation = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-        turns.append(control @ rotation.T + [0, 0, 0.01 * k])
-    return SketchDocument(
-        control, frames=np.stack(turns), fps=8.0, prompt="a horse", motion_prompt="a gallop"
-    )
 
 
 @pytest.mark.parametrize("suffix", [".usda", ".usd"])

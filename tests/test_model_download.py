@@ -21,9 +21,8 @@ from doodle4d.core.models.download import _Reporter, files_to_fetch, progress_ev
 from doodle4d.core.models.loading import cached_snapshot, load_model, locate, on_download
 from doodle4d.operators.worker_client import WorkerJob, download_status_text, downloaded_text
 
-from tests.test_worker import generate_request, run_to_end
+from tests.helpers import generate_request, run_to_end
 
-ROOT = Path(__file__).resolve().parents[1]
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
 SD_PARTS = (
     "unet/config.json",
@@ -141,7 +140,6 @@ def test_a_model_repo_without_model_index_fetches_its_top_level():
 def test_the_hub_clients_byte_bars_become_progress_events(monkeypatch):
     import doodle4d.core.models.download as download_module
 
-
     monkeypatch.setattr(download_module, "REPORT_EVERY_S", 0.0)
     events: list[dict] = []
     reporter = _Reporter("owner/name", 1, 2, events.append, bytes_total=1000)
@@ -225,9 +223,7 @@ def test_a_job_is_told_before_an_uncached_hub_model_is_fetched(tmp_path, monkeyp
 # --- The worker's download request, offline ---------------------------------------------------------
 def download(tmp_path: Path, models: list[str], **env: str) -> list[dict]:
     env = {"HF_HUB_CACHE": str(tmp_path / "cache"), "HF_HUB_OFFLINE": "1", **env}
-    return run_to_end(
-        WorkerJob(sys.executable, {"type": "download", "models": models}, env), timeout=120
-    )
+    return run_to_end(WorkerJob(sys.executable, {"type": "download", "models": models}, env), timeout=120)
 
 
 @pytest.mark.slow

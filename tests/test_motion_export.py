@@ -6,32 +6,29 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from doodle4d.core.document.interchange import TUBE_SAMPLES, bezier_samples, glb_frames, tube_rings
 from doodle4d.core.document.sketch import SketchDocument
 
-import build
-from tests.conftest import run_blender_script
-from tests.test_interchange import moving_sketch
+from tests.helpers import ROOT, moving_sketch, run_blender_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tests" / "blender_scripts" / "motion_export.py"
 
 pytestmark = pytest.mark.blender
 
 
-def test_export_motion_writes_files_other_tools_read(tmp_path, blender_python):
+def test_export_motion_writes_files_other_tools_read(tmp_path, blender_python, extension_zip):
     from doodle4d.core.config.recorded import stroke_radius
     from pxr import Usd, UsdGeom
 
     document = moving_sketch(strokes=5, frames=6)
     sketch = document.save(tmp_path / "moving.json")
-    archive = build.build(tmp_path / "dist")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), OMP_NUM_THREADS="1")
-    result = run_blender_script(blender_python, SCRIPT, archive, sys.executable, sketch, tmp_path, env=env)
+    result = run_blender_script(
+        blender_python, SCRIPT, extension_zip, sys.executable, sketch, tmp_path, env=env
+    )
     via = "in Blender" if "LIBRARIES yes" in result.stdout else "by the backend"
     print(f"the files were written {via}")
     frames, times = glb_frames(tmp_path / "moving.glb")

@@ -31,9 +31,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import BLENDER_PYTHONS, BPY45, run_blender_script
+from tests.helpers import BLENDER_PYTHONS, BPY45, ROOT, run_blender_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tests" / "blender_scripts" / "objects_check.py"
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 
@@ -51,10 +50,13 @@ def imported_names(path: Path) -> set[str]:
     return names
 
 
-def test_module_imports_only_bpy_numpy_stdlib_strokes_and_rig() -> None:
-    """objects.py runs inside a stock Blender (which ships numpy): no torch or ``core`` at import."""
-    names = imported_names(ROOT / "operators" / "objects.py")
-    allowed = {"__future__", "json", "collections", "bpy", "bpy_extras", "numpy", ".", ".strokes", ".rig"}
+@pytest.mark.parametrize("module", ["objects.py", "pencil.py", "object_data.py"])
+def test_module_imports_only_bpy_numpy_stdlib_strokes_and_rig(module: str) -> None:
+    """The object builders run inside a stock Blender (which ships numpy): no torch or ``core`` at
+    import."""
+    names = imported_names(ROOT / "operators" / module)
+    allowed = {"__future__", "json", "collections", "bpy", "bpy_extras", "numpy", ".", ".strokes", ".rig",
+               ".object_data", ".pencil"}  # fmt: skip
     assert names <= allowed, names
 
 

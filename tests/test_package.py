@@ -14,32 +14,28 @@ from pathlib import Path
 import pytest
 
 import build
-from tests.conftest import run_blender_script
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT, run_blender_script
 
 
 @pytest.mark.blender
-def test_zip_layout_and_validator(tmp_path):
-    archive = build.build(tmp_path)
-    assert archive.name == f"doodle4d-{build.manifest()['version']}.zip"
-    names = set(zipfile.ZipFile(archive).namelist())
+def test_zip_layout_and_validator(extension_zip):
+    assert extension_zip.name == f"doodle4d-{build.manifest()['version']}.zip"
+    names = set(zipfile.ZipFile(extension_zip).namelist())
     assert {"blender_manifest.toml", "__init__.py", "core/render/raster.py", "operators/__init__.py"} <= names
     assert not any("__pycache__" in name for name in names)
     validator = build.find_validator()
     assert validator is not None, "the bpy module ships Blender's validator; is bpy installed?"
     result = subprocess.run(
-        [sys.executable, str(validator), "validate", str(archive)], capture_output=True, text=True
+        [sys.executable, str(validator), "validate", str(extension_zip)], capture_output=True, text=True
     )
     assert result.returncode == 0, result.stdout + result.stderr
 
 
 @pytest.mark.blender
-def test_install_enable_disable_in_blender(tmp_path, blender_python):
-    archive = build.build(tmp_path / "dist")
+def test_install_enable_disable_in_blender(tmp_path, blender_python, extension_zip):
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
     script = ROOT / "tests" / "blender_scripts" / "install_extension.py"
-    result = run_blender_script(blender_python, script, archive, env=env)
+    result = run_blender_script(blender_python, script, extension_zip, env=env)
     assert "Traceback" not in result.stderr
     installed = tmp_path / "user" / "extensions" / "user_default" / "doodle4d"
     assert (installed / "core" / "render" / "raster.py").exists()
@@ -103,7 +99,7 @@ def test_the_package_has_no_import_cycle():
 
     def visit(name: str, trail: list[str]) -> None:
         if name in trail:
-            cycle = trail[trail.index(name):] + [name]
+            cycle = trail[trail.index(name) :] + [name]
             # a package importing its own parts is not a cycle
             if not all(n.startswith(c) for n, c in zip(cycle[1:], cycle, strict=False)):
                 pytest.fail("import cycle: " + " -> ".join(cycle))

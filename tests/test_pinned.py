@@ -17,9 +17,8 @@ from doodle4d.core.geometry.cameras import CameraSettings
 from doodle4d.core.optim.pipeline import animate
 from doodle4d.operators.worker_client import WorkerJob
 
-from tests.test_worker import run_to_end
+from tests.helpers import run_batch, run_to_end
 
-ROOT = Path(__file__).resolve().parents[1]
 K, N = 6, 3
 
 
@@ -100,8 +99,6 @@ def test_a_documents_pins_are_frame_numbers_of_its_motion():
 @pytest.mark.models
 @pytest.mark.blender
 def test_the_batch_animates_a_document_again_around_its_pins(tmp_path, tiny_t2v_eps):
-    from tests.test_batch import run_batch
-
     document = edited_document(pinned=[2])
     path = document.save(tmp_path / "edited.json")
     out = tmp_path / "out"

@@ -1,7 +1,7 @@
-"""The batch on a Ray cluster (``batch.py --ray``, core/cluster.py): a real local Ray cluster that this
-module starts (``ray.init(num_cpus=2)``) and shuts down, the batch run as a real subprocess that
-joins it by address (as a driver joins a cluster made with ``ray start --head``), real tiny models,
-real files, a worker process really killed.
+"""The batch on a Ray cluster (``batch.py --ray``, doodle4d_addon/batch/cluster.py): a real local
+Ray cluster that this module starts (``ray.init(num_cpus=2)``) and shuts down, the batch run as a
+real subprocess that joins it by address (as a driver joins a cluster made with ``ray start
+--head``), real tiny models, real files, a worker process really killed.
 
 1. three prompts as Ray tasks write the files the local batch writes, byte for byte but the .blend;
    each worker loads its models once;
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 import trimesh
-from doodle4d.core.cluster import ClusterSettings
+from doodle4d.batch.cluster import ClusterSettings
 
 from tests.conftest import BPY45, run_blender_script
 from tests.test_batch import BATCH, ENV, ROOT, check_outputs, run_batch
@@ -252,20 +252,22 @@ def test_a_killed_worker_is_retried_and_a_broken_model_fails_only_its_prompt(
 @pytest.mark.slow
 @pytest.mark.blender
 def test_interrupting_the_driver_leaves_only_complete_folders(tmp_path, cube):
-    """``--ray`` alone: the batch starts a Ray of its own, and Ctrl-C stops it with the workers."""
+    """``--ray`` alone: the batch starts a Ray of its own, and Ctrl-C stops it with the workers. One
+    worker runs the three prompts in turn, so when the first is written the third cannot finish
+    before the signal has acted (it needs two whole prompts' time), whatever the machine's load."""
     heads = ray_head_processes()
     prompts = tmp_path / "prompts.jsonl"
     prompts.write_text("".join(json.dumps({"prompt": "", "seed": s}) + "\n" for s in (1, 2, 3)))
     out = tmp_path / "out"
     batch = Running(
         "--prompts-file", str(prompts), "--mesh", str(cube), "--out", str(out), "--mesh-strokes", "4",
-        "--mesh-iters", "150", "--size", "64", "--ray", cwd=tmp_path,
+        "--mesh-iters", "150", "--size", "64", "--ray", "--ray-workers", "1", cwd=tmp_path,
     )  # fmt: skip
     batch.wait_for("batch.py: cube: wrote ")
     batch.process.send_signal(signal.SIGINT)
     assert batch.finish(timeout=120) == 130, batch.stderr[-3000:]
     done = sorted(folders(out))
-    assert "cube" in done and len(done) < 3
+    assert done in (["cube"], ["cube", "cube-2"]), done
     assert ray_said(batch.stderr)[-1] == (
         f"batch.py: interrupted by SIGINT after {len(done)} of 3 prompts; rerun with --resume to finish"
     )

@@ -30,6 +30,8 @@ from doodle4d.core.optim.pipeline import generate
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.worker import service as worker
 
+from tests.helpers import batch_in_process, run_batch
+
 
 def hand_drawn(count: int, seed: int = 3, scale: float = 2.0, offset=(1.0, -0.5, 0.8)) -> np.ndarray:
     """Strokes as an artist leaves them in a scene: metres across, away from the origin. (N, 4, 3)"""
@@ -238,11 +240,10 @@ def write_sketch(path: Path, points: np.ndarray) -> Path:
 
 
 @pytest.mark.models
+@pytest.mark.blender
 @pytest.mark.slow
 def test_batch_completes_a_sketch_with_its_locked_strokes_and_resume_knows_the_lock(tmp_path, tiny_sd_eps):
     from doodle4d.core.document.sketch import SketchDocument
-
-    from tests.test_batch import run_batch
 
     given = hand_drawn(4)
     init = write_sketch(tmp_path / "mine.json", given)
@@ -268,7 +269,6 @@ def test_batch_completes_a_sketch_with_its_locked_strokes_and_resume_knows_the_l
     ]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize(
     ("extra", "words"),
     [
@@ -280,11 +280,9 @@ def test_batch_completes_a_sketch_with_its_locked_strokes_and_resume_knows_the_l
     ],
 )
 def test_batch_refuses_a_wrong_start_in_one_line(tmp_path, extra, words):
-    from tests.test_batch import run_batch
-
     init = write_sketch(tmp_path / "mine.json", hand_drawn(4))
     extra = [part.format(init=init, missing=tmp_path / "missing.json") for part in extra]
-    result = run_batch("--prompt", "a horse", "--out", str(tmp_path / "out"), *extra, cwd=tmp_path)
+    result = batch_in_process("--prompt", "a horse", "--out", str(tmp_path / "out"), *extra, cwd=tmp_path)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert words in lines[-1] and "Traceback" not in result.stderr

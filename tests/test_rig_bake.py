@@ -42,10 +42,8 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-import build
-from tests.conftest import BLENDER_PYTHONS, BPY45, run_blender_script
+from tests.helpers import BLENDER_PYTHONS, BPY45, ROOT, run_blender_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tests" / "blender_scripts" / "rig_bake.py"
 
 
@@ -200,11 +198,10 @@ def test_motion_loops_reads_the_documents_stage2_setting() -> None:
 
 @pytest.mark.blender
 @pytest.mark.parametrize("python", BLENDER_PYTHONS)
-def test_rig_bake_in_blender(python: Path, tmp_path: Path) -> None:
-    archive = build.build(tmp_path / "dist")
+def test_rig_bake_in_blender(python: Path, tmp_path: Path, extension_zip) -> None:
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), OMP_NUM_THREADS="1")
     version = "4.5" if python == BPY45 else "5.0"
-    run_blender_script(python, SCRIPT, archive, tmp_path, version, env=env, timeout=600)
+    run_blender_script(python, SCRIPT, extension_zip, tmp_path, version, env=env, timeout=600)
 
 
 @pytest.mark.blender

@@ -9,7 +9,6 @@ import math
 import subprocess
 import sys
 from dataclasses import asdict
-from pathlib import Path
 
 import pytest
 from doodle4d import batch
@@ -25,7 +24,7 @@ from doodle4d.core.config.requests import (
 from doodle4d.core.config.settings import Schedule
 from doodle4d.core.errors import Doodle4DError
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT, run_blender_script
 
 KEYWORDS = {  # the operators' keyword arguments for each option: operator → property
     "strokes": {"generate": "strokes", "sketch_mesh": "strokes"},
@@ -48,7 +47,9 @@ KEYWORDS = {  # the operators' keyword arguments for each option: operator → p
 def test_the_batch_takes_every_default_from_the_dataclasses():
     args = batch.parse_args(["--prompt", "a horse"])
     help_text = " ".join(subprocess.run(
-        [sys.executable, str(ROOT / "doodle4d_addon" / "batch.py"), "--help"], capture_output=True, text=True
+        [sys.executable, str(ROOT / "doodle4d_addon" / "batch" / "__main__.py"), "--help"],
+        capture_output=True,
+        text=True,
     ).stdout.split())  # fmt: skip
     for option in OPTIONS:
         assert getattr(args, option.name) == option.default, option.name
@@ -112,18 +113,16 @@ def test_schedules_are_values(schedule: Schedule, points: dict[float, float]):
 
 
 @pytest.mark.blender
-def test_the_panel_and_operators_take_every_default_from_the_dataclasses(tmp_path, blender_python):
-    import build
-    from tests.conftest import run_blender_script
-
+def test_the_panel_and_operators_take_every_default_from_the_dataclasses(
+    tmp_path, blender_python, extension_zip
+):
     expected = {}
     for option in OPTIONS:
         want = {"default": option.default, "doc": option.doc, "keywords": KEYWORDS.get(option.name, {})}
         want.update({key: option.meta[key] for key in ("min", "soft_max") if key in option.meta})
         expected[option.name] = want
-    archive = build.build(tmp_path / "dist")
     env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin"}
     run_blender_script(
-        blender_python, ROOT / "tests" / "blender_scripts" / "settings_defaults.py", archive,
+        blender_python, ROOT / "tests" / "blender_scripts" / "settings_defaults.py", extension_zip,
         json.dumps(expected), env=env, timeout=300,
     )  # fmt: skip

@@ -10,27 +10,24 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
 
 import pytest
 
-import build
-from tests.conftest import run_blender_script
+from tests.helpers import ROOT, run_blender_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tests" / "blender_scripts" / "sketch_mesh.py"
 
 pytestmark = pytest.mark.blender
 
 
-def test_sketch_selected_mesh_lies_on_the_object(tmp_path, blender_python):
+def test_sketch_selected_mesh_lies_on_the_object(tmp_path, blender_python, extension_zip):
     """No active mesh or no faces: one sentence, nothing changed. Otherwise the sketch, named after
     the object, lies on its evaluated world-space surface (mean distance under 2 % of the
     bounding-box diagonal) and spans it; Generate with the panel's Mesh File (a Y-up OBJ) lies on
     the mesh Blender's OBJ importer makes of it."""
-    archive = build.build(tmp_path / "dist")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), OMP_NUM_THREADS="1")
     result = run_blender_script(
-        blender_python, SCRIPT, archive, sys.executable, tmp_path, env=env, timeout=300
+        blender_python, SCRIPT, extension_zip, sys.executable, tmp_path, env=env, timeout=300
     )
-    print(*(line for line in result.stdout.splitlines() if "PRECISION" in line), sep="\n")
+    shown = ("PRECISION", "FIRST PREVIEW")  # the measured numbers, for the log
+    print(*(line for line in result.stdout.splitlines() if any(word in line for word in shown)), sep="\n")

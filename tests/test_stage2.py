@@ -138,8 +138,18 @@ def flapping_turn(
     return torch.einsum("kij,knpj->knpi", turn, flapped - centre) + centre, flapped
 
 
+@pytest.fixture
+def one_thread():
+    """An optimisation of 1000 steps follows a different path for each thread count (the sums'
+    order): one thread makes the recovery the same on every machine (a 2-core CI and a laptop)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.mark.slow
-def test_articulated_motion_recovery_through_front_and_side_videos():
+def test_articulated_motion_recovery_through_front_and_side_videos(one_thread):
     """A rigid turn plus two strokes flapping about a shared hinge, seen only as the front and
     side videos of the default (orthographic, fitted) Stage II cameras, is recovered in 3D with a
     mean control-point error under 2 % of the sketch's size, with Stage II's default iterations,

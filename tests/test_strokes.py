@@ -9,13 +9,13 @@ from __future__ import annotations
 import ast
 import importlib.util
 import sys
-from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
+
 PATH = ROOT / "operators" / "strokes.py"
 
 

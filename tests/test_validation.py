@@ -11,7 +11,6 @@ import math
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,7 +25,7 @@ from doodle4d.core.geometry.initialization import strokes_from_array
 from doodle4d.core.mesh.loading import MAX_MESH_FACES, load_mesh, mesh_from_arrays
 from doodle4d.core.worker.service import main as worker_main
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
 
 
 def one_sentence(exc: BaseException) -> str:

@@ -18,7 +18,7 @@ from doodle4d.core.config.requests import (
 )
 from doodle4d.core.config.settings import InitSettings, Stage1Settings
 from doodle4d.core.document.sketch import SketchDocument
-from doodle4d.operators.worker_client import WorkerJob, probe_backend
+from doodle4d.operators.worker_client import WorkerFailed, WorkerJob, probe_backend
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -122,6 +122,22 @@ def test_killed_worker_is_reported(tiny_sd_eps):
     assert seen[-1]["type"] == "exit" and seen[-1]["code"] != 0
     assert not any(m["type"] == "result" for m in seen)
     assert "stopped unexpectedly" in job.crash_message(seen[-1]["code"])
+
+
+@pytest.mark.models
+def test_run_until_done_feeds_the_progress_and_returns_the_result(tiny_sd_eps):
+    seen: list[dict] = []
+    result = WorkerJob(sys.executable, generate_request(tiny_sd_eps)).run_until_done(on_progress=seen.append)
+    assert result["type"] == "result" and [m["iteration"] for m in seen] == [1, 2, 3]
+    assert SketchDocument.from_dict(result["document"]).num_strokes == 5
+
+
+@pytest.mark.slow
+def test_run_until_done_raises_the_workers_error_and_stops_it(tmp_path):
+    job = WorkerJob(sys.executable, generate_request(tmp_path / "missing-model"))
+    with pytest.raises(WorkerFailed, match="does not exist"):
+        job.run_until_done()
+    assert job.process.poll() is not None
 
 
 @pytest.mark.slow

@@ -11,14 +11,13 @@ import functools
 import bpy
 
 from ..core.config.estimate import format_duration
+from ..core.worker.protocol import Stage, stage_label
 from .presets import MENU, DOODLE4D_OT_preset_add
-
-STAGES = {"stage1": "Stage I", "stage2": "Stage II", "download": "Downloading"}
 
 
 def progress_text(state) -> str:
     """``Stage I 120/4000 · loss 0.412 · 31 min left``."""
-    text = f"{STAGES.get(state.stage, state.stage)} {state.iteration}/{state.total} · loss {state.loss:.3g}"
+    text = f"{stage_label(state.stage)} {state.iteration}/{state.total} · loss {state.loss:.3g}"
     if state.seconds_left < 0:
         return text
     return f"{text} · {format_duration(state.seconds_left)} left"
@@ -75,7 +74,7 @@ class VIEW3D_PT_doodle4d(_Doodle4DPanel, bpy.types.Panel):
         row.menu(MENU, text=getattr(bpy.types, MENU).bl_label)
         row.operator(DOODLE4D_OT_preset_add.bl_idname, text="", icon="ADD")
         row.operator(DOODLE4D_OT_preset_add.bl_idname, text="", icon="REMOVE").remove_active = True
-        if job_running() and state.stage == "download":
+        if job_running() and state.stage == Stage.DOWNLOAD:
             layout.label(text=state.message, icon="IMPORT")
         elif job_running() and state.total:
             text = progress_text(state)

@@ -41,10 +41,10 @@ from typing import Any
 
 from ..errors import Doodle4DError
 from ..files import parse_json
+from ..worker.protocol import Stage
 from .requests import AnimateRequest, GenerateRequest, stage1_settings
 
 TABLE_PATH = Path(__file__).with_name("estimate_table.json")
-STAGES = {1: "Stage I", 2: "Stage II"}
 MOTION_VIEWS = 2  # Stage II renders the front and the side video
 # The knobs a row is measured with (bench/stage_speed.py's "options"), and how much a difference
 # in each weighs when no row has the request's own: precision changes the time several times over,
@@ -102,7 +102,7 @@ class Estimate:
     def summary(self) -> str:
         """One line, e.g. "Stage I: about 1 d 14 h (4000 iterations × 34.8 s), peak memory about
         5.0 GiB (cpu, bf16)"; "rough" when the nearest measurement has other options."""
-        stage = STAGES[self.stage]
+        stage = Stage.numbered(self.stage).label
         if self.total_seconds is None or self.peak_bytes is None:
             return f"{stage}: no estimate for {self.device} {self.dtype} ({self.source})"
         rough = ", rough: measured with other options" if "measured with" in self.source else ""
@@ -130,11 +130,11 @@ def load_table(path: str | os.PathLike[str] = TABLE_PATH) -> Table:
     except OSError as exc:
         raise Doodle4DError(
             f"The estimate table {path} cannot be read ({exc.strerror or exc}): rebuild it with "
-            "`python bench/estimate_table.py`."
+            "`python -m bench.estimate_table`."
         ) from exc
     if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
         raise Doodle4DError(
-            f"The estimate table {path} holds no rows: rebuild it with `python bench/estimate_table.py`."
+            f"The estimate table {path} holds no rows: rebuild it with `python -m bench.estimate_table`."
         )
     return Table(tuple(data["rows"]), str(path), str(data.get("about", "")))
 
@@ -227,7 +227,7 @@ def memory_warning(stage: int, device: str, peak: int, free: int) -> str:
     )
     where = "this computer" if device == "cpu" else f"the {device.upper()} device"
     return (
-        f"{STAGES[stage]} needs about {format_bytes(peak)} at its peak but {where} has "
+        f"{Stage.numbered(stage).label} needs about {format_bytes(peak)} at its peak but {where} has "
         f"{format_bytes(free)} free: {lever}, or expect it to fail or swap."
     )
 

@@ -24,6 +24,7 @@ from ..files import atomic_path, write_atomic
 from ..geometry.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
 from ..mesh.loading import MeshFrame
 from ..render.raster import RasterSettings, depth_cue_rgb, render
+from ..worker.protocol import Stage, stage_label
 from .interchange import write_glb, write_usd
 from .sketch import SketchDocument
 
@@ -200,7 +201,8 @@ def write_loss_plot(document: SketchDocument, path: str | Path) -> Path:
                 continue
             series = np.array([np.nan if v is None else v for v in values], dtype=float)
             axes.plot(np.arange(1, len(series) + 1), series, label=name, linewidth=1.0)
-        axes.set_title({"stage1": "Stage I (sketch)", "stage2": "Stage II (motion)"}.get(stage, stage))
+        made = {Stage.STAGE1: "sketch", Stage.STAGE2: "motion"}.get(stage)
+        axes.set_title(f"{stage_label(stage)} ({made})" if made else stage)
         axes.set_xlabel("iteration")
         axes.set_ylabel("loss")
         axes.set_yscale("symlog", linthresh=1e-3)

@@ -16,8 +16,9 @@ from typing import Any
 
 import torch
 
-from ..config.requests import AnimateRequest, GenerateRequest
+from ..config.requests import AnimateRequest, GenerateRequest, stage1_settings
 from ..errors import Doodle4DError
+from ..worker.protocol import Stage
 from .base import Guidance
 
 Factory = Callable[[Any, torch.device, dict[str, Any]], "tuple[Guidance, float] | None"]
@@ -41,7 +42,7 @@ def build_guidance(
     ``mesh``: a loaded mesh (trimesh) to sketch instead of ``request.mesh``'s file."""
     from .combined import CombinedGuidance
 
-    stage = "stage1" if isinstance(request, GenerateRequest) else "stage2"
+    stage = Stage.STAGE1 if isinstance(request, GenerateRequest) else Stage.STAGE2
     parts = [
         part
         for kind, factory in GUIDANCES.values()
@@ -50,13 +51,13 @@ def build_guidance(
     if not parts:
         raise Doodle4DError(
             "Nothing to draw: give a prompt, a mesh, or both."
-            if stage == "stage1"
+            if stage == Stage.STAGE1
             else "The motion prompt is empty: describe the motion, e.g. 'a horse galloping'."
         )
     return parts[0][0] if len(parts) == 1 else CombinedGuidance(parts)
 
 
-@register("sd", "stage1")
+@register("sd", Stage.STAGE1)
 def _image_sds(request: GenerateRequest, device: torch.device, inputs: dict) -> tuple[Guidance, float] | None:
     if not request.prompt.strip():
         return None
@@ -66,7 +67,7 @@ def _image_sds(request: GenerateRequest, device: torch.device, inputs: dict) -> 
     return StableDiffusionGuidance(settings, request.prompt), 1.0
 
 
-@register("mesh", "stage1")
+@register("mesh", Stage.STAGE1)
 def _mesh(request: GenerateRequest, device: torch.device, inputs: dict) -> tuple[Guidance, float] | None:
     mesh = inputs.get("mesh")
     if mesh is None and not request.mesh:
@@ -78,10 +79,11 @@ def _mesh(request: GenerateRequest, device: torch.device, inputs: dict) -> tuple
     settings.validate()
     if mesh is None:
         mesh = load_mesh(request.mesh, settings.up)
-    return MeshGuidance(mesh, request.stage1.camera, request.stage1.raster, settings), settings.weight
+    camera = stage1_settings(request, has_mesh=True).camera  # a mesh alone renders smaller
+    return MeshGuidance(mesh, camera, request.stage1.raster, settings), settings.weight
 
 
-@register("video_sd", "stage2")
+@register("video_sd", Stage.STAGE2)
 def _video_sds(request: AnimateRequest, device: torch.device, inputs: dict) -> tuple[Guidance, float] | None:
     if not request.motion_prompt.strip():
         return None

@@ -20,6 +20,7 @@ from typing import Any
 from ..config.fields import shown
 from ..config.settings import MAX_MODEL_REF_CHARS
 from ..errors import Doodle4DError
+from ..worker.protocol import Downloaded, Progress, Stage
 from .loading import REPO_ID, cached_snapshot, first_line, hub_offline
 
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".ckpt", ".pt", ".pth", ".onnx", ".msgpack", ".h5", ".pb", ".gguf")
@@ -27,7 +28,7 @@ LOADED_WEIGHTS = (".safetensors", ".bin")  # what from_pretrained reads, in orde
 SMALL_SUFFIXES = (".json", ".txt", ".model")  # configs, tokenizer vocabularies and merges
 REPORT_EVERY_S = 0.5
 
-Emit = Callable[[dict[str, Any]], None]
+Emit = Callable[[Progress], None]
 
 
 def files_to_fetch(names: Sequence[str]) -> list[str]:
@@ -59,7 +60,7 @@ def files_to_fetch(names: Sequence[str]) -> list[str]:
     return sorted(set(chosen))
 
 
-def download_models(refs: Sequence[str], emit: Emit) -> dict[str, Any]:
+def download_models(refs: Sequence[str], emit: Emit) -> Downloaded:
     """Fetch each reference in turn, emitting ``progress`` events of stage ``download``; returns
     the ``downloaded`` message: for each model its status (``local``, ``cached``, ``downloaded``)
     and its folder or file."""
@@ -67,24 +68,14 @@ def download_models(refs: Sequence[str], emit: Emit) -> dict[str, Any]:
     for k, ref in enumerate(refs, start=1):
         status, path = _fetch(str(ref).strip(), k, len(refs), emit)
         results.append({"model": ref, "status": status, "path": path})
-    return {"type": "downloaded", "models": results}
+    return Downloaded(models=results)
 
 
-def progress_event(model: str, k: int, n: int, **fields: Any) -> dict[str, Any]:
+def progress_event(model: str, k: int, n: int, **fields: Any) -> Progress:
     """A ``progress`` event of stage ``download`` (the same keys as every progress event, so any
     reader of the protocol can show it): ``iteration``/``total`` count models, ``bytes``/
     ``bytes_total`` and ``files``/``files_total`` are set where the hub client reports them."""
-    return {
-        "type": "progress",
-        "stage": "download",
-        "iteration": k,
-        "total": n,
-        "loss": 0.0,
-        "terms": {},
-        "control_points": None,
-        "model": model,
-        **fields,
-    }
+    return Progress(stage=Stage.DOWNLOAD, iteration=k, total=n, loss=0.0, model=model, **fields)
 
 
 def _fetch(ref: str, k: int, n: int, emit: Emit) -> tuple[str, str]:
@@ -100,7 +91,7 @@ def _fetch(ref: str, k: int, n: int, emit: Emit) -> tuple[str, str]:
         return "local", str(path)
     if not REPO_ID.match(ref):
         raise Doodle4DError(
-            f"The model '{shown(ref)}' is neither a local folder or file nor a hub id (owner/name): "
+            f"The model {shown(ref)} is neither a local folder or file nor a hub id (owner/name): "
             "fix it in the panel."
         )
     if hub_offline():

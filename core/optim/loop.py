@@ -23,12 +23,15 @@ import torch
 
 from ..errors import Doodle4DError
 from ..files import atomic_path
+from ..worker import protocol
 
 
 @dataclass
 class Progress:
     """One progress report. ``control_points`` ((N, 4, 3), or (K, N, 4, 3) frames in Stage II) is
-    set every ``preview_every`` iterations and on the last one, for a live preview."""
+    set every ``preview_every`` iterations and on the last one, for a live preview; Stage I from a
+    mesh's lines also shows them at iteration 0, ``lines_cached`` saying whether their extraction
+    was skipped (:mod:`core.mesh.cache`)."""
 
     stage: str
     iteration: int
@@ -36,17 +39,23 @@ class Progress:
     loss: float
     terms: dict[str, float] = field(default_factory=dict)
     control_points: np.ndarray | None = None
+    lines_cached: bool | None = None
+
+    def to_message(self) -> protocol.Progress:
+        """The worker's ``progress`` message (the control points as nested lists)."""
+        points = None if self.control_points is None else self.control_points.tolist()
+        return protocol.Progress(
+            self.stage,
+            self.iteration,
+            self.total,
+            self.loss,
+            self.terms,
+            points,
+            lines_cached=self.lines_cached,
+        )
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "type": "progress",
-            "stage": self.stage,
-            "iteration": self.iteration,
-            "total": self.total,
-            "loss": self.loss,
-            "terms": self.terms,
-            "control_points": None if self.control_points is None else self.control_points.tolist(),
-        }
+        return self.to_message().wire()
 
 
 ProgressCallback = Callable[[Progress], None]
@@ -127,7 +136,7 @@ def store_run(
     save_checkpoint(
         path,
         {
-            "stage": stage,
+            "stage": str(stage),  # a plain string: the checkpoint holds no class to load
             "iteration": iteration,
             "seed": seed,
             "fingerprint": list(fingerprint),

@@ -27,7 +27,7 @@ from ..guidance.registry import build_guidance
 from ..mesh.loading import MeshFrame
 from ..models.devices import release_memory, resolve_device
 from .loop import CancelToken, Progress, ProgressCallback
-from .stage1 import run_stage1
+from .stage1 import STAGE, run_stage1
 from .stage2 import run_stage2
 
 
@@ -61,7 +61,7 @@ def generate(
     meshes = [part for part in guidance_parts(guidance) if isinstance(part, MeshGuidance)]
     frame = meshes[0].frame if meshes else None
     settings = stage1_settings(request, has_mesh=bool(meshes))
-    given, keep, exact = None, [], None
+    given, keep, exact, from_lines = None, [], None, False
     if init_points is not None:
         given = strokes_from_array(init_points).numpy()
         exact = _as_given(init_points)
@@ -75,8 +75,16 @@ def generate(
         raise Doodle4DError("Strokes can be locked only when the run starts from given strokes.")
     elif frame is not None and request.mesh_sketch.init_from_lines:
         init_points = meshes[0].initial_strokes(settings.init.num_strokes)
+        from_lines = True
     if frame is not None:
         progress = _in_frame(progress, frame)
+    if from_lines and progress is not None:  # the strokes on the mesh's lines, shown before iteration 1
+        start = np.asarray(init_points)
+        progress(
+            Progress(
+                STAGE, 0, settings.iterations, 0.0, control_points=start, lines_cached=meshes[0].cache_hit
+            )
+        )
     result = run_stage1(
         guidance,
         settings,

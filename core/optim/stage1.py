@@ -22,10 +22,11 @@ from ..geometry.cameras import canonical_cameras
 from ..geometry.initialization import starting_strokes
 from ..guidance.base import Guidance
 from ..render.raster import render
+from ..worker.protocol import Stage
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
 from .reseed import reseed_strokes
 
-STAGE = "stage1"
+STAGE = Stage.STAGE1
 
 
 @dataclass

@@ -32,9 +32,10 @@ from ..errors import Doodle4DError
 from ..geometry.cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, motion_cameras
 from ..guidance.base import Guidance
 from ..render.raster import render
+from ..worker.protocol import Stage
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
 
-STAGE = "stage2"
+STAGE = Stage.STAGE2
 
 
 def recombine(front: torch.Tensor, side: torch.Tensor) -> torch.Tensor:

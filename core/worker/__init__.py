@@ -1,3 +1,3 @@
-"""The worker process: JSON lines in, progress and results out (``service``); run it with
-``python -m doodle4d.core.worker``.
+"""The worker process: JSON lines in, progress and results out (``service``), each line one of
+``protocol``'s typed messages; run it with ``python -m doodle4d.core.worker``.
 """

@@ -1,109 +1,108 @@
 """The worker process: runs one job for the Blender add-on and talks in JSON lines.
 
-    <backend python> -m core.worker          (with the folder that holds ``core/`` on the path)
+    <backend python> -m doodle4d.core.worker
 
 A stock Blender has no torch, and a long optimisation must never freeze its UI or take it down
-(CUDA out of memory, a driver crash), so the add-on runs the core here. The protocol:
+(CUDA out of memory, a driver crash), so the add-on runs the core here. The messages are
+:mod:`.protocol`'s dataclasses, each field documented there:
 
-stdin, one JSON object per line — first the request, then optionally a cancel:
-    {"type": "probe"}
-    {"type": "generate", "request": GenerateRequest, "checkpoint": path|null, "init_points": [[[x,y,z]]]|null,
-     "locked": [i, ...]|null, "mesh": {"name": str, "vertices": [[x,y,z]], "faces": [[i,j,k]]}|null}
-    {"type": "animate", "document": SketchDocument, "request": AnimateRequest, "checkpoint": path|null,
-     "outputs": folder|null}
-    {"type": "pipeline", "generate": GenerateRequest, "animate": AnimateRequest|null, "outputs": folder|null,
-     "mesh": ...|null, "init_points": ...|null, "locked": ...|null}
-    {"type": "export", "document": SketchDocument, "path": file}  (.glb, .usd, .usda, .usdc)
-    {"type": "download", "models": [hub id | folder | file, ...]}
-    {"type": "cancel"}
+stdin: one request (:class:`~.protocol.Generate`, :class:`~.protocol.Animate`,
+:class:`~.protocol.Pipeline`, :class:`~.protocol.Export`, :class:`~.protocol.Download` or
+:class:`~.protocol.Probe`), then optionally a :class:`~.protocol.Cancel`. A job request with ``keep_alive``
+keeps the worker serving: after its answer it reads the next request (a cancel stops the job
+running now), until stdin ends.
 
-``init_points``: the artist's strokes to start from (*Refine*); ``locked``: indices of those that
-stay exactly as given while ``request.new_strokes`` are added (*Complete*).
-``mesh``: geometry to sketch instead of the request's mesh file (Sketch Selected Mesh sends the
-active object's evaluated triangles in world space, Blender's axes); the sketch comes back in
-those coordinates.
-
-stdout, one JSON object per line:
-    {"type": "ready", "torch": "2.13.0", "device": "cpu"}
-    {"type": "progress", "stage": ..., "iteration": ..., "total": ..., "loss": ..., "terms": {...},
-     "control_points": [...] | null}
-    then exactly one of
-    {"type": "result", "document": SketchDocument, "cancelled": bool}
-    {"type": "error", "message": "one sentence for the user"}
-    and, for a probe, {"type": "probe", "torch": ..., "cuda": bool, "devices": [...], "diffusers": ...};
-    for an export, {"type": "exported", "path": file} (or an error), without loading torch;
-    for a download (no torch either), progress events of stage "download" — "iteration"/"total"
-    count the models, with "model": ref, and "bytes"/"bytes_total" (and "files"/"files_total")
-    where the hub client reports them — then {"type": "downloaded", "models": [{"model": ref,
-    "status": "local" | "cached" | "downloaded", "path": folder or file}]} (or an error).
-    A generate, animate or pipeline job whose hub model is not in the cache emits
-    {"type": "progress", "stage": "download", "iteration": 0, "total": 0, "loss": 0.0, "model": ref,
-     "what": "Stable Diffusion" | ...} before that model is fetched (``core.models.on_download``).
+stdout: for a job, :class:`~.protocol.Ready`, :class:`~.protocol.Progress` events, then exactly
+one :class:`~.protocol.Result` or :class:`~.protocol.Error`; for a probe a
+:class:`~.protocol.ProbeInfo`; for an export (no torch loaded) :class:`~.protocol.Exported`; for a
+download (no torch either) progress events of stage ``download`` (``iteration``/``total`` count
+the models) then :class:`~.protocol.Downloaded`. A job whose hub model is not in the cache emits
+a ``download`` progress event naming it before that model is fetched (``core.models.on_download``).
 
 Library output that would land on stdout is sent to stderr, so stdout carries only the protocol.
 """
 
 from __future__ import annotations
 
-import json
 import os
+import queue
 import sys
 import threading
 import traceback
+from collections.abc import Callable
 from typing import IO, Any
 
-from ..config.fields import from_dict, shown
+from ..config.fields import from_dict
 from ..errors import Doodle4DError
-from ..files import parse_json
 from ..models.download import download_models, progress_event
 from ..models.hub import quiet_model_libraries
 from ..models.loading import on_download
 from ..optim.loop import CancelToken, Progress
+from .protocol import (
+    REQUESTS,
+    Animate,
+    Cancel,
+    Download,
+    Error,
+    Export,
+    Exported,
+    Generate,
+    Message,
+    Pipeline,
+    Probe,
+    ProbeInfo,
+    Ready,
+    Result,
+    decode,
+    encode,
+)
+
+Job = Generate | Animate | Pipeline
 
 
 def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
     for line in stream:
         try:
-            message = parse_json(line, "A message to the worker")
+            message = decode(line, REQUESTS)
         except Doodle4DError:
             continue
-        if isinstance(message, dict) and message.get("type") == "cancel":
+        if isinstance(message, Cancel):
             token.cancel()
             return
     token.cancel()  # the add-on went away (stdin closed): stop rather than run on unseen
 
 
-def probe() -> dict[str, Any]:
+def probe() -> ProbeInfo:
     import torch
 
     from ..models.devices import available_devices
 
-    info: dict[str, Any] = {
-        "type": "probe",
-        "python": sys.version.split()[0],
-        "torch": torch.__version__,
-        "cuda": torch.cuda.is_available(),
-        "devices": available_devices(),
-    }
     try:
         from huggingface_hub import constants
 
-        info["models"] = constants.HF_HUB_CACHE  # where hub ids are cached: the models folder
+        models = constants.HF_HUB_CACHE  # where hub ids are cached: the models folder
     except ImportError:
-        info["models"] = None
+        models = None
     try:
         import diffusers
 
-        info["diffusers"] = diffusers.__version__
+        diffusers_version = diffusers.__version__
     except ImportError:
-        info["diffusers"] = None
-    return info
+        diffusers_version = None
+    return ProbeInfo(
+        python=sys.version.split()[0],
+        torch=torch.__version__,
+        cuda=torch.cuda.is_available(),
+        devices=available_devices(),
+        models=models,
+        diffusers=diffusers_version,
+    )
 
 
-def mesh_from_message(message: dict[str, Any]):
-    """The mesh a request message carries as ``{"vertices": [[x, y, z]], "faces": [[i, j, k]]}``
+def mesh_from_message(message: Generate | Pipeline):
+    """The mesh a request carries as ``{"vertices": [[x, y, z]], "faces": [[i, j, k]]}``
     (world space, Blender's axes: no up-axis conversion), or None."""
-    data = message.get("mesh")
+    data = message.get("mesh")  # a message, or its plain dict
     if data is None:
         return None
 
@@ -114,15 +113,6 @@ def mesh_from_message(message: dict[str, Any]):
     return mesh_from_arrays(data["vertices"], data["faces"])
 
 
-def _field(message: dict[str, Any], key: str, kinds: tuple[type, ...]) -> Any:
-    """``message[key]``, None when absent, or one sentence naming the field when of a wrong type."""
-    value = message.get(key)
-    if value is not None and (isinstance(value, bool) or not isinstance(value, kinds)):
-        names = " or ".join({str: "text", dict: "an object", list: "a list"}[k] for k in kinds)
-        raise Doodle4DError(f"The request's {key!r} must be {names} or null, not {shown(value)}.")
-    return value
-
-
 def request_from(cls: type, data: Any, where: str):
     """A request from its message dict: every field checked (``core.config.from_dict``), then
     the request's own checks (``validate``); every problem is one sentence naming the field."""
@@ -131,71 +121,63 @@ def request_from(cls: type, data: Any, where: str):
     return request
 
 
-def export(message: dict[str, Any]) -> dict[str, Any]:
+def export(message: Export) -> Exported:
     """Write the message's document as the file its ``path`` names (the formats of
     :mod:`core.interchange`), for a Blender whose Python lacks pxr or pygltflib."""
     from ..document.interchange import write_motion
     from ..document.sketch import SketchDocument
 
-    path = _field(message, "path", (str,))
-    if not path:
+    if not message.path:
         raise Doodle4DError("The export request has no 'path'; update the extension.")
-    return {
-        "type": "exported",
-        "path": str(write_motion(SketchDocument.from_dict(message.get("document")), path)),
-    }
+    return Exported(path=str(write_motion(SketchDocument.from_dict(message.document), message.path)))
 
 
-def run(message: dict[str, Any], emit, cancel: CancelToken) -> None:
-    """Carry out one request, emitting protocol messages."""
+def run_job(message: Job, emit: Callable[[Message], None], cancel: CancelToken):
+    """Carry out one ``generate``, ``animate`` or ``pipeline`` message: its progress emitted as
+    protocol messages (``emit(progress.to_message())``), its files written into the folder its
+    ``outputs`` names (unless cancelled); returns the document and whether it was cancelled. The
+    worker (:func:`main`, which emits the result), the batch in process and its Ray workers all
+    run their jobs here."""
     from ..config.requests import AnimateRequest, GenerateRequest
     from ..document.exports import write_outputs
     from ..document.sketch import SketchDocument
     from ..optim.pipeline import animate, generate, pipeline
 
     def progress(event: Progress) -> None:
-        emit(event.to_dict())
+        emit(event.to_message())
 
-    kind = message.get("type")
-    checkpoint = _field(message, "checkpoint", (str,))
-    if kind == "generate":
-        request = request_from(GenerateRequest, message.get("request"), "request")
-        document, cancelled = generate(
+    if isinstance(message, Generate):
+        request = request_from(GenerateRequest, message.request, "request")
+        return generate(
             request,
             progress=progress,
             cancel=cancel,
-            checkpoint=checkpoint,
-            init_points=_field(message, "init_points", (list,)),
-            locked=_field(message, "locked", (list,)) or (),
+            checkpoint=message.checkpoint,
+            init_points=message.init_points,
+            locked=message.locked or (),
             mesh=mesh_from_message(message),
         )
-    elif kind == "pipeline":
-        generate_request = request_from(GenerateRequest, message.get("generate"), "generate")
-        animate_request = _field(message, "animate", (dict,))
-        outputs = _field(message, "outputs", (str,))
+    if isinstance(message, Pipeline):
+        generate_request = request_from(GenerateRequest, message.generate, "generate")
+        animate_request = message.animate
         document, cancelled = pipeline(
             generate_request,
             None if animate_request is None else request_from(AnimateRequest, animate_request, "animate"),
             progress=progress,
             cancel=cancel,
             mesh=mesh_from_message(message),
-            init_points=_field(message, "init_points", (list,)),
-            locked=_field(message, "locked", (list,)) or (),
+            init_points=message.init_points,
+            locked=message.locked or (),
         )
-        if outputs and not cancelled:
-            write_outputs(document, outputs)
-    elif kind == "animate":
-        document = SketchDocument.from_dict(message.get("document"))
-        request = request_from(AnimateRequest, message.get("request"), "request")
-        outputs = _field(message, "outputs", (str,))
-        document, cancelled = animate(
-            document, request, progress=progress, cancel=cancel, checkpoint=checkpoint
-        )
-        if outputs and not cancelled:
-            write_outputs(document, outputs)
     else:
-        raise Doodle4DError(f"The worker does not know the request {shown(kind)}; update the extension.")
-    emit({"type": "result", "document": document.to_dict(), "cancelled": cancelled})
+        document = SketchDocument.from_dict(message.document)
+        request = request_from(AnimateRequest, message.request, "request")
+        document, cancelled = animate(
+            document, request, progress=progress, cancel=cancel, checkpoint=message.checkpoint
+        )
+    if message.outputs and not cancelled:
+        write_outputs(document, message.outputs)
+    return document, cancelled
 
 
 def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
@@ -206,49 +188,93 @@ def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
     lock = threading.Lock()
     quiet_model_libraries()
 
-    def emit(obj: dict[str, Any]) -> None:
+    def emit(message: Message) -> None:
         with lock:
-            stdout.write(json.dumps(obj, allow_nan=True) + "\n")
+            stdout.write(encode(message))
             stdout.flush()
 
     try:
-        message = parse_json(stdin.readline() or "null", "The request to the worker")
-        if not isinstance(message, dict):
-            raise Doodle4DError("The worker got no request object; update the extension.")
+        message = decode(stdin.readline(), REQUESTS)
+        if isinstance(message, Cancel):
+            raise Doodle4DError("The worker got a cancel before its request; update the extension.")
     except Doodle4DError as exc:
-        emit({"type": "error", "message": str(exc)})
+        emit(Error(str(exc)))
         return 2
     except Exception as exc:  # e.g. a line of gigabytes (MemoryError is not an Exception: it ends us)
-        emit({"type": "error", "message": f"The worker cannot read its request: {type(exc).__name__}: {exc}"})
+        emit(Error(f"The worker cannot read its request: {type(exc).__name__}: {exc}"))
         return 2
+    on_download(lambda what, ref: emit(progress_event(ref, 0, 0, what=what)))
+    if not getattr(message, "keep_alive", None):
+        cancel = CancelToken()
+        if isinstance(message, Job):
+            threading.Thread(target=_watch_for_cancel, args=(stdin, cancel), daemon=True).start()
+        return answer(message, emit, cancel)
+    inbox = _Inbox(stdin)
+    while message is not None:
+        answer(message, emit, inbox.token)
+        message = inbox.next_request()
+    return 0
+
+
+class _Inbox:
+    """stdin after a ``keep_alive`` request, read on one thread for the worker's whole life: a
+    cancel stops the job running now, the next request waits here until that job has answered,
+    a hostile line is ignored, and EOF (the add-on went away or is done) cancels and ends."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.token = CancelToken()
+        self.requests: queue.Queue[Message | None] = queue.Queue()
+        threading.Thread(target=self._read, args=(stream,), daemon=True).start()
+
+    def _read(self, stream: IO[str]) -> None:
+        for line in stream:
+            try:
+                message = decode(line, REQUESTS)
+            except Doodle4DError:
+                continue
+            if isinstance(message, Cancel):
+                self.token.cancel()
+            else:
+                self.requests.put(message)
+        self.token.cancel()
+        self.requests.put(None)
+
+    def next_request(self) -> Message | None:
+        """The next request, with a fresh cancel token for it (a cancel sent between jobs is
+        dropped); None at EOF."""
+        message = self.requests.get()
+        self.token = CancelToken()
+        return message
+
+
+def answer(message: Message, emit: Callable[[Message], None], cancel: CancelToken) -> int:
+    """Answer one request: a probe, an export, a download, or a job (``ready``, its progress,
+    then its ``result``); any failure is one ``error``. Returns the exit status it means."""
     try:
-        if message.get("type") == "probe":
+        if isinstance(message, Probe):
             emit(probe())
             return 0
-        if message.get("type") == "export":
+        if isinstance(message, Export):
             emit(export(message))
             return 0
-        if message.get("type") == "download":
-            emit(download_models(_field(message, "models", (list,)) or [], emit))
+        if isinstance(message, Download):
+            emit(download_models(message.models, emit))
             return 0
         import torch
 
-        emit({"type": "ready", "torch": torch.__version__})
-        cancel = CancelToken()
-        threading.Thread(target=_watch_for_cancel, args=(stdin, cancel), daemon=True).start()
-        on_download(lambda what, ref: emit(progress_event(ref, 0, 0, what=what)))
-        run(message, emit, cancel)
+        emit(Ready(torch=torch.__version__))
+        document, cancelled = run_job(message, emit, cancel)
+        emit(Result(document=document.to_dict(), cancelled=cancelled))
         return 0
     except Doodle4DError as exc:
-        emit({"type": "error", "message": str(exc)})
+        emit(Error(str(exc)))
         return 1
     except ImportError as exc:
-        message = f"The backend Python lacks a package ({exc}); reinstall the backend."
-        emit({"type": "error", "message": message})
+        emit(Error(f"The backend Python lacks a package ({exc}); reinstall the backend."))
         return 1
     except Exception as exc:  # report, never a silent death: the add-on shows the message
         traceback.print_exc(file=sys.stderr)
-        emit({"type": "error", "message": f"The worker failed: {type(exc).__name__}: {exc}"})
+        emit(Error(f"The worker failed: {type(exc).__name__}: {exc}"))
         return 1
 
 

@@ -10,6 +10,9 @@ worker. Each step is checked here, with a message; the script prints the precisi
 * a moved, rotated, non-uniformly scaled object with a modifier: the sketch (named after the
   object, holding its document, selected and active) lies on the object's evaluated world-space
   surface and spans it, and the object itself is left as it was;
+* a second run on the unchanged mesh reuses the worker kept alive: no line extraction, and its
+  first preview is on the object within 1 s of its start (both runs' times are printed:
+  ``FIRST PREVIEW cold|warm <seconds>``); the clean-up stops that worker;
 * Generate with the panel's Mesh File and no prompt: the sketch of a Y-up OBJ lies on the mesh
   Blender's own OBJ importer makes of the file.
 
@@ -19,6 +22,7 @@ argv: zip, backend python, work folder
 import importlib
 import json
 import sys
+import time
 from pathlib import Path
 
 import bpy
@@ -30,6 +34,7 @@ zip_path, python, work = sys.argv[1:4]
 work = Path(work)
 MODULE = "bl_ext.user_default.doodle4d"
 MAX_MEAN_DISTANCE = 0.02  # of the world bounding-box diagonal
+MAX_WARM_PREVIEW_S = 1.0  # issue 28: a second run's first preview on the object, from its start
 
 
 def world_surface(obj):
@@ -193,8 +198,23 @@ assert request["prompt"] == "" and request["mesh_sketch"]["iterations"] == 150, 
 s.prompt = ""
 
 # The run, blocking in background mode as a script runs it: no prompt, the panel's 12 strokes and
-# the operator's 150 iterations.
+# the operator's 150 iterations. The time from the operator's start to its first preview on the
+# object is measured (the worker is started here: torch's import and the line extraction count).
+first_preview: dict = {}
+show_progress = jobs._WorkerOperator._progress
+
+
+def timed_progress(self, context, message) -> None:
+    show_progress(self, context, message)
+    if message.control_points is not None and "seconds" not in first_preview:
+        assert self._preview_obj is not None, "a preview message left no preview object"
+        first_preview["seconds"] = time.perf_counter() - started
+        first_preview["lines_cached"] = message.lines_cached
+
+
+jobs._WorkerOperator._progress = timed_progress
 matrix, modifiers = cube.matrix_world.copy(), [m.name for m in cube.modifiers]
+started = time.perf_counter()
 result = bpy.ops.doodle4d.sketch_mesh(mesh_iterations=150, device="cpu")
 run = bpy.context.window_manager.doodle4d_run
 assert result == {"FINISHED"}, f"Sketch Selected Mesh gave {result}: {run.message}"
@@ -224,6 +244,25 @@ slo, shi = bounds(points)
 cover = [(shi[i] - slo[i]) / (hi[i] - lo[i]) for i in range(3)]
 assert min(cover) > 0.6, f"the sketch spans {[round(c, 2) for c in cover]} of the object's extent"
 assert Matrix(sketch.matrix_world) == Matrix.Identity(4), "the sketch's points are not world space"
+
+# A second run on the unchanged mesh: the worker kept alive since the first still holds the mesh's
+# lines (no extraction), and its first preview (the strokes on the lines) is on the object within
+# MAX_WARM_PREVIEW_S of the operator's start.
+print(f"FIRST PREVIEW cold {first_preview['seconds']:.3f} s (lines cached: {first_preview['lines_cached']})")
+first_preview.clear()
+sketch.select_set(False)
+cube.select_set(True)
+bpy.context.view_layer.objects.active = cube  # the first run made its sketch the active object
+started = time.perf_counter()
+result = bpy.ops.doodle4d.sketch_mesh(mesh_iterations=150, device="cpu")
+assert result == {"FINISHED"}, f"the second Sketch Selected Mesh gave {result}: {run.message}"
+warm = first_preview["seconds"]
+print(f"FIRST PREVIEW warm {warm:.3f} s (lines cached: {first_preview['lines_cached']})")
+assert first_preview["lines_cached"] is True, "the second run on the unchanged mesh extracted its lines again"
+assert warm < MAX_WARM_PREVIEW_S, f"the second run's first preview came {warm:.2f} s after its start"
+assert jobs._WARM["job"] is not None and jobs._WARM["job"].process.poll() is None, "the worker did not stay"
+jobs.stop_active("the test is done")  # what load_pre, quitting and disabling do: the warm worker goes
+assert jobs._WARM["job"] is None, "the clean-up left the warm worker running"
 
 # Generate with the panel's Mesh File and no prompt: a Y-up OBJ (written by Blender's exporter at
 # its defaults, as other tools write them) is sketched where Blender's OBJ importer puts the mesh.
