@@ -257,6 +257,10 @@ def test_batch_completes_a_sketch_with_its_locked_strokes_and_resume_knows_the_l
     assert document.control_points.shape == (7, 4, 3)
     assert np.array_equal(document.control_points[[0, 2]], given[[0, 2]])
     assert document.settings["start"] == {"given": 4, "locked": [0, 2], "added": 3}
+    import hashlib
+
+    source = {"path": str(init.resolve()), "sha256": hashlib.sha256(init.read_bytes()).hexdigest()}
+    assert document.settings["source"] == {"init": source}  # what it was made from
     again = run_batch(*common, "--lock", "0,2", "--add", "3", "--resume", cwd=tmp_path)
     assert "already done, skipped" in again.stderr
     other = run_batch(*common, "--lock", "all", "--add", "3", "--resume", cwd=tmp_path)

@@ -18,6 +18,7 @@ from pathlib import Path
 from ..core.errors import Doodle4DError
 from ..core.files import parse_json, write_atomic
 from .blend import save_blend
+from .fingerprint import file_hash
 from .lock import forget_holder
 from .plan import MARKER, Plan, PromptEntry, PromptFailed, Refused, entry_record, one_line
 
@@ -89,6 +90,10 @@ def write_prompt(
                 f"{partial} appeared while it was being made; is another batch writing to {folder.parent}?"
             ) from None
         document, objects, seconds = fill(partial)
+        source = sources(plan)
+        if source:  # the document says what it was made from (the file may change or go later)
+            document.settings["source"] = source
+            document.save(partial / "sketch.json")
         if objects is None:
             objects = save_blend(document, partial / "scene.blend", folder.name, plan.args.output)
         verify_outputs(partial, objects)
@@ -107,6 +112,14 @@ def write_prompt(
                 pass
         raise
     return timings
+
+
+def sources(plan: Plan) -> dict:
+    """The sketch files a prompt's result was made from (``--init``, ``--document``): each one's
+    path and content hash, as its document records them."""
+    given = {"init": plan.args.init, "document": plan.args.document}
+    return {flag: {"path": str(Path(path).resolve()), "sha256": file_hash(Path(path))}
+            for flag, path in given.items() if path}  # fmt: skip
 
 
 def commit(partial: Path, folder: Path) -> None:
