@@ -3,57 +3,19 @@
 from __future__ import annotations
 
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from doodle4d.core.config.fields import to_dict
 from doodle4d.core.config.requests import (
     AnimateRequest,
-    GenerateRequest,
-    SDSettings,
     Stage2Settings,
     VideoSDSettings,
 )
-from doodle4d.core.config.settings import InitSettings, Stage1Settings
 from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.operators.worker_client import WorkerFailed, WorkerJob, probe_backend
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def generate_request(model: Path, iterations: int = 3, strokes: int = 5) -> dict:
-    from doodle4d.core.geometry.cameras import CameraSettings
-
-    request = GenerateRequest(
-        prompt="a horse",
-        seed=2,
-        device="cpu",
-        image=SDSettings(model=str(model), resolution=64),
-        stage1=Stage1Settings(
-            iterations=iterations,
-            preview_every=1,
-            init=InitSettings(num_strokes=strokes),
-            camera=CameraSettings(width=64, height=64),
-        ),
-    )
-    return {"type": "generate", "request": to_dict(request)}
-
-
-def run_to_end(job: WorkerJob, timeout: float = 300, on_message=None) -> list[dict]:
-    seen: list[dict] = []
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for message in job.poll():
-            seen.append(message)
-            if on_message is not None:
-                on_message(message)
-            if message["type"] == "exit":
-                return seen
-        time.sleep(0.02)
-    job.kill()
-    raise AssertionError(f"the worker did not finish: {seen[-3:]}")
+from tests.helpers import generate_request, run_to_end
 
 
 @pytest.mark.slow

@@ -60,12 +60,17 @@ from .protocol import (
 Job = Generate | Animate | Pipeline
 
 
-def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
+def _requests(stream: IO[str]):
+    """The requests read from ``stream`` (lines that are not one are skipped), until it ends."""
     for line in stream:
         try:
-            message = decode(line, REQUESTS)
+            yield decode(line, REQUESTS)
         except Doodle4DError:
             continue
+
+
+def _watch_for_cancel(stream: IO[str], token: CancelToken) -> None:
+    for message in _requests(stream):
         if isinstance(message, Cancel):
             token.cancel()
             return
@@ -227,11 +232,7 @@ class _Inbox:
         threading.Thread(target=self._read, args=(stream,), daemon=True).start()
 
     def _read(self, stream: IO[str]) -> None:
-        for line in stream:
-            try:
-                message = decode(line, REQUESTS)
-            except Doodle4DError:
-                continue
+        for message in _requests(stream):
             if isinstance(message, Cancel):
                 self.token.cancel()
             else:
