@@ -12,7 +12,8 @@ belongs to this Blender: loading a file, quitting or disabling the extension sto
 
 Sketch Selected Mesh keeps its worker between runs (:func:`warm_worker`, ``keep_alive``): a second
 run on the same mesh finds the mesh's lines in that worker's memory and shows the strokes on them
-at once. The same clean-up stops it; a worker killed on cancel is replaced by the next run.
+at once. Opening the Mesh panel starts that worker ahead of the first run (:func:`prestart_worker`).
+The same clean-up stops it; a worker killed on cancel is replaced by the next run.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from ..core.config.recorded import stroke_radius
 from ..core.config.requests import OPTION, build_requests
 from ..core.document.sketch import SketchDocument
 from ..core.errors import Doodle4DError
-from ..core.worker.protocol import Animate, Error, Exit, Generate, Progress, Ready, Result, Stage
+from ..core.worker.protocol import Animate, Error, Exit, Generate, Probe, Progress, Ready, Result, Stage
 from ..ui.properties import OUTPUTS, option_property
 from . import documents, objects
 from .job_requests import (
@@ -94,6 +95,23 @@ def warm_worker(python: str, request: Generate) -> WorkerJob:
         job = _WARM["job"] = WorkerJob(python, request)
     else:
         job.send(request)
+    return job
+
+
+def prestart_worker(python: str | None = None) -> WorkerJob:
+    """Start Sketch Selected Mesh's worker ahead of its first run (the Mesh panel does, when it
+    opens): a probe with ``keep_alive``, after which the worker imports what a job runs and waits,
+    so the first run's strokes show in the viewport without waiting for Python and torch to start.
+    A live worker of the same backend is kept as it is."""
+    if python is None:
+        from ..preferences import backend_python
+
+        python = backend_python()
+    job = _WARM["job"]
+    if job is not None and job.process.poll() is None and job.python == python:
+        return job
+    _stop(job)
+    job = _WARM["job"] = WorkerJob(python, Probe(keep_alive=True))
     return job
 
 

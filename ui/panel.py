@@ -12,6 +12,7 @@ import bpy
 
 from ..core.config.estimate import format_duration
 from ..core.worker.protocol import Stage, stage_label
+from . import presets
 from .presets import MENU, DOODLE4D_OT_preset_add
 
 
@@ -153,6 +154,29 @@ class VIEW3D_PT_doodle4d_mesh(_SubPanel, bpy.types.Panel):
         for name in ("mesh_file", "mesh_up", "mesh_strokes", "mesh_iterations"):
             col.prop(s, name)
         col.operator("doodle4d.sketch_mesh", icon="OUTLINER_OB_MESH")
+        _prestart_once()
+
+
+def _prestart_once() -> None:
+    """The Mesh panel is open: start Sketch Selected Mesh's worker now (once, from a timer: a
+    panel's draw must not start processes), so its first run shows strokes within a second."""
+    if _PRESTART["asked"]:
+        return
+    _PRESTART["asked"] = True
+
+    def start():
+        from ..operators.jobs import prestart_worker
+
+        try:
+            prestart_worker()
+        except Exception:  # noqa: BLE001  (no backend yet: Sketch Selected Mesh says so when pressed)
+            pass  # never an error from a panel's draw
+        return None
+
+    bpy.app.timers.register(start, first_interval=0.0)
+
+
+_PRESTART = {"asked": False}
 
 
 class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
@@ -173,6 +197,10 @@ class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
             "sds_resolution",
         ):
             col.prop(s, name)
+        # The toy priors, where the models are chosen: nothing to download, minutes on a CPU.
+        toy_preset = col.operator("script.execute_preset", text="Use Toy Priors (offline demo)", icon="PLAY")
+        toy_preset.filepath = str(presets.builtin_path("Toy Priors"))
+        toy_preset.menu_idname = presets.MENU
         col.prop(s, "encoder")
         if s.encoder == "tiny":
             col.prop(s, "tiny_encoder_model")

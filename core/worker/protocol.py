@@ -93,6 +93,9 @@ class Probe(Message):
     """Ask the backend what it has (no job runs); answered by :class:`ProbeInfo`."""
 
     kind: ClassVar[str] = "probe"
+    keep_alive: bool | None = _absent()
+    """True: a worker started ahead of its job (Sketch Selected Mesh's, when the Mesh panel opens):
+    after the answer it imports what a job runs and waits for the job's request line."""
 
 
 @dataclass(eq=False)

@@ -248,11 +248,25 @@ class _Inbox:
         return message
 
 
+def warm_up() -> None:
+    """Import what a job runs (the pipeline, diffusers' and trimesh's modules, torch's optimiser),
+    so a worker started ahead of its job answers the job at once."""
+    import torch
+
+    from ..guidance import registry  # noqa: F401
+    from ..mesh import lines  # noqa: F401  (trimesh)
+    from ..optim import pipeline  # noqa: F401
+
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+
+
 def answer(message: Message, emit: Callable[[Message], None], cancel: CancelToken) -> int:
     """Answer one request: a probe, an export, a download, or a job (``ready``, its progress,
     then its ``result``); any failure is one ``error``. Returns the exit status it means."""
     try:
         if isinstance(message, Probe):
+            if message.keep_alive:
+                warm_up()  # before the answer: once it came, the worker is ready for a job
             emit(probe())
             return 0
         if isinstance(message, Export):

@@ -10,9 +10,10 @@ worker. Each step is checked here, with a message; the script prints the precisi
 * a moved, rotated, non-uniformly scaled object with a modifier: the sketch (named after the
   object, holding its document, selected and active) lies on the object's evaluated world-space
   surface and spans it, and the object itself is left as it was;
-* a second run on the unchanged mesh reuses the worker kept alive: no line extraction, and its
-  first preview is on the object within 1 s of its start (both runs' times are printed:
-  ``FIRST PREVIEW cold|warm <seconds>``); the clean-up stops that worker;
+* the worker started ahead (as the Mesh panel starts it) gives the first run its first preview on
+  the object within 1 s of its start, line extraction included; a second run on the unchanged
+  mesh reuses that worker: no line extraction, its first preview within 1 s too (the times are
+  printed: ``PRESTART``, ``FIRST PREVIEW first run|second run <seconds>``); the clean-up stops it;
 * Generate with the panel's Mesh File and no prompt: the sketch of a Y-up OBJ lies on the mesh
   Blender's own OBJ importer makes of the file.
 
@@ -95,6 +96,7 @@ assert MODULE in bpy.context.preferences.addons, f"{MODULE} not enabled after in
 bpy.context.preferences.addons[MODULE].preferences.backend_python = python
 jobs = importlib.import_module(MODULE + ".operators.jobs")
 panel = importlib.import_module(MODULE + ".ui.panel")
+ProbeInfo = importlib.import_module(MODULE + ".core.worker.protocol").ProbeInfo
 bpy.ops.wm.read_homefile(use_empty=True)
 scene = bpy.context.scene
 s = scene.doodle4d
@@ -213,6 +215,16 @@ def timed_progress(self, context, message) -> None:
 
 
 jobs._WorkerOperator._progress = timed_progress
+# The Mesh panel opened: its worker starts ahead of the first run (jobs.prestart_worker) and says
+# it is ready once it has imported what a job runs; the artist picks the object meanwhile.
+prestarted = time.perf_counter()
+warming = jobs.prestart_worker()
+ready = False
+while not ready and time.perf_counter() - prestarted < 120:
+    ready = any(message.kind == ProbeInfo.kind for message in warming.poll())
+    time.sleep(0.02)
+assert ready, f"the pre-started worker never answered: {list(warming.stderr_tail)}"
+print(f"PRESTART {time.perf_counter() - prestarted:.3f} s (the worker ready for a job)")
 matrix, modifiers = cube.matrix_world.copy(), [m.name for m in cube.modifiers]
 started = time.perf_counter()
 result = bpy.ops.doodle4d.sketch_mesh(mesh_iterations=150, device="cpu")
@@ -248,7 +260,10 @@ assert Matrix(sketch.matrix_world) == Matrix.Identity(4), "the sketch's points a
 # A second run on the unchanged mesh: the worker kept alive since the first still holds the mesh's
 # lines (no extraction), and its first preview (the strokes on the lines) is on the object within
 # MAX_WARM_PREVIEW_S of the operator's start.
-print(f"FIRST PREVIEW cold {first_preview['seconds']:.3f} s (lines cached: {first_preview['lines_cached']})")
+cold = first_preview["seconds"]
+print(f"FIRST PREVIEW first run {cold:.3f} s (lines cached: {first_preview['lines_cached']})")
+assert first_preview["lines_cached"] is False, "the first run found lines it never extracted"
+assert cold < MAX_WARM_PREVIEW_S, f"the first run's first preview came {cold:.2f} s after its start"
 first_preview.clear()
 sketch.select_set(False)
 cube.select_set(True)
@@ -257,7 +272,7 @@ started = time.perf_counter()
 result = bpy.ops.doodle4d.sketch_mesh(mesh_iterations=150, device="cpu")
 assert result == {"FINISHED"}, f"the second Sketch Selected Mesh gave {result}: {run.message}"
 warm = first_preview["seconds"]
-print(f"FIRST PREVIEW warm {warm:.3f} s (lines cached: {first_preview['lines_cached']})")
+print(f"FIRST PREVIEW second run {warm:.3f} s (lines cached: {first_preview['lines_cached']})")
 assert first_preview["lines_cached"] is True, "the second run on the unchanged mesh extracted its lines again"
 assert warm < MAX_WARM_PREVIEW_S, f"the second run's first preview came {warm:.2f} s after its start"
 assert jobs._WARM["job"] is not None and jobs._WARM["job"].process.poll() is None, "the worker did not stay"
