@@ -18,7 +18,13 @@ from doodle4d.core.guidance.sd import StableDiffusionGuidance, epsilon_from_pred
 from doodle4d.core.guidance.sd_loading import SINGLE_FILE_CONFIGS, SDComponents, load_sd_components
 from doodle4d.core.render.augment import augment
 
-from tests.tiny_models import IMAGE_SIZE, save_ldm_single_file, save_tiny_sd
+from tests.tiny_models import (
+    IMAGE_SIZE,
+    hand_embedding,
+    save_ldm_single_file,
+    save_tiny_sd,
+    scaled_linear_alphas_cumprod,
+)
 
 CPU = torch.device("cpu")
 VIEWS = ["front", "left", "back"]
@@ -48,20 +54,6 @@ def components(request: pytest.FixtureRequest) -> SDComponents:
 def random_images(n: int = len(VIEWS), size: int = 48, seed: int = 0) -> torch.Tensor:
     """(n, 3, size, size) in [0, 1]; 48 px so the resize to the 64 px resolution is exercised."""
     return torch.rand(n, 3, size, size, generator=torch.Generator().manual_seed(seed))
-
-
-def scaled_linear_alphas_cumprod() -> torch.Tensor:
-    """ᾱ of SD's scaled_linear betas, from the formula rather than from the loaded scheduler: (1000,)."""
-    betas = torch.linspace(0.00085**0.5, 0.012**0.5, 1000, dtype=torch.float64) ** 2
-    return torch.cumprod(1 - betas, 0).float()
-
-
-def hand_embedding(c: SDComponents, text: str) -> torch.Tensor:
-    ids = c.tokenizer(
-        text, padding="max_length", max_length=c.tokenizer.model_max_length, return_tensors="pt"
-    )
-    with torch.no_grad():
-        return c.text_encoder(ids.input_ids)[0]  # (1, L, D)
 
 
 def hand_eps(c: SDComponents, x_t: torch.Tensor, t: torch.Tensor, text: torch.Tensor) -> torch.Tensor:

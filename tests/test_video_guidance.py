@@ -20,7 +20,7 @@ from doodle4d.core.guidance.video import (
 from doodle4d.core.models.devices import default_dtype
 from doodle4d.core.render.augment import augment
 
-from tests.tiny_models import IMAGE_SIZE
+from tests.tiny_models import IMAGE_SIZE, hand_embedding, scaled_linear_alphas_cumprod
 
 CPU = torch.device("cpu")
 VIEWS = ["front", "right"]
@@ -55,20 +55,6 @@ def random_videos(n: int = len(VIEWS), frames: int = FRAMES, size: int = 48, see
 
 def random_latents(seed: int, n: int = len(VIEWS), frames: int = FRAMES) -> torch.Tensor:
     return torch.randn(n, 4, frames, 8, 8, generator=torch.Generator().manual_seed(seed))  # (V, 4, K, h, w)
-
-
-def scaled_linear_alphas_cumprod() -> torch.Tensor:
-    """ᾱ of ModelScope's scaled_linear betas, from the formula, not the loaded scheduler: (1000,)."""
-    betas = torch.linspace(0.00085**0.5, 0.012**0.5, 1000, dtype=torch.float64) ** 2
-    return torch.cumprod(1 - betas, 0).float()
-
-
-def hand_embedding(c: VideoSDComponents, text: str) -> torch.Tensor:
-    ids = c.tokenizer(
-        text, padding="max_length", max_length=c.tokenizer.model_max_length, return_tensors="pt"
-    )
-    with torch.no_grad():
-        return c.text_encoder(ids.input_ids)[0]  # (1, L, D)
 
 
 def hand_eps(c: VideoSDComponents, x_t: torch.Tensor, t: torch.Tensor, text: torch.Tensor) -> torch.Tensor:

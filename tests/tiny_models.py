@@ -12,7 +12,6 @@ encoder with hidden size 32 and a 517-token byte-level BPE vocabulary, 32 tokens
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -24,45 +23,37 @@ from diffusers import (
     UNet2DConditionModel,
 )
 from safetensors.torch import save_file
-from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+from bench.train_toy import text_encoder as build_text_encoder
+from bench.train_toy import write_tokenizer
 
 IMAGE_SIZE = 64
 MAX_TOKENS = 32
 TEXT_HIDDEN = 32
 
 
-def _bytes_to_unicode() -> list[str]:
-    """GPT-2 / CLIP's byte -> printable-character table, so every byte has a vocabulary entry."""
-    printable = [
-        *range(ord("!"), ord("~") + 1),
-        *range(ord("¡"), ord("¬") + 1),
-        *range(ord("®"), ord("ÿ") + 1),
-    ]
-    codes = printable[:]
-    extra = 0
-    for byte in range(256):
-        if byte not in printable:
-            codes.append(256 + extra)
-            extra += 1
-    return [chr(c) for c in codes]
-
-
 def write_tiny_clip_tokenizer(folder: Path) -> None:
-    """Write ``vocab.json`` / ``merges.txt`` like a real SD ``tokenizer/`` folder.
+    """Write ``vocab.json`` / ``merges.txt`` like a real SD ``tokenizer/`` folder: every
+    byte-level character with and without the end-of-word marker, so any prompt tokenises
+    (character by character); three merges make the BPE path non-trivial, as in transformers' own
+    CLIP tokenizer tests (the toy priors' tokenizer writer, bench/train_toy.py, with two words)."""
+    write_tokenizer(folder, ["low", "er"], MAX_TOKENS)
 
-    Every byte-level character exists with and without the end-of-word marker, so any prompt
-    tokenises (character by character); three merges make the BPE path non-trivial, as in
-    transformers' own CLIP tokenizer tests.
-    """
-    folder.mkdir(parents=True, exist_ok=True)
-    chars = _bytes_to_unicode()
-    tokens = [*chars, *(c + "</w>" for c in chars), "lo", "low</w>", "er</w>"]
-    tokens += ["<|startoftext|>", "<|endoftext|>"]
-    (folder / "vocab.json").write_text(json.dumps({tok: i for i, tok in enumerate(tokens)}))
-    (folder / "merges.txt").write_text("#version: 0.2\nl o\nlo w</w>\ne r</w>\n")
-    (folder / "tokenizer_config.json").write_text(
-        json.dumps({"tokenizer_class": "CLIPTokenizer", "model_max_length": MAX_TOKENS})
+
+def scaled_linear_alphas_cumprod() -> torch.Tensor:
+    """ᾱ of SD's and ModelScope's scaled_linear betas, from the formula rather than from a loaded
+    scheduler: (1000,)."""
+    betas = torch.linspace(0.00085**0.5, 0.012**0.5, 1000, dtype=torch.float64) ** 2
+    return torch.cumprod(1 - betas, 0).float()
+
+
+def hand_embedding(components, text: str) -> torch.Tensor:
+    """CLIP hidden states of ``text`` by hand from the components' tokenizer and text encoder: (1, L, D)."""
+    ids = components.tokenizer(
+        text, padding="max_length", max_length=components.tokenizer.model_max_length, return_tensors="pt"
     )
+    with torch.no_grad():
+        return components.text_encoder(ids.input_ids)[0]
 
 
 def build_tiny_pipeline(prediction_type: str, tokenizer_dir: Path, seed: int = 0) -> StableDiffusionPipeline:
@@ -73,22 +64,8 @@ def build_tiny_pipeline(prediction_type: str, tokenizer_dir: Path, seed: int = 0
     loader's conversion to DDPMScheduler and both UNet layouts are exercised.
     """
     torch.manual_seed(seed)
-    write_tiny_clip_tokenizer(tokenizer_dir)
-    tokenizer = CLIPTokenizer.from_pretrained(tokenizer_dir)
-    text_encoder = CLIPTextModel(
-        CLIPTextConfig(
-            vocab_size=len(tokenizer),
-            hidden_size=TEXT_HIDDEN,
-            intermediate_size=37,
-            num_attention_heads=4,
-            num_hidden_layers=2,
-            max_position_embeddings=MAX_TOKENS,
-            projection_dim=TEXT_HIDDEN,
-            bos_token_id=tokenizer.bos_token_id,
-            eos_token_id=tokenizer.eos_token_id,
-            pad_token_id=tokenizer.pad_token_id,
-        )
-    )
+    tokenizer = write_tokenizer(tokenizer_dir, ["low", "er"], MAX_TOKENS)
+    text_encoder = build_text_encoder(tokenizer, hidden=TEXT_HIDDEN, intermediate=37)
     v_pred = prediction_type == "v_prediction"
     unet = UNet2DConditionModel(
         sample_size=IMAGE_SIZE // 8,

@@ -21,7 +21,8 @@ import diffusers
 import torch
 from diffusers import DDIMScheduler, UNet3DConditionModel
 
-from tests.tiny_models import IMAGE_SIZE, TEXT_HIDDEN, build_tiny_pipeline
+from bench.train_toy import video_unet
+from tests.tiny_models import TEXT_HIDDEN, build_tiny_pipeline
 
 # The betas and flags of the real ModelScope scheduler config.
 MODELSCOPE_SCHEDULE = {
@@ -36,21 +37,10 @@ MODELSCOPE_SCHEDULE = {
 
 
 def build_tiny_unet3d(seed: int = 0) -> UNet3DConditionModel:
-    """A UNet3DConditionModel that takes (B, 4, F, 8, 8) latents and (B, L, 32) text states."""
+    """A UNet3DConditionModel that takes (B, 4, F, 8, 8) latents and (B, L, 32) text states: the
+    toy video prior's architecture (bench/train_toy.py) with the tiny CLIP's width, randomly set."""
     torch.manual_seed(seed)
-    return UNet3DConditionModel(
-        sample_size=IMAGE_SIZE // 8,
-        in_channels=4,
-        out_channels=4,
-        block_out_channels=(32, 64),
-        layers_per_block=1,
-        down_block_types=("CrossAttnDownBlock3D", "DownBlock3D"),
-        up_block_types=("UpBlock3D", "CrossAttnUpBlock3D"),
-        cross_attention_dim=TEXT_HIDDEN,
-        # diffusers' historical naming: for UNet3D this is the number of heads.
-        attention_head_dim=4,
-        norm_num_groups=8,
-    )
+    return video_unet(cross_attention_dim=TEXT_HIDDEN, norm_num_groups=8)
 
 
 def save_tiny_t2v(

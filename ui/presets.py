@@ -16,6 +16,7 @@ import bpy
 from bl_operators.presets import AddPresetBase
 
 from ..core.config.requests import OPTION
+from ..core.models import toy
 
 SUBDIR = "doodle4d"
 MENU = "DOODLE4D_MT_presets"
@@ -40,7 +41,10 @@ PAPER = {name: OPTION[name].default for name in PRESET_OPTIONS}
 # with two thirds of the frames, Stage I rendered at half size (the model still sees its own
 # resolution); everything else as the paper.
 DRAFT = {**PAPER, "iterations": 800, "motion_iterations": 200, "frames": 16, "size": 256}
-BUILTIN = {"Draft": DRAFT, "Paper": PAPER}
+# The offline demo: the one preset that sets the models too, the toy priors shipped with the
+# extension (core.models.toy), with the settings they were trained for.
+TOY = {**PAPER, **toy.IMAGE_DEFAULTS, **toy.VIDEO_DEFAULTS, "image_model": toy.TOY, "video_model": toy.TOY}
+BUILTIN = {"Draft": DRAFT, "Paper": PAPER, "Toy Priors": TOY}
 
 
 def preset_text(values: dict) -> str:

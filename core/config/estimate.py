@@ -154,7 +154,13 @@ def estimate(
     :class:`GenerateRequest`, Stage II for an :class:`AnimateRequest`), or None when it loads no
     model (a mesh alone). ``device``: where it runs ("cpu", "cuda:0"; default the request's own,
     "auto" resolved by :func:`resolve_device`); ``device_memory``: bytes free there (e.g.
-    :func:`available_memory`), for the warning; ``table``: the shipped one by default."""
+    :func:`available_memory`), for the warning; ``table``: the shipped one by default. The toy
+    priors (:mod:`core.models.toy`) get None too: the table is made for the real models' sizes,
+    and a toy run takes seconds to a few minutes (docs/models.md)."""
+    from ..models.toy import is_toy
+
+    if is_toy((request.image if isinstance(request, GenerateRequest) else request.video).model):
+        return None
     if isinstance(request, GenerateRequest):
         if not request.prompt.strip():
             return None

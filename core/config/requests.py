@@ -270,6 +270,9 @@ class GenerateRequest:
     stage1: Stage1Settings = field(default_factory=Stage1Settings)
     mesh_sketch: MeshSettings = field(default_factory=MeshSettings)
     image: SDSettings = field(default_factory=SDSettings)
+    # "name=value" for each setting the toy image prior chose because the user had not
+    # (core.models.toy): recorded so a document says which values were the product's choice.
+    toy_defaults: tuple[str, ...] = ()
 
     def validate(self) -> None:
         """Every field's type and bounds (``core.config.check_fields``), then each stage's checks."""
@@ -296,6 +299,7 @@ class AnimateRequest:
     low_memory: bool = False
     stage2: Stage2Settings = field(default_factory=Stage2Settings)
     video: VideoSDSettings = field(default_factory=VideoSDSettings)
+    toy_defaults: tuple[str, ...] = ()  # as GenerateRequest's, for the toy video prior
 
     def validate(self) -> None:
         """Every field's type and bounds (``core.config.check_fields``), then Stage II's checks."""
@@ -425,19 +429,40 @@ def set_path(request: Any, path: str, value: Any) -> None:
 
 
 def build_requests(
-    values: Mapping[str, Any], *, prompt: str = "", motion_prompt: str = "", mesh: str = ""
+    values: Mapping[str, Any],
+    *,
+    prompt: str = "",
+    motion_prompt: str = "",
+    mesh: str = "",
+    given: typing.Collection[str] | None = None,
 ) -> tuple[GenerateRequest, AnimateRequest]:
     """Both requests from option values (``{"strokes": 8, ...}``; options not given keep their
-    defaults), as the panel and the batch build them."""
+    defaults), as the panel and the batch build them.
+
+    With the ``toy`` image or video model, the options not in ``given`` (the options the user
+    set; default: every option in ``values``) take the toy priors' defaults
+    (:func:`core.models.toy.apply_defaults`), listed in the requests' ``toy_defaults``."""
+    from ..models import toy
+
     unknown = sorted(set(values) - set(OPTION))
     if unknown:
         raise Doodle4DError(f"Unknown option {unknown[0]!r}; known: {', '.join(OPTION)}.")
     requests = {"generate": GenerateRequest(prompt=prompt, mesh=mesh), "animate": AnimateRequest()}
     requests["animate"].motion_prompt = motion_prompt
-    for name, value in values.items():
-        for path in OPTION[name].paths:
+
+    def set_option(name: str, value: Any) -> None:
+        for path in OPTION[name].paths if name in OPTION else (name,):
             root, rest = path.split(".", 1)
             set_path(requests[root], rest, value)
+
+    for name, value in values.items():
+        set_option(name, value)
+    models = {name: values.get(name, OPTION[name].default) for name in ("image_model", "video_model")}
+    applied = toy.apply_defaults(set_option, models, set(values) if given is None else set(given))
+    for name, value in applied:
+        paths = OPTION[name].paths if name in OPTION else (name,)
+        root = "generate" if paths[0].startswith("generate.") else "animate"
+        requests[root].toy_defaults += (f"{name}={value}",)
     requests["generate"].validate()
     requests["animate"].validate()
     return requests["generate"], requests["animate"]

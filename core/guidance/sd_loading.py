@@ -25,6 +25,7 @@ from transformers import CLIPTextModel, CLIPTokenizer
 
 from ..config.settings import DEFAULT_IMAGE_MODEL, DEFAULT_TINY_ENCODER
 from ..errors import Doodle4DError
+from ..models import toy
 from ..models.loading import first_line, freeze, load_model, locate, use_safetensors
 
 logger = logging.getLogger(__name__)
@@ -119,6 +120,7 @@ def load_sd_components(
     The scheduler is always a ``DDPMScheduler`` built from the model's scheduler config, so its
     ``prediction_type`` and ``alphas_cumprod`` are the model's own.
     """
+    ref = toy.resolve(ref, "image")
     source = locate(ref, WHAT, DEFAULT_MODEL, files=True, allow_pickle=allow_pickle, parts=MODEL_PARTS)
     if source.kind == "file":
         components = _load_single_file(source.path, dtype, config)

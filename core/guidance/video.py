@@ -36,6 +36,7 @@ from transformers import CLIPTextModel, CLIPTokenizer
 from ..config.requests import VideoSDSettings
 from ..config.settings import DEFAULT_VIDEO_MODEL
 from ..errors import Doodle4DError
+from ..models import toy
 from ..models.devices import resolve_device, resolve_dtype
 from ..models.loading import freeze, load_model, locate, pickled_only, use_safetensors
 from ..render.augment import augment
@@ -82,6 +83,7 @@ def load_video_components(
     With ``weights=False`` only the checks run and None is returned.
     """
     download = f"`hf download {DEFAULT_VIDEO_MODEL} --local-dir <folder>`"
+    ref = toy.resolve(ref, "video")
     source = locate(
         ref,
         WHAT,

@@ -21,6 +21,7 @@ from ..config.fields import shown
 from ..config.settings import MAX_MODEL_REF_CHARS
 from ..errors import Doodle4DError
 from ..worker.protocol import Downloaded, Progress, Stage
+from . import toy
 from .loading import REPO_ID, cached_snapshot, first_line, hub_offline
 
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".ckpt", ".pt", ".pth", ".onnx", ".msgpack", ".h5", ".pb", ".gguf")
@@ -81,6 +82,9 @@ def progress_event(model: str, k: int, n: int, **fields: Any) -> Progress:
 def _fetch(ref: str, k: int, n: int, emit: Emit) -> tuple[str, str]:
     if not ref:
         raise Doodle4DError("A model to download is empty: set the image and video models in the panel.")
+    if toy.is_toy(ref):  # shipped with the extension: nothing to fetch
+        emit(progress_event(ref, k, n, status="local"))
+        return "local", str(toy.FOLDER)
     path = Path(ref).expanduser()
     try:
         exists = len(ref) <= MAX_MODEL_REF_CHARS and path.exists()

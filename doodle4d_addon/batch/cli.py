@@ -100,6 +100,18 @@ def flag_of(message: str) -> str | None:
     return None
 
 
+def given_options(parser: argparse.ArgumentParser, argv: list[str]) -> frozenset[str]:
+    """The options of OPTIONS that ``argv`` sets (a flag given with its default value counts):
+    the toy priors' defaults (core.models.toy) fill only the others."""
+    unset = object()
+    parser.set_defaults(**{option.name: unset for option in OPTIONS})
+    try:
+        again = parser.parse_args(argv)
+    finally:
+        parser.set_defaults(**{option.name: option.default for option in OPTIONS})
+    return frozenset(option.name for option in OPTIONS if getattr(again, option.name) is not unset)
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="batch.py", description="4-Doodle headless batch: prompts → 4D sketches."
@@ -149,6 +161,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--backend-python", default="", help="a Python with torch, when this one has none")
     cluster.add_arguments(parser)
     args = parser.parse_args(argv)
+    args.given_options = given_options(parser, argv)
     cluster.check_arguments(parser, args)
     if args.lock and args.init is None:
         parser.error("--lock names strokes of the --init sketch; give --init sketch.json")
@@ -231,6 +244,7 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
     from ..core.config.requests import AnimateRequest, GenerateRequest
 
     generate, animate = requests(entries[0], args)
+    say_toy(args, generate, animate)
     runs = [] if args.document is not None else [from_dict(GenerateRequest, generate)]
     runs += [] if animate is None else [from_dict(AnimateRequest, animate)]
     device = resolve_device(args.device)
@@ -249,6 +263,20 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
             f"Estimate: about {format_duration(total * len(entries))} for {len(entries)} prompts",
             file=sys.stderr,
         )
+
+
+def say_toy(args: argparse.Namespace, generate: dict, animate: dict | None) -> None:
+    """One ``batch.py:`` line when a toy prior runs: what it knows and what it set (core.models.toy)."""
+    from ..core.models import toy
+
+    stage1 = args.document is None and bool(generate["prompt"].strip())  # a mesh alone loads no model
+    models = {"image_model": args.image_model if stage1 else ""}
+    models["video_model"] = args.video_model if animate else ""
+    if not any(toy.is_toy(ref) for ref in models.values()):
+        return
+    applied = [*(generate["toy_defaults"] if stage1 else []), *(animate or {}).get("toy_defaults", [])]
+    pairs = [tuple(item.split("=", 1)) for item in applied]
+    print(f"batch.py: {toy.announcement(models, pairs)}", file=sys.stderr)
 
 
 # ------------------------------------------------------------------------------------------ main

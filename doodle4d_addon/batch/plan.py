@@ -62,8 +62,14 @@ class Plan:
         return [(entry, name, self.out / name) for entry, name in zip(self.entries, names, strict=True)]
 
     def settings(self) -> dict[str, str]:
-        """summary.json's "settings": every flag, then what the prompts start from."""
-        values = dict(vars(self.args))
+        """summary.json's "settings": every flag, then what the prompts start from, and which toy
+        priors ran (core.models.toy: their shipped folders)."""
+        from ..core.models import toy
+
+        values = {key: value for key, value in vars(self.args).items() if key != "given_options"}
+        kinds = [kind for kind in toy.KINDS if toy.is_toy(values.get(f"{kind}_model"))]
+        if kinds:
+            values["toy_priors"] = "; ".join(f"{kind}: {toy.folder(kind)}" for kind in kinds)
         if self.source.static is not None:
             values["static"] = self.source.static
         if self.source.start is not None:
@@ -207,7 +213,13 @@ def requests(entry: PromptEntry, args: argparse.Namespace) -> tuple[dict, dict |
     values = {option.name: getattr(args, option.name) for option in OPTIONS}
     values["seed"] = entry.seed
     motion = motion_of(entry, args)
-    generate, animate = build_requests(values, prompt=entry.prompt, motion_prompt=motion, mesh=args.mesh)
+    generate, animate = build_requests(
+        values,
+        prompt=entry.prompt,
+        motion_prompt=motion,
+        mesh=args.mesh,
+        given=getattr(args, "given_options", None),
+    )
     return to_dict(generate), (to_dict(animate) if motion else None)
 
 

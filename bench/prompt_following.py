@@ -1,0 +1,547 @@
+"""Does the text decide the sketch and the motion? The whole method on the toy priors
+(``--image-model toy --video-model toy``, :mod:`core.models.toy`), measured against the closed
+world they were trained on.
+
+- **Stage I**: every object × seeds from random strokes (``a teapot``). Each result's five views
+  (rendered as the product renders them, reduced to the model's 64 px) go to the recogniser
+  (:mod:`bench.toy_recognizer`, trained on other drawings); the share of views it names the prompted
+  object, and whether the mesh nearest the sketch by chamfer (:func:`bench.toy_recognizer.nearest_mesh`)
+  is the prompted one.
+- **Stage II**: every motion × a few objects × seeds, from the mesh path's sketch of the object
+  (seeds the priors never saw), animated with ``a teapot turning left`` etc. A rigid fit to the
+  frames: the turn about z (counter-clockwise from above is positive), the sway about y, the lift
+  along z in sketch radii.
+- **Ablations**: the same Stage I runs with the plain prompt for every view (no "A front view of
+  ..."), with 1, 2 and 4 views, guidance 7.5 against 100, 8 / 16 / 32 strokes, and t schedules.
+
+Writes ``OUT/prompt_following.jsonl`` (one line per run), ``OUT/prompt_following.md`` (the tables),
+``OUT/stage1_sheet.png`` (prompt × seed × view) and ``OUT/motion_sheet.png`` (motion × object,
+the front view's frames overlaid, light to dark), and with ``--results`` appends the summary lines
+to a results file. ``--breaks`` runs the tests' short checks (:func:`short_checks`) with the method
+broken one way at a time (:data:`BREAKS`) and says which breaks they catch.
+
+    .venv/bin/python -m bench.prompt_following --out /tmp/pf
+    .venv/bin/python -m bench.prompt_following --out /tmp/pf --only stage1 --seeds 1 --objects teapot,cube
+    .venv/bin/python -m bench.prompt_following --out /tmp/pf --breaks
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from doodle4d.core.config.requests import build_requests, set_path
+from doodle4d.core.config.settings import CameraSettings, RasterSettings, Schedule
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.core.geometry.cameras import canonical_cameras
+from doodle4d.core.mesh.loading import load_mesh, normalized
+from doodle4d.core.mesh.metrics import bezier_points
+from doodle4d.core.models import toy
+from doodle4d.core.optim.pipeline import animate, generate
+from doodle4d.core.render.raster import render
+
+from bench import toy_data
+from bench.toy_recognizer import Recognizer, nearest_mesh
+
+TOY = {"image_model": toy.TOY, "video_model": toy.TOY}
+MESH_FOLDER = Path(tempfile.gettempdir()) / f"doodle4d-toy-meshes-{os.getpid()}"  # the five shapes' STL files
+MOTION_OBJECTS = ("teapot", "suzanne", "beetle")
+
+
+# --------------------------------------------------------------------------- measuring a sketch
+
+
+@torch.no_grad()
+def views_of(points: np.ndarray) -> torch.Tensor:
+    """The five views of a sketch (N, 4, 3) in Stage I's frame, as the toy prior sees them: (5, 64, 64)."""
+    cameras = canonical_cameras(
+        toy_data.IMAGE_VIEWS, CameraSettings(width=toy_data.RENDER, height=toy_data.RENDER)
+    )
+    return toy_data.reduce(
+        render(torch.as_tensor(points, dtype=torch.float32), cameras, RasterSettings()).rgb()
+    )
+
+
+_SURFACES: dict[str, np.ndarray] = {}
+
+
+def surfaces() -> dict[str, np.ndarray]:
+    """Each object's surface, 3000 points in its unit frame (the axes ``--mesh`` reads it with)."""
+    import trimesh
+
+    if not _SURFACES:
+        paths = toy_data.mesh_paths(MESH_FOLDER)
+        for name in toy_data.OBJECTS:
+            mesh = normalized(load_mesh(paths[name]))
+            _SURFACES[name] = trimesh.sample.sample_surface(mesh, 3000, seed=0)[0]
+    return _SURFACES
+
+
+def judge_sketch(points: np.ndarray, prompted: str, recogniser: Recognizer, objects: list[str]) -> dict:
+    """The recogniser's name for each view and the nearest mesh by chamfer."""
+    names = [objects[i] for i in recogniser.predict(views_of(points)).tolist()]
+    nearest, distances = nearest_mesh(bezier_points(np.asarray(points), 32).reshape(-1, 3), surfaces())
+    return {
+        "recognised": names,
+        "view_accuracy": sum(name == prompted for name in names) / len(names),
+        "nearest": nearest,
+        "nearest_ok": nearest == prompted,
+        "chamfer": round(distances[prompted], 4),
+    }
+
+
+# --------------------------------------------------------------------------- measuring a motion
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    """The rotation (radians, counter-clockwise) that best takes 2D points a (P, 2) onto b (P, 2)."""
+    cross = float((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum())
+    dot = float((a * b).sum())
+    return math.atan2(cross, dot)
+
+
+def fit_motion(frames: np.ndarray) -> dict:
+    """A rigid reading of frames (K, N, 4, 3): per frame the turn about z (degrees,
+    counter-clockwise seen from above positive), the sway about y (degrees) and the lift of the
+    centre along z (in radii of the first frame), each against frame 0."""
+    points = np.asarray(frames, dtype=np.float64).reshape(len(frames), -1, 3)
+    centres = points.mean(1)
+    rel = points - centres[:, None]
+    radius = float(np.linalg.norm(rel[0], axis=1).max()) or 1.0
+    turn = [math.degrees(_angle(rel[0][:, [0, 1]], r[:, [0, 1]])) for r in rel]
+    sway = [math.degrees(_angle(rel[0][:, [2, 0]], r[:, [2, 0]])) for r in rel]
+    lift = [float(c[2] - centres[0][2]) / radius for c in centres]
+    return {
+        "turn_deg": round(turn[-1], 2),
+        "turn_max_deg": round(max(turn, key=abs), 2),
+        "sway_max_deg": round(max(sway, key=abs), 2),
+        "lift_range": round(float(max(lift) - min(lift)), 4),
+        "turn_curve": [round(t, 2) for t in turn],
+        "lift_curve": [round(v, 4) for v in lift],
+    }
+
+
+def motion_ok(motion: str, fit: dict) -> bool:
+    """Whether a fit shows the prompted motion: the turn's sign for turning, and for jumping a
+    lift (in radii) larger than the largest turn or sway (in radians, the arc at the radius)."""
+    if motion == "turning left":
+        return fit["turn_deg"] > 0
+    if motion == "turning right":
+        return fit["turn_deg"] < 0
+    rotation = max(abs(fit["turn_max_deg"]), abs(fit["sway_max_deg"])) * math.pi / 180
+    if motion == "jumping":
+        return fit["lift_range"] > rotation
+    if motion == "swaying":
+        return abs(fit["sway_max_deg"]) * math.pi / 180 > max(
+            fit["lift_range"], abs(fit["turn_max_deg"]) * math.pi / 180
+        )
+    raise ValueError(motion)
+
+
+# --------------------------------------------------------------------------- runs
+
+
+@dataclass
+class Variant:
+    """A Stage I setting to compare: option values and dotted request paths."""
+
+    name: str
+    options: dict = field(default_factory=dict)
+    paths: dict = field(default_factory=dict)
+
+
+STAGE1_VARIANTS = {
+    "default": Variant("default"),
+    "plain_prompt": Variant("plain_prompt", paths={"generate.image.view_prompt": "{prompt}"}),
+    "views_1": Variant(
+        "views_1", paths={"generate.stage1.views": ("front",), "generate.stage1.top_view_probability": 0.0}
+    ),
+    "views_2": Variant(
+        "views_2",
+        paths={"generate.stage1.views": ("front", "right"), "generate.stage1.top_view_probability": 0.0},
+    ),
+    "views_4": Variant("views_4", paths={"generate.stage1.top_view_probability": 0.0}),
+    "guidance_100": Variant("guidance_100", options={"guidance_scale": 100.0}),
+    "strokes_8": Variant("strokes_8", options={"strokes": 8}),
+    "strokes_32": Variant("strokes_32", options={"strokes": 32}),
+    "t_constant_0.98": Variant("t_constant_0.98", paths={"generate.image.t_max": Schedule(0.98, 0.98)}),
+    "t_anneal_0.98_0.2": Variant("t_anneal_0.98_0.2", paths={"generate.image.t_max": Schedule(0.98, 0.2)}),
+}
+
+
+def stage1_request(name: str, seed: int, variant: Variant, iterations: int | None = None):
+    values = {**TOY, "seed": seed, **variant.options}
+    if iterations is not None:
+        values["iterations"] = iterations
+    request, _ = build_requests(values, prompt=f"a {name}", given=set(values))
+    for path, value in variant.paths.items():
+        set_path(request, path.split(".", 1)[1], value)
+    request.validate()
+    return request
+
+
+def run_stage1(
+    name: str, seed: int, variant: Variant, recogniser: Recognizer, objects: list[str], iterations=None
+) -> tuple[dict, SketchDocument]:
+    start = time.perf_counter()
+    document, _ = generate(stage1_request(name, seed, variant, iterations))
+    row = {"stage": "stage1", "variant": variant.name, "object": name, "seed": seed}
+    row |= judge_sketch(document.control_points, name, recogniser, objects)
+    row["seconds"] = round(time.perf_counter() - start, 2)
+    return row, document
+
+
+def motion_sketch(name: str, seed: int) -> SketchDocument:
+    """The mesh path's sketch of the object, kept in the unit frame (a seed the priors never saw)."""
+    paths = toy_data.mesh_paths(MESH_FOLDER)
+    points = toy_data.sketch_mesh(paths[name], 16, 100 + seed)
+    return SketchDocument(control_points=points, prompt=f"a {name}", seed=seed)
+
+
+def run_stage2(
+    name: str, motion: str, seed: int, static: SketchDocument, iterations=None
+) -> tuple[dict, SketchDocument]:
+    values = {**TOY, "seed": seed}
+    if iterations is not None:
+        values["motion_iterations"] = iterations
+    _, request = build_requests(
+        values, motion_prompt=toy_data.MOTION_PROMPT.format(name=name, motion=motion), given=set(values)
+    )
+    start = time.perf_counter()
+    document, _ = animate(static, request)
+    fit = fit_motion(document.frames)
+    row = {
+        "stage": "stage2",
+        "object": name,
+        "motion": motion,
+        "seed": seed,
+        **fit,
+        "ok": motion_ok(motion, fit),
+    }
+    row["seconds"] = round(time.perf_counter() - start, 2)
+    return row, document
+
+
+def recogniser() -> Recognizer:
+    return Recognizer.load(toy.FOLDER / "recognizer.safetensors")
+
+
+# --------------------------------------------------------------------------- the short checks
+
+
+def short_checks(stage1_iterations: int = 200) -> dict:
+    """What the tests check, on the shipped priors, in under a minute: two objects through Stage I
+    from random strokes, each of which the recogniser must name in at least 3 of its 5 views.
+    (Stage II's direction of turn is not among them: the toy video prior does not tell turning
+    left from turning right, docs/models.md.)"""
+    model = recogniser()
+    objects = [item["name"] for item in toy.world()["objects"]]
+    results = {}
+    for name in ("cube", "teapot"):
+        row, _ = run_stage1(name, 0, STAGE1_VARIANTS["default"], model, objects, stage1_iterations)
+        results[name] = row["view_accuracy"]
+    results["passed"] = all(results[name] >= 0.6 for name in ("cube", "teapot"))
+    return results
+
+
+@contextlib.contextmanager
+def _patched(owner, name: str, value) -> Iterator[None]:
+    old = getattr(owner, name)
+    setattr(owner, name, value)
+    try:
+        yield
+    finally:
+        setattr(owner, name, old)
+
+
+def _break_guidance_sign():
+    from doodle4d.core.guidance import sd
+
+    original = sd.FrozenPrior.distill
+
+    def distill(self, latents, t, noise, predict):
+        grad, eps = original(self, latents, t, noise, predict)
+        return -grad, eps
+
+    return _patched(sd.FrozenPrior, "distill", distill)
+
+
+def _break_latent_scale():
+    from doodle4d.core.guidance import sd
+
+    original = sd.FrozenPrior.encode_pixels
+
+    def encode_pixels(self, x):
+        return original(self, x) / self.vae.config.scaling_factor  # the VAE's raw latents
+
+    return _patched(sd.FrozenPrior, "encode_pixels", encode_pixels)
+
+
+def _break_view_prompt():
+    from doodle4d.core.guidance import sd
+
+    original = sd.StableDiffusionGuidance.view_embeddings
+    swap = {"front": "back", "back": "front"}
+
+    def view_embeddings(self, views):
+        return original(self, [swap.get(view, view) for view in views])
+
+    return _patched(sd.StableDiffusionGuidance, "view_embeddings", view_embeddings)
+
+
+def _break_timestep_weight():
+    from doodle4d.core.guidance import sd
+
+    original = sd.FrozenPrior.distill
+
+    def distill(self, latents, t, noise, predict):
+        grad, eps = original(self, latents, t, noise, predict)
+        alpha_bar = self.alphas_cumprod[t.to(self.device)].view(-1, *([1] * (latents.ndim - 1)))
+        return grad / (1 - alpha_bar) * alpha_bar, eps  # w(t) = ᾱ_t instead of 1 − ᾱ_t
+
+    return _patched(sd.FrozenPrior, "distill", distill)
+
+
+BREAKS = {
+    "guidance_sign": _break_guidance_sign,
+    "latent_scale": _break_latent_scale,
+    "view_prompt_swapped": _break_view_prompt,
+    "timestep_weight": _break_timestep_weight,
+}
+
+
+# --------------------------------------------------------------------------- reports
+
+
+def sheet(rows: list[list[torch.Tensor]], path: Path, scale: int = 1) -> None:
+    """Images (each (H, W) in [0, 1]) in rows, one row per list, padded white."""
+    from PIL import Image
+
+    width = max(sum(im.shape[1] for im in row) for row in rows)
+    height = sum(max(im.shape[0] for im in row) for row in rows)
+    canvas = np.ones((height, width), dtype=np.float32)
+    y = 0
+    for row in rows:
+        x = 0
+        for im in row:
+            canvas[y : y + im.shape[0], x : x + im.shape[1]] = im.numpy()
+            x += im.shape[1]
+        y += max(im.shape[0] for im in row)
+    image = Image.fromarray((canvas * 255).astype(np.uint8))
+    image.resize((width * scale, height * scale), Image.NEAREST).save(path)
+
+
+@torch.no_grad()
+def overlay(document: SketchDocument) -> torch.Tensor:
+    """The front view of the frames, each darker than the one before: (64, 64)."""
+    from doodle4d.core.geometry.cameras import motion_cameras
+
+    cameras = motion_cameras(document.frames[0], toy_data.stage2_settings(len(document.frames)))
+    frames = torch.as_tensor(np.asarray(document.frames, dtype=np.float32))
+    ink = 1 - toy_data.reduce(render(frames, cameras, RasterSettings()).rgb())[: len(frames)]  # front
+    weights = torch.linspace(0.25, 1.0, len(frames))[:, None, None]
+    return 1 - (ink * weights).amax(0)
+
+
+def _mean(rows: list[dict], key: str, digits: int) -> float:
+    return round(float(np.mean([abs(r[key]) if key == "sway_max_deg" else r[key] for r in rows])), digits)
+
+
+# What a summary line averages, per stage: (its key, the rows' key, digits).
+MEANS = {
+    "stage1": (
+        ("view_accuracy", "view_accuracy", 3),
+        ("nearest_accuracy", "nearest_ok", 3),
+        ("seconds", "seconds", 1),
+    ),
+    "stage2": (
+        ("ok", "ok", 3),
+        ("turn_deg", "turn_deg", 2),
+        ("lift_range", "lift_range", 4),
+        ("sway_max_deg", "sway_max_deg", 2),
+        ("seconds", "seconds", 1),
+    ),
+}
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """One line per Stage I variant and per Stage II motion: the runs' means."""
+    out = []
+    for stage, by in (("stage1", "variant"), ("stage2", "motion")):
+        for value in dict.fromkeys(r[by] for r in rows if r["stage"] == stage):
+            mine = [r for r in rows if r["stage"] == stage and r[by] == value]
+            line = {"summary": stage, by: value, "runs": len(mine)}
+            out.append(line | {name: _mean(mine, key, digits) for name, key, digits in MEANS[stage]})
+    return out
+
+
+def markdown(summary: list[dict], differs: list[dict], breaks: dict | None) -> str:
+    lines = [
+        "## Stage I on the toy image prior",
+        "",
+        "| variant | runs | views named right (recogniser) | nearest mesh right (chamfer) | s / run |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for s in summary:
+        if s["summary"] == "stage1":
+            cells = [
+                s["variant"],
+                s["runs"],
+                f"{s['view_accuracy']:.0%}",
+                f"{s['nearest_accuracy']:.0%}",
+                s["seconds"],
+            ]
+            lines.append("| " + " | ".join(map(str, cells)) + " |")
+    lines += [
+        "",
+        "## Stage II on the toy video prior",
+        "",
+        "| motion | runs | shows the prompted motion | mean turn (°) | lift (radii) | sway (°) | s / run |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for s in summary:
+        if s["summary"] == "stage2":
+            cells = [
+                s["motion"],
+                s["runs"],
+                f"{s['ok']:.0%}",
+                s["turn_deg"],
+                s["lift_range"],
+                s["sway_max_deg"],
+            ]
+            lines.append("| " + " | ".join(map(str, [*cells, s["seconds"]])) + " |")
+    if differs:
+        lines += [
+            "",
+            "Same sketch, two motion prompts: mean distance between their frames (sketch radii): "
+            + ", ".join(f"{d['object']}/{d['seed']}: {d['left_vs_jumping']:.3f}" for d in differs),
+        ]
+    if breaks:
+        lines += [
+            "",
+            "## The short checks with the method broken",
+            "",
+            "| break | checks fail |",
+            "| --- | --- |",
+        ]
+        lines += [f"| {name} | {'yes' if not r['passed'] else 'no'} |" for name, r in breaks.items()]
+    return "\n".join(lines) + "\n"
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.prompt_following", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--objects", default=",".join(toy_data.OBJECTS))
+    parser.add_argument("--motion-objects", default=",".join(MOTION_OBJECTS))
+    parser.add_argument("--only", default="stage1,stage2,ablations", help="which parts to run")
+    parser.add_argument("--ablation-seeds", type=int, default=1)
+    parser.add_argument("--ablation-objects", default="cube,teapot,torus", help="the ablations' objects")
+    parser.add_argument(
+        "--iterations", type=int, default=None, help="Stage I iterations (default: the toy's)"
+    )
+    parser.add_argument("--motion-iterations", type=int, default=None)
+    parser.add_argument("--breaks", action="store_true", help="run the short checks under each break")
+    parser.add_argument("--results", type=Path, help="append the summary lines here (JSON lines)")
+    parser.add_argument("--threads", type=int, default=0)
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    parts = set(args.only.split(","))
+    model, objects = recogniser(), [item["name"] for item in toy.world()["objects"]]
+    rows: list[dict] = []
+    log = (args.out / "prompt_following.jsonl").open("w")
+
+    def keep(row: dict) -> None:
+        rows.append(row)
+        log.write(json.dumps(row) + "\n")
+        log.flush()
+        print(json.dumps({k: v for k, v in row.items() if not k.endswith("_curve")}), flush=True)
+
+    names = args.objects.split(",")
+    stage1_rows = []
+    if "stage1" in parts:
+        for name in names:
+            row_images = []
+            for seed in range(args.seeds):
+                row, document = run_stage1(
+                    name, seed, STAGE1_VARIANTS["default"], model, objects, args.iterations
+                )
+                keep(row)
+                row_images += list(views_of(document.control_points))
+            stage1_rows.append(row_images)
+        sheet(stage1_rows, args.out / "stage1_sheet.png", 2)
+    if "ablations" in parts:
+        for variant in STAGE1_VARIANTS.values():
+            if variant.name == "default":
+                continue
+            for name in args.ablation_objects.split(","):
+                for seed in range(args.ablation_seeds):
+                    keep(run_stage1(name, seed, variant, model, objects, args.iterations)[0])
+    differs = []
+    if "stage2" in parts:
+        motion_rows = []
+        for name in args.motion_objects.split(","):
+            for seed in range(args.seeds):
+                static = motion_sketch(name, seed)
+                documents = {}
+                for motion in toy_data.MOTIONS:
+                    row, documents[motion.name] = run_stage2(
+                        name, motion.name, seed, static, args.motion_iterations
+                    )
+                    keep(row)
+                a, b = documents["turning left"].frames, documents["jumping"].frames
+                radius = float(
+                    np.linalg.norm(a[0].reshape(-1, 3) - a[0].reshape(-1, 3).mean(0), axis=1).max()
+                )
+                differs.append(
+                    {
+                        "object": name,
+                        "seed": seed,
+                        "left_vs_jumping": float(np.linalg.norm(a - b, axis=-1).mean() / radius),
+                    }
+                )
+                motion_rows.append([overlay(documents[m.name]) for m in toy_data.MOTIONS])
+        sheet(motion_rows, args.out / "motion_sheet.png", 2)
+    breaks = None
+    if args.breaks:
+        breaks = {"none": short_checks()}
+        for name, make in BREAKS.items():
+            with make():
+                breaks[name] = short_checks()
+            print(json.dumps({"break": name, **breaks[name]}), flush=True)
+    summary = summarise(rows)
+    for line in summary:
+        print(json.dumps(line), flush=True)
+    (args.out / "prompt_following.md").write_text(markdown(summary, differs, breaks))
+    if args.results:
+        with args.results.open("a") as handle:
+            for line in summary:
+                handle.write(json.dumps(line) + "\n")
+            if breaks:
+                handle.write(
+                    json.dumps({"summary": "breaks", **{k: not v["passed"] for k, v in breaks.items()}})
+                    + "\n"
+                )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,105 @@
+"""The toy priors: the model name ``toy`` for the image and the video model.
+
+Two small diffusion models trained on this product's own drawings (``bench/train_toy.py``) ship
+with it in diffusers' folder layout under ``core/models/toy/`` (``image/``: Stable Diffusion's
+classes; ``video/``: ModelScope's). They know a closed world only (``toy/toy.json``: ten objects
+seen from the five views, four motions), and they run in minutes on a CPU with nothing to
+download: the offline demo, and the product's proof that the prompt decides the sketch.
+
+Choosing ``toy`` also chooses the settings that suit the priors for every option the user has not
+set (:data:`IMAGE_DEFAULTS`, :data:`VIDEO_DEFAULTS`: the size they were trained at, their frames,
+fewer iterations); :func:`apply_defaults` says which it set, and the requests record them in
+``toy_defaults``. The real models' defaults are untouched. Standard library only.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Collection
+from pathlib import Path
+from typing import Any
+
+TOY = "toy"
+FOLDER = Path(__file__).resolve().parent / "toy"
+KINDS = ("image", "video")
+
+# Option name -> value, applied when the image model is toy and the option was not given.
+IMAGE_DEFAULTS: dict[str, Any] = {
+    "size": 128,  # rendered at 128 px, handed to the model at its own 64 (bilinear)
+    "sds_resolution": 64,
+    "strokes": 16,
+    "iterations": 400,
+    "guidance_scale": 7.5,
+}
+# Settings with no option, which follow the toy image prior: a larger step and strokes that start
+# 0.15 long rather than the paper's dots (its 4000 steps grow them; the toy's 400 must move faster).
+IMAGE_PATHS: dict[str, Any] = {"generate.stage1.lr": 0.01, "generate.stage1.init.max_displacement": 0.05}
+# Option name -> value for the video model; the dotted paths after it have no option and follow it.
+VIDEO_DEFAULTS: dict[str, Any] = {
+    "frames": 8,
+    "motion_size": 128,
+    "motion_iterations": 150,
+    "motion_guidance_scale": 30.0,
+}
+# The model's own 64 px, and a step ten times the paper's: the toy's 150 iterations move the sketch.
+VIDEO_PATHS: dict[str, Any] = {"animate.video.resolution": 64, "animate.stage2.lr": 1e-3}
+
+
+def is_toy(ref: str | None) -> bool:
+    """Whether a model reference names the toy priors (``toy``, any case, spaces around)."""
+    return isinstance(ref, str) and ref.strip().lower() == TOY
+
+
+def folder(kind: str) -> Path:
+    """The shipped folder of the ``image`` or ``video`` toy prior."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
+    return FOLDER / kind
+
+
+def resolve(ref: str, kind: str) -> str:
+    """``ref`` as the loader takes it: the shipped folder for ``toy``, else ``ref`` unchanged."""
+    return str(folder(kind)) if is_toy(ref) else ref
+
+
+def world() -> dict:
+    """What the toy priors know (``toy.json``): objects, motions, views, sizes and training record."""
+    return json.loads((FOLDER / "toy.json").read_text(encoding="utf-8"))
+
+
+def apply_defaults(set_option, models: dict[str, str], given: Collection[str]) -> list[tuple[str, Any]]:
+    """Set the toy defaults of each toy model in ``models`` (``{"image_model": ref, ...}``) whose
+    option is not in ``given``, through ``set_option(name_or_path, value)``; returns what was set
+    as (name, value), option names first, then the dotted paths."""
+    applied: list[tuple[str, Any]] = []
+    chosen = []
+    if is_toy(models.get("image_model")):
+        chosen.append((IMAGE_DEFAULTS, IMAGE_PATHS))
+    if is_toy(models.get("video_model")):
+        chosen.append((VIDEO_DEFAULTS, VIDEO_PATHS))
+    for options, paths in chosen:
+        for name, value in options.items():
+            if name not in given:
+                set_option(name, value)
+                applied.append((name, value))
+        for path, value in paths.items():
+            set_option(path, value)
+            applied.append((path, value))
+    return applied
+
+
+def announcement(models: dict[str, str], applied: list[tuple[str, Any]]) -> str:
+    """The one line a run on the toy priors says: which priors, what they know, what they set."""
+    kinds = [kind for kind in KINDS if is_toy(models.get(f"{kind}_model"))]
+    try:
+        known = world()
+        objects = ", ".join(item["name"] for item in known["objects"])
+        motions = ", ".join(item["name"] for item in known["motions"])
+        knows = f"they know {objects}" + (f"; moving: {motions}" if "video" in kinds else "")
+    except (OSError, ValueError, KeyError):
+        knows = "their toy.json is missing"
+    settings = ", ".join(f"{name.rsplit('.', 1)[-1]} {value}" for name, value in applied) or "none"
+    return (
+        f"toy {' and '.join(kinds)} prior{'s' if len(kinds) > 1 else ''} (trained here on this "
+        f"product's own drawings, not Stable Diffusion or ModelScope): {knows}; set for them: {settings}"
+    )

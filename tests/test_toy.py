@@ -1,0 +1,171 @@
+"""The toy priors (core.models.toy): the model name ``toy``, the defaults it brings, the shipped
+folders loaded through the one loader, the training script's quick mode, and the proof that on
+them the prompt decides the sketch and the motion (bench/prompt_following.py's short checks)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from doodle4d.core.config.estimate import estimate
+from doodle4d.core.config.requests import OPTION, build_requests
+from doodle4d.core.models import toy
+
+from tests.helpers import ENV, ROOT, run_batch
+
+
+def test_toy_names_the_shipped_folders_in_any_case():
+    assert toy.is_toy("toy") and toy.is_toy(" Toy ") and not toy.is_toy("toy/model") and not toy.is_toy(None)
+    assert toy.resolve("TOY", "image") == str(toy.FOLDER / "image")
+    assert toy.resolve("some/model", "video") == "some/model"
+    for kind in toy.KINDS:
+        folder = toy.folder(kind)
+        assert (folder / "model_index.json").is_file() and (folder / "unet" / "config.json").is_file()
+    world = toy.world()
+    assert len(world["objects"]) == 10 and [m["name"] for m in world["motions"]] == [
+        "turning left",
+        "turning right",
+        "jumping",
+        "swaying",
+    ]
+
+
+def test_toy_defaults_fill_only_what_the_user_did_not_set():
+    given = {"image_model", "video_model", "iterations"}
+    values = {"image_model": "toy", "video_model": "toy", "iterations": 50}
+    generate, animate = build_requests(values, prompt="a teapot", given=given)
+    assert generate.stage1.iterations == 50  # the user's
+    assert generate.image.resolution == toy.IMAGE_DEFAULTS["sds_resolution"]
+    assert generate.stage1.camera.width == generate.stage1.camera.height == toy.IMAGE_DEFAULTS["size"]
+    assert animate.stage2.num_frames == toy.VIDEO_DEFAULTS["frames"] and animate.video.resolution == 64
+    assert "iterations=50" not in generate.toy_defaults and "sds_resolution=64" in generate.toy_defaults
+    assert "frames=8" in animate.toy_defaults
+    # Every option in values counts as set when `given` is not said (the panel: the preset sets them).
+    generate, animate = build_requests(
+        {name: OPTION[name].default for name in ("size", "frames")}
+        | {"image_model": "toy", "video_model": "toy"}
+    )
+    assert (
+        generate.stage1.camera.width == OPTION["size"].default
+        and animate.stage2.num_frames == OPTION["frames"].default
+    )
+    # The real models' defaults stay as they are.
+    generate, animate = build_requests({}, prompt="a teapot")
+    assert (
+        generate.toy_defaults == () == animate.toy_defaults
+        and generate.image.resolution == OPTION["sds_resolution"].default
+    )
+
+
+def test_only_the_toy_model_brings_its_defaults():
+    generate, animate = build_requests({"image_model": "toy"}, prompt="a cube", given={"image_model"})
+    assert (
+        generate.toy_defaults
+        and animate.toy_defaults == ()
+        and animate.stage2.num_frames == OPTION["frames"].default
+    )
+
+
+def test_no_estimate_is_made_for_the_toy_priors():
+    generate, animate = build_requests(
+        {"image_model": "toy", "video_model": "toy"}, prompt="a cube", given=set()
+    )
+    assert estimate(generate, device="cpu") is None and estimate(animate, device="cpu") is None
+    generate, _ = build_requests({}, prompt="a cube")
+    assert estimate(generate, device="cpu") is not None
+
+
+def test_the_batch_knows_which_flags_were_given(tmp_path):
+    from doodle4d.batch.cli import parse_args
+
+    args = parse_args(
+        ["--prompt", "a cube", "--image-model", "toy", "--iters", str(OPTION["iterations"].default)]
+    )
+    assert args.given_options == {"image_model", "iterations"}  # a flag at its default value counts
+
+
+@pytest.mark.models
+def test_the_shipped_priors_load_through_the_one_loader():
+    import torch
+    from diffusers import UNet2DConditionModel, UNet3DConditionModel
+    from doodle4d.core.guidance.sd_loading import load_sd_components
+    from doodle4d.core.guidance.video import load_video_components
+
+    image = load_sd_components("toy", torch.device("cpu"), torch.float32)
+    video = load_video_components("Toy", torch.device("cpu"), torch.float32)
+    assert isinstance(image.unet, UNet2DConditionModel) and isinstance(video.unet, UNet3DConditionModel)
+    assert image.vae.config.scaling_factor == video.vae.config.scaling_factor == 0.18215  # SD's scale
+    ids = image.tokenizer("A front view of a teapot").input_ids
+    assert len(ids) == 8, ids  # bos, six words each one token, eos: the closed world's words are whole
+    total = sum(p.stat().st_size for p in toy.FOLDER.rglob("*") if p.is_file())
+    assert total <= 40 * 2**20, total
+
+
+@pytest.mark.models
+@pytest.mark.slow
+def test_the_training_script_quick_mode_runs_from_scratch(tmp_path):
+    out = tmp_path / "toy"
+    done = subprocess.run(
+        [sys.executable, "-m", "bench.train_toy", "--quick", "--out", str(out)],
+        cwd=ROOT,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    stages = {json.loads(line)["stage"] for line in done.stdout.splitlines() if line.startswith("{")}
+    assert {"vae", "image", "video", "recognizer", "done"} <= stages
+    for kind in toy.KINDS:
+        assert (out / kind / "unet" / "diffusion_pytorch_model.safetensors").is_file()
+    assert (out / "training.png").stat().st_size > 1000 and json.loads((out / "toy.json").read_text())[
+        "objects"
+    ]
+
+
+@pytest.mark.models
+@pytest.mark.slow
+def test_the_prompt_decides_the_sketch():
+    """Two objects through Stage I from random strokes, on the shipped priors: the recogniser names
+    each in most of its views. bench/prompt_following.py --breaks shows which broken methods this
+    catches."""
+    from bench.prompt_following import short_checks
+
+    results = short_checks()
+    assert results["passed"], results
+
+
+@pytest.mark.blender
+@pytest.mark.models
+@pytest.mark.slow
+def test_a_batch_on_the_toy_priors_says_so_and_records_it(tmp_path):
+    out = tmp_path / "out"
+    done = run_batch(
+        "--prompt",
+        "a cube",
+        "--motion",
+        "a cube jumping",
+        "--image-model",
+        "toy",
+        "--video-model",
+        "toy",
+        "--iters",
+        "20",
+        "--motion-iters",
+        "5",
+        "--out",
+        str(out),
+        cwd=tmp_path,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = [line for line in done.stderr.splitlines() if "toy image and video priors" in line]
+    assert len(lines) == 1 and "set for them: size 128" in lines[0] and "iterations 20" not in lines[0], lines
+    document = json.loads((out / "a-cube" / "sketch.json").read_text())
+    assert document["settings"]["image"]["model"] == "toy"
+    assert "sds_resolution=64" in document["settings"]["toy_defaults"]
+    assert "frames=8" in document["settings"]["motion"]["toy_defaults"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert str(toy.folder("video")) in summary["settings"]["toy_priors"]
+    assert (out / "a-cube" / "scene.blend").is_file()
