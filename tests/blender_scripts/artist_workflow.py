@@ -205,6 +205,7 @@ assert result == {"FINISHED"} and any(o.type == "CURVE" for o in bpy.data.object
 fresh()
 s = bpy.context.scene.doodle4d
 menu = presets.MENU
+models = (s.image_model, s.video_model)
 for name, values in (("Draft", presets.DRAFT), ("Paper", presets.PAPER), ("Toy Priors", presets.TOY)):
     bpy.ops.script.execute_preset(filepath=str(presets.builtin_path(name)), menu_idname=menu)
     got = {key: getattr(s, key) for key in values}
@@ -215,6 +216,7 @@ for name, values in (("Draft", presets.DRAFT), ("Paper", presets.PAPER), ("Toy P
     assert getattr(bpy.types, menu).bl_label == name, getattr(bpy.types, menu).bl_label
 assert (presets.DRAFT["iterations"], presets.PAPER["iterations"], presets.PAPER["frames"]) == (800, 4000, 24)
 assert (s.image_model, s.video_model, s.frames) == ("toy", "toy", 8), (s.image_model, s.video_model, s.frames)
+s.image_model, s.video_model = models  # the rest of the script runs the tiny models
 s.strokes, s.iterations, s.frames, s.prompt = 7, 123, 9, "kept"
 assert bpy.ops.doodle4d.preset_add(name="My Look") == {"FINISHED"}
 saved = Path(bpy.utils.preset_paths(presets.SUBDIR)[0]) / "My_Look.py"
