@@ -87,17 +87,21 @@ def surfaces() -> dict[str, np.ndarray]:
     return _SURFACES
 
 
-def judge_sketch(points: np.ndarray, prompted: str, recogniser: Recognizer, objects: list[str]) -> dict:
-    """The recogniser's name for each view and the nearest mesh by chamfer."""
+def judge_sketch(
+    points: np.ndarray, prompted: str, recogniser: Recognizer, objects: list[str], chamfer: bool = True
+) -> dict:
+    """The recogniser's name for each view and (``chamfer``: it needs ``../shared/meshes``) the
+    nearest mesh by chamfer."""
     names = [objects[i] for i in recogniser.predict(views_of(points)).tolist()]
-    nearest, distances = nearest_mesh(bezier_points(np.asarray(points), 32).reshape(-1, 3), surfaces())
-    return {
-        "recognised": names,
-        "view_accuracy": sum(name == prompted for name in names) / len(names),
-        "nearest": nearest,
-        "nearest_ok": nearest == prompted,
-        "chamfer": round(distances[prompted], 4),
-    }
+    judged = {"recognised": names, "view_accuracy": sum(name == prompted for name in names) / len(names)}
+    if chamfer:
+        nearest, distances = nearest_mesh(bezier_points(np.asarray(points), 32).reshape(-1, 3), surfaces())
+        judged |= {
+            "nearest": nearest,
+            "nearest_ok": nearest == prompted,
+            "chamfer": round(distances[prompted], 4),
+        }
+    return judged
 
 
 # --------------------------------------------------------------------------- measuring a motion
@@ -191,12 +195,18 @@ def stage1_request(name: str, seed: int, variant: Variant, iterations: int | Non
 
 
 def run_stage1(
-    name: str, seed: int, variant: Variant, recogniser: Recognizer, objects: list[str], iterations=None
+    name: str,
+    seed: int,
+    variant: Variant,
+    recogniser: Recognizer,
+    objects: list[str],
+    iterations=None,
+    chamfer: bool = True,
 ) -> tuple[dict, SketchDocument]:
     start = time.perf_counter()
     document, _ = generate(stage1_request(name, seed, variant, iterations))
     row = {"stage": "stage1", "variant": variant.name, "object": name, "seed": seed}
-    row |= judge_sketch(document.control_points, name, recogniser, objects)
+    row |= judge_sketch(document.control_points, name, recogniser, objects, chamfer)
     row["seconds"] = round(time.perf_counter() - start, 2)
     return row, document
 
@@ -248,7 +258,9 @@ def short_checks(stage1_iterations: int = 200) -> dict:
     objects = [item["name"] for item in toy.world()["objects"]]
     results = {}
     for name in ("cube", "teapot"):
-        row, _ = run_stage1(name, 0, STAGE1_VARIANTS["default"], model, objects, stage1_iterations)
+        row, _ = run_stage1(
+            name, 0, STAGE1_VARIANTS["default"], model, objects, stage1_iterations, chamfer=False
+        )
         results[name] = row["view_accuracy"]
     results["passed"] = all(results[name] >= 0.6 for name in ("cube", "teapot"))
     return results
