@@ -77,7 +77,7 @@ def test_no_estimate_is_made_for_the_toy_priors():
     assert estimate(generate, device="cpu") is not None
 
 
-def test_the_batch_knows_which_flags_were_given(tmp_path):
+def test_the_batch_knows_which_flags_were_given():
     from doodle4d.batch.cli import parse_args
 
     args = parse_args(
