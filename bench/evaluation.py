@@ -95,7 +95,6 @@ COLUMNS: tuple[str, ...] = (
 METRIC_COLUMNS: tuple[str, ...] = COLUMNS[3:]
 
 
-
 # ----------------------------------------------------------------------------------------- helpers
 
 
@@ -323,28 +322,26 @@ def _load(ref: str, what: str, default: str, load: Any) -> Any:
     return load_model(source, what, lambda found: load(found.ref), folder_hint=hint)
 
 
-def load_clip(ref: str = DEFAULT_CLIP, device: str | torch.device = "cpu") -> tuple[Any, Any]:
-    """``(CLIPModel, CLIPProcessor)`` from a hub id or a ``save_pretrained`` folder, in eval mode."""
+def _load_with_processor(ref: str, what: str, default: str, model_class: str, device) -> tuple[Any, Any]:
+    """``(model, processor)``: transformers' ``model_class`` in eval mode on ``device`` and its
+    AutoProcessor, from a hub id or a ``save_pretrained`` folder."""
     tf = _transformers()
 
     def load(source: str) -> tuple[Any, Any]:
-        return tf.CLIPModel.from_pretrained(source).eval().to(device), tf.AutoProcessor.from_pretrained(
-            source
-        )
+        model = getattr(tf, model_class).from_pretrained(source).eval().to(device)
+        return model, tf.AutoProcessor.from_pretrained(source)
 
-    return _load(ref, "CLIP", DEFAULT_CLIP, load)
+    return _load(ref, what, default, load)
+
+
+def load_clip(ref: str = DEFAULT_CLIP, device: str | torch.device = "cpu") -> tuple[Any, Any]:
+    """``(CLIPModel, CLIPProcessor)`` from a hub id or a ``save_pretrained`` folder, in eval mode."""
+    return _load_with_processor(ref, "CLIP", DEFAULT_CLIP, "CLIPModel", device)
 
 
 def load_xclip(ref: str = DEFAULT_XCLIP, device: str | torch.device = "cpu") -> tuple[Any, Any]:
     """``(XCLIPModel, XCLIPProcessor)`` from a hub id or a ``save_pretrained`` folder."""
-    tf = _transformers()
-
-    def load(source: str) -> tuple[Any, Any]:
-        return tf.XCLIPModel.from_pretrained(source).eval().to(device), tf.AutoProcessor.from_pretrained(
-            source
-        )
-
-    return _load(ref, "X-CLIP", DEFAULT_XCLIP, load)
+    return _load_with_processor(ref, "X-CLIP", DEFAULT_XCLIP, "XCLIPModel", device)
 
 
 def load_vlm(

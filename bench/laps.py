@@ -30,6 +30,7 @@ On CUDA every lap synchronizes the device first.
 
 from __future__ import annotations
 
+import argparse
 import functools
 import statistics
 import time
@@ -47,6 +48,22 @@ from doodle4d.core.optim.stage2 import MotionField, run_stage2
 
 ENCODERS = ("encode_images", "encode_frames")
 OWN = ("motion", "render", "render_backward", "motion_backward", "step")  # the project's own code
+
+# The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
+# bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but
+# on a model this small they only add overhead and would hide the share of the project's own code.
+PLAIN = dict(dtype="fp32", channels_last=False, enable_vae_slicing=False, gradient_checkpointing=False)
+
+
+def speed_parser(doc: str, model_help: str, iterations: int, warmup: int) -> argparse.ArgumentParser:
+    """The options both speed benchmarks take: the model (default: the tiny test model), how many
+    iterations to time after how many warm-up ones, and the device; each adds its own."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--model", default="", help=model_help)
+    parser.add_argument("--iterations", type=int, default=iterations)
+    parser.add_argument("--warmup", type=int, default=warmup)
+    parser.add_argument("--device", default="cpu")
+    return parser
 
 
 class IterationStart(CancelToken):

@@ -10,6 +10,18 @@ not the weights.
 
 from __future__ import annotations
 
+# What ModelScope's UNet3D keeps of SD 2.x's UNet: its widths, depth and norms, and its text width.
+SD_UNET_BODY = {
+    "block_out_channels": (320, 640, 1280, 1280),
+    "layers_per_block": 2,
+    "downsample_padding": 1,
+    "mid_block_scale_factor": 1,
+    "act_fn": "silu",
+    "norm_num_groups": 32,
+    "norm_eps": 1e-5,
+    "cross_attention_dim": 1024,
+}
+
 # SD 2.1-base unet/config.json (865 M parameters).
 SD21_BASE_UNET = {
     "sample_size": 64,
@@ -26,14 +38,7 @@ SD21_BASE_UNET = {
     ),
     "up_block_types": ("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
     "only_cross_attention": False,
-    "block_out_channels": (320, 640, 1280, 1280),
-    "layers_per_block": 2,
-    "downsample_padding": 1,
-    "mid_block_scale_factor": 1,
-    "act_fn": "silu",
-    "norm_num_groups": 32,
-    "norm_eps": 1e-5,
-    "cross_attention_dim": 1024,
+    **SD_UNET_BODY,
     "attention_head_dim": (5, 10, 20, 20),
     "dual_cross_attention": False,
     "use_linear_projection": True,
@@ -108,14 +113,7 @@ MODELSCOPE_UNET3D = {
         "DownBlock3D",
     ),
     "up_block_types": ("UpBlock3D", "CrossAttnUpBlock3D", "CrossAttnUpBlock3D", "CrossAttnUpBlock3D"),
-    "block_out_channels": (320, 640, 1280, 1280),
-    "layers_per_block": 2,
-    "downsample_padding": 1,
-    "mid_block_scale_factor": 1,
-    "act_fn": "silu",
-    "norm_num_groups": 32,
-    "norm_eps": 1e-5,
-    "cross_attention_dim": 1024,
+    **SD_UNET_BODY,
     "attention_head_dim": 64,
 }
 
@@ -133,16 +131,19 @@ SD_SCHEDULER = {
 # Miniatures of the four networks (same classes, same block kinds, a few thousand times smaller):
 # ``bench/stage_speed.py --configs tiny`` runs its whole path with them in seconds, which is how
 # the tests exercise the benchmark and its sweep. Their timings mean nothing for real models.
+TINY_UNET = {  # what both miniature UNets share
+    "sample_size": 8,
+    "block_out_channels": (32, 64),
+    "layers_per_block": 1,
+    "norm_num_groups": 8,
+    "cross_attention_dim": 32,
+}
 TINY = {
     "unet2d": {
         **SD21_BASE_UNET,
-        "sample_size": 8,
+        **TINY_UNET,
         "down_block_types": ("CrossAttnDownBlock2D", "DownBlock2D"),
         "up_block_types": ("UpBlock2D", "CrossAttnUpBlock2D"),
-        "block_out_channels": (32, 64),
-        "layers_per_block": 1,
-        "norm_num_groups": 8,
-        "cross_attention_dim": 32,
         "attention_head_dim": (2, 4),
     },
     "vae": {
@@ -162,13 +163,9 @@ TINY = {
     },
     "unet3d": {
         **MODELSCOPE_UNET3D,
-        "sample_size": 8,
+        **TINY_UNET,
         "down_block_types": ("CrossAttnDownBlock3D", "DownBlock3D"),
         "up_block_types": ("UpBlock3D", "CrossAttnUpBlock3D"),
-        "block_out_channels": (32, 64),
-        "layers_per_block": 1,
-        "norm_num_groups": 8,
-        "cross_attention_dim": 32,
         "attention_head_dim": 4,
     },
     "taesd": {

@@ -23,22 +23,13 @@ from doodle4d.core.config.requests import SDSettings
 from doodle4d.core.config.settings import CameraSettings, Stage1Settings
 from doodle4d.core.guidance.sd import StableDiffusionGuidance
 
-from bench.laps import medians, own_seconds, time_stage1
-
-# The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
-# bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but
-# on a model this small they only add overhead and would hide the share of the project's own code.
-PLAIN = dict(dtype="fp32", channels_last=False, enable_vae_slicing=False, gradient_checkpointing=False)
+from bench.laps import PLAIN, medians, own_seconds, speed_parser, time_stage1
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="", help="SD reference; default: build the tiny test model")
+    parser = speed_parser(__doc__, "SD reference; default: build the tiny test model", 20, 3)
     parser.add_argument("--resolution", type=int, default=0, help="SDS resolution (default: 64 tiny, 512)")
     parser.add_argument("--render-size", type=int, default=512)
-    parser.add_argument("--iterations", type=int, default=20)
-    parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:

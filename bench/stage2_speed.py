@@ -13,7 +13,6 @@ one JSON line.
 
 from __future__ import annotations
 
-import argparse
 import json
 import resource
 import tempfile
@@ -26,23 +25,14 @@ from doodle4d.core.config.settings import CameraSettings, InitSettings
 from doodle4d.core.geometry.initialization import random_strokes
 from doodle4d.core.guidance.video import VideoSDSGuidance
 
-from bench.laps import medians, own_seconds, time_stage2
-
-# The tiny model runs with the CPU knobs off and in fp32, as when these figures were first taken:
-# bf16, channels-last, slicing and checkpointing pay off at real size (bench/stage_speed.py), but
-# on a model this small they only add overhead and would hide the share of the project's own code.
-PLAIN = dict(dtype="fp32", channels_last=False, enable_vae_slicing=False, gradient_checkpointing=False)
+from bench.laps import PLAIN, medians, own_seconds, speed_parser, time_stage2
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="", help="text-to-video reference; default: the tiny test model")
+    parser = speed_parser(__doc__, "text-to-video reference; default: the tiny test model", 12, 2)
     parser.add_argument("--size", type=int, default=0, help="video size (default: 64 tiny, 256)")
     parser.add_argument("--frames", type=int, default=24)
-    parser.add_argument("--iterations", type=int, default=12)
-    parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--sequential-views", action="store_true", help="one view per UNet call")
-    parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         model = args.model

@@ -1,6 +1,7 @@
 """Which object of the toy world a view shows: a small CNN on 64 px grey renders, trained on
 sketches the priors never saw (other mesh-path seeds than theirs) and scored on a third set of
-seeds, so its accuracy says how well a view can be told apart at all.
+seeds, so its accuracy says how well a view can be told apart at all (trained by
+:func:`bench.train_toy.train_recognizer`).
 
 Beside it, :func:`nearest_mesh` needs no learning: the symmetric chamfer distance from a sketch
 (centred and scaled to the unit frame) to each object's mesh in the same frame."""
@@ -11,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -54,57 +54,6 @@ class Recognizer(nn.Module):
         model = cls(classes)
         model.load_state_dict(load_file(str(path)))
         return model.eval()
-
-
-def _shifted(grey: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    """Random shifts of up to 4 px and scales of ±10 %: what an optimised sketch varies by."""
-    b = grey.shape[0]
-    scale = 1 + (torch.rand(b, generator=generator) - 0.5) * 0.2
-    shift = (torch.rand(b, 2, generator=generator) - 0.5) * 0.25
-    theta = torch.zeros(b, 2, 3)
-    theta[:, 0, 0] = theta[:, 1, 1] = scale
-    theta[:, :, 2] = shift
-    grid = F.affine_grid(theta, (b, 1, *grey.shape[-2:]), align_corners=False)
-    x = F.grid_sample(1.0 - grey.unsqueeze(1), grid, align_corners=False, padding_mode="zeros")
-    return 1.0 - x.squeeze(1)
-
-
-def train_recognizer(
-    held: dict, steps: int, generator: torch.Generator, log
-) -> tuple[Recognizer, dict, list[float]]:
-    """Trained on every seed of ``held`` but its last, scored on that last one."""
-    images = held["images"].float() / 255
-    labels = held["image_objects"]
-    seeds = torch.tensor([s["seed"] for s in held["sketches"]]).repeat_interleave(
-        len(images) // len(held["sketches"])
-    )
-    test = seeds == seeds.max()
-    train_x, train_y, test_x, test_y = images[~test], labels[~test], images[test], labels[test]
-    model = Recognizer(len(held["objects"]))
-    optimiser = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-3)
-    losses = []
-    for step in range(steps):
-        pick = torch.randint(len(train_x), (64,), generator=generator)
-        loss = F.cross_entropy(model(_shifted(train_x[pick], generator)), train_y[pick])
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        losses.append(float(loss))
-        if step % 100 == 0:
-            log({"stage": "recognizer", "step": step, "loss": float(np.mean(losses[-100:]))})
-    predicted = model.predict(test_x)
-    views = held["image_views"][test]
-    accuracy = {
-        "held_out_accuracy": float((predicted == test_y).float().mean()),
-        "held_out_views": int(test.sum()),
-        "per_view": {
-            name: float((predicted[views == i] == test_y[views == i]).float().mean())
-            for i, name in enumerate(held["views"])
-            if (views == i).any()
-        },
-    }
-    log({"stage": "recognizer", **accuracy})
-    return model, accuracy, losses
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:

@@ -14,15 +14,17 @@ Both priors are the classes the product loads for Stable Diffusion and ModelScop
 - the video prior: a UNet3DConditionModel on 8-frame clips of the same latents, trained the same
   way with a text encoder of its own (so the two priors train side by side, one core each).
 
-Then a recogniser (a small CNN, :mod:`bench.toy_recognizer`) is trained on renders of sketches
-the priors never saw (other mesh-path seeds) and scored on a third set.
+Then two recognisers (small CNNs, :mod:`bench.toy_recognizer`) are trained on renders of
+sketches the priors never saw (other mesh-path seeds) and scored on a third set: which object a
+view shows, and (for the five meshes, whose front and back differ) which view it is.
 
     .venv/bin/python -m bench.train_toy --out core/models/toy          # the shipped priors
     .venv/bin/python -m bench.train_toy --quick --out /tmp/toy-quick   # a minute, for the test
 
-It writes ``OUT/image``, ``OUT/video``, ``OUT/recognizer.safetensors``, ``OUT/toy.json`` (the
-objects and the meshes they were drawn from, the motions and their definitions, the training
-record) and ``OUT/training.png`` (the loss curves), and prints one JSON line per stage.
+It writes ``OUT/image``, ``OUT/video``, ``OUT/recognizer.safetensors``, ``OUT/views.safetensors``,
+``OUT/toy.json`` (the objects and the meshes they were drawn from, the motions and their
+definitions, the training record) and ``OUT/training.png`` (the loss curves), and prints one JSON
+line per stage.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel, UNet3D
 from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
 
 from bench import toy_data
-from bench.toy_recognizer import train_recognizer
+from bench.toy_recognizer import Recognizer
 
 MAX_TOKENS = 16
 TEXT_HIDDEN = 64
@@ -62,22 +64,22 @@ WORDS = (
 ).split()
 
 
-@dataclass
+@dataclass(frozen=True)
 class Budget:
-    """Training lengths: the full run and ``--quick``'s."""
+    """How long one stage trains: optimiser steps, and examples a step."""
 
-    vae_steps: int = 700
-    image_steps: int = 2400
-    video_steps: int = 1500
-    recognizer_steps: int = 600
-    vae_batch: int = 16
-    image_batch: int = 48
-    video_batch: int = 8
+    steps: int
+    batch: int
 
 
-QUICK = Budget(
-    vae_steps=6, image_steps=6, video_steps=4, recognizer_steps=6, vae_batch=4, image_batch=4, video_batch=2
-)
+# The full run's and ``--quick``'s, by stage (the recogniser's batch is its own, 64).
+FULL = {
+    "vae": Budget(700, 16),
+    "image": Budget(2400, 48),
+    "video": Budget(1500, 8),
+    "recognizer": Budget(600, 64),
+}
+QUICK = {"vae": Budget(6, 4), "image": Budget(6, 4), "video": Budget(4, 2), "recognizer": Budget(6, 64)}
 
 
 # ------------------------------------------------------------------------------ the models
@@ -147,27 +149,32 @@ def text_encoder(
     )
 
 
-def autoencoder() -> AutoencoderKL:
+def autoencoder(
+    widths: tuple[int, ...] = (8, 16, 32, 32), groups: int = 8, size: int = toy_data.SIZE
+) -> AutoencoderKL:
+    """Stable Diffusion's AutoencoderKL kind at toy widths: factor 8, 4 latent channels, one layer
+    per block (the tests' tiny SD takes it narrower)."""
     return AutoencoderKL(
         in_channels=3,
         out_channels=3,
         latent_channels=4,
-        block_out_channels=(8, 16, 32, 32),
-        down_block_types=("DownEncoderBlock2D",) * 4,
-        up_block_types=("UpDecoderBlock2D",) * 4,
+        block_out_channels=widths,
+        down_block_types=("DownEncoderBlock2D",) * len(widths),
+        up_block_types=("UpDecoderBlock2D",) * len(widths),
         layers_per_block=1,
-        norm_num_groups=8,
-        sample_size=toy_data.SIZE,
+        norm_num_groups=groups,
+        sample_size=size,
     )
+
+
+# What the two UNets share: 8 × 8 latents of 4 channels, one layer per block.
+UNET_LATENTS = {"sample_size": toy_data.SIZE // 8, "in_channels": 4, "out_channels": 4, "layers_per_block": 1}
 
 
 def image_unet() -> UNet2DConditionModel:
     return UNet2DConditionModel(
-        sample_size=toy_data.SIZE // 8,
-        in_channels=4,
-        out_channels=4,
+        **UNET_LATENTS,
         block_out_channels=(48, 96),
-        layers_per_block=1,
         down_block_types=("CrossAttnDownBlock2D", "CrossAttnDownBlock2D"),
         up_block_types=("CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
         cross_attention_dim=TEXT_HIDDEN,
@@ -180,11 +187,8 @@ def video_unet(cross_attention_dim: int = TEXT_HIDDEN, norm_num_groups: int = 16
     """A ModelScope-style UNet3DConditionModel on (B, 4, F, 8, 8) latents, widths (32, 64), one
     layer per block, 4 attention heads (the tests' tiny video model is this one, narrower text)."""
     return UNet3DConditionModel(
-        sample_size=toy_data.SIZE // 8,
-        in_channels=4,
-        out_channels=4,
+        **UNET_LATENTS,
         block_out_channels=(32, 64),
-        layers_per_block=1,
         down_block_types=("CrossAttnDownBlock3D", "DownBlock3D"),
         up_block_types=("UpBlock3D", "CrossAttnUpBlock3D"),
         cross_attention_dim=cross_attention_dim,
@@ -202,22 +206,38 @@ def as_rgb(grey: torch.Tensor) -> torch.Tensor:
     return 2 * x - 1
 
 
+def fit(optimiser, loss_of, steps: int, stage: str, log, *, clip=None, schedule=None) -> list[float]:
+    """``steps`` optimiser steps on ``loss_of(step)``; the gradient norm of ``clip`` (parameters)
+    held to 1 and ``schedule`` stepped where given; logs the mean loss every 100 steps and at the
+    last. Returns every step's loss."""
+    losses = []
+    for step in range(steps):
+        loss = loss_of(step)
+        optimiser.zero_grad()
+        loss.backward()
+        if clip is not None:
+            torch.nn.utils.clip_grad_norm_(clip, 1.0)
+        optimiser.step()
+        if schedule is not None:
+            schedule.step()
+        losses.append(float(loss.detach()))
+        if step % 100 == 0 or step == steps - 1:
+            log({"stage": stage, "step": step, "loss": float(np.mean(losses[-100:]))})
+    return losses
+
+
 def train_vae(images: torch.Tensor, budget: Budget, log) -> tuple[AutoencoderKL, list[float]]:
     """The autoencoder on the image set: L1 + MSE reconstruction and a small KL term."""
     vae = autoencoder()
     optimiser = torch.optim.AdamW(vae.parameters(), lr=2e-3)
-    losses = []
-    for step in range(budget.vae_steps):
-        batch = as_rgb(images[torch.randint(len(images), (budget.vae_batch,))])
+
+    def loss_of(step: int) -> torch.Tensor:
+        batch = as_rgb(images[torch.randint(len(images), (budget.batch,))])
         posterior = vae.encode(batch).latent_dist
         recon = vae.decode(posterior.sample()).sample
-        loss = F.mse_loss(recon, batch) + 0.5 * (recon - batch).abs().mean() + 1e-6 * posterior.kl().mean()
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        losses.append(float(loss))
-        if step % 100 == 0:
-            log({"stage": "vae", "step": step, "loss": float(np.mean(losses[-100:]))})
+        return F.mse_loss(recon, batch) + 0.5 * (recon - batch).abs().mean() + 1e-6 * posterior.kl().mean()
+
+    losses = fit(optimiser, loss_of, budget.steps, "vae", log)
     vae.eval().requires_grad_(False)
     return vae, losses
 
@@ -274,21 +294,69 @@ def train_prior(unet, text_model, latents, ids, steps, batch, lr, empty_ids, sta
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(s / steps, 1.0)))
     )
-    losses = []
-    for step in range(steps):
+
+    def loss_of(step: int) -> torch.Tensor:
         pick = torch.randint(len(latents), (batch,), generator=generator)
-        loss = diffusion_step(unet, text_model, scheduler, latents[pick], ids[pick], empty_ids, generator)
-        optimiser.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(unet.parameters(), 1.0)
-        optimiser.step()
-        schedule.step()
-        losses.append(float(loss))
-        if step % 100 == 0 or step == steps - 1:
-            log({"stage": stage, "step": step, "loss": float(np.mean(losses[-100:]))})
+        return diffusion_step(unet, text_model, scheduler, latents[pick], ids[pick], empty_ids, generator)
+
+    losses = fit(optimiser, loss_of, steps, stage, log, clip=list(unet.parameters()), schedule=schedule)
     unet.eval().requires_grad_(False)
     text_model.eval().requires_grad_(False)
     return losses
+
+
+def shifted(grey: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Random shifts of up to 4 px and scales of ±10 %: what an optimised sketch varies by."""
+    b = grey.shape[0]
+    scale = 1 + (torch.rand(b, generator=generator) - 0.5) * 0.2
+    shift = (torch.rand(b, 2, generator=generator) - 0.5) * 0.25
+    theta = torch.zeros(b, 2, 3)
+    theta[:, 0, 0] = theta[:, 1, 1] = scale
+    theta[:, :, 2] = shift
+    grid = F.affine_grid(theta, (b, 1, *grey.shape[-2:]), align_corners=False)
+    x = F.grid_sample(1.0 - grey.unsqueeze(1), grid, align_corners=False, padding_mode="zeros")
+    return 1.0 - x.squeeze(1)
+
+
+def train_recognizer(
+    held: dict, budget: Budget, generator: torch.Generator, log, of: str = "objects"
+) -> tuple[Recognizer, dict, list[float]]:
+    """Which of ``held``'s objects a view shows (``of="objects"``), or which view it is
+    (``of="views"``, on the objects of :data:`toy_data.SHARED` alone: a cube's front and back
+    look the same, a teapot's are mirror images). Trained on every seed of ``held`` but its last,
+    scored on that last one."""
+    per_sketch = len(held["images"]) // len(held["sketches"])
+    seeds = torch.tensor([s["seed"] for s in held["sketches"]]).repeat_interleave(per_sketch)
+    labels = held["image_objects"] if of == "objects" else held["image_views"]
+    keep = torch.ones(len(labels), dtype=torch.bool)
+    if of == "views":
+        shared = [held["objects"].index(name) for name in toy_data.SHARED if name in held["objects"]]
+        keep = torch.isin(held["image_objects"], torch.tensor(shared))
+    images, labels, seeds = held["images"][keep].float() / 255, labels[keep], seeds[keep]
+    test = seeds == seeds.max()
+    train_x, train_y, test_x, test_y = images[~test], labels[~test], images[test], labels[test]
+    model = Recognizer(len(held[of]))
+    optimiser = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-3)
+
+    def loss_of(step: int) -> torch.Tensor:
+        pick = torch.randint(len(train_x), (budget.batch,), generator=generator)
+        return F.cross_entropy(model(shifted(train_x[pick], generator)), train_y[pick])
+
+    stage = "recognizer" if of == "objects" else "view recognizer"
+    losses = fit(optimiser, loss_of, budget.steps, stage, log)
+    predicted = model.predict(test_x)
+    views = held["image_views"][keep][test]
+    accuracy = {
+        "held_out_accuracy": float((predicted == test_y).float().mean()),
+        "held_out_views": int(test.sum()),
+        "per_view": {
+            name: float((predicted[views == i] == test_y[views == i]).float().mean())
+            for i, name in enumerate(held["views"])
+            if (views == i).any()
+        },
+    }
+    log({"stage": stage, **accuracy})
+    return model, accuracy, losses
 
 
 def image_captions(data: dict) -> list[str]:
@@ -382,7 +450,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument(
         "--stages",
-        default="data,vae,image,video,recognizer",
+        default="data,vae,image,video,recognizer,views",
         help="which stages to run; later ones load earlier ones' results from OUT",
     )
     return parser.parse_args(argv)
@@ -411,13 +479,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    budget = QUICK if args.quick else Budget()
+    budget = QUICK if args.quick else FULL
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     data_dir = args.data or (out / "data" if args.quick else out.parent / "toy-data")
     stages = set(args.stages.split(","))
     start = time.perf_counter()
-    record = {"seed": args.seed, "budget": budget.__dict__, "seconds": {}}
+    record = {"seed": args.seed, "budget": {stage: b.__dict__ for stage, b in budget.items()}, "seconds": {}}
 
     def log(event) -> None:
         if isinstance(event, str):
@@ -435,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
         curves.update(json.loads(path.read_text()))
 
     if "vae" in stages:
-        vae, curves["vae"] = train_vae(train["images"], budget, log)
+        vae, curves["vae"] = train_vae(train["images"], budget["vae"], log)
         as_stable_diffusion(vae, float(encode(vae, train["images"]).std()))
         vae.save_pretrained(data_dir / "vae")
     vae = AutoencoderKL.from_pretrained(data_dir / "vae")
@@ -445,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
     def prior(kind: str, unet, latents: torch.Tensor, ids: torch.Tensor, pipeline: str) -> None:
         """Train ``unet`` with a new text encoder on ``latents`` captioned by ``ids``; save OUT/KIND."""
         text_model = text_encoder(tokenizer)
-        steps, batch = getattr(budget, f"{kind}_steps"), getattr(budget, f"{kind}_batch")
+        steps, batch = budget[kind].steps, budget[kind].batch
         curves[kind] = train_prior(
             unet, text_model, latents, ids, steps, batch, 1e-3, empty, kind, log, generator
         )
@@ -474,10 +542,17 @@ def main(argv: list[str] | None = None) -> int:
 
     if "recognizer" in stages:
         recogniser, accuracy, curves["recognizer"] = train_recognizer(
-            held, budget.recognizer_steps, generator, log
+            held, budget["recognizer"], generator, log
         )
         recogniser.save(out / "recognizer.safetensors")
         record["recognizer"] = accuracy
+    if "views" in stages:  # seeded on its own, so it can be trained again without the rest
+        torch.manual_seed(args.seed)
+        views, accuracy, curves["views"] = train_recognizer(
+            held, budget["recognizer"], torch.Generator().manual_seed(args.seed), log, of="views"
+        )
+        views.save(out / "views.safetensors")
+        record["view_recognizer"] = accuracy
 
     for stage in stages & set(curves):
         (data_dir / f"curves-{stage}.json").write_text(json.dumps({stage: curves[stage]}))

@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from ..core.errors import Doodle4DError
-from ..core.worker.launch import module_command
+from ..core.worker.launch import start_module
 from ..core.worker.protocol import (
     Cancel,
     Error,
@@ -84,22 +84,15 @@ class WorkerJob:
         request: Message | dict[str, Any],
         env: Mapping[str, str] | None = None,
     ) -> None:
-        command, base = module_command(python, "core.worker")
         try:
-            self.process = subprocess.Popen(
-                command,
-                env={**base, **(_environment() if env is None else env)},
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-                encoding="utf-8",
+            self.process = start_module(
+                python,
+                "core.worker",
+                _environment() if env is None else env,
+                remedy="set it in the 4-Doodle preferences or install the backend there.",
             )
-        except OSError as exc:
-            raise RuntimeError(
-                f"The backend Python {python!r} cannot be started ({exc.strerror}); set it in the "
-                "4-Doodle preferences or install the backend there."
-            ) from exc
+        except Doodle4DError as exc:
+            raise RuntimeError(str(exc)) from exc.__cause__
         self.python = python
         self.messages: queue.Queue[Message] = queue.Queue()
         self.stderr_tail: deque[str] = deque(maxlen=20)

@@ -29,6 +29,9 @@ FIXTURE_TIERS = {
     "tiny_t2v_v": "models",
     "tiny_clip": "models",
     "tiny_xclip": "models",
+    "eps_components": "models",
+    "v_components": "models",
+    "components": "models",
     "blender_python": "blender",
 }
 BLENDER_MODULES = {"bpy", "bpy_extras", "bmesh", "mathutils"}
@@ -107,6 +110,32 @@ def tiny_t2v_v(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save_tiny_t2v(tmp_path_factory.mktemp("tiny-t2v") / "v", seed=1, prediction_type="v_prediction")
 
 
+# --- A test module's tiny models, loaded --------------------------------------------------------
+# For a module that names its tiny model fixtures by prediction type (``TINY_MODELS``) and how it
+# loads one (``load_tiny(folder)``): the image and the video guidance tests.
+def _loaded(request: pytest.FixtureRequest, prediction_type: str):
+    folder = request.getfixturevalue(request.module.TINY_MODELS[prediction_type])
+    return request.module.load_tiny(folder)
+
+
+@pytest.fixture(scope="module")
+def eps_components(request: pytest.FixtureRequest):
+    """The module's epsilon-prediction tiny model, loaded once per module."""
+    return _loaded(request, "epsilon")
+
+
+@pytest.fixture(scope="module")
+def v_components(request: pytest.FixtureRequest):
+    """The module's v-prediction tiny model, loaded once per module."""
+    return _loaded(request, "v_prediction")
+
+
+@pytest.fixture(params=["epsilon", "v_prediction"])
+def components(request: pytest.FixtureRequest):
+    """Each of the module's two tiny models in turn."""
+    return request.getfixturevalue("eps_components" if request.param == "epsilon" else "v_components")
+
+
 # --- Tiny CLIP and X-CLIP for bench/evaluation.py (tests/tiny_eval_models.py) ----------------------
 @pytest.fixture(scope="session")
 def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -138,6 +167,16 @@ def extension_zip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import build
 
     return build.build(tmp_path_factory.mktemp("dist"))
+
+
+@pytest.fixture
+def offline(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No hub: huggingface_hub as with ``HF_HUB_OFFLINE=1`` (it reads the variable once, at
+    import, into its constants module)."""
+    import huggingface_hub
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
 
 
 @pytest.fixture

@@ -227,46 +227,62 @@ def test_a_bad_layout_is_a_callers_bug():
 # --- with the guidances and Stage II (tiny models) ------------------------------------------------
 
 
-@pytest.mark.models
-def test_image_sds_with_augmentation_gives_finite_nonzero_image_gradients(tiny_sd_eps: Path):
-    from doodle4d.core.config.requests import SDSettings
-    from doodle4d.core.guidance.sd import StableDiffusionGuidance
-    from doodle4d.core.guidance.sd_loading import load_sd_components
+def sds_parts(kind: str):
+    """(settings class, guidance class, loader, tiny model fixture, prompt, input shape, views) of
+    the image or the video guidance."""
+    if kind == "image":
+        from doodle4d.core.config.requests import SDSettings
+        from doodle4d.core.guidance.sd import StableDiffusionGuidance
+        from doodle4d.core.guidance.sd_loading import load_sd_components
 
-    components = load_sd_components(str(tiny_sd_eps), torch.device("cpu"), torch.float32)
-
-    def image_grad(settings: AugmentSettings) -> torch.Tensor:
-        sd = SDSettings(resolution=64, device="cpu", augment=settings)
-        guidance = StableDiffusionGuidance(sd, "a horse", components=components)
-        images = rand(3, 3, 64, 64).requires_grad_()
-        out = guidance(
-            images, ["front", "left", "back"], step=0, total=4, generator=torch.Generator().manual_seed(0)
+        return (
+            SDSettings,
+            StableDiffusionGuidance,
+            load_sd_components,
+            "tiny_sd_eps",
+            "a horse",
+            (
+                (3, 3, 64, 64),
+                ["front", "left", "back"],
+            ),
         )
+    from doodle4d.core.guidance.video import VideoSDSettings, VideoSDSGuidance, load_video_components
+
+    return (
+        VideoSDSettings,
+        VideoSDSGuidance,
+        load_video_components,
+        "tiny_t2v_eps",
+        "a horse galloping",
+        (
+            (2, 4, 3, 64, 64),
+            ["front", "right"],
+        ),
+    )
+
+
+@pytest.mark.models
+@pytest.mark.parametrize("kind, seed", [("image", 0), ("video", 1)])
+def test_sds_with_augmentation_gives_finite_nonzero_gradients_for_every_image(
+    kind: str, seed: int, request: pytest.FixtureRequest
+):
+    """Image SDS (each view) and video SDS (each frame of each view), augmented, give finite
+    gradients that reach every image, and not those of the same run without augmentation."""
+    settings_class, guidance_class, load, fixture, prompt, (shape, views) = sds_parts(kind)
+    components = load(str(request.getfixturevalue(fixture)), torch.device("cpu"), torch.float32)
+
+    def input_grad(augment: AugmentSettings) -> torch.Tensor:
+        settings = settings_class(resolution=64, device="cpu", augment=augment)
+        guidance = guidance_class(settings, prompt, components=components)
+        images = rand(*shape).requires_grad_()
+        out = guidance(images, views, step=0, total=4, generator=torch.Generator().manual_seed(seed))
         out.loss.backward()
         return images.grad
 
-    grad = image_grad(ON)
-    assert torch.isfinite(grad).all() and (grad.abs().sum((1, 2, 3)) > 0).all()
-    assert not torch.allclose(grad, image_grad(AugmentSettings(enabled=False)))
-
-
-@pytest.mark.models
-def test_video_sds_with_augmentation_gives_finite_nonzero_frame_gradients(tiny_t2v_eps: Path):
-    from doodle4d.core.guidance.video import VideoSDSettings, VideoSDSGuidance, load_video_components
-
-    components = load_video_components(str(tiny_t2v_eps), torch.device("cpu"), torch.float32)
-
-    def frame_grad(settings: AugmentSettings) -> torch.Tensor:
-        video = VideoSDSettings(resolution=64, device="cpu", augment=settings)
-        guidance = VideoSDSGuidance(video, "a horse galloping", components=components)
-        clips = rand(2, 4, 3, 64, 64).requires_grad_()
-        out = guidance(clips, ["front", "right"], step=0, total=4, generator=torch.Generator().manual_seed(1))
-        out.loss.backward()
-        return clips.grad
-
-    grad = frame_grad(ON)
-    assert torch.isfinite(grad).all() and (grad.abs().sum((2, 3, 4)) > 0).all()  # every frame
-    assert not torch.allclose(grad, frame_grad(AugmentSettings(enabled=False)))
+    grad = input_grad(ON)
+    per_image = grad.abs().flatten(len(shape) - 3).sum(-1)  # (V,) images or (V, K) frames
+    assert torch.isfinite(grad).all() and (per_image > 0).all()
+    assert not torch.allclose(grad, input_grad(AugmentSettings(enabled=False)))
 
 
 def _sketch(n: int = 6) -> torch.Tensor:

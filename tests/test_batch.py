@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -86,21 +87,15 @@ def test_no_motion_gives_a_static_sketch(tmp_path, tiny_sd_eps):
     check_outputs(tmp_path / "out" / "a-horse", 4, "a horse")
 
 
+def mesh_run(mesh: Path, out: Path, iterations: int) -> list[str]:
+    """A batch of one mesh, no model: 12 strokes, ``iterations`` iterations, 64 px views."""
+    flags = {"--mesh": mesh, "--out": out, "--mesh-strokes": 12, "--mesh-iters": iterations, "--size": 64}
+    return [str(item) for pair in flags.items() for item in pair]
+
+
 @pytest.mark.blender
 def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path, cube):
-    result = run_batch(
-        "--mesh",
-        str(cube),
-        "--out",
-        str(tmp_path / "out"),
-        "--mesh-strokes",
-        "12",
-        "--mesh-iters",
-        "5",
-        "--size",
-        "64",
-        cwd=tmp_path,
-    )
+    result = run_batch(*mesh_run(cube, tmp_path / "out", iterations=5), cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout == ""  # Blender's "Info: Saved as ..." does not reach stdout
     check_outputs(tmp_path / "out" / "cube", 12, "")
@@ -153,18 +148,7 @@ def test_extension_cli_command_runs_the_batch(tmp_path, blender_python, cube, ex
     from its preferences. (The Blender binary is not available here; the bpy module is.)"""
     env = dict(ENV, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
     script = ROOT / "tests" / "blender_scripts" / "cli_command.py"
-    args = [
-        "--mesh",
-        str(cube),
-        "--out",
-        str(tmp_path / "out"),
-        "--mesh-strokes",
-        "12",
-        "--mesh-iters",
-        "3",
-        "--size",
-        "64",
-    ]
+    args = mesh_run(cube, tmp_path / "out", iterations=3)
     run_blender_script(blender_python, script, extension_zip, sys.executable, *args, env=env, timeout=600)
     check_outputs(tmp_path / "out" / "cube", 12, "")
 

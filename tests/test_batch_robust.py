@@ -282,16 +282,23 @@ def run_with_fault(tmp_path: Path, module: str, name: str, error: str, failing, 
     )
 
 
-@pytest.mark.blender
-def test_an_unexpected_exception_is_one_line_and_the_batch_goes_on(tmp_path, cube):
+def two_prompts_with_fault(tmp_path: Path, mesh: Path, module: str, name: str, error: str, failing):
+    """Two prompts of ``mesh`` (seeds 1 and 2) through :func:`run_with_fault`: the output folder and
+    the finished process, which failed (status 1) without a traceback on stderr."""
     out = tmp_path / "out"
     prompts = mesh_prompts(tmp_path, 1, 2)
-    args = ("--prompts-file", str(prompts), "--mesh", str(cube), "--out", str(out), *MESH)
-    result = run_with_fault(
-        tmp_path, "doodle4d.core.document.exports", "write_glb", 'RuntimeError("injected fault")', [1], *args
-    )
+    args = ("--prompts-file", str(prompts), "--mesh", str(mesh), "--out", str(out), *MESH)
+    result = run_with_fault(tmp_path, module, name, error, failing, *args)
     assert result.returncode == 1, result.stderr[-3000:]
     assert "Traceback" not in result.stderr
+    return out, result
+
+
+@pytest.mark.blender
+def test_an_unexpected_exception_is_one_line_and_the_batch_goes_on(tmp_path, cube):
+    out, result = two_prompts_with_fault(
+        tmp_path, cube, "doodle4d.core.document.exports", "write_glb", 'RuntimeError("injected fault")', [1]
+    )
     lines = said(result.stderr)
     assert lines[0] == f"batch.py: cube: RuntimeError: injected fault (traceback in {out / 'errors.log'})"
     assert lines[1].startswith("batch.py: cube-2: wrote ") and len(lines) == 2
@@ -311,14 +318,9 @@ def test_an_unexpected_exception_is_one_line_and_the_batch_goes_on(tmp_path, cub
 @pytest.mark.blender
 def test_an_exception_on_the_blender_side_fails_each_prompt_alone(tmp_path, cube):
     """A MemoryError while the .blend is built: every prompt gets its line and its traceback."""
-    out = tmp_path / "out"
-    prompts = mesh_prompts(tmp_path, 1, 2)
-    args = ("--prompts-file", str(prompts), "--mesh", str(cube), "--out", str(out), *MESH)
-    result = run_with_fault(
-        tmp_path, "doodle4d.operators.objects", "build_sketch_objects", "MemoryError()", [1, 2], *args
+    out, result = two_prompts_with_fault(
+        tmp_path, cube, "doodle4d.operators.objects", "build_sketch_objects", "MemoryError()", [1, 2]
     )
-    assert result.returncode == 1, result.stderr[-3000:]
-    assert "Traceback" not in result.stderr
     log = out / "errors.log"
     assert said(result.stderr) == [
         f"batch.py: cube: MemoryError (traceback in {log})",

@@ -15,7 +15,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import huggingface_hub.constants
 import numpy as np
 import pytest
 import torch
@@ -298,13 +297,6 @@ def test_missing_folder_and_folder_without_sketches(tmp_path, clip):
     (tmp_path / "empty" / "a-cat").mkdir(parents=True)
     with pytest.raises(Doodle4DError, match="holds no <name>/sketch.json"):
         evaluation.evaluate_folder(tmp_path / "empty", clip=clip)
-
-
-@pytest.fixture
-def offline(monkeypatch: pytest.MonkeyPatch) -> None:
-    # huggingface_hub reads HF_HUB_OFFLINE once, at import, into its constants module.
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
 
 
 @pytest.mark.parametrize("loader", [evaluation.load_clip, evaluation.load_xclip, evaluation.load_vlm])

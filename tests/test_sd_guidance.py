@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import huggingface_hub.constants
 import pytest
 import torch
 from diffusers import DDPMScheduler
@@ -35,20 +34,12 @@ def tiny_settings(**overrides) -> SDSettings:
     return SDSettings(**{"resolution": IMAGE_SIZE, "device": "cpu", **overrides})
 
 
-@pytest.fixture(scope="module")
-def eps_components(tiny_sd_eps: Path) -> SDComponents:
-    return load_sd_components(str(tiny_sd_eps), CPU, torch.float32)
+# eps_components, v_components and components (both) are conftest.py's, loaded by these:
+TINY_MODELS = {"epsilon": "tiny_sd_eps", "v_prediction": "tiny_sd_v"}
 
 
-@pytest.fixture(scope="module")
-def v_components(tiny_sd_v: Path) -> SDComponents:
-    return load_sd_components(str(tiny_sd_v), CPU, torch.float32)
-
-
-@pytest.fixture(params=["epsilon", "v_prediction"])
-def components(request: pytest.FixtureRequest) -> SDComponents:
-    name = "eps_components" if request.param == "epsilon" else "v_components"
-    return request.getfixturevalue(name)
+def load_tiny(folder: Path) -> SDComponents:
+    return load_sd_components(str(folder), CPU, torch.float32)
 
 
 def random_images(n: int = len(VIEWS), size: int = 48, seed: int = 0) -> torch.Tensor:
@@ -325,13 +316,6 @@ def test_a_ckpt_with_code_is_refused_even_when_pickles_are_allowed(tmp_path: Pat
     with pytest.raises(Doodle4DError, match="more than weights"):
         load_sd_components(str(path), CPU, torch.float32, allow_pickle=True)
     assert not marker.exists()
-
-
-@pytest.fixture
-def offline(monkeypatch: pytest.MonkeyPatch) -> None:
-    # huggingface_hub reads HF_HUB_OFFLINE once, at import, into its constants module.
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
 
 
 def test_unknown_hub_id_offline_says_how_to_get_it(offline):

@@ -138,15 +138,7 @@ def test_stage1_recovers_known_strokes_in_3d():
     cams = canonical_cameras(VIEWS5, camera)
     images = render(known, cams, raster).image
     guidance = ImageTargetGuidance({v: images[i] for i, v in enumerate(VIEWS5)}, blur=Schedule(0.2, 0.0))
-    settings = Stage1Settings(
-        iterations=2000,
-        lr=5e-3,
-        lambda_geometric=0.0,
-        camera=camera,
-        raster=raster,
-        init=InitSettings(num_strokes=16),
-        reseed=ReseedSettings(every=100),
-    )
+    settings = abstraction_settings(camera, raster, 16)
     result = run_stage1(guidance, settings, seed=1)
     from scipy.optimize import linear_sum_assignment
 
@@ -155,6 +147,19 @@ def test_stage1_recovers_known_strokes_in_3d():
     flat = known.reshape(-1, 3).numpy()
     size = float(np.linalg.norm(flat.max(0) - flat.min(0)))
     assert d[rows, cols].mean() / size < 0.02
+
+
+def abstraction_settings(camera: CameraSettings, raster: RasterSettings, strokes: int) -> Stage1Settings:
+    """2000 iterations of the paper's random init, no geometric term, reseeding every 100."""
+    return Stage1Settings(
+        iterations=2000,
+        lr=5e-3,
+        lambda_geometric=0.0,
+        camera=camera,
+        raster=raster,
+        init=InitSettings(num_strokes=strokes),
+        reseed=ReseedSettings(every=100),
+    )
 
 
 def octahedron():
@@ -176,15 +181,7 @@ def test_stage1_abstracts_a_mesh_into_its_edges(primitive):
     camera = CameraSettings(width=96, height=96)
     raster = RasterSettings.from_sigma(10, 512)
     guidance = MeshGuidance(mesh, camera, raster, MeshSettings(blur=Schedule(0.2, 0.0)))
-    settings = Stage1Settings(
-        iterations=2000,
-        lr=5e-3,
-        lambda_geometric=0.0,
-        camera=camera,
-        raster=raster,
-        init=InitSettings(num_strokes=12),
-        reseed=ReseedSettings(every=100),
-    )
+    settings = abstraction_settings(camera, raster, 12)
     result = run_stage1(guidance, settings, seed=1)
     mesh = guidance.mesh
     edges = feature_edges(mesh)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import huggingface_hub.constants
 import pytest
 import torch
 from doodle4d.core.config.fields import from_dict, to_dict
@@ -28,20 +27,12 @@ FRAMES = 4
 PROMPT = "a horse galloping"
 
 
-@pytest.fixture(scope="module")
-def eps_components(tiny_t2v_eps: Path) -> VideoSDComponents:
-    return load_video_components(str(tiny_t2v_eps), CPU, torch.float32)
+# eps_components, v_components and components (both) are conftest.py's, loaded by these:
+TINY_MODELS = {"epsilon": "tiny_t2v_eps", "v_prediction": "tiny_t2v_v"}
 
 
-@pytest.fixture(scope="module")
-def v_components(tiny_t2v_v: Path) -> VideoSDComponents:
-    return load_video_components(str(tiny_t2v_v), CPU, torch.float32)
-
-
-@pytest.fixture(params=["epsilon", "v_prediction"])
-def components(request: pytest.FixtureRequest) -> VideoSDComponents:
-    name = "eps_components" if request.param == "epsilon" else "v_components"
-    return request.getfixturevalue(name)
+def load_tiny(folder: Path) -> VideoSDComponents:
+    return load_video_components(str(folder), CPU, torch.float32)
 
 
 def tiny_settings(**overrides) -> VideoSDSettings:
@@ -230,8 +221,6 @@ def test_settings_are_json_with_the_modelscope_defaults():
     assert settings.augment == AugmentSettings(enabled=True, fill=1.0, **livesketch)
 
 
-
-
 @pytest.mark.models
 @pytest.mark.parametrize(
     "fixture, prediction_type", [("tiny_t2v_eps", "epsilon"), ("tiny_t2v_v", "v_prediction")]
@@ -274,13 +263,6 @@ def test_a_folder_of_bin_weights_loads_only_when_pickles_are_allowed(tmp_path: P
         load_video_components(str(folder), CPU, torch.float32)
     c = load_video_components(str(folder), CPU, torch.float32, allow_pickle=True)
     assert c.scheduler.config.prediction_type == "epsilon"
-
-
-@pytest.fixture
-def offline(monkeypatch: pytest.MonkeyPatch) -> None:
-    # huggingface_hub reads HF_HUB_OFFLINE once, at import, into its constants module.
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
 
 
 def test_unknown_hub_id_offline_says_how_to_get_it(offline):

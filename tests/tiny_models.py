@@ -24,8 +24,8 @@ from diffusers import (
 )
 from safetensors.torch import save_file
 
+from bench.train_toy import UNET_LATENTS, autoencoder, write_tokenizer
 from bench.train_toy import text_encoder as build_text_encoder
-from bench.train_toy import write_tokenizer
 
 IMAGE_SIZE = 64
 MAX_TOKENS = 32
@@ -68,11 +68,8 @@ def build_tiny_pipeline(prediction_type: str, tokenizer_dir: Path, seed: int = 0
     text_encoder = build_text_encoder(tokenizer, hidden=TEXT_HIDDEN, intermediate=37)
     v_pred = prediction_type == "v_prediction"
     unet = UNet2DConditionModel(
-        sample_size=IMAGE_SIZE // 8,
-        in_channels=4,
-        out_channels=4,
+        **UNET_LATENTS,  # 8 × 8 latents of a 64 px image, as the toy priors'
         block_out_channels=(32, 64),
-        layers_per_block=1,
         down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
         up_block_types=("UpBlock2D", "CrossAttnUpBlock2D"),
         cross_attention_dim=TEXT_HIDDEN,
@@ -80,17 +77,7 @@ def build_tiny_pipeline(prediction_type: str, tokenizer_dir: Path, seed: int = 0
         use_linear_projection=v_pred,
         norm_num_groups=8,
     )
-    vae = AutoencoderKL(
-        in_channels=3,
-        out_channels=3,
-        latent_channels=4,
-        block_out_channels=(8, 8, 16, 16),
-        down_block_types=("DownEncoderBlock2D",) * 4,
-        up_block_types=("UpDecoderBlock2D",) * 4,
-        layers_per_block=1,
-        norm_num_groups=4,
-        sample_size=IMAGE_SIZE,
-    )
+    vae = autoencoder(widths=(8, 8, 16, 16), groups=4, size=IMAGE_SIZE)
     # The betas and flags of the real SD 2.1 scheduler configs.
     schedule = {
         "num_train_timesteps": 1000,
@@ -105,16 +92,9 @@ def build_tiny_pipeline(prediction_type: str, tokenizer_dir: Path, seed: int = 0
         scheduler = DDIMScheduler(**schedule, clip_sample=False)
     else:
         scheduler = PNDMScheduler(**schedule, skip_prk_steps=True)
-    return StableDiffusionPipeline(
-        vae=vae,
-        text_encoder=text_encoder,
-        tokenizer=tokenizer,
-        unet=unet,
-        scheduler=scheduler,
-        safety_checker=None,
-        feature_extractor=None,
-        requires_safety_checker=False,
-    )
+    parts = {"vae": vae, "text_encoder": text_encoder, "tokenizer": tokenizer, "unet": unet}
+    no_checker = {"safety_checker": None, "feature_extractor": None, "requires_safety_checker": False}
+    return StableDiffusionPipeline(**parts, scheduler=scheduler, **no_checker)
 
 
 def save_tiny_sd(folder: Path, prediction_type: str, seed: int = 0, safetensors: bool = True) -> Path:

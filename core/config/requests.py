@@ -39,6 +39,24 @@ from .settings import (
 )
 
 
+def encoder_setting() -> Any:
+    """The ``encoder`` field of both guidance settings: what encodes the renders for SDS."""
+    return setting(
+        "vae",
+        doc="What encodes the rendered views for SDS: vae (the model's own) or tiny (TAESD, faster)",
+        choices=ENCODERS,
+    )
+
+
+def tiny_encoder_setting() -> Any:
+    """The ``tiny_encoder_model`` field of both guidance settings."""
+    return setting(
+        DEFAULT_TINY_ENCODER,
+        doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder",
+        max_chars=MAX_MODEL_REF_CHARS,
+    )
+
+
 @dataclass
 class SDSettings:
     """Stage I image-SDS settings, with the paper's defaults.
@@ -87,16 +105,8 @@ class SDSettings:
     gradient_checkpointing: bool | None = None
     channels_last: bool | None = None
     augment: AugmentSettings = field(default_factory=AugmentSettings)
-    encoder: str = setting(
-        "vae",
-        doc="What encodes the rendered views for SDS: vae (the model's own) or tiny (TAESD, faster)",
-        choices=ENCODERS,
-    )
-    tiny_encoder_model: str = setting(
-        DEFAULT_TINY_ENCODER,
-        doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder",
-        max_chars=MAX_MODEL_REF_CHARS,
-    )
+    encoder: str = encoder_setting()
+    tiny_encoder_model: str = tiny_encoder_setting()
 
 
 @dataclass
@@ -145,16 +155,8 @@ class VideoSDSettings:
         doc="Warp each clip (random perspective and crop) before video SDS, as LiveSketch does",
         factory=lambda: AugmentSettings(enabled=True),
     )
-    encoder: str = setting(
-        "vae",
-        doc="What encodes the rendered views for SDS: vae (the model's own) or tiny (TAESD, faster)",
-        choices=ENCODERS,
-    )
-    tiny_encoder_model: str = setting(
-        DEFAULT_TINY_ENCODER,
-        doc="Tiny SDS encoder (TAESD AutoencoderTiny): hub id or diffusers folder",
-        max_chars=MAX_MODEL_REF_CHARS,
-    )
+    encoder: str = encoder_setting()
+    tiny_encoder_model: str = tiny_encoder_setting()
 
 
 # -------------------------------------------------------------------------------------- Stage II

@@ -10,7 +10,11 @@ installed project (``pip install -e .``, setuptools' ``package-dir``), which nee
 from __future__ import annotations
 
 import os
+import subprocess
+from collections.abc import Mapping
 from pathlib import Path
+
+from ..errors import Doodle4DError
 
 # doodle4d/core/worker/launch.py -> doodle4d/ in the shipped tree; the repository root in a checkout
 PACKAGE_DIR = Path(__file__).resolve().parents[2]
@@ -34,6 +38,29 @@ def module_command(python: str, module: str) -> tuple[list[str], dict[str, str]]
         env["PYTHONPATH"] = str(PACKAGE_DIR.parent)
     env["PYTHONUNBUFFERED"] = "1"
     return [python, "-m", f"{package_name()}.{module}"], env
+
+
+def start_module(
+    python: str, module: str, env: Mapping[str, str] | None = None, remedy: str = ""
+) -> subprocess.Popen:
+    """``python -m <package>.<module>`` (:func:`module_command`, its environment updated with
+    ``env``) with text pipes on its stdin, stdout and stderr: the worker's and the relay's start.
+    A Python that cannot be started is a :class:`Doodle4DError` that ends with ``remedy``."""
+    command, base = module_command(python, module)
+    try:
+        return subprocess.Popen(
+            command,
+            env={**base, **(env or {})},
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            encoding="utf-8",
+        )
+    except OSError as exc:
+        raise Doodle4DError(
+            f"The backend Python {python!r} cannot be started ({exc.strerror}); {remedy}"
+        ) from exc
 
 
 def package_folder(staging: Path) -> Path:

@@ -22,7 +22,7 @@ from dataclasses import asdict, replace
 from typing import IO
 
 from ..core.errors import Doodle4DError
-from ..core.worker.launch import module_command
+from ..core.worker.launch import start_module
 from ..core.worker.protocol import (
     RELAY_EVENTS,
     RELAY_REQUESTS,
@@ -56,22 +56,9 @@ class RelayCluster:
         self.stderr_tail: deque[str] = deque(maxlen=20)
 
     def __enter__(self) -> RelayCluster:
-        command, env = module_command(self.python, RELAY_MODULE)
-        try:
-            self.process = subprocess.Popen(
-                command,
-                env=env,
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-                encoding="utf-8",
-            )
-        except OSError as exc:
-            raise Doodle4DError(
-                f"The backend Python {self.python!r} cannot be started ({exc.strerror}); pass "
-                "--backend-python /path/to/python-with-ray."
-            ) from exc
+        self.process = start_module(
+            self.python, RELAY_MODULE, remedy="pass --backend-python /path/to/python-with-ray."
+        )
         threading.Thread(target=self._read_stdout, daemon=True).start()
         threading.Thread(target=self._read_stderr, daemon=True).start()
         return self
