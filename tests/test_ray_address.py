@@ -18,14 +18,15 @@ from tests.helpers import ENV, MESH, said
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 
-def silent_server() -> tuple[socket.socket, int]:
-    """A port that accepts connections and never says a word."""
+def silent_server() -> tuple[socket.socket, int, list]:
+    """A port that accepts connections and never says a word, and the connections it accepted
+    (kept open: held, never answered)."""
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
     server.listen(16)
-    accepted: list = []  # kept open: the connections are held, never answered
+    accepted: list = []
     threading.Thread(target=lambda: accepted.extend(server.accept() for _ in range(999)), daemon=True).start()
-    return server, server.getsockname()[1]
+    return server, server.getsockname()[1], accepted
 
 
 def closed_port() -> int:
@@ -54,7 +55,7 @@ def test_an_address_that_refuses_fails_in_one_line(tmp_path, cube, scheme):
 
 
 def test_an_address_that_never_answers_gives_up_after_the_timeout(tmp_path, cube):
-    server, port = silent_server()
+    server, port, _ = silent_server()
     try:
         start = time.monotonic()
         run = batch(tmp_path, cube, f"127.0.0.1:{port}", "--ray-timeout", "2")
@@ -69,14 +70,20 @@ def test_an_address_that_never_answers_gives_up_after_the_timeout(tmp_path, cube
 
 @pytest.mark.parametrize(("signum", "status"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_while_waiting_for_the_cluster_stops_the_batch(tmp_path, cube, signum, status):
-    server, port = silent_server()
+    server, port, accepted = silent_server()
     try:
         run = batch(tmp_path, cube, f"127.0.0.1:{port}", "--ray-timeout", "600")
-        time.sleep(4.0)  # most likely inside Ray's connection attempts; any phase must stop at once
+        deadline = time.monotonic() + 120
+        while not accepted and run.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)  # until Ray has connected: the batch waits inside its attempts
+        assert accepted and run.poll() is None, "the batch never reached the cluster's address"
+        time.sleep(0.5)
         run.send_signal(signum)
         stdout, stderr = run.communicate(timeout=30)  # Ray alone would retry for 600 s
     finally:
         server.close()
+        if run.poll() is None:
+            run.kill()
     assert run.returncode == status, stderr[-2000:]
     assert "Traceback" not in stderr and not list((tmp_path / "out").glob(".*.partial"))
 
