@@ -12,13 +12,19 @@ Helpers that are not fixtures are in ``tests/helpers.py``."""
 from __future__ import annotations
 
 import importlib.abc
+import os
 import sys
 from pathlib import Path
 
 import pytest
 
-# tests/test_ray_batch.py still imports BPY45 and run_blender_script from here
-from tests.helpers import BLENDER_PYTHONS, BPY45, run_blender_script  # noqa: F401
+from tests.helpers import BLENDER_PYTHONS
+
+# Under pytest-xdist (the README's command runs the suite in a worker per core) each worker keeps
+# torch to one thread, as the subprocesses do (tests.helpers.ENV): two workers on two cores, not four
+# threads fighting for them. Set before any test module imports torch.
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 # --- Tier guards ------------------------------------------------------------------------------------
 # Fixtures that build a model or hand out a Blender Python, and the marker each one needs.

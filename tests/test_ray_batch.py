@@ -25,17 +25,28 @@ import time
 from pathlib import Path
 
 import pytest
-import trimesh
 from doodle4d.batch.cluster import ClusterSettings
 
-from tests.conftest import BPY45, run_blender_script
-from tests.test_batch import BATCH, ENV, ROOT, check_outputs, run_batch
-from tests.test_batch_robust import Running, leftovers, load_batch, said
+from tests.helpers import (
+    BATCH,
+    BPY45,
+    ENV,
+    MESH,
+    ROOT,
+    Running,
+    check_outputs,
+    leftovers,
+    load_batch,
+    run_batch,
+    run_blender_script,
+    said,
+)
 
 TINY = ("--strokes", "6", "--iters", "3", "--size", "64", "--sds-resolution", "64",
         "--motion-iters", "2", "--frames", "5", "--motion-size", "64")  # fmt: skip
-MESH = ("--mesh-strokes", "4", "--mesh-iters", "10", "--size", "64")
 THREE = "a horse\na cat\na dog\n"
+# One local Ray cluster for the module: under pytest-xdist all its tests run in the same worker.
+pytestmark = pytest.mark.xdist_group("ray-cluster")
 # Made by the batch, so not byte for byte alike between two runs: the .blend files name the folder
 # they were saved in, and done.json holds the seconds and their sizes.
 BLENDER_FILES = {"scene.blend", "scene.abc", "done.json"}
@@ -61,13 +72,6 @@ def ray_address():
             os.environ.pop("HF_HUB_OFFLINE")
         else:
             os.environ["HF_HUB_OFFLINE"] = offline
-
-
-@pytest.fixture
-def cube(tmp_path) -> Path:
-    mesh = tmp_path / "cube.obj"
-    trimesh.creation.box().export(mesh)
-    return mesh
 
 
 def ray_said(stderr: str) -> list[str]:
