@@ -88,12 +88,27 @@ def surfaces() -> dict[str, np.ndarray]:
 
 
 def judge_sketch(
-    points: np.ndarray, prompted: str, recogniser: Recognizer, objects: list[str], chamfer: bool = True
+    points: np.ndarray,
+    prompted: str,
+    recogniser: Recognizer,
+    objects: list[str],
+    chamfer: bool = True,
+    view_model: Recognizer | None = None,
 ) -> dict:
-    """The recogniser's name for each view and (``chamfer``: it needs ``../shared/meshes``) the
-    nearest mesh by chamfer."""
-    names = [objects[i] for i in recogniser.predict(views_of(points)).tolist()]
+    """The recogniser's name for each view, with ``view_model`` the view each image looks like,
+    and (``chamfer``: it needs ``../shared/meshes``) the nearest mesh by chamfer."""
+    views = views_of(points)
+    names = [objects[i] for i in recogniser.predict(views).tolist()]
     judged = {"recognised": names, "view_accuracy": sum(name == prompted for name in names) / len(names)}
+    if view_model is not None:  # which view each image looks like (toy_data.IMAGE_VIEWS' order)
+        with torch.no_grad():
+            logits = view_model.eval()(views)
+        judged["views_named"] = [toy_data.IMAGE_VIEWS[i] for i in logits.argmax(1).tolist()]
+        front, back = toy_data.IMAGE_VIEWS.index("front"), toy_data.IMAGE_VIEWS.index("back")
+        # How much more the front image looks like a front than a back, plus the same of the back
+        # image: positive when the sketch faces the way its view prompts said, negative turned round.
+        margin = logits[front, front] - logits[front, back] + logits[back, back] - logits[back, front]
+        judged["front_back_margin"] = round(float(margin), 3)
     if chamfer:
         nearest, distances = nearest_mesh(bezier_points(np.asarray(points), 32).reshape(-1, 3), surfaces())
         judged |= {
@@ -202,11 +217,14 @@ def run_stage1(
     objects: list[str],
     iterations=None,
     chamfer: bool = True,
+    view_model: Recognizer | None = None,
 ) -> tuple[dict, SketchDocument]:
     start = time.perf_counter()
     document, _ = generate(stage1_request(name, seed, variant, iterations))
     row = {"stage": "stage1", "variant": variant.name, "object": name, "seed": seed}
-    row |= judge_sketch(document.control_points, name, recogniser, objects, chamfer)
+    row |= judge_sketch(document.control_points, name, recogniser, objects, chamfer, view_model)
+    if "views_named" in row and name in toy_data.SHARED:  # a view recogniser knows these objects' views
+        row["front_back_ok"] = row["front_back_margin"] > 0
     row["seconds"] = round(time.perf_counter() - start, 2)
     return row, document
 
@@ -242,8 +260,76 @@ def run_stage2(
     return row, document
 
 
+@torch.no_grad()
+def caption_losses(c, clip: torch.Tensor, states: torch.Tensor, draws: int, generator) -> torch.Tensor:
+    """The video prior's ε-prediction loss on one clip (2, K, S, S) (front and side, grey in
+    [0, 1]) under each caption's text states (M, L, D), at ``draws`` (t, ε) shared by all: (M,)."""
+    rgb = (clip.reshape(-1, 1, *clip.shape[-2:]) * 2 - 1).expand(-1, 3, -1, -1)
+    latents = c.vae.encode(rgb).latent_dist.mean * c.vae.config.scaling_factor
+    videos = latents.reshape(2, -1, *latents.shape[1:]).permute(0, 2, 1, 3, 4)  # (2, 4, K, h, w)
+    losses = torch.zeros(len(states))
+    for _ in range(draws):
+        t = torch.randint(20, 980, (1,), generator=generator).expand(2)
+        noise = torch.randn(videos.shape, generator=generator)
+        noisy = c.scheduler.add_noise(videos, noise, t)
+        for i in range(len(states)):
+            text = states[i : i + 1].expand(2, -1, -1)
+            predicted = c.unet(noisy, t, encoder_hidden_states=text).sample
+            losses[i] += torch.mean((predicted - noise) ** 2) / draws
+    return losses
+
+
+def motion_losses(names: list[str], seeds: int, draws: int = 24, folder: Path | None = None) -> list[dict]:
+    """Does the video prior itself tell the motions apart? For each object × seed × motion, the
+    clips of the mesh path's sketch (a seed the priors never saw, :func:`motion_sketch`) under that
+    motion, front and side, scored by :func:`caption_losses` under each motion's caption ("a
+    teapot turning left", ...): whether the clip's own caption has the lowest loss. No
+    optimisation: the prior's opinion alone."""
+    from doodle4d.core.guidance.video import load_video_components
+
+    c = load_video_components(str(folder or toy.folder("video")), torch.device("cpu"), torch.float32)
+    motions = [m.name for m in toy_data.MOTIONS]
+    rows = []
+    for name in names:
+        captions = [toy_data.MOTION_PROMPT.format(name=name, motion=m) for m in motions]
+        ids = c.tokenizer(
+            captions,
+            padding="max_length",
+            max_length=c.tokenizer.model_max_length,
+            truncation=True,
+            return_tensors="pt",
+        ).input_ids
+        with torch.no_grad():
+            states = c.text_encoder(ids)[0]  # (M, L, D)
+        for seed in range(seeds):
+            points = np.asarray(motion_sketch(name, seed).control_points, dtype=np.float32)
+            clips = toy_data.motion_clips(points)
+            generator = torch.Generator().manual_seed(seed)
+            for motion, clip in clips.items():
+                losses = caption_losses(c, clip, states, draws, generator)
+                lowest = motions[int(losses.argmin())]
+                rows.append(
+                    {
+                        "stage": "prior",
+                        "object": name,
+                        "seed": seed,
+                        "motion": motion,
+                        "losses": {m: round(float(v), 6) for m, v in zip(motions, losses, strict=True)},
+                        "lowest": lowest,
+                        "ok": lowest == motion,
+                    }
+                )
+    return rows
+
+
 def recogniser() -> Recognizer:
     return Recognizer.load(toy.FOLDER / "recognizer.safetensors")
+
+
+def view_recogniser(path: Path | None = None) -> Recognizer:
+    """Which of the five views an image shows, for the five meshes of ../shared (whose front and
+    back differ: a cube's do not)."""
+    return Recognizer.load(path or toy.FOLDER / "views.safetensors")
 
 
 # --------------------------------------------------------------------------- the short checks
@@ -251,19 +337,47 @@ def recogniser() -> Recognizer:
 
 def short_checks(stage1_iterations: int = 200) -> dict:
     """What the tests check, on the shipped priors, in under a minute: two objects through Stage I
-    from random strokes, each of which the recogniser must name in at least 3 of its 5 views.
-    (Stage II's direction of turn is not among them: the toy video prior does not tell turning
-    left from turning right, docs/models.md.)"""
-    model = recogniser()
+    from random strokes, each of which the recogniser must name in at least 3 of its 5 views, and
+    the teapot's front and back views, which the view recogniser must find more front-like and
+    more back-like than the other way round (``front_back_margin`` > 0: its front is its back
+    mirrored, and a method that swaps the two view prompts draws it turned round)."""
+    model, views = recogniser(), view_recogniser()
     objects = [item["name"] for item in toy.world()["objects"]]
     results = {}
     for name in ("cube", "teapot"):
         row, _ = run_stage1(
-            name, 0, STAGE1_VARIANTS["default"], model, objects, stage1_iterations, chamfer=False
+            name, 0, STAGE1_VARIANTS["default"], model, objects, stage1_iterations, False, views
         )
         results[name] = row["view_accuracy"]
-    results["passed"] = all(results[name] >= 0.6 for name in ("cube", "teapot"))
+        results[f"{name}_views"] = row["views_named"]
+        results[f"{name}_front_back_margin"] = row["front_back_margin"]
+    results["teapot_front_back"] = results["teapot_front_back_margin"] > 0
+    named = all(results[name] >= 0.6 for name in ("cube", "teapot"))
+    results["passed"] = named and results["teapot_front_back"]
     return results
+
+
+def short_motion_checks(iterations: int = 60, name: str = "teapot") -> dict:
+    """The motion's short check, on the shipped video prior: the mesh path's sketch of ``name``
+    (a seed the priors never saw) through Stage II under "jumping" and under "turning left". The
+    jumping run must lift the sketch more than it turns or rocks it (:func:`motion_ok`), and by
+    more than twice what the turning run lifts it: the same sketch, two prompts, two motions.
+    (Left against right is not among them: the toy video prior does not tell them apart.)"""
+    static = motion_sketch(name, 0)
+    results = {}
+    for motion in ("jumping", "turning left"):
+        row, _ = run_stage2(name, motion, 0, static, iterations)
+        results[motion] = {key: row[key] for key in ("lift_range", "turn_max_deg", "sway_max_deg", "ok")}
+    jumping, turning = results["jumping"], results["turning left"]
+    results["passed"] = jumping["ok"] and jumping["lift_range"] > 2 * turning["lift_range"]
+    return results
+
+
+def both_checks() -> dict:
+    """The tests' two short checks (:func:`short_checks`, :func:`short_motion_checks`): passed
+    when both pass."""
+    sketch, motion = short_checks(), short_motion_checks()
+    return {"sketch": sketch, "motion": motion, "passed": sketch["passed"] and motion["passed"]}
 
 
 @contextlib.contextmanager
@@ -376,6 +490,12 @@ MEANS = {
         ("nearest_accuracy", "nearest_ok", 3),
         ("seconds", "seconds", 1),
     ),
+    "prior": (("ok", "ok", 3),),
+    "orientation": (
+        ("front_back_ok", "front_back_ok", 3),
+        ("front_back_margin", "front_back_margin", 2),
+        ("view_accuracy", "view_accuracy", 3),
+    ),
     "stage2": (
         ("ok", "ok", 3),
         ("turn_deg", "turn_deg", 2),
@@ -389,7 +509,12 @@ MEANS = {
 def summarise(rows: list[dict]) -> list[dict]:
     """One line per Stage I variant and per Stage II motion: the runs' means."""
     out = []
-    for stage, by in (("stage1", "variant"), ("stage2", "motion")):
+    for stage, by in (
+        ("stage1", "variant"),
+        ("stage2", "motion"),
+        ("prior", "motion"),
+        ("orientation", "variant"),
+    ):
         for value in dict.fromkeys(r[by] for r in rows if r["stage"] == stage):
             mine = [r for r in rows if r["stage"] == stage and r[by] == value]
             line = {"summary": stage, by: value, "runs": len(mine)}
@@ -397,41 +522,69 @@ def summarise(rows: list[dict]) -> list[dict]:
     return out
 
 
+def table(title: str, header: list[str], rows: list[list]) -> list[str]:
+    """A Markdown section: ``## title`` and a table of ``rows`` under ``header``."""
+    lines = [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    return lines + ["| " + " | ".join(map(str, row)) + " |" for row in rows]
+
+
 def markdown(summary: list[dict], differs: list[dict], breaks: dict | None) -> str:
-    lines = [
-        "## Stage I on the toy image prior",
-        "",
-        "| variant | runs | views named right (recogniser) | nearest mesh right (chamfer) | s / run |",
-        "| --- | --- | --- | --- | --- |",
+    stage1 = [
+        [s["variant"], s["runs"], f"{s['view_accuracy']:.0%}", f"{s['nearest_accuracy']:.0%}", s["seconds"]]
+        for s in summary
+        if s["summary"] == "stage1"
     ]
-    for s in summary:
-        if s["summary"] == "stage1":
-            cells = [
-                s["variant"],
-                s["runs"],
-                f"{s['view_accuracy']:.0%}",
-                f"{s['nearest_accuracy']:.0%}",
-                s["seconds"],
-            ]
-            lines.append("| " + " | ".join(map(str, cells)) + " |")
-    lines += [
-        "",
-        "## Stage II on the toy video prior",
-        "",
-        "| motion | runs | shows the prompted motion | mean turn (°) | lift (radii) | sway (°) | s / run |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+    stage2 = [
+        [
+            s["motion"],
+            s["runs"],
+            f"{s['ok']:.0%}",
+            s["turn_deg"],
+            s["lift_range"],
+            s["sway_max_deg"],
+            s["seconds"],
+        ]
+        for s in summary
+        if s["summary"] == "stage2"
     ]
-    for s in summary:
-        if s["summary"] == "stage2":
-            cells = [
-                s["motion"],
-                s["runs"],
-                f"{s['ok']:.0%}",
-                s["turn_deg"],
-                s["lift_range"],
-                s["sway_max_deg"],
-            ]
-            lines.append("| " + " | ".join(map(str, [*cells, s["seconds"]])) + " |")
+    lines = table(
+        "Stage I on the toy image prior",
+        ["variant", "runs", "views named right (recogniser)", "nearest mesh right (chamfer)", "s / run"],
+        stage1,
+    )
+    lines += [""] + table(
+        "Stage II on the toy video prior",
+        [
+            "motion",
+            "runs",
+            "shows the prompted motion",
+            "mean turn (°)",
+            "lift (radii)",
+            "sway (°)",
+            "s / run",
+        ],
+        stage2,
+    )
+    facing = [
+        [
+            s["variant"],
+            s["runs"],
+            f"{s['front_back_ok']:.0%}",
+            s["front_back_margin"],
+            f"{s['view_accuracy']:.0%}",
+        ]
+        for s in summary
+        if s["summary"] == "orientation"
+    ]
+    if facing:
+        header = ["variant", "runs", "faces the prompted way", "front/back margin", "views of the object"]
+        lines += [""] + table(
+            "Which way the sketch faces (the five meshes, the view recogniser)", header, facing
+        )
+    prior = [[s["motion"], s["runs"], f"{s['ok']:.0%}"] for s in summary if s["summary"] == "prior"]
+    if prior:
+        header = ["clip's motion", "clips", "its own caption denoises best"]
+        lines += [""] + table("The toy video prior alone (no optimisation)", header, prior)
     if differs:
         lines += [
             "",
@@ -439,14 +592,13 @@ def markdown(summary: list[dict], differs: list[dict], breaks: dict | None) -> s
             + ", ".join(f"{d['object']}/{d['seed']}: {d['left_vs_jumping']:.3f}" for d in differs),
         ]
     if breaks:
-        lines += [
-            "",
-            "## The short checks with the method broken",
-            "",
-            "| break | checks fail |",
-            "| --- | --- |",
+        fails = {True: "no", False: "yes"}
+        rows = [
+            [name, fails[r["sketch"]["passed"]], fails[r["motion"]["passed"]], fails[r["passed"]]]
+            for name, r in breaks.items()
         ]
-        lines += [f"| {name} | {'yes' if not r['passed'] else 'no'} |" for name, r in breaks.items()]
+        header = ["break", "sketch check fails", "motion check fails", "the tests fail"]
+        lines += [""] + table("The short checks with the method broken", header, rows)
     return "\n".join(lines) + "\n"
 
 
@@ -507,6 +659,13 @@ def main(argv: list[str] | None = None) -> int:
             for name in args.ablation_objects.split(","):
                 for seed in range(args.ablation_seeds):
                     keep(run_stage1(name, seed, variant, model, objects, args.iterations)[0])
+    if "orientation" in parts:  # does the sketch face the way the view prompts say?
+        views = view_recogniser()
+        for variant in (STAGE1_VARIANTS["default"], STAGE1_VARIANTS["plain_prompt"]):
+            for name in toy_data.SHARED:
+                for seed in range(args.ablation_seeds):
+                    row, _ = run_stage1(name, seed, variant, model, objects, args.iterations, False, views)
+                    keep(row | {"stage": "orientation"})
     differs = []
     if "stage2" in parts:
         motion_rows = []
@@ -532,12 +691,15 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 motion_rows.append([overlay(documents[m.name]) for m in toy_data.MOTIONS])
         sheet(motion_rows, args.out / "motion_sheet.png", 2)
+    if "prior" in parts:
+        for row in motion_losses(args.motion_objects.split(","), args.seeds):
+            keep(row)
     breaks = None
     if args.breaks:
-        breaks = {"none": short_checks()}
+        breaks = {"none": both_checks()}
         for name, make in BREAKS.items():
             with make():
-                breaks[name] = short_checks()
+                breaks[name] = both_checks()
             print(json.dumps({"break": name, **breaks[name]}), flush=True)
     summary = summarise(rows)
     for line in summary:

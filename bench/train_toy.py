@@ -329,8 +329,8 @@ def train_recognizer(
     seeds = torch.tensor([s["seed"] for s in held["sketches"]]).repeat_interleave(per_sketch)
     labels = held["image_objects"] if of == "objects" else held["image_views"]
     keep = torch.ones(len(labels), dtype=torch.bool)
-    if of == "views":
-        shared = [held["objects"].index(name) for name in toy_data.SHARED if name in held["objects"]]
+    shared = [held["objects"].index(name) for name in toy_data.SHARED if name in held["objects"]]
+    if of == "views" and shared:  # (--quick draws two shapes only: it learns their views)
         keep = torch.isin(held["image_objects"], torch.tensor(shared))
     images, labels, seeds = held["images"][keep].float() / 255, labels[keep], seeds[keep]
     test = seeds == seeds.max()

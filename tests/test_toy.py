@@ -129,11 +129,23 @@ def test_the_training_script_quick_mode_runs_from_scratch(tmp_path):
 @pytest.mark.slow
 def test_the_prompt_decides_the_sketch():
     """Two objects through Stage I from random strokes, on the shipped priors: the recogniser names
-    each in most of its views. bench/prompt_following.py --breaks shows which broken methods this
-    catches."""
+    each in most of its views, and the view recogniser the teapot's front and back as such.
+    bench/prompt_following.py --breaks shows which broken methods this and the motion's check
+    catch."""
     from bench.prompt_following import short_checks
 
     results = short_checks()
+    assert results["passed"], results
+
+
+@pytest.mark.models
+@pytest.mark.slow
+def test_the_prompt_decides_the_motion():
+    """One sketch through Stage II under "jumping" and under "turning left", on the shipped priors:
+    the first lifts it more than it turns it, and more than twice as high as the second."""
+    from bench.prompt_following import short_motion_checks
+
+    results = short_motion_checks()
     assert results["passed"], results
 
 
