@@ -357,9 +357,10 @@ def short_checks(stage1_iterations: int = 200) -> dict:
     return results
 
 
-def short_motion_checks(iterations: int = 60, name: str = "teapot") -> dict:
+def short_motion_checks(iterations: int = 60, name: str = "cube") -> dict:
     """The motion's short check, on the shipped video prior: the mesh path's sketch of ``name``
-    (a seed the priors never saw) through Stage II under "jumping" and under "turning left". The
+    (a seed the priors never saw; a shape made here, so no ../shared/meshes is needed) through
+    Stage II under "jumping" and under "turning left". The
     jumping run must lift the sketch more than it turns or rocks it (:func:`motion_ok`), and by
     more than twice what the turning run lifts it: the same sketch, two prompts, two motions.
     (Left against right is not among them: the toy video prior does not tell them apart.)"""

@@ -141,8 +141,9 @@ def test_the_prompt_decides_the_sketch():
 @pytest.mark.models
 @pytest.mark.slow
 def test_the_prompt_decides_the_motion():
-    """One sketch through Stage II under "jumping" and under "turning left", on the shipped priors:
-    the first lifts it more than it turns it, and more than twice as high as the second."""
+    """One sketch (a cube's) through Stage II under "jumping" and under "turning left", on the
+    shipped priors: the first lifts it more than it turns it, and more than twice as high as the
+    second."""
     from bench.prompt_following import short_motion_checks
 
     results = short_motion_checks()

@@ -169,8 +169,11 @@ def test_views_one_at_a_time_and_memory_knobs_give_the_same_gradients(tiny_t2v_e
     for knobs in variants:  # {}: slicing, checkpointing and channels-last all auto, on for the CPU
         other_loss, other_grad = run(**knobs)  # the default augmentation on: the same seeded warps
         torch.testing.assert_close(other_loss, loss, atol=1e-5, rtol=1e-5)
-        # 1e-6 per view, as when the loss was the views' mean: it is their sum now (eq. 11).
-        torch.testing.assert_close(other_grad, grad, atol=1e-6 * len(VIEWS), rtol=1e-4)
+        # The same gradient up to float32 summation order, which the thread count changes too
+        # (one thread a worker under pytest-xdist: 5e-6 of a largest entry of 0.74, 7e-6 of its norm).
+        scale = float(grad.abs().max())
+        torch.testing.assert_close(other_grad, grad, atol=2e-5 * scale, rtol=1e-4)
+        assert float((other_grad - grad).norm() / grad.norm()) < 1e-4
 
 
 # --- schedule, determinism, interface --------------------------------------------------------------
