@@ -13,6 +13,10 @@ world they were trained on.
   along z in sketch radii.
 - **Ablations**: the same Stage I runs with the plain prompt for every view (no "A front view of
   ..."), with 1, 2 and 4 views, guidance 7.5 against 100, 8 / 16 / 32 strokes, and t schedules.
+- **Orientation**: the five meshes with the view prompts and with the plain prompt, judged by the
+  view recogniser's front/back margin (does the sketch face the way its prompts said?).
+- **Prior**: the video prior alone, no optimisation: each motion's clips scored under every
+  motion's caption (:func:`motion_losses`).
 
 Writes ``OUT/prompt_following.jsonl`` (one line per run), ``OUT/prompt_following.md`` (the tables),
 ``OUT/stage1_sheet.png`` (prompt × seed × view) and ``OUT/motion_sheet.png`` (motion × object,
@@ -101,8 +105,7 @@ def judge_sketch(
     names = [objects[i] for i in recogniser.predict(views).tolist()]
     judged = {"recognised": names, "view_accuracy": sum(name == prompted for name in names) / len(names)}
     if view_model is not None:  # which view each image looks like (toy_data.IMAGE_VIEWS' order)
-        with torch.no_grad():
-            logits = view_model.eval()(views)
+        logits = view_model.logits(views)
         judged["views_named"] = [toy_data.IMAGE_VIEWS[i] for i in logits.argmax(1).tolist()]
         front, back = toy_data.IMAGE_VIEWS.index("front"), toy_data.IMAGE_VIEWS.index("back")
         # How much more the front image looks like a front than a back, plus the same of the back
@@ -279,28 +282,23 @@ def caption_losses(c, clip: torch.Tensor, states: torch.Tensor, draws: int, gene
     return losses
 
 
-def motion_losses(names: list[str], seeds: int, draws: int = 24, folder: Path | None = None) -> list[dict]:
+def motion_losses(names: list[str], seeds: int, draws: int = 24) -> list[dict]:
     """Does the video prior itself tell the motions apart? For each object × seed × motion, the
     clips of the mesh path's sketch (a seed the priors never saw, :func:`motion_sketch`) under that
     motion, front and side, scored by :func:`caption_losses` under each motion's caption ("a
     teapot turning left", ...): whether the clip's own caption has the lowest loss. No
     optimisation: the prior's opinion alone."""
+    from doodle4d.core.guidance.sd import encode_prompt
     from doodle4d.core.guidance.video import load_video_components
 
-    c = load_video_components(str(folder or toy.folder("video")), torch.device("cpu"), torch.float32)
+    cpu = torch.device("cpu")
+    c = load_video_components(str(toy.folder("video")), cpu, torch.float32)
     motions = [m.name for m in toy_data.MOTIONS]
     rows = []
     for name in names:
         captions = [toy_data.MOTION_PROMPT.format(name=name, motion=m) for m in motions]
-        ids = c.tokenizer(
-            captions,
-            padding="max_length",
-            max_length=c.tokenizer.model_max_length,
-            truncation=True,
-            return_tensors="pt",
-        ).input_ids
-        with torch.no_grad():
-            states = c.text_encoder(ids)[0]  # (M, L, D)
+        # as Stage II encodes its prompt: (M, L, D)
+        states = torch.cat([encode_prompt(c.tokenizer, c.text_encoder, text, cpu) for text in captions])
         for seed in range(seeds):
             points = np.asarray(motion_sketch(name, seed).control_points, dtype=np.float32)
             clips = toy_data.motion_clips(points)
@@ -336,7 +334,7 @@ def view_recogniser(path: Path | None = None) -> Recognizer:
 
 
 def short_checks(stage1_iterations: int = 200) -> dict:
-    """What the tests check, on the shipped priors, in under a minute: two objects through Stage I
+    """What the tests check of the sketch, on the shipped priors: two objects through Stage I
     from random strokes, each of which the recogniser must name in at least 3 of its 5 views, and
     the teapot's front and back views, which the view recogniser must find more front-like and
     more back-like than the other way round (``front_back_margin`` > 0: its front is its back
@@ -611,7 +609,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--objects", default=",".join(toy_data.OBJECTS))
     parser.add_argument("--motion-objects", default=",".join(MOTION_OBJECTS))
-    parser.add_argument("--only", default="stage1,stage2,ablations", help="which parts to run")
+    parser.add_argument(
+        "--only",
+        default="stage1,stage2,ablations",
+        help="which parts to run: stage1, stage2, ablations, orientation, prior (or none, with --breaks)",
+    )
     parser.add_argument("--ablation-seeds", type=int, default=1)
     parser.add_argument("--ablation-objects", default="cube,teapot,torus", help="the ablations' objects")
     parser.add_argument(

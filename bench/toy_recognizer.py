@@ -34,9 +34,13 @@ class Recognizer(nn.Module):
         return self.head(self.features(x).flatten(1))
 
     @torch.no_grad()
-    def predict(self, grey: torch.Tensor) -> torch.Tensor:
+    def logits(self, grey: torch.Tensor) -> torch.Tensor:
+        """(B, C) scores, in eval mode and without gradients."""
         self.eval()
-        return self(grey).argmax(1)
+        return self(grey)
+
+    def predict(self, grey: torch.Tensor) -> torch.Tensor:
+        return self.logits(grey).argmax(1)
 
     def save(self, path: Path) -> None:
         save_file(

@@ -1,5 +1,5 @@
-"""How another Python runs one of this package's modules (the worker, the Ray relay): standard library
-only, so Blender's own Python uses it too.
+"""How another Python runs one of this package's modules (the worker, the Ray relay): the standard
+library and ``core.errors`` only, so Blender's own Python uses it too.
 
 The package is imported under one name everywhere (``doodle4d``): in the shipped extension it is the
 extension's own folder (``.../extensions/user_default/doodle4d/``, with ``core/`` inside), which the
