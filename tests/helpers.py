@@ -25,7 +25,12 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "tests" / "blender_scripts"
 BATCH = ROOT / "doodle4d_addon" / "batch" / "__main__.py"
-ENV = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+# Ray starts its workers at nice 15 (RayConfig worker_niceness), so beside the suite's other
+# pytest-xdist worker a Ray test's prompts get the CPU only when nothing else wants it; at nice 0 they
+# share it. The same work either way, only the share of the cores (a Ray that a batch starts
+# inherits this environment; tests/test_ray_batch.py's own cluster sets it too).
+RAY_NICENESS = {"RAY_worker_niceness": "0"}
+ENV = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", **RAY_NICENESS)
 # A mesh run of the batch: no model, no network, about a second of Stage I.
 MESH = ("--mesh-strokes", "4", "--mesh-iters", "10", "--size", "64")
 

@@ -32,6 +32,7 @@ from tests.helpers import (
     BPY45,
     ENV,
     MESH,
+    RAY_NICENESS,
     ROOT,
     Running,
     check_outputs,
@@ -60,18 +61,20 @@ def ray_address():
         "ray", reason="no ray in this Python: run `bash .ci/setup.sh` (the cluster extra)"
     )
     sigterm = signal.getsignal(signal.SIGTERM)  # ray.init takes SIGTERM over; pytest's comes back
-    offline = os.environ.get("HF_HUB_OFFLINE")
+    saved = {name: os.environ.get(name) for name in ("HF_HUB_OFFLINE", *RAY_NICENESS)}
     os.environ["HF_HUB_OFFLINE"] = "1"  # the workers inherit it: no hub look-ups for local folders
+    os.environ.update(RAY_NICENESS)  # the raylet reads it: workers at nice 0 (tests.helpers)
     ray.init(num_cpus=2, object_store_memory=100 * 1024**2, include_dashboard=False, log_to_driver=False)
     try:
         yield ray.get_runtime_context().gcs_address
     finally:
         ray.shutdown()
         signal.signal(signal.SIGTERM, sigterm)
-        if offline is None:
-            os.environ.pop("HF_HUB_OFFLINE")
-        else:
-            os.environ["HF_HUB_OFFLINE"] = offline
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def ray_said(stderr: str) -> list[str]:

@@ -5,18 +5,23 @@
 
 from __future__ import annotations
 
+import os
+import sys
 import warnings
 
 
 def quiet_model_libraries() -> None:
-    try:
-        from huggingface_hub.utils import logging as hub_logging
-    except ImportError:  # a Python without the hub client loads no models either
-        return
-    hub_logging.set_verbosity_error()
+    """Errors only, from the hub client and transformers: set on those already imported, and
+    through their environment variables for those imported later (by this process or its
+    workers), so a run that loads no model (a mesh run) does not import transformers for it."""
+    os.environ.setdefault("HF_HUB_VERBOSITY", "error")
+    os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
     warnings.filterwarnings("ignore", message="The `local_dir_use_symlinks` argument is deprecated")
-    try:
+    if "huggingface_hub" in sys.modules:
+        from huggingface_hub.utils import logging as hub_logging
+
+        hub_logging.set_verbosity_error()
+    if "transformers" in sys.modules:
         from transformers.utils import logging as transformers_logging
-    except ImportError:
-        return
-    transformers_logging.set_verbosity_error()
+
+        transformers_logging.set_verbosity_error()

@@ -33,7 +33,14 @@ IMAGE_DEFAULTS: dict[str, Any] = {
 }
 # Settings with no option, which follow the toy image prior: a larger step and strokes that start
 # 0.15 long rather than the paper's dots (its 4000 steps grow them; the toy's 400 must move faster).
-IMAGE_PATHS: dict[str, Any] = {"generate.stage1.lr": 0.01, "generate.stage1.init.max_displacement": 0.05}
+# The VAE's gradient checkpointing, which the CPU turns on to halve a real model's memory, saves
+# nothing worth its recomputed encoder at the toy's 64 px: off, a Stage I or II iteration takes a
+# third less time and gives the same bits (docs/models.md).
+IMAGE_PATHS: dict[str, Any] = {
+    "generate.stage1.lr": 0.01,
+    "generate.stage1.init.max_displacement": 0.05,
+    "generate.image.gradient_checkpointing": False,
+}
 # Option name -> value for the video model; the dotted paths after it have no option and follow it.
 VIDEO_DEFAULTS: dict[str, Any] = {
     "frames": 8,
@@ -42,7 +49,11 @@ VIDEO_DEFAULTS: dict[str, Any] = {
     "motion_guidance_scale": 30.0,
 }
 # The model's own 64 px, and a step ten times the paper's: the toy's 150 iterations move the sketch.
-VIDEO_PATHS: dict[str, Any] = {"animate.video.resolution": 64, "animate.stage2.lr": 1e-3}
+VIDEO_PATHS: dict[str, Any] = {
+    "animate.video.resolution": 64,
+    "animate.stage2.lr": 1e-3,
+    "animate.video.gradient_checkpointing": False,
+}
 
 
 def is_toy(ref: str | None) -> bool:

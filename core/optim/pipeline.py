@@ -216,11 +216,11 @@ def pipeline(
     weights) first, so a wrong model fails in seconds rather than after Stage I; the video model is
     loaded only once Stage I's models are released, so a run needs the larger stage's memory, not
     the sum (docs/performance.md, "What a run needs")."""
-    from ..guidance.video import check_video_model
-
     device = resolve_device(generate_request.device)
     guidance = build_guidance(generate_request, device, mesh=mesh)
     if animate_request is not None:
+        from ..guidance.video import check_video_model  # diffusers: only a run that animates
+
         check_video_model(animate_request.video.model, animate_request.video.allow_pickle)
     document, cancelled = generate(
         generate_request,
