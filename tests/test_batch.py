@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -93,12 +94,30 @@ def mesh_run(mesh: Path, out: Path, iterations: int) -> list[str]:
     return [str(item) for pair in flags.items() for item in pair]
 
 
+# ``python -m doodle4d.batch ARGS`` that writes, as it exits, which model libraries it imported
+REPORT_IMPORTS = """
+import runpy, sys
+report = sys.argv.pop(1)
+try:
+    runpy.run_module("doodle4d.batch", run_name="__main__", alter_sys=True)
+finally:
+    with open(report, "w") as file:
+        file.write(" ".join(name for name in ("diffusers", "transformers") if name in sys.modules))
+"""
+
+
 @pytest.mark.blender
 def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path, cube):
-    result = run_batch(*mesh_run(cube, tmp_path / "out", iterations=5), cwd=tmp_path)
+    """A mesh alone needs no model, and its run imports no model library either (they take
+    longer to import than the whole mesh run takes)."""
+    report = tmp_path / "imported.txt"
+    args = mesh_run(cube, tmp_path / "out", iterations=5)
+    command = [sys.executable, "-c", REPORT_IMPORTS, str(report), *args]
+    result = subprocess.run(command, cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout == ""  # Blender's "Info: Saved as ..." does not reach stdout
     check_outputs(tmp_path / "out" / "cube", 12, "")
+    assert report.read_text() == ""
 
 
 @pytest.mark.parametrize(

@@ -149,10 +149,12 @@ def test_stage1_recovers_known_strokes_in_3d():
     assert d[rows, cols].mean() / size < 0.02
 
 
-def abstraction_settings(camera: CameraSettings, raster: RasterSettings, strokes: int) -> Stage1Settings:
-    """2000 iterations of the paper's random init, no geometric term, reseeding every 100."""
+def abstraction_settings(
+    camera: CameraSettings, raster: RasterSettings, strokes: int, iterations: int = 2000
+) -> Stage1Settings:
+    """``iterations`` of the paper's random init, no geometric term, reseeding every 100."""
     return Stage1Settings(
-        iterations=2000,
+        iterations=iterations,
         lr=5e-3,
         lambda_geometric=0.0,
         camera=camera,
@@ -181,7 +183,8 @@ def test_stage1_abstracts_a_mesh_into_its_edges(primitive):
     camera = CameraSettings(width=96, height=96)
     raster = RasterSettings.from_sigma(10, 512)
     guidance = MeshGuidance(mesh, camera, raster, MeshSettings(blur=Schedule(0.2, 0.0)))
-    settings = abstraction_settings(camera, raster, 12)
+    # 1000 iterations: chamfer / diagonal 0.011 (cube) and 0.009 (octahedron), 0.008 and 0.011 at 2000
+    settings = abstraction_settings(camera, raster, 12, iterations=1000)
     result = run_stage1(guidance, settings, seed=1)
     mesh = guidance.mesh
     edges = feature_edges(mesh)
