@@ -10,10 +10,14 @@ One job runs at a time. Its state is the WindowManager's (``doodle4d_run``: neve
 belongs to this Blender: loading a file, quitting or disabling the extension stops its worker
 (:func:`stop_active`), so nothing runs on unseen and the next Generate can start.
 
-Sketch Selected Mesh keeps its worker between runs (:func:`warm_worker`, ``keep_alive``): a second
-run on the same mesh finds the mesh's lines in that worker's memory and shows the strokes on them
-at once. Opening the Mesh panel starts that worker ahead of the first run (:func:`prestart_worker`).
-The same clean-up stops it; a worker killed on cancel is replaced by the next run.
+Every job runs in one worker kept between runs (:func:`warm_worker`, ``keep_alive``): the next
+Generate, Animate or Sketch Selected Mesh starts at once instead of waiting for Python, torch and
+diffusers to import again (each job still loads its models and lets them go, as a fresh worker
+would), and a second mesh run on the same mesh finds the mesh's lines in the worker's memory and
+shows the strokes on them at once. Opening the Mesh panel starts that worker ahead of the first run
+(:func:`prestart_worker`). The same clean-up stops it; a worker killed on cancel, crashed, or
+started with another backend Python or environment (the preferences' models folder, online
+access), or one that answered an error is replaced by the next run.
 """
 
 from __future__ import annotations
@@ -47,12 +51,12 @@ from .job_requests import (
     stage1_request,
 )
 from .job_requests import settings as _settings
-from .worker_client import WorkerJob, download_status_text
+from .worker_client import WorkerJob, current_environment, download_status_text
 
 CANCEL_GRACE_S = 1.0  # after Esc, how long the worker may take to answer before it is killed
 STOP_WAIT_S = 2.0  # how long a stopped worker may take to exit before it is left to the OS
 _ACTIVE: dict[str, object] = {"operator": None}
-_WARM: dict[str, WorkerJob | None] = {"job": None}  # Sketch Selected Mesh's worker, kept between runs
+_WARM: dict[str, WorkerJob | None] = {"job": None}  # the worker kept between runs
 BUSY = "4-Doodle is already running a job: wait for it or cancel it first"
 
 
@@ -82,13 +86,23 @@ def _stop(job: WorkerJob | None) -> None:
             pass
 
 
-def warm_worker(python: str, request: Generate) -> WorkerJob:
-    """Sketch Selected Mesh's worker: the one kept alive since the last run (so the mesh's lines
-    it extracted are still in its memory, :mod:`core.mesh.cache`), else a new one started with
-    ``keep_alive``. One that died (killed on cancel, crashed) or runs another backend is replaced."""
+def _retire(job: WorkerJob | None) -> None:
+    """Stop ``job``'s worker if it is the kept one, so that the next run starts a new one."""
+    if job is not None and _WARM["job"] is job:
+        _stop(job)
+        _WARM["job"] = None
+
+
+def warm_worker(python: str, request: Generate | Animate) -> WorkerJob:
+    """The worker that runs ``request``: the one kept alive since the last run (its imports done,
+    a mesh's lines it extracted still in its memory, :mod:`core.mesh.cache`), else a new one
+    started with ``keep_alive``. One that died (killed on cancel, crashed), runs another backend
+    or has another environment than a new one would get is replaced."""
     request = dataclasses.replace(request, keep_alive=True)
     job = _WARM["job"]
-    if job is not None and (job.process.poll() is not None or job.python != python):
+    if job is not None and (
+        job.process.poll() is not None or job.python != python or job.env != current_environment()
+    ):
         _stop(job)
         job = None
     if job is None:
@@ -187,8 +201,8 @@ class _WorkerOperator:
         raise NotImplementedError
 
     def worker(self, python: str, request: Generate | Animate) -> WorkerJob:
-        """The worker that runs ``request``: a new one for each run unless an operator keeps one."""
-        return WorkerJob(python, request)
+        """The worker that runs ``request``: the kept one (:func:`warm_worker`)."""
+        return warm_worker(python, request)
 
     def finish(self, context, document: SketchDocument, cancelled: bool) -> None:
         raise NotImplementedError
@@ -255,6 +269,7 @@ class _WorkerOperator:
                 self._end(context, note, {"INFO"})
                 return True
             elif isinstance(message, Error | Exit):
+                _retire(self._job)  # the next run starts afresh, whatever state this one left
                 self.discard(context)
                 text = self._job.crash_message(message.code) if isinstance(message, Exit) else message.message
                 self._end(context, text, {"ERROR"})
@@ -435,9 +450,6 @@ class DOODLE4D_OT_sketch_mesh(_SketchOperator, bpy.types.Operator):
             cls.poll_message_set("Select a mesh object: the sketch follows the active object's surface")
             return False
         return _idle(cls)
-
-    def worker(self, python: str, request: Generate) -> WorkerJob:
-        return warm_worker(python, request)
 
     def request(self, context) -> Generate:
         self._preview_obj = None

@@ -47,6 +47,11 @@ def set_environment(source: Callable[[], Mapping[str, str]]) -> None:
     _environment = source
 
 
+def current_environment() -> dict[str, str]:
+    """What a worker started now would add to its environment (:func:`set_environment`)."""
+    return dict(_environment())
+
+
 def worker_environment(models_folder: str, online: bool) -> dict[str, str]:
     """What a worker adds to Blender's environment: ``HF_HUB_CACHE`` when a models folder is set
     (empty: the hub client's default cache), ``HF_HUB_OFFLINE=1`` when going online is not
@@ -84,11 +89,12 @@ class WorkerJob:
         request: Message | dict[str, Any],
         env: Mapping[str, str] | None = None,
     ) -> None:
+        self.env = dict(_environment() if env is None else env)
         try:
             self.process = start_module(
                 python,
                 "core.worker",
-                _environment() if env is None else env,
+                self.env,
                 remedy="set it in the 4-Doodle preferences or install the backend there.",
             )
         except Doodle4DError as exc:

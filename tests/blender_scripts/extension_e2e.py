@@ -6,6 +6,7 @@ the script prints ``OK`` once all have passed.
 argv: zip, backend python, tiny SD folder, tiny text-to-video folder, work folder
 """
 
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -70,6 +71,8 @@ error = attempt(
     lambda: bpy.ops.doodle4d.generate(prompt="a horse", image_model=str(work / "nowhere"), iterations=2)
 )
 assert "does not exist" in error, f"bad model: {error!r}"
+jobs = importlib.import_module(MODULE + ".operators.jobs")
+assert jobs._WARM["job"] is None, "a worker that answered an error was kept for the next run"
 left = sorted(o.name for o in bpy.data.objects)
 assert left == [], f"objects left after the errors: {left}"
 
@@ -86,11 +89,14 @@ document = json.loads(curve["doodle4d_sketch"])
 assert np.allclose(spline_points(curve), document["control_points"], atol=1e-5), "curve != document"
 assert bpy.context.view_layer.objects.active == curve, f"active: {bpy.context.view_layer.objects.active}"
 assert all(o.select_get() for o in bpy.data.objects), "Generate left its objects unselected"
+worker = jobs._WARM["job"]  # kept after Generate, and Animate runs in it (no second torch import)
+assert worker is not None and worker.process.poll() is None, "Generate did not keep its worker"
 bpy.context.scene.doodle4d.start_frame = 10
 bpy.context.scene.doodle4d.frame_step = 2
 bpy.ops.doodle4d.animate(
     motion_prompt="a horse galloping", iterations=2, frames=4, video_model=video_model, device="cpu", size=64
 )
+assert jobs._WARM["job"] is worker and worker.process.poll() is None, "Animate did not reuse the worker"
 animated = json.loads(curve["doodle4d_sketch"])
 first_keys = keys_of(curve)
 bpy.ops.doodle4d.bake()
