@@ -85,15 +85,17 @@ def test_motion_recovery_through_front_and_side_videos(axis, angle):
     centre = static.reshape(-1, 3).mean(0)
     rotation = axis_angle_matrix(torch.linspace(0, angle, frames)[:, None] * torch.tensor(axis))
     truth = torch.einsum("kij,npj->knpi", rotation, static - centre) + centre  # (K, N, 4, 3)
+    # 400 iterations: mean error 0.18 % (turn) and 0.15 % (flip) of the sketch's size, 0.28 % and
+    # 0.35 % after 1000 (the local ramp starts later there); the bounds are 3 % and 5 %.
     settings = Stage2Settings(
-        iterations=1000,
+        iterations=400,
         lr=1e-3,  # 3e-3 lands the orthographic flip's last frames in a wrong minimum (7 % error)
         num_frames=frames,
         lambda_smooth=0.0,
         local_ramp=Schedule(0.0, 1.0, start_at=0.75),
         camera=replace(Stage2Settings().camera, width=size, height=size),  # orthographic, fitted
         raster=RasterSettings(line_width=8.0 * FWHM_PER_SIGMA / size),  # σ = 8 px: a wide basin
-        preview_every=1000,
+        preview_every=400,
     )
     cameras = motion_cameras(static, settings)
     videos = render(truth, cameras, settings.raster).image.view(2, frames, size, size)
