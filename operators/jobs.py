@@ -93,18 +93,25 @@ def _retire(job: WorkerJob | None) -> None:
         _WARM["job"] = None
 
 
-def warm_worker(python: str, request: Generate | Animate) -> WorkerJob:
-    """The worker that runs ``request``: the one kept alive since the last run (its imports done,
-    a mesh's lines it extracted still in its memory, :mod:`core.mesh.cache`), else a new one
-    started with ``keep_alive``. One that died (killed on cancel, crashed), runs another backend
-    or has another environment than a new one would get is replaced."""
-    request = dataclasses.replace(request, keep_alive=True)
+def _kept(python: str) -> WorkerJob | None:
+    """The kept worker if it can take the next job: alive, with the backend ``python`` and the
+    environment a new one would get; otherwise it is stopped and None."""
     job = _WARM["job"]
     if job is not None and (
         job.process.poll() is not None or job.python != python or job.env != current_environment()
     ):
-        _stop(job)
+        _retire(job)
         job = None
+    return job
+
+
+def warm_worker(python: str, request: Generate | Animate) -> WorkerJob:
+    """The worker that runs ``request``: the one kept alive since the last run (its imports done,
+    a mesh's lines it extracted still in its memory, :mod:`core.mesh.cache`), else a new one
+    started with ``keep_alive``. One that died (killed on cancel, crashed), runs another backend
+    or has another environment than a new one would get is replaced (:func:`_kept`)."""
+    request = dataclasses.replace(request, keep_alive=True)
+    job = _kept(python)
     if job is None:
         job = _WARM["job"] = WorkerJob(python, request)
     else:
@@ -113,28 +120,25 @@ def warm_worker(python: str, request: Generate | Animate) -> WorkerJob:
 
 
 def prestart_worker(python: str | None = None) -> WorkerJob:
-    """Start Sketch Selected Mesh's worker ahead of its first run (the Mesh panel does, when it
+    """Start the kept worker ahead of the first run (the Mesh panel does, when it
     opens): a probe with ``keep_alive``, after which the worker imports what a job runs and waits,
     so the first run's strokes show in the viewport without waiting for Python and torch to start.
-    A live worker of the same backend is kept as it is."""
+    A kept worker that can take the next job (:func:`_kept`) is kept as it is."""
     if python is None:
         from ..preferences import backend_python
 
         python = backend_python()
-    job = _WARM["job"]
-    if job is not None and job.process.poll() is None and job.python == python:
-        return job
-    _stop(job)
-    job = _WARM["job"] = WorkerJob(python, Probe(keep_alive=True))
+    job = _kept(python)
+    if job is None:
+        job = _WARM["job"] = WorkerJob(python, Probe(keep_alive=True))
     return job
 
 
 def stop_active(reason: str) -> bool:
     """Stop the running job, if any, without touching the scene (it may be going away): its worker
     is killed and waited for (at most ``STOP_WAIT_S``), the run state reset to ``reason``; the warm
-    worker of Sketch Selected Mesh goes with it. True when a job was stopped."""
-    _stop(_WARM["job"])
-    _WARM["job"] = None
+    worker kept between runs goes with it. True when a job was stopped."""
+    _retire(_WARM["job"])
     operator = _ACTIVE["operator"]
     if operator is None:
         return False
