@@ -151,7 +151,8 @@ def run_blender_scripts(
 def check_blend(folder: Path, objects: tuple[str, ...], step: int) -> None:
     """scene.blend holds ``objects``, the Curve showing sketch.json on frame 1 and, when animated,
     keyed with its frames at 1, 1 + step, ... (tests/blender_scripts/inspect_blend.py checks it);
-    scene.abc, read back by Blender's Alembic importer, is the frames too. One Blender for both."""
+    scene.abc, read back by Blender's Alembic importer, is the frames too. Both in this process's
+    Blender: a batch run of the test has imported it already."""
     import numpy as np
 
     scripts = [
@@ -166,7 +167,24 @@ def check_blend(folder: Path, objects: tuple[str, ...], step: int) -> None:
         scripts.append(
             (SCRIPTS / "alembic_frames.py", [folder / "scene.abc", folder / "sketch.json", 1, step, bound])
         )
-    run_blender_scripts(sys.executable, *scripts, env=ENV)
+    run_blender_scripts_here(*scripts)
+
+
+def run_blender_scripts_here(*scripts: tuple[Path, list]) -> None:
+    """Run ``tests/blender_scripts`` scripts, each ``(script, args)``, in this process's Blender (the
+    bpy module, imported by a test marked ``blender``), as tests/blender_scripts/in_sequence.py runs
+    them in a fresh one: each opens what it reads (open_mainfile, the empty home file), so they
+    leave nothing behind for the next; their checks are asserts with messages."""
+    import runpy
+
+    argv = sys.argv
+    try:
+        for script, args in scripts:
+            sys.argv = [str(script), *map(str, args)]
+            with contextlib.redirect_stdout(io.StringIO()):
+                runpy.run_path(str(script), run_name="__main__")
+    finally:
+        sys.argv = argv
 
 
 def check_outputs(

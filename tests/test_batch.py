@@ -1,5 +1,6 @@
-"""The headless batch entry: files, errors, exit codes. Refusals run ``batch.main`` in process; runs
-that write Blender files or watch stdout run it as a real subprocess with the bpy module."""
+"""The headless batch entry: files, errors, exit codes. Refusals and runs run ``batch.main`` in
+process (scene.blend with the bpy module in the test's process); runs that watch stdout, another
+Python or the modules a fresh interpreter imports run it as a real subprocess."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_
     prompts.write_text(
         '{"prompt": "a horse", "motion": "a horse galloping", "seed": 3}\n\n# a comment\na cat\n'
     )
-    result = run_batch(
+    result = batch_in_process(
         "--prompts-file", str(prompts), "--out", str(tmp_path / "out"),
         "--image-model", str(tiny_sd_eps), "--video-model", str(tiny_t2v_eps),
         "--strokes", "6", "--iters", "3", "--size", "64", "--sds-resolution", "64",
@@ -46,7 +47,7 @@ def test_batch_with_tiny_models_from_a_prompts_file(tmp_path, tiny_sd_eps, tiny_
     assert all(p["seconds"] > 0 and p["frames"] == 5 for p in summary["prompts"])
     # --resume skips what is complete and redoes what is missing.
     shutil.rmtree(tmp_path / "out" / "a-cat")
-    again = run_batch(
+    again = batch_in_process(
         "--prompts-file", str(prompts), "--out", str(tmp_path / "out"), "--resume",
         "--image-model", str(tiny_sd_eps), "--video-model", str(tiny_t2v_eps),
         "--strokes", "6", "--iters", "3", "--size", "64", "--sds-resolution", "64",
@@ -79,7 +80,7 @@ def test_blender_without_torch_runs_the_batch_through_the_worker(tmp_path, blend
 @pytest.mark.blender
 @pytest.mark.models
 def test_no_motion_gives_a_static_sketch(tmp_path, tiny_sd_eps):
-    result = run_batch(
+    result = batch_in_process(
         "--prompt", "a horse", "--no-motion", "--out", str(tmp_path / "out"),
         "--image-model", str(tiny_sd_eps), "--strokes", "4", "--iters", "2", "--size", "64",
         "--sds-resolution", "64", cwd=tmp_path,

@@ -1,6 +1,7 @@
 """The headless batch under hostile conditions: nothing lost, nothing corrupted, every bad input one
-sentence. Real batch runs (mesh runs: no model, no network), real files, a real tmpfs: refusals and model
-failures run ``batch.main`` in process, runs that write Blender files or take signals a subprocess.
+sentence. Real batch runs (mesh runs: no model, no network), real files, a real tmpfs: the batch runs
+``batch.main`` in process (scene.blend too: the bpy module in the test's process), and as a subprocess
+only where the process itself is what is tested (signals, a clean stdout, an injected fault).
 
 1. a full disk or a bad output folder: nothing half written is marked done, --resume redoes it;
 2. any exception in one prompt is that prompt's one line (traceback in OUT/errors.log);
@@ -55,7 +56,7 @@ def finished_cube(tmp_path_factory) -> tuple[Path, Path]:
     base = tmp_path_factory.mktemp("finished")
     mesh = base / "cube.obj"
     trimesh.creation.box().export(mesh)
-    result = run_batch("--mesh", str(mesh), "--out", str(base / "out"), *MESH, cwd=base)
+    result = batch_in_process("--mesh", str(mesh), "--out", str(base / "out"), *MESH, cwd=base)
     assert result.returncode == 0, result.stderr[-3000:]
     return base / "out" / "cube", mesh
 
@@ -118,7 +119,7 @@ def test_a_full_disk_at_scene_blend_marks_nothing_done_and_resume_redoes_it(tmp_
     out = disk / "out"
     out.mkdir()
     fill(disk, others + PAGE + 16_384)  # every file but the .blend fits
-    result = run_batch("--mesh", str(mesh), "--out", str(out), *MESH, cwd=tmp_path)
+    result = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, cwd=tmp_path)
     assert result.returncode == 1, result.stderr[-3000:]
     assert "Stage I  cube" in result.stderr  # it ran, and failed only at the .blend
     (line,) = said(result.stderr)
@@ -128,7 +129,7 @@ def test_a_full_disk_at_scene_blend_marks_nothing_done_and_resume_redoes_it(tmp_
     assert not (out / "summary.json").exists()  # nothing finished, nothing summarised
 
     (disk / "filler").unlink()
-    again = run_batch("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
+    again = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "Stage I  cube" in again.stderr and "skipped" not in again.stderr  # run again, not skipped
     check_outputs(out / "cube", 4, "")  # whole: every file, the .blend reopened by Blender
@@ -144,7 +145,7 @@ def test_a_disk_full_before_the_images_fails_each_prompt_in_one_line(tmp_path, t
     fill(disk, 4 * PAGE)  # sketch.json fits, views.png (~47 kB) does not
     prompts = mesh_prompts(tmp_path, 1, 2)
     args = ("--prompts-file", str(prompts), "--mesh", str(cube), "--out", str(out), *MESH)
-    result = run_batch(*args, cwd=tmp_path)
+    result = batch_in_process(*args, cwd=tmp_path)
     assert result.returncode == 1, result.stderr[-3000:]
     lines = said(result.stderr)
     assert [line.split(":")[1].strip() for line in lines] == ["cube", "cube-2"]  # both were tried
@@ -153,7 +154,7 @@ def test_a_disk_full_before_the_images_fails_each_prompt_in_one_line(tmp_path, t
     assert not list(disk.rglob("done.json")) and not (out / "cube").exists() and not leftovers(out)
 
     (disk / "filler").unlink()
-    again = run_batch(*args, "--resume", cwd=tmp_path)
+    again = batch_in_process(*args, "--resume", cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert [p["status"] for p in json.loads((out / "summary.json").read_text())["prompts"]] == ["done"] * 2
     check_outputs(out / "cube", 4, "")
@@ -228,7 +229,7 @@ def test_resume_trusts_only_a_matching_done_json(tmp_path, finished_cube, damage
         (folder / "done.json").write_text(json.dumps({**marker, "seed": 7}))
     elif "cut short" in damage:
         (folder / "done.json").write_text(json.dumps(marker)[:40])
-    result = run_batch("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
+    result = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     lines = said(result.stderr)
     assert lines[0].startswith("batch.py: cube: not done (") and why in lines[0], lines
@@ -242,7 +243,7 @@ def test_resume_skips_a_complete_folder_without_running(tmp_path, finished_cube)
     template, mesh = finished_cube
     out = tmp_path / "out"
     shutil.copytree(template, out / "cube")
-    result = run_batch("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
+    result = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert said(result.stderr) == ["batch.py: cube: already done, skipped (--resume)"]
     assert "Stage I" not in result.stderr
@@ -379,7 +380,7 @@ def test_entries_that_slug_alike_get_their_own_folders_and_resume_finds_them(tmp
         ("cube", 1, "done"),
         ("cube-2", 2, "done"),
     ]
-    again = run_batch(*args, "--resume", cwd=tmp_path)
+    again = batch_in_process(*args, "--resume", cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert said(again.stderr) == [
         "batch.py: cube: already done, skipped (--resume)",
@@ -391,7 +392,7 @@ def test_entries_that_slug_alike_get_their_own_folders_and_resume_finds_them(tmp
 @pytest.mark.models
 def test_a_horse_and_A_Horse_do_not_share_a_folder(tmp_path, tiny_sd_eps):
     (tmp_path / "prompts.txt").write_text("a horse\nA Horse!\n")
-    result = run_batch(
+    result = batch_in_process(
         "--prompts-file", "prompts.txt", "--image-model", str(tiny_sd_eps), "--no-motion", "--out", "out",
         "--strokes", "4", "--iters", "2", "--size", "64", "--sds-resolution", "64", cwd=tmp_path,
     )  # fmt: skip
@@ -519,7 +520,7 @@ def test_links_in_the_output_folder_are_never_followed(tmp_path, finished_cube, 
     before = {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in outside.iterdir()}
     target = tmp_path / "nowhere" if "dangling" in planted else outside
     (out / planted.split()[0]).symlink_to(target, target_is_directory=True)
-    result = run_batch("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
+    result = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "Stage I  cube" in result.stderr  # a link is not a finished folder: it ran
     assert {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in outside.iterdir()} == before
@@ -590,7 +591,7 @@ def test_sigterm_between_prompts_keeps_what_finished_and_resume_does_the_rest(tm
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] == "SIGTERM"
     assert [(p["folder"], p["status"]) for p in summary["prompts"]] == [("cube", "done")]
-    again = run_batch(
+    again = batch_in_process(
         *args, "--mesh-strokes", "4", "--mesh-iters", "20", "--size", "64", "--resume", cwd=tmp_path
     )
     assert again.returncode == 0, again.stderr[-3000:]
@@ -633,7 +634,7 @@ def test_resume_after_sigkill_removes_the_stale_partial_folder(tmp_path, cube):
     batch.process.kill()
     assert batch.finish() == -signal.SIGKILL
     assert (out / ".cube.partial").is_dir()  # what a killed batch leaves
-    result = run_batch("--mesh", str(cube), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
+    result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert sorted(p.name for p in out.iterdir()) == ["cube", "summary.json"]
     check_outputs(out / "cube", 4, "")

@@ -17,7 +17,7 @@ from doodle4d.core.geometry.cameras import CameraSettings
 from doodle4d.core.optim.pipeline import animate
 from doodle4d.operators.worker_client import WorkerJob
 
-from tests.helpers import run_batch, run_to_end
+from tests.helpers import batch_in_process, run_to_end
 
 K, N = 6, 3
 
@@ -102,7 +102,7 @@ def test_the_batch_animates_a_document_again_around_its_pins(tmp_path, tiny_t2v_
     document = edited_document(pinned=[2])
     path = document.save(tmp_path / "edited.json")
     out = tmp_path / "out"
-    result = run_batch(
+    result = batch_in_process(
         "--document", str(path), "--out", str(out), "--video-model", str(tiny_t2v_eps),
         "--motion-iters", "3", "--frames", str(K), "--motion-size", "64", cwd=tmp_path,
     )  # fmt: skip
@@ -116,7 +116,7 @@ def test_the_batch_animates_a_document_again_around_its_pins(tmp_path, tiny_t2v_
         (("--document", str(tmp_path / "missing.json")), "no sketch file"),
         (("--document", str(path), "--frames", "4"), ""),
     ):
-        refused = run_batch(
+        refused = batch_in_process(
             *args, "--out", str(tmp_path / "o2"), "--video-model", str(tiny_t2v_eps), cwd=tmp_path
         )
         lines = [line for line in refused.stderr.splitlines() if line.startswith("batch.py:")]

@@ -17,6 +17,17 @@ from doodle4d.core.render.raster import (
 FIVE = ["front", "left", "right", "back", "top"]
 
 
+@pytest.fixture
+def two_threads():
+    """At least two torch threads for one test, and the worker's own count again after it (the
+    suite's pytest-xdist workers run one thread each: left at two, every later test of that worker
+    would share the machine's two cores with the other worker's tests twice over)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(2, before))
+    yield
+    torch.set_num_threads(before)
+
+
 def random_strokes(n: int, seed: int, spread: float = 0.3, step: float = 0.1) -> torch.Tensor:
     gen = torch.Generator().manual_seed(seed)
     start = (torch.rand(n, 3, generator=gen) * 2 - 1) * spread
@@ -206,11 +217,10 @@ def test_default_stroke_has_the_stated_width_at_half_maximum(height):
 
 
 @pytest.mark.slow
-def test_the_gradient_repeats_bit_for_bit():
+def test_the_gradient_repeats_bit_for_bit(two_threads):
     """A seeded run must repeat exactly: the rasterizer's backward may not depend on the order in
     which parallel threads accumulate (a gather by repeated indices did: 14 of 40 repeats of this
     check differed in the last bits)."""
-    torch.set_num_threads(max(2, torch.get_num_threads()))
     cams = canonical_cameras(["front", "right"], CameraSettings(width=64, height=64))
     strokes = random_strokes(48, seed=4, spread=0.3, step=0.2).float()  # ~10⁴ samples
     target = torch.rand(2, 64, 64, generator=torch.Generator().manual_seed(1))
@@ -301,10 +311,9 @@ def test_strokes_outside_every_view_draw_nothing_and_have_zero_gradient():
 
 
 @pytest.mark.slow
-def test_the_image_and_gradient_repeat_bit_for_bit_with_depth():
+def test_the_image_and_gradient_repeat_bit_for_bit_with_depth(two_threads):
     """20 repeats of a render with depth and two threads: the same bits every time, the images, the
     depth maps and the gradient alike (the canvas adds run in one fixed order)."""
-    torch.set_num_threads(max(2, torch.get_num_threads()))
     cams = canonical_cameras(FIVE[:4], CameraSettings(width=96, height=96))
     strokes = crossing_strokes(24, seed=8).float()
     target = torch.rand(4, 96, 96, generator=torch.Generator().manual_seed(3))

@@ -30,7 +30,7 @@ from doodle4d.core.optim.pipeline import generate
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.worker import service as worker
 
-from tests.helpers import batch_in_process, run_batch
+from tests.helpers import batch_in_process
 
 
 def hand_drawn(count: int, seed: int = 3, scale: float = 2.0, offset=(1.0, -0.5, 0.8)) -> np.ndarray:
@@ -251,7 +251,7 @@ def test_batch_completes_a_sketch_with_its_locked_strokes_and_resume_knows_the_l
         "--prompt", "a horse", "--no-motion", "--out", str(tmp_path / "out"), "--init", str(init),
         "--image-model", str(tiny_sd_eps), "--iters", "2", "--size", "64", "--sds-resolution", "64",
     ]  # fmt: skip
-    result = run_batch(*common, "--lock", "0,2", "--add", "3", cwd=tmp_path)
+    result = batch_in_process(*common, "--lock", "0,2", "--add", "3", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     document = SketchDocument.load(tmp_path / "out" / "a-horse" / "sketch.json")
     assert document.control_points.shape == (7, 4, 3)
@@ -261,9 +261,9 @@ def test_batch_completes_a_sketch_with_its_locked_strokes_and_resume_knows_the_l
 
     source = {"path": str(init.resolve()), "sha256": hashlib.sha256(init.read_bytes()).hexdigest()}
     assert document.settings["source"] == {"init": source}  # what it was made from
-    again = run_batch(*common, "--lock", "0,2", "--add", "3", "--resume", cwd=tmp_path)
+    again = batch_in_process(*common, "--lock", "0,2", "--add", "3", "--resume", cwd=tmp_path)
     assert "already done, skipped" in again.stderr
-    other = run_batch(*common, "--lock", "all", "--add", "3", "--resume", cwd=tmp_path)
+    other = batch_in_process(*common, "--lock", "all", "--add", "3", "--resume", cwd=tmp_path)
     assert other.returncode == 0 and "not done (its done.json is for locked" in other.stderr
     assert SketchDocument.load(tmp_path / "out" / "a-horse" / "sketch.json").settings["start"]["locked"] == [
         0,

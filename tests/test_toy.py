@@ -13,7 +13,7 @@ from doodle4d.core.config.estimate import estimate
 from doodle4d.core.config.requests import OPTION, build_requests
 from doodle4d.core.models import toy
 
-from tests.helpers import ENV, ROOT, run_batch
+from tests.helpers import ENV, ROOT, batch_in_process
 
 
 def test_toy_names_the_shipped_folders_in_any_case():
@@ -155,7 +155,7 @@ def test_the_prompt_decides_the_motion():
 @pytest.mark.slow
 def test_a_batch_on_the_toy_priors_says_so_and_records_it(tmp_path):
     out = tmp_path / "out"
-    done = run_batch(
+    done = batch_in_process(
         "--prompt",
         "a cube",
         "--motion",
