@@ -15,7 +15,8 @@ Generate, Animate or Sketch Selected Mesh starts at once instead of waiting for 
 diffusers to import again (each job still loads its models and lets them go, as a fresh worker
 would), and a second mesh run on the same mesh finds the mesh's lines in the worker's memory and
 shows the strokes on them at once. Opening the Mesh panel starts that worker ahead of the first run
-(:func:`prestart_worker`). The same clean-up stops it; a worker killed on cancel, crashed, or
+(:func:`prestart_worker`). Quitting or disabling stops it, and so does a file load that stops a
+running job; an idle one stays through a file load. A worker killed on cancel, crashed, or
 started with another backend Python or environment (the preferences' models folder, online
 access), or one that answered an error is replaced by the next run.
 """
@@ -134,12 +135,15 @@ def prestart_worker(python: str | None = None) -> WorkerJob:
     return job
 
 
-def stop_active(reason: str) -> bool:
+def stop_active(reason: str, keep_idle: bool = False) -> bool:
     """Stop the running job, if any, without touching the scene (it may be going away): its worker
     is killed and waited for (at most ``STOP_WAIT_S``), the run state reset to ``reason``; the warm
-    worker kept between runs goes with it. True when a job was stopped."""
-    _retire(_WARM["job"])
+    worker kept between runs goes with it, unless ``keep_idle`` and no job runs (a file load: an
+    idle worker holds nothing of the file, and the next file's first job needs no new start). True
+    when a job was stopped."""
     operator = _ACTIVE["operator"]
+    if not (keep_idle and operator is None):
+        _retire(_WARM["job"])
     if operator is None:
         return False
     operator._abandoned = True
@@ -159,7 +163,7 @@ _loaded: dict[str, str] = {}  # what load_pre did, for load_post to show (the fi
 
 @persistent
 def _stop_on_load(*_args) -> None:
-    if stop_active(_LOAD_STOPPED):
+    if stop_active(_LOAD_STOPPED, keep_idle=True):
         _loaded["message"] = _LOAD_STOPPED
 
 

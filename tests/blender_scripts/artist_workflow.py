@@ -91,6 +91,8 @@ assert moved > 1e-5, f"the new strokes did not move from their init (at most {mo
 assert spline_points(mine) == given, "Complete changed the artist's own object"
 stored = json.loads(completed[objects.DOCUMENT_PROPERTY])
 assert stored["settings"]["start"] == {"given": 4, "locked": [0, 1, 2, 3], "added": 8}, stored["settings"]
+kept = jobs._WARM["job"]
+assert kept is not None and kept.process.poll() is None, "Complete did not keep its worker"
 
 # Nothing selected, or everything locked and nothing added: one sentence, nothing made.
 fresh()
@@ -129,6 +131,8 @@ change = max(
 )
 assert change > 1e-5, f"Refine left the strokes as drawn (at most {change})"
 assert len(drawing.strokes) == len(lines), "Refine changed the drawing itself"
+# The files loaded since Complete (fresh(): the home file, twice) left the idle worker alone.
+assert jobs._WARM["job"] is kept and kept.process.poll() is None, "a file load stopped the idle worker"
 
 # --- one job at a time, and the run state is this Blender's, never the file's ---------------------
 seen: dict = {}

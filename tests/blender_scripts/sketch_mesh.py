@@ -277,7 +277,7 @@ print(f"FIRST PREVIEW second run {warm:.3f} s (lines cached: {first_preview['lin
 assert first_preview["lines_cached"] is True, "the second run on the unchanged mesh extracted its lines again"
 assert first_preview["pid"] == warming.process.pid, "the second run did not reuse the kept worker"
 assert jobs._WARM["job"] is not None and jobs._WARM["job"].process.poll() is None, "the worker did not stay"
-jobs.stop_active("the test is done")  # what load_pre, quitting and disabling do: the warm worker goes
+jobs.stop_active("the test is done")  # what quitting and disabling do: the warm worker goes
 assert jobs._WARM["job"] is None, "the clean-up left the warm worker running"
 
 # Generate with the panel's Mesh File and no prompt: a Y-up OBJ (written by Blender's exporter at
