@@ -3,8 +3,9 @@
 # then the project with its model and dev extras (diffusers, transformers, pytest, ruff, bpy 5.0),
 # and .venv45 with Blender 4.5 LTS as a module for the tests.
 # Idempotent: a second run with the same pyproject.toml and setup script does nothing.
-# --no-compile: pip would byte-compile every file of every wheel (bpy's own add-ons and scripts are
-# thousands the tests never import); Python compiles what is imported, once, as it imports it.
+# pip byte-compiles every wheel it installs (a minute here): without it, where the environment sets
+# PYTHONDONTWRITEBYTECODE (as this project's machines do), every process, every Blender and every
+# worker the tests start would compile torch, diffusers and bpy from source again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -21,16 +22,16 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
   exit 0
 fi
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
-.venv/bin/python -m pip install --quiet --no-compile --upgrade pip
-.venv/bin/python -m pip install --quiet --no-compile "$TORCH"
-.venv/bin/python -m pip install --quiet --no-compile -e ".[models,dev,cluster]"
+.venv/bin/python -m pip install --quiet --upgrade pip
+.venv/bin/python -m pip install --quiet "$TORCH"
+.venv/bin/python -m pip install --quiet -e ".[models,dev,cluster]"
 .venv/bin/python -c "import torch, diffusers, transformers, bpy, pytest"
 # Blender 4.5 LTS as a module, without torch (like a stock Blender): the tests run the extension in
 # both 4.5 and 5.0, with .venv's Python as the worker backend.
 [ -x .venv45/bin/python ] || "$PYTHON" -m venv .venv45
-.venv45/bin/python -m pip install --quiet --no-compile "bpy==4.5.*" numpy
+.venv45/bin/python -m pip install --quiet "bpy==4.5.*" numpy
 # the project itself without its dependencies (no torch, as in a stock Blender): the Blender-side
 # test scripts import doodle4d.operators from it
-.venv45/bin/python -m pip install --quiet --no-compile --no-deps -e .
+.venv45/bin/python -m pip install --quiet --no-deps -e .
 .venv45/bin/python -c "import bpy, sys; sys.exit(bpy.app.version[:2] != (4, 5))"
 echo "$want" > "$stamp"
