@@ -21,15 +21,22 @@ want="$(cat pyproject.toml .ci/setup.sh | sha256sum | cut -d' ' -f1) $TORCH"
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
   exit 0
 fi
+# Blender 4.5 LTS as a module, without torch (like a stock Blender): the tests run the extension in
+# both 4.5 and 5.0, with .venv's Python as the worker backend. Its wheels install beside .venv's
+# (pip unpacks and compiles on one core), into a log shown if they fail.
+[ -x .venv45/bin/python ] || "$PYTHON" -m venv .venv45
+.venv45/bin/python -m pip install --quiet "bpy==4.5.*" numpy > .venv45/setup.log 2>&1 &
+bpy45=$!
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet "$TORCH"
 .venv/bin/python -m pip install --quiet -e ".[models,dev,cluster]"
 .venv/bin/python -c "import torch, diffusers, transformers, bpy, pytest"
-# Blender 4.5 LTS as a module, without torch (like a stock Blender): the tests run the extension in
-# both 4.5 and 5.0, with .venv's Python as the worker backend.
-[ -x .venv45/bin/python ] || "$PYTHON" -m venv .venv45
-.venv45/bin/python -m pip install --quiet "bpy==4.5.*" numpy
+if ! wait "$bpy45"; then
+  cat .venv45/setup.log >&2
+  echo "setup: installing bpy 4.5 into .venv45 failed (above)" >&2
+  exit 1
+fi
 # the project itself without its dependencies (no torch, as in a stock Blender): the Blender-side
 # test scripts import doodle4d.operators from it
 .venv45/bin/python -m pip install --quiet --no-deps -e .

@@ -271,14 +271,49 @@ def test_a_cached_hub_id_loads_offline_through_the_hub_path(tmp_path, tiny_sd_ep
     assert all(m["stage"] != "download" for m in seen if m["type"] == "progress")
 
 
+@pytest.fixture
+def empty_hub():
+    """A local HTTP server that answers every request 404, as the hub does for a repo it has not:
+    the hub client's "not found" at once (an unreachable endpoint would cost its retries, about
+    half a minute of waiting)."""
+    import http.server
+    import threading
+
+    class NotFound(http.server.BaseHTTPRequestHandler):
+        def _answer(self) -> None:
+            body = b'{"error": "Repository not found"}'
+            self.send_response(404)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("X-Error-Code", "RepoNotFound")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            if self.command != "HEAD":
+                self.wfile.write(body)
+
+        do_GET = do_HEAD = do_POST = _answer
+
+        def log_message(self, *args) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), NotFound)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
 @pytest.mark.slow
-def test_a_job_with_an_uncached_hub_model_says_downloading_before_it_fetches(tmp_path):
-    """Online (an unreachable endpoint stands in for the hub, so nothing is fetched): the first
-    progress event names the model being downloaded, then the fetch fails in one sentence."""
+def test_a_job_with_an_uncached_hub_model_says_downloading_before_it_fetches(tmp_path, empty_hub):
+    """Online (a local server that knows no model stands in for the hub, so nothing is fetched):
+    the first progress event names the model being downloaded, then the fetch fails in one
+    sentence."""
     env = {
         "HF_HUB_CACHE": str(tmp_path / "cache"),
         "HF_HUB_OFFLINE": "0",
-        "HF_ENDPOINT": "http://127.0.0.1:9",
+        "HF_ENDPOINT": empty_hub,
     }
     seen = run_to_end(WorkerJob(sys.executable, generate_request(Path("nobody/not-cached"), 2), env))
     kinds = [m["type"] for m in seen]
