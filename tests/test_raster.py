@@ -149,7 +149,7 @@ def test_depth_cue_colours_order_near_to_far():
     rgb = depth_cue_rgb(out)
     assert rgb.shape == (1, 3, 64, 64)
     assert 0 <= rgb.min() and rgb.max() <= 1
-    near_px = out.ink[0] == out.ink[0][: 32].max()
+    near_px = out.ink[0] == out.ink[0][:32].max()
     far_px = out.ink[0] == out.ink[0][32:].max()
     # The near stroke is blue-ish (blue > red), the far one orange (red > blue).
     assert rgb[0, 2][near_px].mean() > rgb[0, 0][near_px].mean()
