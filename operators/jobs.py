@@ -135,15 +135,12 @@ def prestart_worker(python: str | None = None) -> WorkerJob:
     return job
 
 
-def stop_active(reason: str, keep_idle: bool = False) -> bool:
+def stop_active(reason: str) -> bool:
     """Stop the running job, if any, without touching the scene (it may be going away): its worker
     is killed and waited for (at most ``STOP_WAIT_S``), the run state reset to ``reason``; the warm
-    worker kept between runs goes with it, unless ``keep_idle`` and no job runs (a file load: an
-    idle worker holds nothing of the file, and the next file's first job needs no new start). True
-    when a job was stopped."""
+    worker kept between runs goes with it. True when a job was stopped."""
+    _retire(_WARM["job"])
     operator = _ACTIVE["operator"]
-    if not (keep_idle and operator is None):
-        _retire(_WARM["job"])
     if operator is None:
         return False
     operator._abandoned = True
@@ -163,7 +160,9 @@ _loaded: dict[str, str] = {}  # what load_pre did, for load_post to show (the fi
 
 @persistent
 def _stop_on_load(*_args) -> None:
-    if stop_active(_LOAD_STOPPED, keep_idle=True):
+    # Only a running job: an idle kept worker holds nothing of the file, and the next file's first
+    # job then needs no new start.
+    if job_running() and stop_active(_LOAD_STOPPED):
         _loaded["message"] = _LOAD_STOPPED
 
 

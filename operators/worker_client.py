@@ -89,7 +89,7 @@ class WorkerJob:
         request: Message | dict[str, Any],
         env: Mapping[str, str] | None = None,
     ) -> None:
-        self.env = dict(_environment() if env is None else env)
+        self.env = current_environment() if env is None else dict(env)
         try:
             self.process = start_module(
                 python,

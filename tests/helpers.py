@@ -139,20 +139,11 @@ class Running:
         return code
 
 
-def run_blender_scripts(
-    python: Path | str, *scripts: tuple[Path, list], env: dict | None = None, timeout: float = 300
-) -> subprocess.CompletedProcess:
-    """Run several ``tests/blender_scripts`` scripts, each ``(script, args)``, in one fresh process
-    (tests/blender_scripts/in_sequence.py), one after the other."""
-    sequence = json.dumps([[str(script), *map(str, args)] for script, args in scripts])
-    return run_blender_script(python, SCRIPTS / "in_sequence.py", sequence, env=env, timeout=timeout)
-
-
 def check_blend(folder: Path, objects: tuple[str, ...], step: int) -> None:
     """scene.blend holds ``objects``, the Curve showing sketch.json on frame 1 and, when animated,
     keyed with its frames at 1, 1 + step, ... (tests/blender_scripts/inspect_blend.py checks it);
     scene.abc, read back by Blender's Alembic importer, is the frames too. Both in this process's
-    Blender: a batch run of the test has imported it already."""
+    Blender (the bpy module, which the test's ``blender`` marker allows)."""
     import numpy as np
 
     scripts = [
@@ -171,10 +162,10 @@ def check_blend(folder: Path, objects: tuple[str, ...], step: int) -> None:
 
 
 def run_blender_scripts_here(*scripts: tuple[Path, list]) -> None:
-    """Run ``tests/blender_scripts`` scripts, each ``(script, args)``, in this process's Blender (the
-    bpy module, imported by a test marked ``blender``), as tests/blender_scripts/in_sequence.py runs
-    them in a fresh one: each opens what it reads (open_mainfile, the empty home file), so they
-    leave nothing behind for the next; their checks are asserts with messages."""
+    """Run ``tests/blender_scripts`` scripts, each ``(script, args)``, one after the other in this
+    process's Blender (the bpy module, imported by a test marked ``blender``) with its own argv:
+    each opens what it reads (open_mainfile, the empty home file), so they leave nothing behind for
+    the next; their checks are asserts with messages."""
     import runpy
 
     argv = sys.argv

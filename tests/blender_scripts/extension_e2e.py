@@ -6,7 +6,6 @@ the script prints ``OK`` once all have passed.
 argv: zip, backend python, tiny SD folder, tiny text-to-video folder, work folder
 """
 
-import importlib
 import json
 import sys
 from pathlib import Path
@@ -71,7 +70,7 @@ error = attempt(
     lambda: bpy.ops.doodle4d.generate(prompt="a horse", image_model=str(work / "nowhere"), iterations=2)
 )
 assert "does not exist" in error, f"bad model: {error!r}"
-jobs = importlib.import_module(MODULE + ".operators.jobs")
+jobs = sys.modules[MODULE + ".operators.jobs"]
 assert jobs._WARM["job"] is None, "a worker that answered an error was kept for the next run"
 left = sorted(o.name for o in bpy.data.objects)
 assert left == [], f"objects left after the errors: {left}"
