@@ -265,9 +265,9 @@ def run_stage2(
 
 @torch.no_grad()
 def caption_losses(c, clip: torch.Tensor, states: torch.Tensor, draws: int, generator) -> torch.Tensor:
-    """The video prior's ε-prediction loss on one clip (2, K, S, S) (front and side, grey in
-    [0, 1]) under each caption's text states (M, L, D), at ``draws`` (t, ε) shared by all: (M,)."""
-    rgb = (clip.reshape(-1, 1, *clip.shape[-2:]) * 2 - 1).expand(-1, 3, -1, -1)
+    """The video prior's ε-prediction loss on one clip (2, K, 3, S, S) (front and side, in [0, 1])
+    under each caption's text states (M, L, D), at ``draws`` (t, ε) shared by all: (M,)."""
+    rgb = clip.reshape(-1, *clip.shape[-3:]) * 2 - 1
     latents = c.vae.encode(rgb).latent_dist.mean * c.vae.config.scaling_factor
     videos = latents.reshape(2, -1, *latents.shape[1:]).permute(0, 2, 1, 3, 4)  # (2, 4, K, h, w)
     losses = torch.zeros(len(states))
@@ -317,6 +317,30 @@ def motion_losses(names: list[str], seeds: int, draws: int = 24) -> list[dict]:
                         "ok": lowest == motion,
                     }
                 )
+    return rows
+
+
+def motion_turn_losses(names: list[str], seed: int = 0, draws: int = 16) -> list[dict]:
+    """The video prior alone on the turns: each object's clips turning left and turning right (the
+    mesh path's sketch of ``seed``, one the priors never saw) scored by :func:`caption_losses`
+    under *turning left* and *turning right* only; ``ok`` when the clip's own turn is the lower."""
+    from doodle4d.core.guidance.sd import encode_prompt
+    from doodle4d.core.guidance.video import load_video_components
+
+    cpu = torch.device("cpu")
+    c = load_video_components(str(toy.folder("video")), cpu, torch.float32)
+    turns = ["turning left", "turning right"]
+    rows = []
+    for name in names:
+        captions = [toy_data.MOTION_PROMPT.format(name=name, motion=m) for m in turns]
+        states = torch.cat([encode_prompt(c.tokenizer, c.text_encoder, text, cpu) for text in captions])
+        clips = toy_data.motion_clips(np.asarray(motion_sketch(name, seed).control_points, dtype=np.float32))
+        generator = torch.Generator().manual_seed(seed)
+        for index, motion in enumerate(turns):
+            with torch.no_grad():
+                losses = caption_losses(c, clips[motion], states, draws, generator)
+            gap = float(losses[1 - index] - losses[index])
+            rows.append({"object": name, "motion": motion, "gap": round(gap, 7), "ok": gap > 0})
     return rows
 
 

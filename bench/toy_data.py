@@ -14,7 +14,11 @@ rendered at ``RENDER`` pixels and reduced to ``SIZE`` the way Stage I hands its 
 
 Clips (:func:`motion_clips`): ``FRAMES`` frames of each sketch under each motion of
 :data:`MOTIONS`, through :func:`core.geometry.cameras.motion_cameras` (Stage II's front and
-side cameras, framed on the static sketch), captioned "a teapot turning left".
+side cameras, framed on the static sketch), captioned "a teapot turning left". Their strokes are
+coloured by depth, as Stage II draws them for this prior (``depth_colour``,
+:func:`core.render.raster.render_depth_colour`): in a uniform orthographic line drawing a sketch
+turning left gives the same frames as its depth-mirrored twin turning right, and colour is what
+tells the two apart.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from doodle4d.core.config.settings import CameraSettings, RasterSettings
 from doodle4d.core.geometry.cameras import canonical_cameras, motion_cameras
 from doodle4d.core.mesh.loading import MeshFrame
 from doodle4d.core.optim.pipeline import generate
-from doodle4d.core.render.raster import render
+from doodle4d.core.render.raster import render, render_depth_colour
 
 SHARED_MESHES = Path(__file__).resolve().parents[2] / "shared" / "meshes"
 SHARED = ("teapot", "suzanne", "beetle", "fandisk", "cheburashka")
@@ -124,8 +128,12 @@ def rotation(axis: str, degrees: float) -> torch.Tensor:
 
 def reduce(images: torch.Tensor, size: int = SIZE) -> torch.Tensor:
     """(B, 3, H, W) → (B, size, size) grey in [0, 1], as Stage I hands its views to a model."""
-    images = F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False)
-    return images.mean(1)
+    return reduce_rgb(images, size).mean(1)
+
+
+def reduce_rgb(images: torch.Tensor, size: int = SIZE) -> torch.Tensor:
+    """(B, 3, H, W) → (B, 3, size, size) in [0, 1], as Stage II hands its frames to a model."""
+    return F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False)
 
 
 @torch.no_grad()
@@ -166,13 +174,14 @@ def stage2_settings(frames: int = FRAMES) -> Stage2Settings:
 
 @torch.no_grad()
 def motion_clips(points: np.ndarray, frames: int = FRAMES) -> dict[str, torch.Tensor]:
-    """Each motion's front and side clips of one sketch: name → (2, K, SIZE, SIZE), front first."""
+    """Each motion's front and side clips of one sketch, coloured by depth:
+    name → (2, K, 3, SIZE, SIZE), front first."""
     static = torch.as_tensor(points)
     cameras = motion_cameras(static, stage2_settings(frames))
     clips = {}
     for motion in MOTIONS:
-        images = render(moved(static, motion, frames), cameras, RasterSettings()).rgb()  # (2·K, 3, H, W)
-        clips[motion.name] = reduce(images).reshape(2, frames, SIZE, SIZE)
+        images = render_depth_colour(moved(static, motion, frames), cameras, static, RasterSettings())
+        clips[motion.name] = reduce_rgb(images).reshape(2, frames, 3, SIZE, SIZE)
     return clips
 
 
@@ -186,7 +195,8 @@ def sketch_clips(points: np.ndarray, turns: int, generator: torch.Generator):
 
 
 def reclip(data: dict, turns: int, seed: int = 0) -> dict:
-    """``data`` with its clips made again from its sketches (after :data:`MOTIONS` changed)."""
+    """``data`` with its clips made again from its sketches (after :data:`MOTIONS` or the clips'
+    drawing changed): (C, 2, K, 3, S, S) uint8."""
     generator = torch.Generator().manual_seed(seed)
     clips, objects, motions = [], [], []
     for sketch in data["sketches"]:
@@ -241,7 +251,7 @@ def build(
         "image_views": torch.tensor([IMAGE_VIEWS.index(v) for v in image_views]),
         "sketches": sketches,
     }
-    data = reclip(data, 1 + jitter // 3, seed=seeds.start)  # clips (C, 2, K, S, S), their labels
+    data = reclip(data, 1 + jitter // 3, seed=seeds.start)  # clips (C, 2, K, 3, S, S), their labels
     folder.mkdir(parents=True, exist_ok=True)
     torch.save(data, folder / f"{save_as}.pt")
     return data

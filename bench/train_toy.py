@@ -11,8 +11,13 @@ Both priors are the classes the product loads for Stable Diffusion and ModelScop
 - the image prior: a UNet2DConditionModel on those latents, trained with the text encoder by
   ε-prediction under Stable Diffusion's scaled-linear schedule, the caption dropped (the empty
   prompt, the product's negative prompt) one time in ten for classifier-free guidance;
-- the video prior: a UNet3DConditionModel on 8-frame clips of the same latents, trained the same
-  way with a text encoder of its own (so the two priors train side by side, one core each).
+- the video prior: a UNet3DConditionModel on 8-frame clips whose strokes are coloured by depth
+  (:mod:`bench.toy_data`), with an AutoencoderKL of its own trained on their frames (colour, which
+  the image prior's grey one cannot carry) and given the same latent scale, trained the same way
+  but with its text encoder frozen at its initialisation, as ModelScope's is frozen: trained
+  jointly, the encoder let the states of "turning left" and "turning right" fall 3.2 % apart (the
+  clips taught it nothing about them before the UNet could use them), where frozen they stay 17 %
+  apart and the UNet learns what tells the two turns apart.
 
 Then two recognisers (small CNNs, :mod:`bench.toy_recognizer`) are trained on renders of
 sketches the priors never saw (other mesh-path seeds) and scored on a third set: which object a
@@ -75,11 +80,18 @@ class Budget:
 # The full run's and ``--quick``'s, by stage (the recogniser's batch is its own, 64).
 FULL = {
     "vae": Budget(700, 16),
+    "video-vae": Budget(700, 16),
     "image": Budget(2400, 48),
     "video": Budget(1500, 8),
     "recognizer": Budget(600, 64),
 }
-QUICK = {"vae": Budget(6, 4), "image": Budget(6, 4), "video": Budget(4, 2), "recognizer": Budget(6, 64)}
+QUICK = {
+    "vae": Budget(6, 4),
+    "video-vae": Budget(6, 4),
+    "image": Budget(6, 4),
+    "video": Budget(4, 2),
+    "recognizer": Budget(6, 64),
+}
 
 
 # ------------------------------------------------------------------------------ the models
@@ -200,9 +212,12 @@ def video_unet(cross_attention_dim: int = TEXT_HIDDEN, norm_num_groups: int = 16
 # ------------------------------------------------------------------------------ training
 
 
-def as_rgb(grey: torch.Tensor) -> torch.Tensor:
-    """uint8 (B, S, S) → float (B, 3, S, S) in [-1, 1], as the product hands images to a VAE."""
-    x = grey.float().div(255).unsqueeze(1).expand(-1, 3, -1, -1)
+def as_rgb(images: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, S, S) grey or (B, 3, S, S) colour → float (B, 3, S, S) in [-1, 1], as the product
+    hands images to a VAE."""
+    x = images.float().div(255)
+    if x.dim() == 3:
+        x = x.unsqueeze(1).expand(-1, 3, -1, -1)
     return 2 * x - 1
 
 
@@ -226,8 +241,18 @@ def fit(optimiser, loss_of, steps: int, stage: str, log, *, clip=None, schedule=
     return losses
 
 
-def train_vae(images: torch.Tensor, budget: Budget, log) -> tuple[AutoencoderKL, list[float]]:
-    """The autoencoder on the image set: L1 + MSE reconstruction and a small KL term."""
+def opponent(x: torch.Tensor) -> torch.Tensor:
+    """(B, 3, H, W) → (B, 2, H, W): the two colour-opponent channels, red − blue and red + blue −
+    2 green (zero for grey, whatever its darkness)."""
+    return torch.stack([x[:, 0] - x[:, 2], x[:, 0] + x[:, 2] - 2 * x[:, 1]], 1)
+
+
+def train_vae(
+    images: torch.Tensor, budget: Budget, log, stage: str = "vae", colour_weight: float = 0.0
+) -> tuple[AutoencoderKL, list[float]]:
+    """The autoencoder on ``images`` (grey or colour uint8): L1 + MSE reconstruction, ``colour_weight``
+    times the MSE of the colour-opponent channels (:func:`opponent`: the colour a thin stroke's few
+    pixels carry would otherwise be lost to its darkness), and a small KL term."""
     vae = autoencoder()
     optimiser = torch.optim.AdamW(vae.parameters(), lr=2e-3)
 
@@ -235,13 +260,20 @@ def train_vae(images: torch.Tensor, budget: Budget, log) -> tuple[AutoencoderKL,
         batch = as_rgb(images[torch.randint(len(images), (budget.batch,))])
         posterior = vae.encode(batch).latent_dist
         recon = vae.decode(posterior.sample()).sample
-        return F.mse_loss(recon, batch) + 0.5 * (recon - batch).abs().mean() + 1e-6 * posterior.kl().mean()
+        loss = F.mse_loss(recon, batch) + 0.5 * (recon - batch).abs().mean() + 1e-6 * posterior.kl().mean()
+        if colour_weight:
+            loss = loss + colour_weight * F.mse_loss(opponent(recon), opponent(batch))
+        return loss
 
-    losses = fit(optimiser, loss_of, budget.steps, "vae", log)
+    losses = fit(optimiser, loss_of, budget.steps, stage, log)
     vae.eval().requires_grad_(False)
     return vae, losses
 
 
+# The video autoencoder's weight on colour (:func:`train_vae`): with none (strokes twice the product's
+# width), its reconstructions' red − blue erred by 79 % of the strokes' own on their pixels; with 3
+# (and strokes four times as wide), by 47 %.
+VIDEO_VAE_COLOUR = 3.0
 SD_SCALING_FACTOR = 0.18215
 
 
@@ -264,7 +296,7 @@ def as_stable_diffusion(vae: AutoencoderKL, std: float) -> None:
 
 @torch.no_grad()
 def encode(vae: AutoencoderKL, grey: torch.Tensor, chunk: int = 256) -> torch.Tensor:
-    """Posterior means of uint8 (B, S, S) images, unscaled: (B, 4, S/8, S/8)."""
+    """Posterior means of uint8 (B, S, S) or (B, 3, S, S) images, unscaled: (B, 4, S/8, S/8)."""
     return torch.cat([vae.encode(as_rgb(part)).latent_dist.mean for part in grey.split(chunk)])
 
 
@@ -287,9 +319,15 @@ def diffusion_step(unet, text_model, scheduler, latents, ids, empty_ids, generat
     return F.mse_loss(unet(noisy, t, encoder_hidden_states=states).sample, noise)
 
 
-def train_prior(unet, text_model, latents, ids, steps, batch, lr, empty_ids, stage, log, generator):
+def train_prior(
+    unet, text_model, latents, ids, steps, batch, lr, empty_ids, stage, log, generator, train_text=True
+):
+    """``unet`` (and ``text_model`` with ``train_text``; else it stays as it is) by
+    :func:`diffusion_step`, AdamW with a warm-up and a cosine decay."""
     scheduler = DDPMScheduler(**SCHEDULE)
-    optimiser = torch.optim.AdamW([*unet.parameters(), *text_model.parameters()], lr=lr, weight_decay=1e-4)
+    text_model.requires_grad_(train_text)
+    trained = [*unet.parameters(), *(text_model.parameters() if train_text else ())]
+    optimiser = torch.optim.AdamW(trained, lr=lr, weight_decay=1e-4)
     warm = max(1, steps // 20)
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(s / steps, 1.0)))
@@ -450,7 +488,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument(
         "--stages",
-        default="data,vae,image,video,recognizer,views",
+        default="data,vae,image,video-vae,video,recognizer,views",
         help="which stages to run; later ones load earlier ones' results from OUT",
     )
     return parser.parse_args(argv)
@@ -510,14 +548,15 @@ def main(argv: list[str] | None = None) -> int:
     scale = vae.config.scaling_factor
     record["scaling_factor"] = scale
 
-    def prior(kind: str, unet, latents: torch.Tensor, ids: torch.Tensor, pipeline: str) -> None:
-        """Train ``unet`` with a new text encoder on ``latents`` captioned by ``ids``; save OUT/KIND."""
+    def prior(kind: str, unet, latents, ids, pipeline: str, autoencoder, train_text: bool, rng) -> None:
+        """Train ``unet`` with a new text encoder (trained with it, or frozen as it starts) on
+        ``latents`` captioned by ``ids``, drawing from ``rng``; save OUT/KIND with ``autoencoder``."""
         text_model = text_encoder(tokenizer)
         steps, batch = budget[kind].steps, budget[kind].batch
         curves[kind] = train_prior(
-            unet, text_model, latents, ids, steps, batch, 1e-3, empty, kind, log, generator
+            unet, text_model, latents, ids, steps, batch, 1e-3, empty, kind, log, rng, train_text
         )
-        save_common(out / kind, vae, text_model, data_dir / "tokenizer")
+        save_common(out / kind, autoencoder, text_model, data_dir / "tokenizer")
         unet.save_pretrained(out / kind / "unet")
         model_index(out / kind, pipeline, type(unet).__name__)
 
@@ -529,16 +568,30 @@ def main(argv: list[str] | None = None) -> int:
             latents,
             tokens(tokenizer, image_captions(train)),
             "StableDiffusionPipeline",
+            vae,
+            True,
+            generator,
         )
+    clips = train["clips"]  # (C, 2, K, 3, S, S): each view's clip is one training video
+    c, v, k = clips.shape[:3]
+    if "video-vae" in stages:  # on every frame of every clip (colour: the image VAE is grey)
+        torch.manual_seed(args.seed)  # each video stage is seeded on its own: it can run alone
+        frame_set = clips.reshape(-1, *clips.shape[-3:])
+        video_vae, curves["video-vae"] = train_vae(
+            frame_set, budget["video-vae"], log, "video-vae", colour_weight=VIDEO_VAE_COLOUR
+        )
+        as_stable_diffusion(video_vae, float(encode(video_vae, frame_set[::4]).std()))
+        video_vae.save_pretrained(data_dir / "video-vae")
     if "video" in stages:
-        clips = train["clips"]  # (C, 2, K, S, S): each view's clip is one training video
-        c, v, k, s, _ = clips.shape
-        frames = encode(vae, clips.reshape(-1, s, s)) * scale  # (C·2·K, 4, h, w)
+        torch.manual_seed(args.seed)
+        video_generator = torch.Generator().manual_seed(args.seed)
+        video_vae = AutoencoderKL.from_pretrained(data_dir / "video-vae")
+        frames = encode(video_vae, clips.reshape(-1, *clips.shape[-3:])) * scale  # (C·2·K, 4, h, w)
         videos = (
             frames.reshape(c * v, k, *frames.shape[1:]).permute(0, 2, 1, 3, 4).contiguous()
         )  # (C·2, 4, K, h, w)
-        ids = tokens(tokenizer, clip_captions(train, generator)).repeat_interleave(v, dim=0)
-        prior("video", video_unet(), videos, ids, "TextToVideoSDPipeline")
+        ids = tokens(tokenizer, clip_captions(train, video_generator)).repeat_interleave(v, dim=0)
+        prior("video", video_unet(), videos, ids, "TextToVideoSDPipeline", video_vae, False, video_generator)
 
     if "recognizer" in stages:
         recogniser, accuracy, curves["recognizer"] = train_recognizer(

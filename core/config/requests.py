@@ -182,7 +182,15 @@ class Stage2Settings:
     :func:`core.stage2.run_stage2` ``pins``): the field is first fitted to the current animation
     for ``warm_start_iterations`` (Adam, MSE), the pinned frames are rendered as the animator set
     them, and ``pin_weight`` · Σ‖field frame − pin‖² keeps the field's own frames at the pins, so
-    the frames around them follow; α and the local ramp are 1 (the motion already exists)."""
+    the frames around them follow; α and the local ramp are 1 (the motion already exists).
+
+    ``depth_colour`` hands the video prior frames whose strokes are painted by their depth at
+    rest (each control point keeps the colour of its depth in the static sketch, from dark blue
+    nearest to orange farthest) and drawn four times as wide
+    (:func:`core.render.raster.render_depth_colour`), for a prior trained on such clips: the toy
+    video prior sets it, because in a uniform orthographic line drawing a turn to the left and
+    its depth-mirrored twin turning right give the same frames. Orthographic cameras only; off
+    for real video models, which were trained on photographs."""
 
     iterations: int = setting(1000, doc="Stage II iterations", min=1, max=MAX_ITERATIONS)
     lr: float = 1e-4
@@ -209,6 +217,7 @@ class Stage2Settings:
         max=MAX_VIDEO_SIZE,
     )
     raster: RasterSettings = field(default_factory=RasterSettings)
+    depth_colour: bool = False
 
     def validate(self) -> None:
         _positive_int(self.iterations, "The number of Stage II iterations")
@@ -224,6 +233,11 @@ class Stage2Settings:
                 f"not {self.camera.width}×{self.camera.height}."
             )
         self.camera.validate()
+        if self.depth_colour and not self.camera.orthographic:
+            raise Doodle4DError(
+                "Strokes coloured by depth (the toy video prior's frames) need Stage II's orthographic "
+                "cameras: turn orthographic back on, or choose another video model."
+            )
         self.alpha.validate("alpha")
         self.local_ramp.validate("local ramp")
         self.raster.validate()

@@ -48,9 +48,11 @@ VIDEO_DEFAULTS: dict[str, Any] = {
     "motion_iterations": 150,
     "motion_guidance_scale": 30.0,
 }
-# The model's own 64 px, and a step ten times the paper's: the toy's 150 iterations move the sketch.
+# The model's own 64 px, a step ten times the paper's (the toy's 150 iterations move the sketch), and
+# the frames it was trained on: strokes coloured by depth, which tell a turn's direction.
 VIDEO_PATHS: dict[str, Any] = {
     "animate.video.resolution": 64,
+    "animate.stage2.depth_colour": True,
     "animate.stage2.lr": 1e-3,
     "animate.video.gradient_checkpointing": False,
 }

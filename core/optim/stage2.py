@@ -31,7 +31,7 @@ from ..document.sketch import SketchDocument
 from ..errors import Doodle4DError
 from ..geometry.cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, motion_cameras
 from ..guidance.base import Guidance
-from ..render.raster import render
+from ..render.raster import render, render_depth_colour
 from ..worker.protocol import Stage
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
 
@@ -234,7 +234,10 @@ def run_stage2(
         own = static + field_.displacement(k, alpha, local)  # (K, N, 4, 3)
         frames = torch.where(pinned.view(k, 1, 1, 1), pin_values, own)
         displacement = frames - static
-        images = render(frames, cameras, settings.raster).rgb()  # (2·K, 3, H, W), view-major
+        if settings.depth_colour:  # the clips a prior trained on depth-coloured strokes knows
+            images = render_depth_colour(frames, cameras, static, settings.raster)
+        else:
+            images = render(frames, cameras, settings.raster).rgb()  # (2·K, 3, H, W), view-major
         if hook is not None:
             hook("render", images)
         videos = images.view(len(MOTION_VIEWS), k, 3, s.height, s.width)

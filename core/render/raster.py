@@ -23,6 +23,7 @@ sample and is the oracle in tests. Both share :func:`sample_curves`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -414,3 +415,46 @@ def depth_cue_rgb(
     far_c = torch.tensor(far_colour, dtype=depth.dtype, device=depth.device).view(1, 3, 1, 1)
     stroke = near_c + (far_c - near_c) * frac
     return 1 - coverage[:, None] * (1 - stroke)
+
+
+# Strokes coloured by depth for a video prior are drawn this many times as wide as the sketch's own,
+# so that their colour survives the prior's 64 px and its autoencoder (the toy video prior was trained
+# on such clips: at twice the width its autoencoder lost 79 % of the strokes' colour, at four 47 %).
+DEPTH_COLOUR_WIDTH = 4.0
+
+
+def render_depth_colour(
+    control_points: torch.Tensor,
+    cameras: Cameras,
+    rest: torch.Tensor,
+    settings: RasterSettings | None = None,
+) -> torch.Tensor:
+    """(V·prod(batch), 3, H, W): the strokes of ``control_points`` (*batch, N, 4, 3) painted by
+    their depth at rest: each control point keeps, wherever it moves, the colour of its depth in
+    ``rest`` (N, 4, 3) from each camera, the nearest dark blue and the farthest orange
+    (:func:`depth_cue_rgb`'s ramp), and the strokes are :data:`DEPTH_COLOUR_WIDTH` times as wide.
+
+    What Stage II hands a video prior with ``depth_colour`` (``rest`` is the static sketch), and
+    what the toy video prior's training clips are. A sketch turning left carries its near (blue)
+    strokes one way and its far (orange) ones the other; turning right, the other way round, where
+    in uniform ink a turn and its depth-mirrored twin's opposite turn draw the same frames. The
+    colours carry no gradient: only the strokes' positions do. Orthographic cameras only (a
+    perspective camera's near-plane test needs the moving depth)."""
+    s = cameras.settings
+    if not s.orthographic:
+        raise ValueError("render_depth_colour needs orthographic cameras")
+    settings = settings or RasterSettings()
+    wide = dataclasses.replace(settings, line_width=settings.line_width * DEPTH_COLOUR_WIDTH)
+    n = control_points.shape[-3]
+    pixels, _ = cameras.project(control_points)  # (V, *batch, N, 4, 2)
+    _, depth = cameras.project(rest.to(control_points))  # (V, N, 4)
+    depth = depth.detach()
+    lo = depth.flatten(1).amin(1).view(-1, 1, 1)
+    hi = depth.flatten(1).amax(1).view(-1, 1, 1)
+    paint = (depth - lo) / (hi - lo).clamp_min(1e-9)  # (V, N, 4): 0 nearest, 1 farthest
+    batch = pixels.shape[1:-3]
+    paint = paint.view(len(paint), *(1,) * len(batch), n, 4).expand(*pixels.shape[:-1])
+    output = rasterize(
+        pixels.reshape(-1, n, 4, 2), s.height, s.width, wide, depth=paint.reshape(-1, n, 4), with_depth=True
+    )
+    return depth_cue_rgb(output, depth_range=(0.0, 1.0))
