@@ -108,8 +108,9 @@ def mesh_prompts(tmp_path: Path, *seeds: int) -> Path:
 # ----------------------------------------------------------------- 1. full disk, bad output folder
 @pytest.mark.blender
 def test_a_full_disk_at_scene_blend_marks_nothing_done_and_resume_redoes_it(tmp_path, tmpfs, finished_cube):
-    """Blender saves a truncated .blend on a full disk without an error: the batch reads it back,
-    fails the prompt in one line, marks nothing done; with space again, --resume runs it again."""
+    """Blender saves a truncated .blend on a full disk without an error (the batch reads it back)
+    or, where the disk fills on a write it checks, says so: either way the prompt fails in one line
+    and nothing is marked done; with space again, --resume runs it again."""
     template, mesh = finished_cube
     others = sum(
         pages(p.stat().st_size) for p in template.iterdir() if p.name not in ("scene.blend", "done.json")
@@ -123,8 +124,12 @@ def test_a_full_disk_at_scene_blend_marks_nothing_done_and_resume_redoes_it(tmp_
     assert result.returncode == 1, result.stderr[-3000:]
     assert "Stage I  cube" in result.stderr  # it ran, and failed only at the .blend
     (line,) = said(result.stderr)
-    assert line.startswith("batch.py: cube: scene.blend was not written whole (")
-    assert "is it full?" in line and "Traceback" not in result.stderr
+    truncated = (
+        line.startswith("batch.py: cube: scene.blend was not written whole (") and "is it full?" in line
+    )
+    refused = line.startswith("batch.py: cube: scene.blend cannot be saved: ") and "No space left" in line
+    assert truncated or refused, line
+    assert "Traceback" not in result.stderr
     assert not (out / "cube").exists() and not list(disk.rglob("done.json")) and not leftovers(out)
     assert not (out / "summary.json").exists()  # nothing finished, nothing summarised
 

@@ -128,13 +128,14 @@ def test_the_training_script_quick_mode_runs_from_scratch(tmp_path):
 @pytest.mark.models
 @pytest.mark.slow
 def test_the_video_prior_tells_a_left_turn_from_a_right_one():
-    """The shipped video prior alone, no optimisation: a cube's and a teapot's clips turning left
-    and turning right (sketches it never saw, painted by depth as Stage II paints them for it)
-    denoise better under their own turn's caption than under the opposite one. (On uniform ink
-    no prior could: a cube turning left draws what it draws turning right.)"""
+    """The shipped video prior alone, no optimisation: a cube's and a cylinder's clips turning left
+    and turning right (sketches it never saw, painted by depth as Stage II paints them for it;
+    shapes made here, so a fresh clone needs no ../shared) denoise better under their own turn's
+    caption than under the opposite one. (On uniform ink no prior could: a cube turning left draws
+    what it draws turning right.)"""
     from bench.prompt_following import motion_turn_losses
 
-    rows = motion_turn_losses(["cube", "teapot"], seed=0)
+    rows = motion_turn_losses(["cube", "cylinder"], seed=0)
     assert len(rows) == 4
     for row in rows:
         assert row["ok"], row
