@@ -282,18 +282,20 @@ def caption_losses(c, clip: torch.Tensor, states: torch.Tensor, draws: int, gene
     return losses
 
 
-def motion_losses(names: list[str], seeds: int, draws: int = 24) -> list[dict]:
-    """Does the video prior itself tell the motions apart? For each object × seed × motion, the
-    clips of the mesh path's sketch (a seed the priors never saw, :func:`motion_sketch`) under that
-    motion, front and side, scored by :func:`caption_losses` under each motion's caption ("a
-    teapot turning left", ...): whether the clip's own caption has the lowest loss. No
-    optimisation: the prior's opinion alone."""
+def motion_losses(
+    names: list[str], seeds: int, draws: int = 24, motions: list[str] | None = None
+) -> list[dict]:
+    """Does the video prior itself tell the motions apart? For each object × seed × motion of
+    ``motions`` (default: all), the clips of the mesh path's sketch (a seed the priors never saw,
+    :func:`motion_sketch`) under that motion, front and side, scored by :func:`caption_losses`
+    under each of those motions' captions ("a teapot turning left", ...): whether the clip's own
+    caption has the lowest loss. No optimisation: the prior's opinion alone."""
     from doodle4d.core.guidance.sd import encode_prompt
     from doodle4d.core.guidance.video import load_video_components
 
     cpu = torch.device("cpu")
     c = load_video_components(str(toy.folder("video")), cpu, torch.float32)
-    motions = [m.name for m in toy_data.MOTIONS]
+    motions = motions or [m.name for m in toy_data.MOTIONS]
     rows = []
     for name in names:
         captions = [toy_data.MOTION_PROMPT.format(name=name, motion=m) for m in motions]
@@ -303,8 +305,8 @@ def motion_losses(names: list[str], seeds: int, draws: int = 24) -> list[dict]:
             points = np.asarray(motion_sketch(name, seed).control_points, dtype=np.float32)
             clips = toy_data.motion_clips(points)
             generator = torch.Generator().manual_seed(seed)
-            for motion, clip in clips.items():
-                losses = caption_losses(c, clip, states, draws, generator)
+            for motion in motions:
+                losses = caption_losses(c, clips[motion], states, draws, generator)
                 lowest = motions[int(losses.argmin())]
                 rows.append(
                     {
@@ -317,30 +319,6 @@ def motion_losses(names: list[str], seeds: int, draws: int = 24) -> list[dict]:
                         "ok": lowest == motion,
                     }
                 )
-    return rows
-
-
-def motion_turn_losses(names: list[str], seed: int = 0, draws: int = 16) -> list[dict]:
-    """The video prior alone on the turns: each object's clips turning left and turning right (the
-    mesh path's sketch of ``seed``, one the priors never saw) scored by :func:`caption_losses`
-    under *turning left* and *turning right* only; ``ok`` when the clip's own turn is the lower."""
-    from doodle4d.core.guidance.sd import encode_prompt
-    from doodle4d.core.guidance.video import load_video_components
-
-    cpu = torch.device("cpu")
-    c = load_video_components(str(toy.folder("video")), cpu, torch.float32)
-    turns = ["turning left", "turning right"]
-    rows = []
-    for name in names:
-        captions = [toy_data.MOTION_PROMPT.format(name=name, motion=m) for m in turns]
-        states = torch.cat([encode_prompt(c.tokenizer, c.text_encoder, text, cpu) for text in captions])
-        clips = toy_data.motion_clips(np.asarray(motion_sketch(name, seed).control_points, dtype=np.float32))
-        generator = torch.Generator().manual_seed(seed)
-        for index, motion in enumerate(turns):
-            with torch.no_grad():
-                losses = caption_losses(c, clips[motion], states, draws, generator)
-            gap = float(losses[1 - index] - losses[index])
-            rows.append({"object": name, "motion": motion, "gap": round(gap, 7), "ok": gap > 0})
     return rows
 
 

@@ -133,12 +133,12 @@ def test_the_video_prior_tells_a_left_turn_from_a_right_one():
     shapes made here, so a fresh clone needs no ../shared) denoise better under their own turn's
     caption than under the opposite one. (On uniform ink no prior could: a cube turning left draws
     what it draws turning right.)"""
-    from bench.prompt_following import motion_turn_losses
+    from bench.prompt_following import motion_losses
 
-    rows = motion_turn_losses(["cube", "cylinder"], seed=0)
+    rows = motion_losses(["cube", "cylinder"], 1, draws=16, motions=["turning left", "turning right"])
     assert len(rows) == 4
     for row in rows:
-        assert row["ok"], row
+        assert row["ok"], row  # its own turn's caption has the lower loss
 
 
 @pytest.mark.models
