@@ -273,3 +273,54 @@ def test_bad_sketch_is_refused():
     guidance = VideoTargetGuidance({"front": torch.ones(8, 8, 8), "right": torch.ones(8, 8, 8)})
     with pytest.raises(Doodle4DError, match="shape"):
         run_stage2(guidance, np.zeros((2, 3, 3)), tiny_settings())
+
+
+def test_an_anchored_field_is_at_rest_in_its_first_frame_whatever_it_learnt():
+    """``anchor_first``: with both heads' weights random (as after training), the anchored field's
+    frame 0 is the static sketch to the bit while its other frames move; the unanchored one's is not."""
+    static = sketch(5)
+    gen = torch.Generator().manual_seed(0)
+    fields = [MotionField(static, Stage2Settings(), anchored=anchored) for anchored in (False, True)]
+    with torch.no_grad():
+        for parameter in fields[0].parameters():
+            parameter.copy_(torch.randn(parameter.shape, generator=gen) * 0.3)
+        fields[1].load_state_dict(fields[0].state_dict())
+        free, anchored = (f.frames(8) for f in fields)
+    assert not torch.allclose(free[0], static, atol=1e-3)
+    assert torch.equal(anchored[0], static)
+    assert float((anchored[1:] - static).abs().amax()) > 1e-2
+
+
+@pytest.mark.slow
+def test_an_anchored_motion_cannot_drift_away_and_still_follows_the_frames_after_the_first():
+    """Target videos in which every frame, the first too, has sunk by 0.1 and the later ones rise
+    again (a drift under a jump): unanchored, Stage II sinks frame 0 with them; with
+    ``anchor_first`` frame 0 stays at rest and the last frames still rise to the target's height."""
+    static = sketch(6)
+    k, size = 8, 64
+    lift = torch.tensor([0.0, 0.0, 1.0]) * (-0.1 + 0.15 * torch.linspace(0, 1, k))[:, None]  # (K, 3)
+    truth = static + lift[:, None, None, :]
+    base = tiny_settings(iterations=120, lr=3e-3, lambda_smooth=0.0, local_motion=False, preview_every=120)
+    cameras = motion_cameras(static, base)
+    target = render(truth, cameras, base.raster).image.view(2, k, size, size)
+    heights = {}
+    for anchor in (False, True):
+        guidance = VideoTargetGuidance({"front": target[0], "right": target[1]}, blur=Schedule(0.1, 0.0))
+        frames = torch.as_tensor(
+            run_stage2(guidance, static, replace(base, anchor_first=anchor), seed=0).frames
+        )
+        heights[anchor] = (frames - static)[..., 2].mean((1, 2))  # (K,) the mean lift of each frame
+    assert float(heights[False][0]) < -0.05, heights  # the free field followed the drift
+    assert float(heights[True][0]) == 0.0, heights
+    assert abs(float(heights[True][-1]) - 0.05) < 0.03, heights  # and the anchored one the rise
+
+
+def test_re_animating_an_existing_motion_leaves_the_field_unanchored():
+    """An existing motion whose first frame has moved (``initial``) is fitted as it is, even with
+    ``anchor_first``: re-animation starts from the animator's frames, not from rest."""
+    static = sketch(4)
+    initial = static.expand(8, -1, -1, -1) + torch.tensor([0.0, 0.0, 0.08])
+    guidance = VideoTargetGuidance({"front": torch.zeros(8, 64, 64), "right": torch.zeros(8, 64, 64)})
+    settings = tiny_settings(iterations=1, lr=1e-6, anchor_first=True, warm_start_iterations=300)
+    frames = run_stage2(guidance, static, settings, initial=initial.numpy()).frames
+    assert abs(float((frames[0] - static.numpy())[..., 2].mean()) - 0.08) < 0.02

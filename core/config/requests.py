@@ -190,7 +190,16 @@ class Stage2Settings:
     (:func:`core.render.raster.render_depth_colour`), for a prior trained on such clips: the toy
     video prior sets it, because in a uniform orthographic line drawing a turn to the left and
     its depth-mirrored twin turning right give the same frames. Orthographic cameras only; off
-    for real video models, which were trained on photographs."""
+    for real video models, which were trained on photographs.
+
+    ``anchor_first`` holds the first frame at the static sketch (Δp^(0) = 0 exactly: both parts
+    of the field are read against their own output at frame 0), so a motion starts where the
+    sketch stands, as every toy training clip does, and a drift that moves every frame alike
+    (the sketch sinking out of the cameras) cannot lower the loss by itself. Off by default, as
+    in the paper, and for the toy video prior too: held at rest, its turns grew from a few degrees
+    to tens, but every motion jumped to its pose at frame 1 and *jumping* turned instead
+    (docs/models.md). Re-animating an existing motion (``initial``) leaves the field unanchored,
+    as that motion's first frame may have moved."""
 
     iterations: int = setting(1000, doc="Stage II iterations", min=1, max=MAX_ITERATIONS)
     lr: float = 1e-4
@@ -218,6 +227,7 @@ class Stage2Settings:
     )
     raster: RasterSettings = field(default_factory=RasterSettings)
     depth_colour: bool = False
+    anchor_first: bool = False
 
     def validate(self) -> None:
         _positive_int(self.iterations, "The number of Stage II iterations")

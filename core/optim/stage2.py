@@ -74,13 +74,16 @@ class MotionField(nn.Module):
     ``local``: the shared MLP of both views, input [plane coordinates (8N), time features (2F),
     view one-hot (2)] → that view's 2D displacements (8N). ``global_``: time features → rotation
     vector (3), log scale (1), translation (3). Both output layers start at zero, so the first
-    frames equal the static sketch (Algorithm 2 initialises Δp = 0).
+    frames equal the static sketch (Algorithm 2 initialises Δp = 0). ``anchored``: both parts are
+    read against their own output at frame 0, so Δp^(0) = 0 at every step
+    (``Stage2Settings.anchor_first``).
     """
 
-    def __init__(self, static: torch.Tensor, settings: Stage2Settings) -> None:
+    def __init__(self, static: torch.Tensor, settings: Stage2Settings, anchored: bool = False) -> None:
         super().__init__()
         self.register_buffer("static", static.detach().clone())  # (N, 4, 3)
         self.settings = settings
+        self.anchored = anchored
         n_points = static.shape[0] * 4
         n_time = 2 * settings.time_frequencies
         self.local = nn.Sequential(
@@ -115,11 +118,13 @@ class MotionField(nn.Module):
         total = static.new_zeros(k, n, 4, 3)
         if self.settings.global_motion:
             params = self.global_(time)  # (K, 7)
+            if self.anchored:  # identity rotation, unit scale, no translation at frame 0
+                params = params - params[:1]
             rotation = axis_angle_matrix(params[:, :3])  # (K, 3, 3)
             scale = torch.exp(params[:, 3]).view(k, 1, 1, 1)
-            centre = static.reshape(-1, 3).mean(0)
-            moved = torch.einsum("kij,npj->knpi", rotation, static - centre) * scale + centre
-            total = total + moved + params[:, 4:].view(k, 1, 1, 3) - static
+            relative = static - static.reshape(-1, 3).mean(0)  # about the centre
+            turned = torch.einsum("kij,npj->knpi", rotation, relative) * scale  # exactly `relative` at rest
+            total = total + (turned - relative) + params[:, 4:].view(k, 1, 1, 3)
         if self.settings.local_motion and local > 0:
             planes = []
             for index, view in enumerate(MOTION_VIEWS):
@@ -127,6 +132,8 @@ class MotionField(nn.Module):
                 onehot = static.new_zeros(k, 2)
                 onehot[:, index] = 1
                 out = self.local(torch.cat([coords, time, onehot], dim=-1))  # (K, 8N)
+                if self.anchored:
+                    out = out - out[:1]
                 planes.append(out.view(k, n, 4, 2))
             total = total + local * self.settings.local_weight * recombine(planes[0], planes[1])
         return alpha * total
@@ -213,7 +220,7 @@ def run_stage2(
         raise Doodle4DError("Stage II animates a sketch of shape (N, 4, 3) with finite control points.")
     with torch.random.fork_rng(devices=[]):  # the MLP's initial weights, without touching global state
         torch.manual_seed(seed)
-        field_ = MotionField(static, settings).to(device)
+        field_ = MotionField(static, settings, anchored=settings.anchor_first and initial is None).to(device)
     k, s, total = settings.num_frames, settings.camera, settings.iterations
     pinned, pin_values = _pins(pins, k, static)
     if initial is not None:
