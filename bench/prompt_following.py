@@ -134,19 +134,26 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 
 def fit_motion(frames: np.ndarray) -> dict:
     """A rigid reading of frames (K, N, 4, 3): per frame the turn about z (degrees,
-    counter-clockwise seen from above positive), the sway about y (degrees) and the lift of the
-    centre along z (in radii of the first frame), each against frame 0."""
+    counter-clockwise seen from above positive), the sway about y (degrees), the tip about x
+    (degrees) and the lift of the centre along z (in radii of the first frame), each against
+    frame 0; and the first step's share of the motion (``first_step``: the mean control-point
+    move from frame 0 to 1 over the mean move between neighbouring frames; 1 for an even motion,
+    up to K − 1 for a sketch that jumps to a new pose at frame 1 and stays there)."""
     points = np.asarray(frames, dtype=np.float64).reshape(len(frames), -1, 3)
     centres = points.mean(1)
     rel = points - centres[:, None]
     radius = float(np.linalg.norm(rel[0], axis=1).max()) or 1.0
     turn = [math.degrees(_angle(rel[0][:, [0, 1]], r[:, [0, 1]])) for r in rel]
     sway = [math.degrees(_angle(rel[0][:, [2, 0]], r[:, [2, 0]])) for r in rel]
+    tip = [math.degrees(_angle(rel[0][:, [1, 2]], r[:, [1, 2]])) for r in rel]
     lift = [float(c[2] - centres[0][2]) / radius for c in centres]
+    steps = np.linalg.norm(points[1:] - points[:-1], axis=-1).mean(1)  # (K − 1,)
     return {
         "turn_deg": round(turn[-1], 2),
         "turn_max_deg": round(max(turn, key=abs), 2),
         "sway_max_deg": round(max(sway, key=abs), 2),
+        "tip_max_deg": round(max(tip, key=abs), 2),
+        "first_step": round(float(steps[0] / steps.mean()) if steps.mean() > 0 else 1.0, 2),
         "lift_range": round(float(max(lift) - min(lift)), 4),
         "turn_curve": [round(t, 2) for t in turn],
         "lift_curve": [round(v, 4) for v in lift],
@@ -155,17 +162,18 @@ def fit_motion(frames: np.ndarray) -> dict:
 
 def motion_ok(motion: str, fit: dict) -> bool:
     """Whether a fit shows the prompted motion: the turn's sign for turning, and for jumping a
-    lift (in radii) larger than the largest turn or sway (in radians, the arc at the radius)."""
+    lift (in radii) larger than the largest turn, sway or tip (in radians, the arc at the radius)."""
     if motion == "turning left":
         return fit["turn_deg"] > 0
     if motion == "turning right":
         return fit["turn_deg"] < 0
-    rotation = max(abs(fit["turn_max_deg"]), abs(fit["sway_max_deg"])) * math.pi / 180
+    tip = abs(fit.get("tip_max_deg", 0.0))
+    rotation = max(abs(fit["turn_max_deg"]), abs(fit["sway_max_deg"]), tip) * math.pi / 180
     if motion == "jumping":
         return fit["lift_range"] > rotation
     if motion == "swaying":
         return abs(fit["sway_max_deg"]) * math.pi / 180 > max(
-            fit["lift_range"], abs(fit["turn_max_deg"]) * math.pi / 180
+            fit["lift_range"], max(abs(fit["turn_max_deg"]), tip) * math.pi / 180
         )
     raise ValueError(motion)
 
@@ -357,20 +365,26 @@ def short_checks(stage1_iterations: int = 200) -> dict:
     return results
 
 
+MAX_JUMP = 1.5  # sketch radii: the short motion check's highest jump
+
+
 def short_motion_checks(iterations: int = 60, name: str = "cube") -> dict:
     """The motion's short check, on the shipped video prior: the mesh path's sketch of ``name``
     (a seed the priors never saw; a shape made here, so no ../shared/meshes is needed) through
     Stage II under "jumping" and under "turning left". The
-    jumping run must lift the sketch more than it turns or rocks it (:func:`motion_ok`), and by
-    more than twice what the turning run lifts it: the same sketch, two prompts, two motions.
-    (Left against right is not among them: the toy video prior does not tell them apart.)"""
+    jumping run must lift the sketch more than it turns or rocks it (:func:`motion_ok`), by
+    more than twice what the turning run lifts it (the same sketch, two prompts, two motions) and
+    by at most :data:`MAX_JUMP` sketch radii: the clips jump 0.2 of a sketch 0.7 across, about
+    half a radius, and a sketch thrown three times as high is no jump the prior was shown.
+    (Left against right is not among them: the video prior alone tells them apart, a test of its
+    own, but Stage II's turns on it are a few degrees, too small for a short check.)"""
     static = motion_sketch(name, 0)
     results = {}
     for motion in ("jumping", "turning left"):
         row, _ = run_stage2(name, motion, 0, static, iterations)
         results[motion] = {key: row[key] for key in ("lift_range", "turn_max_deg", "sway_max_deg", "ok")}
     jumping, turning = results["jumping"], results["turning left"]
-    results["passed"] = jumping["ok"] and jumping["lift_range"] > 2 * turning["lift_range"]
+    results["passed"] = jumping["ok"] and 2 * turning["lift_range"] < jumping["lift_range"] <= MAX_JUMP
     return results
 
 
@@ -502,6 +516,7 @@ MEANS = {
         ("turn_deg", "turn_deg", 2),
         ("lift_range", "lift_range", 4),
         ("sway_max_deg", "sway_max_deg", 2),
+        ("first_step", "first_step", 2),
         ("seconds", "seconds", 1),
     ),
 }
@@ -543,6 +558,7 @@ def markdown(summary: list[dict], differs: list[dict], breaks: dict | None) -> s
             s["turn_deg"],
             s["lift_range"],
             s["sway_max_deg"],
+            s["first_step"],
             s["seconds"],
         ]
         for s in summary
@@ -562,6 +578,7 @@ def markdown(summary: list[dict], differs: list[dict], breaks: dict | None) -> s
             "mean turn (°)",
             "lift (radii)",
             "sway (°)",
+            "first step / mean step",
             "s / run",
         ],
         stage2,

@@ -139,3 +139,4 @@ def test_the_toy_video_prior_sets_depth_colour_and_the_real_models_do_not():
     _, real_request = build_requests({}, motion_prompt="a cube turning left")
     assert toy_request.stage2.depth_colour is True
     assert real_request.stage2.depth_colour is False
+    assert toy_request.stage2.anchor_first is real_request.stage2.anchor_first is False  # measured: off

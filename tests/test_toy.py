@@ -158,8 +158,8 @@ def test_the_prompt_decides_the_sketch():
 @pytest.mark.slow
 def test_the_prompt_decides_the_motion():
     """One sketch (a cube's) through Stage II under "jumping" and under "turning left", on the
-    shipped priors: the first lifts it more than it turns it, and more than twice as high as the
-    second."""
+    shipped priors: the first lifts it more than it turns it, more than twice as high as the
+    second, and no higher than 1.5 sketch radii (the clips jump half a radius)."""
     from bench.prompt_following import short_motion_checks
 
     results = short_motion_checks()

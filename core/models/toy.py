@@ -46,10 +46,12 @@ VIDEO_DEFAULTS: dict[str, Any] = {
     "frames": 8,
     "motion_size": 128,
     "motion_iterations": 150,
-    "motion_guidance_scale": 30.0,
+    "motion_guidance_scale": 10.0,
 }
 # The model's own 64 px, a step ten times the paper's (the toy's 150 iterations move the sketch), and
-# the frames it was trained on: strokes coloured by depth, which tell a turn's direction.
+# the frames it was trained on: strokes coloured by depth, which tell a turn's direction. Its first
+# frame is left free (``anchor_first`` off): held at rest, the turns grew from a few degrees to tens
+# but every motion jumped to its pose at frame 1 and jumping turned instead (docs/models.md).
 VIDEO_PATHS: dict[str, Any] = {
     "animate.video.resolution": 64,
     "animate.stage2.depth_colour": True,
