@@ -39,29 +39,74 @@ def test_stage2_run_reports_every_piece_with_every_memory_option():
     assert line["peak_memory_mb"] >= 0 and line["frames"] == 2 and "miniature" in line["models"]
 
 
-def test_sweep_changes_one_option_at_a_time_and_names_the_fastest():
-    lines = run("--stage", "1", "--sweep", "--sweep-options", "dtype,sdpa", "--no-channels-last")
+def test_a_sweep_runs_each_change_in_a_child_process_and_summarises_them():
+    """The sweep for real, over one option: the base, the option changed, the base again, each a
+    child process of bench/stage_speed.py that times its iterations, then the summary line."""
+    lines = run("--stage", "1", "--sweep", "--sweep-options", "sdpa", "--no-channels-last")
     *results, summary = lines
+    assert [r["sweep"] for r in results] == ["base", "sdpa=False", "base again"]
     base = results[0]["options"]
-    assert results[0]["sweep"] == "base" and base["dtype"] == "fp32"
-    assert base["sdpa"] and not base["channels_last"]
-    singles = [r for r in results if r["sweep"] not in ("base", "combined", "base again")]
-    assert [r["sweep"] for r in singles] == ["dtype=fp16", "dtype=bf16", "sdpa=False"]
-    for r in singles:
-        changed = [k for k in base if r["options"][k] != base[k]]
-        assert len(changed) == 1 and r["sweep"].startswith(changed[0] + "=")
-        assert all(f"{name}_s" in r for name in PIECES_1)
-    ran = [r for r in results if "total_s" in r]
-    fastest = min(ran, key=lambda r: r["total_s"])
-    assert summary["bench"] == "stage_speed_sweep" and summary["runs"] == len(results)
+    assert base["dtype"] == "fp32" and base["sdpa"] and not base["channels_last"]
+    assert results[1]["options"] == {**base, "sdpa": False} and results[2]["options"] == base
+    for r in results:
+        assert all(f"{name}_s" in r for name in PIECES_1) and r["total_s"] > 0
+    fastest = min(results, key=lambda r: r["total_s"])
+    assert summary["bench"] == "stage_speed_sweep" and summary["runs"] == 3 and summary["failed"] == []
     assert summary["best"] == fastest["options"] and summary["best_run"] == fastest["sweep"]
-    assert summary["best_total_s"] == fastest["total_s"] and summary["base_total_s"] == results[0]["total_s"]
-    assert results[-1]["sweep"] == "base again" and results[-1]["options"] == base
-    assert summary["base_again_total_s"] == results[-1]["total_s"]
-    base_s = results[0]["total_s"]
-    threshold = base_s * (1 - summary["min_gain"])
-    beat_base = {r["sweep"].split("=")[0] for r in singles if r.get("total_s", base_s) < threshold}
-    combined = [r for r in results if r["sweep"] == "combined"]
-    assert len(combined) == (1 if len(beat_base) > 1 else 0)  # the winners together, when there are two
-    for r in combined:
-        assert {k for k in base if r["options"][k] != base[k]} == beat_base
+    assert summary["base_total_s"] == results[0]["total_s"]
+    assert summary["base_again_total_s"] == results[2]["total_s"]
+
+
+@pytest.mark.parametrize(
+    ("seconds", "combined"),
+    [
+        # fp16 and no SDPA both beat the base by over 5 %: they run together, fp16 beating bf16
+        (
+            {"base": 10.0, "dtype=fp16": 6.0, "dtype=bf16": 8.0, "sdpa=False": 9.0},
+            {"dtype": "fp16", "sdpa": False},
+        ),
+        # only bf16 does (no SDPA's 3 % is noise): nothing to combine
+        ({"base": 10.0, "dtype=fp16": 9.8, "dtype=bf16": 7.0, "sdpa=False": 9.7}, None),
+    ],
+)
+def test_the_sweep_combines_the_changes_that_beat_the_base(monkeypatch, capsys, seconds, combined):
+    """The sweep's choices, on given timings (each child's figure set by the test, not measured):
+    one option changed at a time, the winners together only when two options beat the base by
+    ``--min-gain``, the base again last, and the best named in the summary."""
+    import argparse
+
+    from bench import stage_speed
+
+    base = {"dtype": "fp32", "sdpa": True}
+
+    def child(options: dict, args) -> dict:
+        changed = [name for name in base if options[name] != base[name]]
+        if not changed:
+            total = seconds["base"]
+        elif len(changed) == 1:
+            total = seconds[f"{changed[0]}={options[changed[0]]}"]
+        else:
+            total = 5.0  # the winners together
+        return {"options": options, "total_s": total}
+
+    monkeypatch.setattr(stage_speed, "run_in_child", child)
+    args = argparse.Namespace(
+        sweep_options="dtype,sdpa", dtype="fp32", sdpa=True, channels_last=False, compile=False,
+        sequential_views=False, vae_slicing=False, vae_checkpointing=False, encoder="vae",
+        min_gain=0.05, stage="1", device="cpu", configs="tiny", results="",
+    )  # fmt: skip
+    stage_speed.sweep(args)
+    *results, summary = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    labels = [r["sweep"] for r in results]
+    singles = ["dtype=fp16", "dtype=bf16", "sdpa=False"]
+    assert labels == ["base", *singles, *(["combined"] if combined else []), "base again"]
+    if combined:
+        assert results[4]["options"] == {**results[0]["options"], **combined}
+        assert (summary["best_run"], summary["best_total_s"], summary["speedup_over_base"]) == (
+            "combined",
+            5.0,
+            2.0,
+        )
+    else:
+        assert (summary["best_run"], summary["best_total_s"]) == ("dtype=bf16", 7.0)
+    assert summary["runs"] == len(results) and summary["base_again_total_s"] == seconds["base"]
