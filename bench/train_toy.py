@@ -82,7 +82,7 @@ FULL = {
     "vae": Budget(700, 16),
     "video-vae": Budget(700, 16),
     "image": Budget(2400, 48),
-    "video": Budget(1500, 8),
+    "video": Budget(3000, 8),
     "recognizer": Budget(600, 64),
 }
 QUICK = {
