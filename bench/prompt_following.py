@@ -377,7 +377,8 @@ def short_motion_checks(iterations: int = 60, name: str = "cube") -> dict:
     by at most :data:`MAX_JUMP` sketch radii: the clips jump 0.2 of a sketch 0.7 across, about
     half a radius, and a sketch thrown three times as high is no jump the prior was shown.
     (Left against right is not among them: the video prior alone tells them apart, a test of its
-    own, but Stage II's turns on it are a few degrees, too small for a short check.)"""
+    own, but through Stage II suzanne's turns go clockwise whatever the prompt, so the turn's
+    sign is the benchmark's to report, not a short check's.)"""
     static = motion_sketch(name, 0)
     results = {}
     for motion in ("jumping", "turning left"):
