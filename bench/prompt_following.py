@@ -366,6 +366,7 @@ def short_checks(stage1_iterations: int = 200) -> dict:
 
 
 MAX_JUMP = 1.5  # sketch radii: the short motion check's highest jump
+MIN_JUMP = 0.15  # and its lowest: a quarter of the clips' jump
 
 
 def short_motion_checks(iterations: int = 60, name: str = "cube") -> dict:
@@ -374,18 +375,21 @@ def short_motion_checks(iterations: int = 60, name: str = "cube") -> dict:
     Stage II under "jumping" and under "turning left". The
     jumping run must lift the sketch more than it turns or rocks it (:func:`motion_ok`), by
     more than twice what the turning run lifts it (the same sketch, two prompts, two motions) and
-    by at most :data:`MAX_JUMP` sketch radii: the clips jump 0.2 of a sketch 0.7 across, about
-    half a radius, and a sketch thrown three times as high is no jump the prior was shown.
+    by at least :data:`MIN_JUMP` and at most :data:`MAX_JUMP` sketch radii: the clips jump 0.2 of
+    a sketch 0.7 across, about half a radius, and neither a sketch lifted a quarter of that nor one
+    thrown three times as high is a jump the prior was shown.
     (Left against right is not among them: the video prior alone tells them apart, a test of its
-    own, but through Stage II suzanne's turns go clockwise whatever the prompt, so the turn's
-    sign is the benchmark's to report, not a short check's.)"""
+    own, and through Stage II the turn's sign is the benchmark's to report, over three objects and
+    seeds: one run's turn of a few degrees is no verdict, and a third run would take the tests past
+    their two minutes.)"""
     static = motion_sketch(name, 0)
     results = {}
     for motion in ("jumping", "turning left"):
         row, _ = run_stage2(name, motion, 0, static, iterations)
         results[motion] = {key: row[key] for key in ("lift_range", "turn_max_deg", "sway_max_deg", "ok")}
     jumping, turning = results["jumping"], results["turning left"]
-    results["passed"] = jumping["ok"] and 2 * turning["lift_range"] < jumping["lift_range"] <= MAX_JUMP
+    lift = jumping["lift_range"]
+    results["passed"] = jumping["ok"] and 2 * turning["lift_range"] < lift and MIN_JUMP <= lift <= MAX_JUMP
     return results
 
 

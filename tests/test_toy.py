@@ -68,6 +68,45 @@ def test_only_the_toy_model_brings_its_defaults():
     )
 
 
+@pytest.mark.parametrize(
+    "motion, negative",
+    [
+        ("a suzanne turning left", "a suzanne turning right"),
+        ("a teapot turning right", "a teapot turning left"),
+        ("  Turning Left ", "turning right"),  # any case, spaces around
+        ("a cube turning left and turning right", "a cube turning right and turning left"),
+        ("a teapot jumping", ""),  # no opposite in the toy world: no negative prompt
+        ("a teapot swaying", ""),
+        ("a teapot turning leftwards", ""),  # whole words only
+    ],
+)
+def test_a_toy_turn_gets_the_opposite_turn_as_its_negative_prompt(motion: str, negative: str):
+    assert toy.opposite_motion(motion) == negative
+    _, animate = build_requests({"video_model": "toy"}, motion_prompt=motion, given={"video_model"})
+    assert animate.video.negative_prompt == negative
+    assert (f"motion_negative_prompt={negative}" in animate.toy_defaults) == bool(negative)
+    # In the panel every option counts as given: an empty negative prompt still takes the toy's.
+    _, animate = build_requests({"video_model": "toy", "motion_negative_prompt": ""}, motion_prompt=motion)
+    assert animate.video.negative_prompt == negative
+
+
+def test_a_negative_prompt_of_ones_own_is_kept_and_the_real_model_gets_none():
+    values = {"video_model": "toy", "motion_negative_prompt": "a teapot jumping"}
+    _, animate = build_requests(values, motion_prompt="a teapot turning left")
+    assert animate.video.negative_prompt == "a teapot jumping"
+    assert not any(item.startswith("motion_negative_prompt") for item in animate.toy_defaults)
+    _, animate = build_requests({}, motion_prompt="a teapot turning left")  # ModelScope: as set
+    assert animate.video.negative_prompt == "" and animate.toy_defaults == ()
+    generate, animate = build_requests(
+        {"negative_prompt": "blurry", "motion_negative_prompt": "static"}, prompt="a cat"
+    )
+    assert generate.image.negative_prompt == "blurry" and animate.video.negative_prompt == "static"
+    line = toy.announcement(
+        {"video_model": "toy"}, [("frames", 8), ("motion_negative_prompt", "a teapot turning right")]
+    )
+    assert line.endswith('set for them: frames 8, motion_negative_prompt "a teapot turning right"'), line
+
+
 def test_no_estimate_is_made_for_the_toy_priors():
     generate, animate = build_requests(
         {"image_model": "toy", "video_model": "toy"}, prompt="a cube", given=set()
@@ -159,7 +198,7 @@ def test_the_prompt_decides_the_sketch():
 def test_the_prompt_decides_the_motion():
     """One sketch (a cube's) through Stage II under "jumping" and under "turning left", on the
     shipped priors: the first lifts it more than it turns it, more than twice as high as the
-    second, and no higher than 1.5 sketch radii (the clips jump half a radius)."""
+    second, and by 0.15 to 1.5 sketch radii (the clips jump half a radius)."""
     from bench.prompt_following import short_motion_checks
 
     results = short_motion_checks()
@@ -175,7 +214,7 @@ def test_a_batch_on_the_toy_priors_says_so_and_records_it(tmp_path):
         "--prompt",
         "a cube",
         "--motion",
-        "a cube jumping",
+        "a cube turning left",
         "--image-model",
         "toy",
         "--video-model",
@@ -191,10 +230,12 @@ def test_a_batch_on_the_toy_priors_says_so_and_records_it(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     lines = [line for line in done.stderr.splitlines() if "toy image and video priors" in line]
     assert len(lines) == 1 and "set for them: size 128" in lines[0] and "iterations 20" not in lines[0], lines
+    assert lines[0].endswith('perp_neg 1.0, motion_negative_prompt "a cube turning right"'), lines
     document = json.loads((out / "a-cube" / "sketch.json").read_text())
     assert document["settings"]["image"]["model"] == "toy"
     assert "sds_resolution=64" in document["settings"]["toy_defaults"]
     assert "frames=8" in document["settings"]["motion"]["toy_defaults"]
+    assert "motion_negative_prompt=a cube turning right" in document["settings"]["motion"]["toy_defaults"]
     summary = json.loads((out / "summary.json").read_text())
     assert str(toy.folder("video")) in summary["settings"]["toy_priors"]
     assert (out / "a-cube" / "scene.blend").is_file()

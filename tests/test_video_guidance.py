@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -104,6 +105,38 @@ def test_cfg_scale_one_is_conditional_and_zero_unconditional(eps_components: Vid
     _, eps_hat = guidance.sds_grad(latents, t, noise)
     _, eps_cond, eps_uncond = hand_sds(eps_components, latents, t, noise, scale=scale)
     torch.testing.assert_close(eps_hat, eps_cond if scale == 1.0 else eps_uncond, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.models
+@pytest.mark.parametrize("batch_views", [True, False])
+def test_perp_neg_pushes_away_from_the_negatives_part_across_the_prompt(components, batch_views: bool):
+    """Perp-Neg, written out by hand for each view: ε̂ = ε̂_∅ + s (d − w m⊥), d = ε̂_y − ε̂_∅,
+    m = ε̂_neg − ε̂_∅, m⊥ = m − (⟨m, d⟩ / ⟨d, d⟩) d over the view's latents; w = 0 is diffusers'
+    negative prompt in the unconditional branch's place (the negative alone, no empty branch)."""
+    negative, scale, weight = "a horse standing still", 10.0, 1.5
+    latents, noise, t = random_latents(4), random_latents(5), torch.tensor([150, 700])
+    alpha_bar = scaled_linear_alphas_cumprod()[t].view(-1, 1, 1, 1, 1)
+    x_t = alpha_bar.sqrt() * latents + (1 - alpha_bar).sqrt() * noise
+    eps = {
+        text: hand_eps(components, x_t, t, hand_embedding(components, text))
+        for text in (PROMPT, "", negative)
+    }
+    d, m = eps[PROMPT] - eps[""], eps[negative] - eps[""]
+    along = (m * d).sum((1, 2, 3, 4), keepdim=True) / (d * d).sum((1, 2, 3, 4), keepdim=True)
+    expected = eps[""] + scale * (d - weight * (m - along * d))
+    settings = tiny_settings(guidance_scale=scale, negative_prompt=negative, batch_views=batch_views)
+    guidance = VideoSDSGuidance(dataclasses.replace(settings, perp_neg=weight), PROMPT, components=components)
+    grad, eps_hat = guidance.sds_grad(latents, t, noise)
+    torch.testing.assert_close(eps_hat, expected, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(grad, (1 - alpha_bar) * (expected - noise), atol=1e-4, rtol=1e-4)
+    assert (along * d).abs().max() > 1e-4 and (m - along * d).abs().max() > 1e-4  # both parts matter
+    # Weight 0: the negative prompt replaces the unconditional branch.
+    plain = VideoSDSGuidance(settings, PROMPT, components=components)
+    assert plain.empty_embedding is None
+    _, eps_hat = plain.sds_grad(latents, t, noise)
+    torch.testing.assert_close(
+        eps_hat, eps[negative] + scale * (eps[PROMPT] - eps[negative]), atol=1e-4, rtol=1e-4
+    )
 
 
 @pytest.mark.models

@@ -127,7 +127,15 @@ class VIEW3D_PT_doodle4d_sketch(_SubPanel, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_doodle4d_sketch"
 
     def draw_settings(self, context, s, col) -> None:
-        for name in ("strokes", "stroke_width", "iterations", "seed", "guidance_scale", "new_strokes"):
+        for name in (
+            "strokes",
+            "stroke_width",
+            "iterations",
+            "seed",
+            "guidance_scale",
+            "negative_prompt",
+            "new_strokes",
+        ):
             col.prop(s, name)
         col.separator()
         col.prop(s, "output")
@@ -139,7 +147,14 @@ class VIEW3D_PT_doodle4d_motion(_SubPanel, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_doodle4d_motion"
 
     def draw_settings(self, context, s, col) -> None:
-        for name in ("motion_iterations", "frames", "motion_guidance_scale", "augment", "motion_size"):
+        for name in (
+            "motion_iterations",
+            "frames",
+            "motion_guidance_scale",
+            "motion_negative_prompt",
+            "augment",
+            "motion_size",
+        ):
             col.prop(s, name)
 
 

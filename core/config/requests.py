@@ -100,7 +100,11 @@ class SDSettings:
     dtype: str = "auto"
     allow_pickle: bool = False
     view_prompt: str = "A {view} view of {prompt}"
-    negative_prompt: str = ""
+    negative_prompt: str = setting(
+        "",
+        doc="What the views should not show: classifier-free guidance's negative prompt (empty: none)",
+        max_chars=MAX_PROMPT_CHARS,
+    )
     enable_vae_slicing: bool | None = None
     gradient_checkpointing: bool | None = None
     channels_last: bool | None = None
@@ -145,7 +149,19 @@ class VideoSDSettings:
     resolution: int | None = None
     device: str = "auto"
     dtype: str = "auto"
-    negative_prompt: str = ""
+    negative_prompt: str = setting(
+        "",
+        doc="How it should not move: Stage II's negative prompt (empty: none; with the toy video prior, "
+        "the opposite turn when the motion is a turn)",
+        max_chars=MAX_PROMPT_CHARS,
+    )
+    perp_neg: float = setting(
+        0.0,
+        doc="Perp-Neg's weight (Armandpour et al. 2023): 0 puts the negative prompt in the "
+        "unconditional branch's place, as diffusers does; w > 0 keeps that branch and pushes away, "
+        "times w, from the negative's part perpendicular to the prompt's (a third UNet branch)",
+        min=0.0,
+    )
     batch_views: bool = True
     enable_vae_slicing: bool | None = None
     gradient_checkpointing: bool | None = None
@@ -392,6 +408,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("seed", "Seed", ("generate.seed", "animate.seed")),
     Option("guidance_scale", "Guidance", ("generate.image.guidance_scale",)),
     Option("motion_guidance_scale", "Motion Guidance", ("animate.video.guidance_scale",)),
+    Option("negative_prompt", "Negative Prompt", ("generate.image.negative_prompt",)),
+    Option("motion_negative_prompt", "Motion Negative Prompt", ("animate.video.negative_prompt",)),
     Option("image_model", "Image Model", ("generate.image.model",)),
     Option("video_model", "Video Model", ("animate.video.model",)),
     Option("size", "Render Size", ("generate.stage1.camera.width", "generate.stage1.camera.height")),
@@ -484,7 +502,13 @@ def build_requests(
     for name, value in values.items():
         set_option(name, value)
     models = {name: values.get(name, OPTION[name].default) for name in ("image_model", "video_model")}
-    applied = toy.apply_defaults(set_option, models, set(values) if given is None else set(given))
+    applied = toy.apply_defaults(
+        set_option,
+        models,
+        set(values) if given is None else set(given),
+        motion_prompt=motion_prompt,
+        motion_negative_prompt=requests["animate"].video.negative_prompt,
+    )
     for name, value in applied:
         paths = OPTION[name].paths if name in OPTION else (name,)
         root = "generate" if paths[0].startswith("generate.") else "animate"

@@ -15,6 +15,7 @@ fewer iterations); :func:`apply_defaults` says which it set, and the requests re
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Collection
 from pathlib import Path
 from typing import Any
@@ -49,7 +50,8 @@ VIDEO_DEFAULTS: dict[str, Any] = {
     "motion_guidance_scale": 10.0,
 }
 # The model's own 64 px, a step ten times the paper's (the toy's 150 iterations move the sketch), and
-# the frames it was trained on: strokes coloured by depth, which tell a turn's direction. Its first
+# the frames it was trained on: strokes coloured by depth, which tell a turn's direction. A negative
+# prompt (a turn's opposite, :func:`opposite_motion`) works through Perp-Neg, weight 1. Its first
 # frame is left free (``anchor_first`` off): held at rest, the turns grew from a few degrees to tens
 # but every motion jumped to its pose at frame 1 and jumping turned instead (docs/models.md).
 VIDEO_PATHS: dict[str, Any] = {
@@ -57,7 +59,24 @@ VIDEO_PATHS: dict[str, Any] = {
     "animate.stage2.depth_colour": True,
     "animate.stage2.lr": 1e-3,
     "animate.video.gradient_checkpointing": False,
+    "animate.video.perp_neg": 1.0,
 }
+
+
+# The toy world's motions that mirror each other. Under the usual classifier-free guidance a turn's
+# caption pulls the sketch by its direction and by what both turn captions of the object share, and
+# for suzanne's sketch the shared part turns it clockwise under either prompt; the opposite turn as
+# the negative prompt, through Perp-Neg (``perp_neg``), takes that shared part out (docs/models.md).
+OPPOSITE_MOTIONS = {"turning left": "turning right", "turning right": "turning left"}
+_MOTION_WORDS = re.compile(r"\b(" + "|".join(OPPOSITE_MOTIONS) + r")\b", re.IGNORECASE)
+
+
+def opposite_motion(prompt: str) -> str:
+    """``prompt`` with each motion of :data:`OPPOSITE_MOTIONS` it names swapped for its opposite
+    (``a teapot turning left`` → ``a teapot turning right``); empty when it names none."""
+    if not _MOTION_WORDS.search(prompt):
+        return ""
+    return _MOTION_WORDS.sub(lambda match: OPPOSITE_MOTIONS[match.group(1).lower()], prompt.strip())
 
 
 def is_toy(ref: str | None) -> bool:
@@ -82,10 +101,18 @@ def world() -> dict:
     return json.loads((FOLDER / "toy.json").read_text(encoding="utf-8"))
 
 
-def apply_defaults(set_option, models: dict[str, str], given: Collection[str]) -> list[tuple[str, Any]]:
+def apply_defaults(
+    set_option,
+    models: dict[str, str],
+    given: Collection[str],
+    motion_prompt: str = "",
+    motion_negative_prompt: str = "",
+) -> list[tuple[str, Any]]:
     """Set the toy defaults of each toy model in ``models`` (``{"image_model": ref, ...}``) whose
     option is not in ``given``, through ``set_option(name_or_path, value)``; returns what was set
-    as (name, value), option names first, then the dotted paths."""
+    as (name, value), option names first, then the dotted paths. With the toy video prior and an
+    empty ``motion_negative_prompt``, a ``motion_prompt`` that names a turn gets the opposite turn
+    as its negative prompt (:func:`opposite_motion`), last."""
     applied: list[tuple[str, Any]] = []
     chosen = []
     if is_toy(models.get("image_model")):
@@ -100,6 +127,10 @@ def apply_defaults(set_option, models: dict[str, str], given: Collection[str]) -
         for path, value in paths.items():
             set_option(path, value)
             applied.append((path, value))
+    opposite = opposite_motion(motion_prompt)
+    if is_toy(models.get("video_model")) and not motion_negative_prompt.strip() and opposite:
+        set_option("motion_negative_prompt", opposite)
+        applied.append(("motion_negative_prompt", opposite))
     return applied
 
 
@@ -113,7 +144,8 @@ def announcement(models: dict[str, str], applied: list[tuple[str, Any]]) -> str:
         knows = f"they know {objects}" + (f"; moving: {motions}" if "video" in kinds else "")
     except (OSError, ValueError, KeyError):
         knows = "their toy.json is missing"
-    settings = ", ".join(f"{name.rsplit('.', 1)[-1]} {value}" for name, value in applied) or "none"
+    shown = [(name.rsplit(".", 1)[-1], value) for name, value in applied]
+    settings = ", ".join(f'{n} "{v}"' if n.endswith("prompt") else f"{n} {v}" for n, v in shown) or "none"
     return (
         f"toy {' and '.join(kinds)} prior{'s' if len(kinds) > 1 else ''} (trained here on this "
         f"product's own drawings, not Stable Diffusion or ModelScope): {knows}; set for them: {settings}"
