@@ -15,6 +15,7 @@ only where the process itself is what is tested (signals, a clean stdout, an inj
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import shutil
@@ -577,6 +578,45 @@ def test_a_signal_during_stage_one_ends_the_batch_in_one_line(tmp_path, cube, si
     ]
     assert "Traceback" not in batch.stderr and "KeyboardInterrupt" not in batch.stderr
     assert not out.exists()  # the batch made it, nothing finished: no partial, no summary, no folder
+
+
+class CutStream(io.StringIO):
+    """stderr that takes a signal (KeyboardInterrupt, as the batch's handler raises it) right after
+    its ``cut_at``-th write has gone out."""
+
+    def __init__(self, cut_at: int) -> None:
+        super().__init__()
+        self.cut_at, self.writes = cut_at, 0
+
+    def write(self, text: str) -> int:
+        written = super().write(text)
+        self.writes += 1
+        if self.writes == self.cut_at:
+            raise KeyboardInterrupt
+        return written
+
+
+@pytest.mark.parametrize("cut_at", range(1, 8))  # as tqdm makes a bar, redraws it, closes it
+def test_a_signal_that_cuts_a_progress_bar_leaves_the_batchs_next_line_on_its_own(monkeypatch, cut_at):
+    """A signal that lands while tqdm draws a bar (its "\r…" with no newline yet) must not glue
+    the batch's next line to the bar's: the bar's line is ended when the bars close. Once, a CI run
+    lost "interrupted by SIGTERM" that way (the SIGTERM came as the second prompt's bar was made)."""
+    from doodle4d.batch.progress import Bars
+
+    stream = CutStream(cut_at)
+    monkeypatch.setattr(sys, "stderr", stream)
+    bars = Bars("cube-2")
+    with pytest.raises(KeyboardInterrupt):
+        for stage in ("stage1", "stage2"):  # the second closes the first's bar
+            for iteration in range(1, 4):
+                bars({"stage": stage, "iteration": iteration, "total": 20, "loss": 0.5})
+    try:
+        bars.close()  # as run_here's ``finally`` closes them on the way out
+    except KeyboardInterrupt:  # the cut came in this close: the batch goes on to say so
+        pass
+    print("batch.py: interrupted by SIGTERM after 1 of 3 prompts", file=stream)
+    assert stream.writes >= cut_at and "cube-2" in stream.getvalue()
+    assert stream.getvalue().splitlines()[-1] == "batch.py: interrupted by SIGTERM after 1 of 3 prompts"
 
 
 @pytest.mark.blender

@@ -24,6 +24,7 @@ class Bars:
     def __init__(self, name: str) -> None:
         self.name, self.bar, self.stage, self.shown = name, None, None, -1
         self.rate: RateTracker | None = None
+        self.drawing = False  # a tqdm bar's line ("\r…", no newline) may be open on stderr
 
     def __call__(self, event: dict) -> None:
         if event["stage"] != self.stage:
@@ -36,6 +37,7 @@ class Bars:
             except ImportError:
                 self.bar = None
             else:
+                self.drawing = True  # tqdm draws as it is made: a signal may cut in before it is ours
                 self.bar = tqdm(
                     total=event["total"],
                     initial=event["iteration"],
@@ -57,9 +59,18 @@ class Bars:
             print(f"{self.label}: {done}/{total} loss {loss:.4g}{eta}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-        self.bar, self.shown = None, -1
+        """Close the stage's bar, ending its line, so that the next ``batch.py:`` line is one of
+        its own: also when a signal cut in as tqdm was making the bar (drawn, never returned)."""
+        bar, cut = self.bar, self.drawing and self.bar is None
+        self.bar, self.shown, self.drawing = None, -1, False
+        if bar is not None:
+            try:
+                bar.close()  # ends its line
+            except BaseException:  # a signal as tqdm wrote its last state: end the line it left open
+                print(file=sys.stderr, flush=True)
+                raise
+        elif cut:
+            print(file=sys.stderr, flush=True)
 
 
 class BatchBar:
