@@ -45,6 +45,7 @@ from .sd_loading import PREDICTION_TYPES, SDComponents, load_sd_components, load
 
 logger = logging.getLogger(__name__)
 
+
 def epsilon_from_prediction(
     prediction: torch.Tensor, x_t: torch.Tensor, alpha_bar: torch.Tensor, prediction_type: str
 ) -> torch.Tensor:
@@ -200,12 +201,15 @@ class FrozenPrior(GuidanceBase):
         """Drop the text encoder once every prompt a run needs is encoded (SDS never calls it again)."""
         self.text_encoder = None
 
+    def epsilon(self, prediction: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The UNet's output at ``x_t`` and ``t`` as ε (v-predictions turned into ε)."""
+        alpha_bar = self.alphas_cumprod[t].view(-1, *([1] * (x_t.ndim - 1)))
+        return epsilon_from_prediction(prediction, x_t, alpha_bar, self.prediction_type)
+
     def guided_epsilon(self, prediction: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """ε̂_cfg = ε̂_∅ + s (ε̂_y − ε̂_∅) from one UNet output of batch 2B (conditional first) at the
         doubled ``x_t`` and ``t``; v-predictions are turned into ε first. Returns (B, ...)."""
-        alpha_bar = self.alphas_cumprod[t].view(-1, *([1] * (x_t.ndim - 1)))
-        eps = epsilon_from_prediction(prediction, x_t, alpha_bar, self.prediction_type)
-        eps_cond, eps_uncond = eps.chunk(2)
+        eps_cond, eps_uncond = self.epsilon(prediction, x_t, t).chunk(2)
         return eps_uncond + self.settings.guidance_scale * (eps_cond - eps_uncond)
 
     def t_max(self, step: int, total: int) -> float:

@@ -41,7 +41,7 @@ from ..models.devices import resolve_device, resolve_dtype
 from ..models.loading import freeze, load_model, locate, pickled_only, use_safetensors
 from ..render.augment import augment
 from .base import RNG, GuidanceOutput, Views
-from .sd import FrozenPrior, check_sds_settings, detached_target_loss, epsilon_from_prediction
+from .sd import FrozenPrior, check_sds_settings, detached_target_loss
 from .sd_loading import MODEL_PARTS, load_common_parts
 
 WHAT = "text-to-video"
@@ -172,8 +172,11 @@ class VideoSDSGuidance(FrozenPrior):
         self.motion_embedding = self.encode_text(motion_prompt)  # (1, L, D)
         self.negative_embedding = self.encode_text(settings.negative_prompt)  # (1, L, D)
         # Perp-Neg: an empty prompt's branch beside the negative one (guided_epsilon_perp_neg).
-        self.perp_neg = settings.perp_neg > 0 and bool(settings.negative_prompt.strip())
-        self.empty_embedding = self.encode_text("") if self.perp_neg else None
+        perp_neg = settings.perp_neg > 0 and bool(settings.negative_prompt.strip())
+        self.empty_embedding = self.encode_text("") if perp_neg else None
+        self.branches = [self.motion_embedding, self.negative_embedding]  # the UNet batch's, in order
+        if perp_neg:
+            self.branches.insert(1, self.empty_embedding)
         self.release_text_encoder()
 
     def encode_frames(self, images: torch.Tensor) -> torch.Tensor:
@@ -200,14 +203,11 @@ class VideoSDSGuidance(FrozenPrior):
         return torch.cat([self._predict_noise_batch(x_t[i : i + 1], t[i : i + 1]) for i in range(len(t))])
 
     def _predict_noise_batch(self, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        n = x_t.shape[0]
-        prompts = [self.motion_embedding, self.negative_embedding]
-        if self.perp_neg:
-            prompts = [self.motion_embedding, self.empty_embedding, self.negative_embedding]
-        text = torch.cat([embedding.expand(n, -1, -1) for embedding in prompts])
-        x_tb, t_b = torch.cat([x_t] * len(prompts)), torch.cat([t] * len(prompts))  # (2n or 3n, ...)
+        n, branches = x_t.shape[0], len(self.branches)
+        text = torch.cat([embedding.expand(n, -1, -1) for embedding in self.branches])
+        x_tb, t_b = torch.cat([x_t] * branches), torch.cat([t] * branches)  # (2n or 3n, ...)
         prediction = self.unet(x_tb.to(self.dtype), t_b, encoder_hidden_states=text).sample.float()
-        if self.perp_neg:
+        if self.empty_embedding is not None:
             return self.guided_epsilon_perp_neg(prediction, x_tb, t_b)
         return self.guided_epsilon(prediction, x_tb, t_b)
 
@@ -219,10 +219,7 @@ class VideoSDSGuidance(FrozenPrior):
         perpendicular to d (per clip, over all its latents), w = ``perp_neg``. What the negative
         shares with the prompt (with *a teapot turning right* for *a teapot turning left*: the
         teapot, a turn) is not pushed away from; what sets it apart (the direction) is."""
-        alpha_bar = self.alphas_cumprod[t].view(-1, *([1] * (x_t.ndim - 1)))
-        eps_cond, eps_uncond, eps_negative = epsilon_from_prediction(
-            prediction, x_t, alpha_bar, self.prediction_type
-        ).chunk(3)
+        eps_cond, eps_uncond, eps_negative = self.epsilon(prediction, x_t, t).chunk(3)
         d, m = eps_cond - eps_uncond, eps_negative - eps_uncond
         dims = tuple(range(1, d.ndim))
         along = (m * d).sum(dims, keepdim=True) / (d * d).sum(dims, keepdim=True).clamp_min(1e-12)

@@ -74,9 +74,10 @@ _MOTION_WORDS = re.compile(r"\b(" + "|".join(OPPOSITE_MOTIONS) + r")\b", re.IGNO
 def opposite_motion(prompt: str) -> str:
     """``prompt`` with each motion of :data:`OPPOSITE_MOTIONS` it names swapped for its opposite
     (``a teapot turning left`` → ``a teapot turning right``); empty when it names none."""
-    if not _MOTION_WORDS.search(prompt):
-        return ""
-    return _MOTION_WORDS.sub(lambda match: OPPOSITE_MOTIONS[match.group(1).lower()], prompt.strip())
+    swapped, count = _MOTION_WORDS.subn(
+        lambda match: OPPOSITE_MOTIONS[match.group(1).lower()], prompt.strip()
+    )
+    return swapped if count else ""
 
 
 def is_toy(ref: str | None) -> bool:
@@ -127,10 +128,11 @@ def apply_defaults(
         for path, value in paths.items():
             set_option(path, value)
             applied.append((path, value))
-    opposite = opposite_motion(motion_prompt)
-    if is_toy(models.get("video_model")) and not motion_negative_prompt.strip() and opposite:
-        set_option("motion_negative_prompt", opposite)
-        applied.append(("motion_negative_prompt", opposite))
+    if is_toy(models.get("video_model")) and not motion_negative_prompt.strip():
+        opposite = opposite_motion(motion_prompt)
+        if opposite:
+            set_option("motion_negative_prompt", opposite)
+            applied.append(("motion_negative_prompt", opposite))
     return applied
 
 
