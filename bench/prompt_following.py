@@ -57,7 +57,8 @@ from doodle4d.core.render.raster import render
 from bench import toy_data
 from bench.toy_recognizer import Recognizer, nearest_mesh
 
-TOY = {"image_model": toy.TOY, "video_model": toy.TOY}
+# On the toy priors, one CPU thread unless --threads says otherwise: runs repeat bit for bit.
+TOY = {"image_model": toy.TOY, "video_model": toy.TOY, "threads": 1}
 MESH_FOLDER = Path(tempfile.gettempdir()) / f"doodle4d-toy-meshes-{os.getpid()}"  # the five shapes' STL files
 MOTION_OBJECTS = ("teapot", "suzanne", "beetle")
 
@@ -646,14 +647,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--motion-iterations", type=int, default=None)
     parser.add_argument("--breaks", action="store_true", help="run the short checks under each break")
     parser.add_argument("--results", type=Path, help="append the summary lines here (JSON lines)")
-    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads per run (0: the thread policy)")
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    TOY["threads"] = args.threads
     args.out.mkdir(parents=True, exist_ok=True)
     parts = set(args.only.split(","))
     model, objects = recogniser(), [item["name"] for item in toy.world()["objects"]]

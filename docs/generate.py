@@ -45,6 +45,7 @@ LIMITS = {
     "MAX_FRAMES": "animation frames",
     "MAX_IMAGE_SIZE": "Stage I render size and the image model's resolution, pixels",
     "MAX_VIDEO_SIZE": "Stage II video size, pixels",
+    "MAX_THREADS": "CPU threads a job may ask for",
     "MAX_SEED": "seed (what Blender's integer properties hold)",
     "MAX_PROMPT_CHARS": "prompt and motion prompt, characters",
     "MAX_MODEL_REF_CHARS": "a model reference (hub id, folder, file), characters",

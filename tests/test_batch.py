@@ -121,6 +121,27 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path, cube):
     assert report.read_text() == ""
 
 
+@pytest.mark.blender
+def test_the_summary_and_the_document_say_how_many_threads_each_stage_used(tmp_path, cube):
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        result = batch_in_process(*mesh_run(cube, tmp_path / "out", iterations=3), cwd=tmp_path)
+        assert result.returncode == 0, result.stderr[-3000:]
+        summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+        assert summary["prompts"][0]["threads"] == {"stage1": 1}
+        document = json.loads((tmp_path / "out" / "cube" / "sketch.json").read_text())
+        assert document["settings"]["threads_used"]["count"] == 1
+        assert document["settings"]["threads_used"]["reason"] == "small work"  # a mesh alone: no model
+        again = batch_in_process(*mesh_run(cube, tmp_path / "two", 3), "--threads", "2", cwd=tmp_path)
+        assert again.returncode == 0, again.stderr[-3000:]
+        used = json.loads((tmp_path / "two" / "cube" / "sketch.json").read_text())["settings"]["threads_used"]
+        assert (used["count"], used["reason"], used["setting"]) == (2, "the threads setting", 2)
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

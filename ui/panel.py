@@ -208,6 +208,7 @@ class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
             "device",
             "precision",
             "low_memory",
+            "threads",
             "size",
             "sds_resolution",
         ):

@@ -26,6 +26,7 @@ from .settings import (
     MAX_PROMPT_CHARS,
     MAX_SEED,
     MAX_STROKES,
+    MAX_THREADS,
     MAX_VIDEO_SIZE,
     PRECISIONS,
     AugmentSettings,
@@ -288,7 +289,8 @@ class GenerateRequest:
     ``precision`` is the diffusion model's dtype (see ``core.devices.default_dtype``);
     ``low_memory`` encodes the views one at a time and recomputes the VAE encoder in the backward
     on every device (on the CPU it is so by default: it costs no time there; docs/performance.md).
-    ``device`` and ``precision`` override the prior's own ``device`` and ``dtype``."""
+    ``device`` and ``precision`` override the prior's own ``device`` and ``dtype``. ``threads``:
+    torch's CPU threads for the job, 0 for the thread policy (:mod:`core.models.threads`)."""
 
     prompt: str = setting("", doc="What to draw, e.g. 'a horse'", max_chars=MAX_PROMPT_CHARS)
     seed: int = setting(0, doc="Random seed", min=0, max=MAX_SEED)
@@ -300,6 +302,13 @@ class GenerateRequest:
     )
     low_memory: bool = setting(
         False, doc="VAE slicing and checkpointing (on for the CPU anyway) and Stage II views one at a time"
+    )
+    threads: int = setting(
+        0,
+        doc="CPU threads (0: automatic: one for small work, else the cores other processes leave free)",
+        min=0,
+        soft_max=64,
+        max=MAX_THREADS,
     )
     mesh: str = setting("", doc="A mesh (OBJ/PLY/STL/GLB/glTF/OFF) to abstract into strokes")
     new_strokes: int = setting(
@@ -329,8 +338,8 @@ class GenerateRequest:
 class AnimateRequest:
     """Stage II for an existing sketch: ``motion_prompt`` under the ``video`` prior.
 
-    ``device``, ``precision`` and ``low_memory`` as for :class:`GenerateRequest`; ``low_memory``
-    also runs the two views through the video model one at a time."""
+    ``device``, ``precision``, ``low_memory`` and ``threads`` as for :class:`GenerateRequest`;
+    ``low_memory`` also runs the two views through the video model one at a time."""
 
     motion_prompt: str = setting(
         "", doc="How it moves, e.g. 'a horse galloping' (empty: the prompt)", max_chars=MAX_PROMPT_CHARS
@@ -339,6 +348,7 @@ class AnimateRequest:
     device: str = "auto"
     precision: str = "auto"
     low_memory: bool = False
+    threads: int = 0
     stage2: Stage2Settings = field(default_factory=Stage2Settings)
     video: VideoSDSettings = field(default_factory=VideoSDSettings)
     toy_defaults: tuple[str, ...] = ()  # as GenerateRequest's, for the toy video prior
@@ -434,6 +444,7 @@ OPTIONS: tuple[Option, ...] = (
     Option("device", "Device", ("generate.device", "animate.device")),
     Option("precision", "Precision", ("generate.precision", "animate.precision")),
     Option("low_memory", "Low Memory", ("generate.low_memory", "animate.low_memory")),
+    Option("threads", "Threads", ("generate.threads", "animate.threads")),
 )
 OPTION = {option.name: option for option in OPTIONS}
 REQUESTS = {"generate": GenerateRequest, "animate": AnimateRequest}

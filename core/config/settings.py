@@ -29,6 +29,7 @@ MAX_ITERATIONS = 100_000
 MAX_FRAMES = 240
 MAX_IMAGE_SIZE = 4096
 MAX_VIDEO_SIZE = 1024
+MAX_THREADS = 1024  # torch's CPU threads for a job
 MAX_SEED = 2**31 - 1  # what Blender's integer properties hold
 MAX_PROMPT_CHARS = 1000
 MAX_MODEL_REF_CHARS = 4096  # a hub id, a folder or a file: the longest path the system opens

@@ -128,6 +128,15 @@ class FrozenPrior(GuidanceBase):
         if auto_on_cpu(settings.channels_last, self.device):
             to_channels_last(self.unet, self.vae if self.tiny_encoder is None else self.tiny_encoder)
 
+    def work(self, images: float, size: int) -> float:
+        """Roughly the UNet's multiply-adds per iteration, what the thread policy weighs
+        (:mod:`core.models.threads`): its parameters × latent positions × batch, for ``images``
+        images of ``size`` pixels a side, each in every guidance branch."""
+        if not hasattr(self, "_unet_parameters"):
+            self._unet_parameters = sum(p.numel() for p in self.unet.parameters())
+        side = (self.settings.resolution or size) // self.vae_scale
+        return float(self._unet_parameters * side * side * images * self.guidance_branches)
+
     def _tiny_encoder(self, components, settings) -> AutoencoderTiny:
         """The components' tiny encoder, or the one ``settings.tiny_encoder_model`` names, once its
         latents are shown to be the UNet's: as many channels, the same downscaling as the VAE."""
@@ -303,6 +312,7 @@ class StableDiffusionGuidance(FrozenPrior):
             )
         self.settings = settings
         self.prompt = prompt
+        self.guidance_branches = 2  # the view prompts and the negative prompt
         hint = "use 512 for SD 2.1-base or 768 for SD 2.1"
         self.adopt(components, settings, "SDS", "a Stable Diffusion model", hint)
         # Every view a camera can have is encoded now, so the text encoder (340 M parameters for

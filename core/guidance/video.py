@@ -177,6 +177,7 @@ class VideoSDSGuidance(FrozenPrior):
         self.branches = [self.motion_embedding, self.negative_embedding]  # the UNet batch's, in order
         if perp_neg:
             self.branches.insert(1, self.empty_embedding)
+        self.guidance_branches = len(self.branches)
         self.release_text_encoder()
 
     def encode_frames(self, images: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from ..config.fields import to_dict
-from ..config.requests import AnimateRequest, GenerateRequest, stage1_settings
+from ..config.requests import AnimateRequest, GenerateRequest, Stage2Settings, stage1_settings
+from ..config.settings import Stage1Settings
 from ..document.sketch import SketchDocument, locked_strokes
 from ..errors import Doodle4DError
 from ..geometry.initialization import strokes_from_array
@@ -26,6 +27,7 @@ from ..guidance.mesh import MeshGuidance
 from ..guidance.registry import build_guidance
 from ..mesh.loading import MeshFrame
 from ..models.devices import release_memory, resolve_device
+from ..models.threads import ThreadChoice, apply_thread_policy, work_of
 from .loop import CancelToken, Progress, ProgressCallback
 from .stage1 import STAGE, run_stage1
 from .stage2 import run_stage2
@@ -78,6 +80,7 @@ def generate(
         from_lines = True
     if frame is not None:
         progress = _in_frame(progress, frame)
+    threads = apply_thread_policy(request.threads, device.type, stage1_work(guidance, settings))
     if from_lines and progress is not None:  # the strokes on the mesh's lines, shown before iteration 1
         start = np.asarray(init_points)
         progress(
@@ -97,7 +100,7 @@ def generate(
         cancel=cancel,
         checkpoint=checkpoint,
     )
-    recorded = settings_record(request, device, guidance)
+    recorded = settings_record(request, device, guidance, threads)
     recorded["stage1"] = to_dict(settings)
     if frame is not None:
         result.control_points = frame.from_unit(result.control_points).astype(np.float32)
@@ -163,6 +166,7 @@ def animate(
         pins = {k: initial[k] for k in document.pinned}
     if frame is not None:
         progress = _in_frame(progress, frame)
+    threads = apply_thread_policy(request.threads, device.type, stage2_work(guidance, request.stage2))
     result = run_stage2(
         guidance,
         points,
@@ -180,17 +184,47 @@ def animate(
     if pins:  # exactly as the animator set them, at their precision, not as float32 leaves them
         result.frames = result.frames.astype(np.result_type(result.frames, document.frames))
         result.frames[document.pinned] = document.frames[document.pinned]
-    settings = settings_record(request, device, guidance)
+    settings = settings_record(request, device, guidance, threads)
     fps = request.stage2.fps
     return result.document(document, request.motion_prompt, settings, fps, document.pinned), result.cancelled
 
 
+def stage1_work(guidance: Guidance, settings: Stage1Settings) -> float:
+    """Stage I's multiply-adds per iteration, for the thread policy: the views it renders on
+    average (the top view with its probability) through the prior, and their pixels."""
+    views = len(settings.views) + settings.top_view_probability
+    camera = settings.camera
+    pixels = round(views * camera.width * camera.height)
+    return work_of(prior_work(guidance, views, max(camera.width, camera.height)), pixels)
+
+
+def stage2_work(guidance: Guidance, settings: Stage2Settings) -> float:
+    """Stage II's: the front and side videos' frames through the prior, and their pixels."""
+    frames = 2 * settings.num_frames
+    camera = settings.camera
+    return work_of(
+        prior_work(guidance, frames, max(camera.width, camera.height)), frames * camera.width * camera.height
+    )
+
+
+def prior_work(guidance: Guidance, images: float, size: int) -> float:
+    """What the model guidances among ``guidance``'s parts cost for ``images`` of ``size`` px
+    (``FrozenPrior.work``); a weight-free guidance costs no more than its renders."""
+    return sum(part.work(images, size) for part in guidance_parts(guidance) if hasattr(part, "work"))
+
+
 def settings_record(
-    request: GenerateRequest | AnimateRequest, device: torch.device, guidance: Guidance
+    request: GenerateRequest | AnimateRequest,
+    device: torch.device,
+    guidance: Guidance,
+    threads: ThreadChoice | None = None,
 ) -> dict:
-    """What a document records of its run: the request, the device it ran on and, for a model
+    """What a document records of its run: the request, the device it ran on, the CPU threads it
+    used and why (``"threads_used"``, :class:`core.models.threads.ThreadChoice`) and, for a model
     guidance, what ``precision="auto"`` became (``"model_dtype": "bfloat16"``)."""
     settings = {**to_dict(request), "device": str(device)}
+    if threads is not None:
+        settings["threads_used"] = threads.record()
     for part in guidance_parts(guidance):
         dtype = getattr(part, "dtype", None)
         if isinstance(dtype, torch.dtype):

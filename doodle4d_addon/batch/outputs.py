@@ -98,7 +98,7 @@ def write_prompt(
             objects = save_blend(document, partial / "scene.blend", folder.name, plan.args.output)
         verify_outputs(partial, objects)
         seconds += time.perf_counter() - start
-        timings = {"seconds": round(seconds, 2), "frames": document.num_frames}
+        timings = {"seconds": round(seconds, 2), "frames": document.num_frames, **threads_used(document)}
         files = {p.name: p.stat().st_size for p in sorted(partial.iterdir())}
         marker = {**entry_record(entry, plan), "files": files, **timings}
         write_atomic(partial / MARKER, json.dumps(marker, indent=2))
@@ -112,6 +112,18 @@ def write_prompt(
                 pass
         raise
     return timings
+
+
+def threads_used(document) -> dict:
+    """``{"threads": {"stage1": 1, "stage2": 2}}``: the CPU threads each stage of the document ran
+    on, as its settings record them (``core.models.threads``; None on a GPU); {} for neither."""
+    records = {"stage1": document.settings, "stage2": document.settings.get("motion")}
+    used = {
+        stage: record["threads_used"].get("count")
+        for stage, record in records.items()
+        if isinstance(record, dict) and isinstance(record.get("threads_used"), dict)
+    }
+    return {"threads": used} if used else {}
 
 
 def sources(plan: Plan) -> dict:

@@ -1,0 +1,157 @@
+"""How many CPU threads torch uses for a job: chosen from the size of the work and the cores that
+are free when the job starts, or set by the ``threads`` setting.
+
+Torch's default is one thread per core, each spinning while it waits for the others. Beside
+another busy process that collapses: on a 2-core machine the toy Stage I ran 10× slower on two
+threads than on one (docs/performance.md, "Beside other work"). Small work (the toy priors, the
+mesh path, tiny models, the rasterizer at a few strokes) gains nothing from a second thread on a
+quiet machine either, so it runs on one; large work (Stable Diffusion at full size on a CPU) takes
+the cores no other process is using. On CUDA and MPS the thread count is left as it is.
+
+:func:`choose_threads` decides from given numbers (tested without timing anything);
+:func:`busy_cores` reads the machine; :func:`apply_thread_policy` does both and sets torch.
+Standard library only, but for :func:`apply_thread_policy`'s torch.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+
+# Multiply-adds per iteration below which one thread is as fast as two on a quiet machine. The toy
+# image prior's UNet at its 8 × 8 latents, batch 8, is 1.2e9 (one thread 28-41 ms, two 32-35 ms);
+# at 16 × 16 latents, 4.9e9, two threads were 1.5× faster (docs/performance.md).
+SMALL_WORK = 2.5e9
+# What one rendered pixel costs, in the same multiply-adds (the rasterizer's splat, its backward
+# and the per-pixel image ops): 4 views × 512² with 16 strokes, which gains nothing from a second
+# thread, come to 2.1e9.
+PIXEL_WORK = 2000.0
+SAMPLE_SECONDS = 0.1  # how long the machine's CPU use is watched before a job
+
+
+@dataclass(frozen=True)
+class ThreadChoice:
+    """What a job ran on: ``threads`` (None: left as it was, on a GPU) and why, from the
+    ``setting`` (0: automatic), the usable ``cores``, the ``busy`` cores other processes used (None:
+    not measured, as small work and a setting need not), the
+    ``work`` per iteration (multiply-adds), and ``cap``, an OMP_NUM_THREADS the environment set."""
+
+    threads: int | None
+    reason: str
+    setting: int = 0
+    cores: int = 1
+    busy: float | None = None
+    work: float = 0.0
+    cap: int | None = None
+
+    def record(self) -> dict:
+        """What a document records of it (``settings["threads"]``)."""
+        return {
+            "count": self.threads,
+            "reason": self.reason,
+            "setting": self.setting,
+            "cores": self.cores,
+            "busy_cores": None if self.busy is None else round(self.busy, 2),
+            "work": float(f"{self.work:.3g}"),
+        }
+
+
+def choose_threads(
+    *, setting: int, device_type: str, work: float, cores: int, busy: float | None, cap: int | None = None
+) -> ThreadChoice:
+    """The thread count for a job. A ``setting`` above 0 is used as it is. Otherwise: one thread
+    for work under :data:`SMALL_WORK`, else the cores other processes leave free (at least one),
+    never more than an OMP_NUM_THREADS ``cap``. On a GPU (``device_type`` not ``cpu``): None."""
+    facts = {"setting": setting, "cores": cores, "busy": busy, "work": work, "cap": cap}
+    if device_type != "cpu":
+        return ThreadChoice(None, f"{device_type}: left as it is", **facts)
+    if setting > 0:
+        return ThreadChoice(setting, "the threads setting", **facts)
+    if work < SMALL_WORK:
+        threads, reason = 1, "small work"
+    else:
+        threads = max(1, min(cores, math.floor(cores - (busy or 0.0) + 0.5)))
+        reason = "the cores other processes leave free"
+    if cap is not None and threads > cap:
+        threads, reason = cap, "OMP_NUM_THREADS"
+    return ThreadChoice(threads, reason, **facts)
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask where the system has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def environment_cap() -> int | None:
+    """OMP_NUM_THREADS as a positive integer, when the environment sets one."""
+    value = os.environ.get("OMP_NUM_THREADS", "").strip()
+    return int(value) if value.isdigit() and int(value) > 0 else None
+
+
+def busy_cores(seconds: float = SAMPLE_SECONDS) -> float:
+    """How many cores other processes kept busy over the next ``seconds``: the machine's busy
+    share (Linux ``/proc/stat``) times its cores, less this process's own use; elsewhere the
+    1-minute load average."""
+    try:
+        before, own_before, start = _machine_ticks(), _own_cpu(), time.monotonic()
+    except OSError:
+        return _load_average()
+    time.sleep(seconds)
+    after, own_after, elapsed = _machine_ticks(), _own_cpu(), time.monotonic() - start
+    share = (after[0] - before[0]) / max(after[1] - before[1], 1)
+    return max(0.0, share * (os.cpu_count() or 1) - (own_after - own_before) / max(elapsed, 1e-6))
+
+
+def _machine_ticks() -> tuple[int, int]:
+    """(busy, total) CPU ticks of all cores since boot, from ``/proc/stat``."""
+    with open("/proc/stat", encoding="ascii") as stat:
+        fields = [int(v) for v in stat.readline().split()[1:9]]  # guest time is inside user time
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return sum(fields) - idle, sum(fields)
+
+
+def _own_cpu() -> float:
+    times = os.times()
+    return times.user + times.system
+
+
+def _load_average() -> float:
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):  # Windows: nothing to read, take the machine as quiet
+        return 0.0
+
+
+def work_of(prior_work: float, pixels: int) -> float:
+    """A stage's multiply-adds per iteration: its prior's (``Guidance.work``) and its renders'."""
+    return prior_work + PIXEL_WORK * pixels
+
+
+def apply_thread_policy(setting: int, device_type: str, work: float) -> ThreadChoice:
+    """Choose the thread count for a job (:func:`choose_threads`, the machine read now) and set
+    torch's intra-op threads to it; the inter-op pool, which this project's jobs do not use, gets
+    one thread once per process. Returns the choice."""
+    import torch
+
+    measure = setting <= 0 and device_type == "cpu" and work >= SMALL_WORK
+    busy = busy_cores() if measure else None
+    choice = choose_threads(
+        setting=setting,
+        device_type=device_type,
+        work=work,
+        cores=usable_cores(),
+        busy=busy,
+        cap=environment_cap(),
+    )
+    if choice.threads is not None:
+        torch.set_num_threads(choice.threads)
+        try:
+            torch.set_num_interop_threads(1)
+        except RuntimeError:  # set already, or inter-op work started: it can be set once only
+            pass
+    return choice
