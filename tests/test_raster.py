@@ -340,3 +340,34 @@ def test_a_retained_graph_gives_the_same_gradient_again():
     (first,) = torch.autograd.grad(loss, points, retain_graph=True)
     (second,) = torch.autograd.grad(loss, points)
     assert first.abs().max() > 0 and torch.equal(first, second)
+
+
+def test_renders_whose_graphs_are_alive_at_once_each_keep_their_own_canvas():
+    """The canvases kept from call to call (``_CanvasPool``) are handed out again only once the
+    graph that used one is gone: three renders alive together give each its own gradient."""
+    cameras = canonical_cameras(["front", "right"], CameraSettings(width=48, height=48))
+    strokes = [random_strokes(4, seed).float().requires_grad_() for seed in range(3)]
+    alone = []
+    for points in strokes:
+        (render(points, cameras).image.square().sum()).backward()
+        alone.append(points.grad.clone())
+        points.grad = None
+    losses = [render(points, cameras).image.square().sum() for points in strokes]
+    for loss in reversed(losses):
+        loss.backward()
+    for points, grad in zip(strokes, alone, strict=True):
+        assert torch.equal(points.grad, grad)
+
+
+def test_a_canvas_is_reused_once_its_graph_is_gone_and_comes_back_zeroed():
+    from doodle4d.core.render.raster import _CanvasPool
+
+    pool, like = _CanvasPool(per_shape=2), torch.zeros(1)
+    first = pool.zeros((2, 8, 8), like)
+    first.fill_(5.0)
+    second = pool.zeros((2, 8, 8), like)  # the first is still held here
+    assert second.data_ptr() != first.data_ptr()
+    pointer = first.data_ptr()
+    del first
+    again = pool.zeros((2, 8, 8), like)
+    assert again.data_ptr() == pointer and not again.any()

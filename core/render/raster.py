@@ -26,6 +26,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import sys
+import threading
 from dataclasses import dataclass
 
 import torch
@@ -167,6 +169,40 @@ def _canvas_offsets(foot: _Footprint, width: int, device: torch.device, dtype: t
     return (offsets[:, None] * width + offsets).to(device, dtype)
 
 
+class _CanvasPool:
+    """Padded canvases kept from call to call. A fresh canvas of a few megabytes is new memory
+    that the system hands out page by page on first touch, and zeroing it cost more than the whole
+    splat at 16 strokes (4 × 512²: about 4 ms of 12). A kept canvas is handed out again, zeroed,
+    once nothing but the pool holds it (the autograd graph of the call that used it is gone); at
+    most ``per_shape`` canvases a shape, for the ``shapes`` shapes used last."""
+
+    def __init__(self, per_shape: int = 2, shapes: int = 4) -> None:
+        self.per_shape, self.shapes = per_shape, shapes
+        self.kept: dict[tuple, list[torch.Tensor]] = {}
+        self.lock = threading.Lock()  # two threads rendering never take the same free canvas
+
+    def zeros(self, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        with self.lock:
+            return self._take(shape, like)
+
+    def _take(self, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        key = (shape, like.dtype, like.device)
+        kept = self.kept.pop(key, [])
+        self.kept[key] = kept  # the most recently used shape last
+        for canvas in kept:
+            if sys.getrefcount(canvas) <= 3:  # the list, this loop's name and getrefcount's argument
+                return canvas.zero_()
+        canvas = like.new_zeros(shape)
+        if len(kept) < self.per_shape:
+            kept.append(canvas)
+        while len(self.kept) > self.shapes:
+            del self.kept[next(iter(self.kept))]
+        return canvas
+
+
+_CANVASES = _CanvasPool()
+
+
 class _Splat(torch.autograd.Function):
     """Eq. 1 on the canvas, fused: every sample's kernel over its footprint, added into the images.
 
@@ -202,7 +238,7 @@ class _Splat(torch.autograd.Function):
         contribution = kernel.square().view(-1)
         grid = _canvas_offsets(foot, cols, position.device, index_type)
         index = (origin.to(index_type)[:, None, None] + grid).view(-1)  # (S·K·K,)
-        canvas = position.new_zeros(b, rows, cols)
+        canvas = _CANVASES.zeros((b, rows, cols), position)
         canvas.view(-1).index_add_(0, index, contribution)
         inside = (slice(None), slice(pad, pad + height), slice(pad, pad + width))
         ink = canvas[inside].contiguous()
@@ -212,7 +248,7 @@ class _Splat(torch.autograd.Function):
         outputs = (ink, picture)
         depth_canvas = None
         if depth is not None:
-            depth_canvas = position.new_zeros(b, rows, cols)
+            depth_canvas = _CANVASES.zeros((b, rows, cols), position)
             depth_canvas.view(-1).index_add_(
                 0, index, contribution.view_as(kernel).mul_(depth[:, None, None]).view(-1)
             )
