@@ -34,13 +34,16 @@ IMAGE_DEFAULTS: dict[str, Any] = {
 }
 # Settings with no option, which follow the toy image prior: a larger step and strokes that start
 # 0.15 long rather than the paper's dots (its 4000 steps grow them; the toy's 400 must move faster).
-# The VAE's gradient checkpointing, which the CPU turns on to halve a real model's memory, saves
-# nothing worth its recomputed encoder at the toy's 64 px: off, a Stage I or II iteration takes a
-# third less time and gives the same bits (docs/models.md).
+# The CPU's memory and speed knobs for a real model (docs/performance.md) cost a model this small
+# time and save it nothing: the VAE's gradient checkpointing (off: a third less time per iteration,
+# the same bits), its slicing and channels-last weights (both off: a Stage I iteration 79-94 ->
+# 49-52 ms, a Stage II one 381-402 -> 208 ms on one thread; docs/models.md).
 IMAGE_PATHS: dict[str, Any] = {
     "generate.stage1.lr": 0.01,
     "generate.stage1.init.max_displacement": 0.05,
     "generate.image.gradient_checkpointing": False,
+    "generate.image.enable_vae_slicing": False,
+    "generate.image.channels_last": False,
 }
 # Option name -> value for the video model; the dotted paths after it have no option and follow it.
 VIDEO_DEFAULTS: dict[str, Any] = {
@@ -59,6 +62,8 @@ VIDEO_PATHS: dict[str, Any] = {
     "animate.stage2.depth_colour": True,
     "animate.stage2.lr": 1e-3,
     "animate.video.gradient_checkpointing": False,
+    "animate.video.enable_vae_slicing": False,
+    "animate.video.channels_last": False,
     "animate.video.perp_neg": 1.0,
 }
 
