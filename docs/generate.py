@@ -48,6 +48,12 @@ LIMITS = {
     "MAX_SEED": "seed (what Blender's integer properties hold)",
     "MAX_PROMPT_CHARS": "prompt and motion prompt, characters",
     "MAX_MODEL_REF_CHARS": "a model reference (hub id, folder, file), characters",
+    "MAX_COORDINATE": "a coordinate of a sketch (and of a mesh's sketch), metres or the mesh's units",
+    "MAX_FPS": "frames per second of a motion (at least 0.01)",
+    "MAX_GUIDANCE_SCALE": "classifier-free guidance scale, either stage",
+    "MAX_PERP_NEG": "Perp-Neg's weight",
+    "MAX_LEARNING_RATE": "learning rate (Adam), either stage",
+    "MAX_WEIGHT": "a loss term's weight (λ_g, λ_s, the pins', the mesh's)",
 }
 # The two halves of the page: the settings a request holds, by the stage that reads them.
 GROUPS = {"generate": "Stage I: `GenerateRequest` and what it holds", "animate": "Stage II: `AnimateRequest`"}
@@ -131,12 +137,13 @@ def limits_table() -> str:
         name: value
         # core.config.settings, whatever its name
         for name, value in vars(inspect.getmodule(Schedule)).items()
-        if name.startswith("MAX_") and isinstance(value, int)
+        if name.startswith("MAX_") and isinstance(value, (int, float))
     }
     missing = sorted(set(constants) - set(LIMITS))
     if missing:
         raise SystemExit(f"docs/generate.py: say in LIMITS what {', '.join(missing)} bounds")
-    rows = [(LIMITS[name], f"{value:,}", f"`{name}`") for name, value in constants.items()]
+    rows = [(LIMITS[name], f"{value:,g}" if isinstance(value, float) else f"{value:,}", f"`{name}`")
+            for name, value in constants.items()]  # fmt: skip
     return table(("what", "most", "constant"), rows)
 
 
@@ -205,7 +212,9 @@ def bounds(meta: Any) -> str:
     """A field's bounds as a sentence fragment: ``1 to 1024; slider to 64``, ``one of a, b``."""
     parts = []
     low, high = meta.get("min"), meta.get("max")
-    if low is not None and high is not None:
+    if "above" in meta:
+        parts.append(f"above {meta['above']}" + (f", at most {high}" if high is not None else ""))
+    elif low is not None and high is not None:
         parts.append(f"{low} to {high}")
     elif low is not None:
         parts.append(f"at least {low}")

@@ -59,11 +59,11 @@ def checked(value: Any, hint: Any, meta: Any, name: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise Doodle4DError(f"The setting {name} must be a list, not {shown(value)}.")
         if args[-1] is Ellipsis:
-            return tuple(checked(v, args[0], {}, f"{name}[{i}]") for i, v in enumerate(value))
+            return tuple(checked(v, args[0], meta, f"{name}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             raise Doodle4DError(f"The setting {name} must hold {len(args)} values, not {len(value)}.")
         return tuple(
-            checked(v, a, {}, f"{name}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
+            checked(v, a, meta, f"{name}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
         )
     if hint is bool:
         if not isinstance(value, bool):
@@ -94,10 +94,13 @@ def check_fields(settings: Any, where: str) -> None:
 
 
 def check_bounds(value: Any, meta: Any, name: str) -> None:
-    """The ``min``, ``max``, ``max_chars`` and ``choices`` of a field's metadata, as one sentence."""
+    """The ``min``, ``above``, ``max``, ``max_chars`` and ``choices`` of a field's metadata, as one
+    sentence."""
     label = f"The setting {name} ({meta['doc']})" if meta.get("doc") else f"The setting {name}"
     if "choices" in meta and value not in meta["choices"]:
         raise Doodle4DError(f"{label} must be one of {', '.join(meta['choices'])}, not {shown(value)}.")
+    if "above" in meta and value <= meta["above"]:
+        raise Doodle4DError(f"{label} must be above {meta['above']}, not {shown(value)}.")
     if "min" in meta and value < meta["min"]:
         raise Doodle4DError(f"{label} must be at least {meta['min']}, not {shown(value)}.")
     if "max" in meta and value > meta["max"]:

@@ -19,14 +19,20 @@ from .settings import (
     DEFAULT_VIDEO_MODEL,
     DEVICES,
     ENCODERS,
+    MAX_FPS,
     MAX_FRAMES,
+    MAX_GUIDANCE_SCALE,
     MAX_IMAGE_SIZE,
     MAX_ITERATIONS,
+    MAX_LEARNING_RATE,
     MAX_MODEL_REF_CHARS,
+    MAX_PERP_NEG,
     MAX_PROMPT_CHARS,
     MAX_SEED,
     MAX_STROKES,
     MAX_VIDEO_SIZE,
+    MAX_WEIGHT,
+    MIN_FPS,
     PRECISIONS,
     AugmentSettings,
     CameraSettings,
@@ -45,6 +51,13 @@ def encoder_setting() -> Any:
         "vae",
         doc="What encodes the rendered views for SDS: vae (the model's own) or tiny (TAESD, faster)",
         choices=ENCODERS,
+    )
+
+
+def t_min_setting(default: float) -> Any:
+    """The ``t_min`` field of both guidance settings: a fraction of the training timesteps."""
+    return setting(
+        default, doc="Least diffusion timestep, a fraction of the training steps", min=0.0, max=1.0
     )
 
 
@@ -89,9 +102,9 @@ class SDSettings:
     )
     single_file_config: str = ""
     guidance_scale: float = setting(
-        7.5, doc="Classifier-free guidance scale of Stage I", min=0.0, soft_max=50.0
+        7.5, doc="Classifier-free guidance scale of Stage I", min=0.0, soft_max=50.0, max=MAX_GUIDANCE_SCALE
     )
-    t_min: float = 0.02
+    t_min: float = t_min_setting(0.02)
     t_max: Schedule = field(default_factory=lambda: Schedule(0.8, 0.6))
     resolution: int = setting(
         512, doc="Image size the Stable Diffusion model sees", min=8, max=MAX_IMAGE_SIZE
@@ -142,11 +155,17 @@ class VideoSDSettings:
         max_chars=MAX_MODEL_REF_CHARS,
     )
     guidance_scale: float = setting(
-        30.0, doc="Classifier-free guidance scale of Stage II", min=0.0, soft_max=100.0
+        30.0,
+        doc="Classifier-free guidance scale of Stage II",
+        min=0.0,
+        soft_max=100.0,
+        max=MAX_GUIDANCE_SCALE,
     )
-    t_min: float = 0.05
+    t_min: float = t_min_setting(0.05)
     t_max: Schedule = field(default_factory=lambda: Schedule(0.95, 0.6))
-    resolution: int | None = None
+    resolution: int | None = setting(
+        None, doc="Frame size the video model sees (empty: Stage II's own)", min=8, max=MAX_VIDEO_SIZE
+    )
     device: str = "auto"
     dtype: str = "auto"
     negative_prompt: str = setting(
@@ -161,6 +180,7 @@ class VideoSDSettings:
         "unconditional branch's place, as diffusers does; w > 0 keeps that branch and pushes away, "
         "times w, from the negative's part perpendicular to the prompt's (a third UNet branch)",
         min=0.0,
+        max=MAX_PERP_NEG,
     )
     batch_views: bool = True
     enable_vae_slicing: bool | None = None
@@ -218,23 +238,25 @@ class Stage2Settings:
     as that motion's first frame may have moved."""
 
     iterations: int = setting(1000, doc="Stage II iterations", min=1, max=MAX_ITERATIONS)
-    lr: float = 1e-4
+    lr: float = setting(1e-4, doc="Stage II learning rate (Adam)", above=0.0, max=MAX_LEARNING_RATE)
     num_frames: int = setting(24, doc="Animation frames", min=2, soft_max=48, max=MAX_FRAMES)
-    fps: float = 8.0
-    lambda_smooth: float = 0.1
+    fps: float = setting(8.0, doc="Frames per second of the motion", min=MIN_FPS, max=MAX_FPS)
+    lambda_smooth: float = setting(0.1, doc="Weight of the smoothness loss (λ_s)", min=0.0, max=MAX_WEIGHT)
     alpha: Schedule = field(default_factory=lambda: Schedule(0.0, 1.0, "exp", rate=5.0))
     local_ramp: Schedule = field(default_factory=lambda: Schedule(0.0, 1.0, start_at=0.5))
     loop: bool = False
-    hidden: int = 128
-    time_frequencies: int = 4
+    hidden: int = setting(128, doc="Width of the motion field's MLP", min=1, max=4096)
+    time_frequencies: int = setting(4, doc="Frequencies of the motion field's time encoding", min=1, max=64)
     global_motion: bool = True
     local_motion: bool = True
-    local_weight: float = 1.0
-    preview_every: int = 10
-    checkpoint_every: int = 100
-    frame_margin: float = 0.25
-    pin_weight: float = 100.0
-    warm_start_iterations: int = 200
+    local_weight: float = setting(1.0, doc="Weight of the local deformation", min=0.0, max=MAX_WEIGHT)
+    preview_every: int = setting(10, doc="Iterations between previews", min=1, max=MAX_ITERATIONS)
+    checkpoint_every: int = setting(100, doc="Iterations between checkpoints", min=1, max=MAX_ITERATIONS)
+    frame_margin: float = setting(0.25, doc="Room around the sketch in the motion's frame", min=0.0, max=10.0)
+    pin_weight: float = setting(100.0, doc="Weight that holds the pinned frames", min=0.0, max=MAX_WEIGHT)
+    warm_start_iterations: int = setting(
+        200, doc="Iterations fitting the field to the current motion", min=0, max=MAX_ITERATIONS
+    )
     camera: CameraSettings = setting(
         doc="Stage II video size in pixels",
         factory=lambda: CameraSettings(width=256, height=256, orthographic=True),

@@ -32,13 +32,24 @@ MAX_VIDEO_SIZE = 1024
 MAX_SEED = 2**31 - 1  # what Blender's integer properties hold
 MAX_PROMPT_CHARS = 1000
 MAX_MODEL_REF_CHARS = 4096  # a hub id, a folder or a file: the longest path the system opens
+MAX_COORDINATE = 1e6  # metres (or a mesh's units) from the origin: what a document holds
+MIN_FPS, MAX_FPS = 0.01, 1000.0  # a motion's frames per second, as a document holds them
+# The largest classifier-free guidance scale (either stage): DreamFusion's SDS runs at 100, the
+# paper's Stage II at 30; far beyond, ε̂ overflows and a run ends in NaN strokes.
+MAX_GUIDANCE_SCALE = 200.0
+# Perp-Neg's weight: its paper's runs stay within 1 to 3; beyond 10 the push away from the
+# negative prompt outweighs the prompt itself many times over.
+MAX_PERP_NEG = 10.0
+MAX_LEARNING_RATE = 1.0  # Adam's step, metres per iteration at most: the sketch is 0.35 across
+MAX_WEIGHT = 1e4  # a loss term's weight (λ): four decades over the defaults' largest (100)
 PRECISIONS = ("auto", "fp32", "fp16", "bf16")
 
 
 def setting(default: Any = dataclasses.MISSING, *, doc: str, factory: Any = None, **bounds: Any) -> Any:
-    """A dataclass field with its user-facing description and bounds (``min``, ``max``,
-    ``soft_max``, ``choices``; for the panel also ``precision``, ``step`` as Blender takes them) in
-    its metadata, where the panel and the batch read them."""
+    """A dataclass field with its user-facing description and bounds (``min``, ``max``, ``above``
+    (an exclusive minimum), ``soft_max``, ``choices``; for the panel also ``precision``, ``step``
+    as Blender takes them) in its metadata, where the panel and the batch read them. A tuple's
+    bounds hold for each of its values."""
     metadata = {"doc": doc, **bounds}
     if factory is not None:
         return field(default_factory=factory, metadata=metadata)
@@ -61,12 +72,12 @@ class Schedule:
       rate β; it nears ``end`` without reaching it).
     """
 
-    start: float
-    end: float
-    shape: str = "linear"
-    start_at: float = 0.0
-    end_at: float = 1.0
-    rate: float = 1.0
+    start: float = setting(doc="The schedule's value at its start", min=0.0, max=1.0)
+    end: float = setting(doc="The schedule's value at its end", min=0.0, max=1.0)
+    shape: str = setting("linear", doc="How the schedule goes from start to end", choices=SHAPES)
+    start_at: float = setting(0.0, doc="Where the schedule starts, a fraction of the run", min=0.0, max=1.0)
+    end_at: float = setting(1.0, doc="Where the schedule ends, a fraction of the run", min=0.0, max=1.0)
+    rate: float = setting(1.0, doc="The exp schedule's rate", min=0.0, max=1000.0)
 
     def __call__(self, fraction: float) -> float:
         if self.end_at <= self.start_at:
@@ -98,12 +109,16 @@ class CameraSettings:
 
     width: int = 512
     height: int = 512
-    distance: float = 1.5
-    fov_deg: float = 40.0
+    distance: float = setting(1.5, doc="Camera distance from the target in metres", above=0.0, max=1000.0)
+    fov_deg: float = setting(40.0, doc="Vertical field of view in degrees", above=0.0, max=179.0)
     orthographic: bool = False
-    ortho_half_extent: float | None = None
-    near: float = 1e-3
-    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ortho_half_extent: float | None = setting(
+        None, doc="Half the orthographic image height in metres", above=0.0, max=1000.0
+    )
+    near: float = setting(1e-3, doc="Near clipping distance in metres", above=0.0, max=1000.0)
+    target: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="The point the cameras look at", min=-MAX_COORDINATE, max=MAX_COORDINATE
+    )
 
     def __post_init__(self) -> None:
         self.validate()
@@ -190,7 +205,7 @@ class AugmentSettings:
     perspective_probability: float = 1.0
     crop_scale: tuple[float, float] = (0.4, 1.0)
     crop_ratio: tuple[float, float] = (1.0, 1.0)
-    fill: float = 1.0
+    fill: float = setting(1.0, doc="Grey level outside the warped image (1: white)", min=0.0, max=1.0)
 
     def validate(self) -> None:
         low, high = self.crop_scale
@@ -209,10 +224,12 @@ class InitSettings:
     [``min_distance``, ``max_displacement``]."""
 
     num_strokes: int = setting(16, doc="Number of cubic Bézier strokes", min=1, soft_max=64, max=MAX_STROKES)
-    radius: float = 0.2
-    min_distance: float = 0.001
-    max_displacement: float = 0.01
-    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: float = setting(0.2, doc="Radius of the init ball in metres", min=0.0, max=10.0)
+    min_distance: float = setting(0.001, doc="Shortest step between control points", min=0.0, max=10.0)
+    max_displacement: float = setting(0.01, doc="Longest step between control points", min=0.0, max=10.0)
+    center: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), doc="Centre of the init ball", min=-1000.0, max=1000.0
+    )
 
 
 # --------------------------------------------------------------------------------------- Stage I
@@ -229,10 +246,12 @@ class ReseedSettings:
     every: int = 0
     start: float = 0.5
     until: float = 0.9
-    min_gain: float = 0.7
-    candidates: int = 4096
-    radius: float = 0.5
-    floor: float = 1e-3
+    min_gain: float = setting(
+        0.7, doc="Re-seed a stroke worth less than this × the median", min=0.0, max=100.0
+    )
+    candidates: int = setting(4096, doc="Points re-seeding chooses from", min=1, max=1 << 20)
+    radius: float = setting(0.5, doc="Radius of the re-seeding ball in metres", above=0.0, max=10.0)
+    floor: float = setting(1e-3, doc="Re-seeding's floor of the per-view product", above=0.0, max=1.0)
 
     def due(self, iteration: int, total: int) -> bool:
         return (
@@ -258,9 +277,11 @@ class PlateauSettings:
     of the ``window`` before; if it fell by less than ``min_drop`` of it, the run ends there. The
     iteration count stays the upper bound."""
 
-    window: int = 0
-    min_drop: float = 0.01
-    after: float = 0.5
+    window: int = setting(0, doc="Plateau stop window in iterations (0: off)", min=0, max=MAX_ITERATIONS)
+    min_drop: float = setting(0.01, doc="Least relative fall of the loss a window", min=0.0, max=1.0)
+    after: float = setting(
+        0.5, doc="Fraction of the run before the plateau stop may end it", min=0.0, max=1.0
+    )
 
     def due(self, done: int, total: int) -> bool:
         """Whether to compare after ``done`` iterations."""
@@ -301,12 +322,14 @@ class Stage1Settings:
     strokes smooth without overriding the guidance."""
 
     iterations: int = setting(4000, doc="Stage I iterations", min=1, max=MAX_ITERATIONS)
-    lr: float = 1.5e-3
-    lambda_geometric: float = 0.1
+    lr: float = setting(1.5e-3, doc="Stage I learning rate (Adam)", above=0.0, max=MAX_LEARNING_RATE)
+    lambda_geometric: float = setting(0.1, doc="Weight of the geometric loss (λ_g)", min=0.0, max=MAX_WEIGHT)
     views: tuple[str, ...] = ("front", "left", "right", "back")
-    top_view_probability: float = 0.1
-    preview_every: int = 10
-    checkpoint_every: int = 100
+    top_view_probability: float = setting(
+        0.1, doc="Probability of the top view each iteration", min=0.0, max=1.0
+    )
+    preview_every: int = setting(10, doc="Iterations between previews", min=1, max=MAX_ITERATIONS)
+    checkpoint_every: int = setting(100, doc="Iterations between checkpoints", min=1, max=MAX_ITERATIONS)
     init: InitSettings = field(default_factory=InitSettings)
     camera: CameraSettings = setting(
         doc="Stage I render size in pixels", factory=CameraSettings, min=1, max=MAX_IMAGE_SIZE
@@ -386,17 +409,17 @@ class MeshSettings:
         min=16,
         max=MAX_IMAGE_SIZE,
     )
-    crease_deg: float = 40.0
-    feature_lines: int = 24
-    min_line: float = 0.05
+    crease_deg: float = setting(40.0, doc="Crease angle of a feature line in degrees", above=0.0, max=179.0)
+    feature_lines: int = setting(24, doc="Feature lines kept", min=0, max=MAX_STROKES)
+    min_line: float = setting(0.05, doc="Shortest line kept, a fraction of the diagonal", min=0.0, max=1.0)
     shared_lines: bool = True
     init_from_lines: bool = True
-    join_gap: float = 0.03
+    join_gap: float = setting(0.03, doc="Largest gap joined, a fraction of the diagonal", min=0.0, max=1.0)
     reseed: ReseedSettings = field(default_factory=lambda: ReseedSettings(every=50, start=0.1, until=0.5))
-    reseed_pieces: int = 128
+    reseed_pieces: int = setting(128, doc="Pieces of line re-seeding chooses from", min=1, max=1 << 16)
     blur: Schedule = field(default_factory=lambda: Schedule(0.05, 0.0, end_at=0.5))
     plateau: PlateauSettings = field(default_factory=lambda: PlateauSettings(window=30, after=0.5))
-    weight: float = 1.0
+    weight: float = setting(1.0, doc="Weight of the mesh loss against image SDS", min=0.0, max=MAX_WEIGHT)
 
     def camera(self, stage1: CameraSettings) -> CameraSettings:
         """Stage I's cameras at most ``render_size`` pixels a side (the aspect kept): the line

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..config.fields import shown
-from ..config.settings import MAX_SEED
+from ..config.settings import MAX_COORDINATE, MAX_FPS, MAX_SEED, MIN_FPS
 from ..config.settings import MAX_STROKES as MAX_STROKES_PER_RUN
 from ..errors import Doodle4DError
 from ..files import MAX_JSON_BYTES, parse_json, write_atomic
@@ -32,8 +32,6 @@ VERSION = 1
 MAX_STROKES = 100_000
 MAX_FRAMES = 10_000
 MAX_FRAME_STROKES = 5_000_000  # frames × strokes: 480 MB of control points
-MAX_COORDINATE = 1e6
-MIN_FPS, MAX_FPS = 0.01, 1000.0
 
 
 @dataclass

@@ -183,6 +183,7 @@ class Run:
     stop: Callable[[int, dict[str, list[float | None]]], bool] | None = None
     preview_every: int = 10
     checkpoint_every: int = 100
+    diverged: str = "lower its guidance scale or its learning rate"  # what to do when the loss is not finite
 
 
 @dataclass
@@ -204,6 +205,17 @@ def record(history: dict[str, list[float | None]], iteration: int, values: dict[
         column.extend([None] * (iteration - len(column)))
         number = float(value)
         column.append(float(f"{number:.6g}") if math.isfinite(number) else None)
+
+
+def check_finite(run: Run, iteration: int, loss: torch.Tensor) -> None:
+    """Stop a run whose loss is no longer a number before Adam's step turns every parameter into
+    NaN (which the document then refuses, naming its control points, not the cause)."""
+    value = float(loss.detach())
+    if not math.isfinite(value):
+        raise Doodle4DError(
+            f"{protocol.stage_label(run.stage)}'s loss became {value} at iteration {iteration + 1}: "
+            f"{run.diverged}."
+        )
 
 
 def optimise(
@@ -240,6 +252,7 @@ def optimise(
             save(iteration)
             return Outcome(iteration, True, last_loss, history)
         out = run.step(iteration, hook)
+        check_finite(run, iteration, out.loss)
         run.optimizer.zero_grad(set_to_none=True)
         out.loss.backward()
         if hook is not None:

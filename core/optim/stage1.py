@@ -145,6 +145,7 @@ def run_stage1(
             settings.plateau.due(done, total) and settings.plateau.reached(history["loss"])
         ),
         preview_every=settings.preview_every,
+        diverged="lower the setting generate.image.guidance_scale (--guidance-scale) or generate.stage1.lr",
         checkpoint_every=settings.checkpoint_every,
     )
     outcome = optimise(run, progress=progress, cancel=cancel, checkpoint=checkpoint, hook=hook)

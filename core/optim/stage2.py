@@ -274,6 +274,8 @@ def run_stage2(
         load=lambda state: field_.load_state_dict(state["field"]),
         preview_every=settings.preview_every,
         checkpoint_every=settings.checkpoint_every,
+        diverged="lower the setting animate.video.guidance_scale (--motion-guidance-scale), "
+        "animate.video.perp_neg or animate.stage2.lr",
     )
     outcome = optimise(run, progress=progress, cancel=cancel, checkpoint=checkpoint, hook=hook)
     with torch.no_grad():  # the frames as the last step taken left them, the pins as they were set
