@@ -74,7 +74,8 @@ def test_only_the_toy_model_brings_its_defaults():
         ("a suzanne turning left", "a suzanne turning right"),
         ("a teapot turning right", "a teapot turning left"),
         ("  Turning Left ", "turning right"),  # any case, spaces around
-        ("a cube turning left and turning right", "a cube turning right and turning left"),
+        # both turns: the swapped prompt would name both again and oppose the prompt (issue 42)
+        ("a cube turning left and turning right", ""),
         ("a teapot jumping", ""),  # no opposite in the toy world: no negative prompt
         ("a teapot swaying", ""),
         ("a teapot turning leftwards", ""),  # whole words only

@@ -69,15 +69,27 @@ VIDEO_PATHS: dict[str, Any] = {
 # the negative prompt, through Perp-Neg (``perp_neg``), takes that shared part out (docs/models.md).
 OPPOSITE_MOTIONS = {"turning left": "turning right", "turning right": "turning left"}
 _MOTION_WORDS = re.compile(r"\b(" + "|".join(OPPOSITE_MOTIONS) + r")\b", re.IGNORECASE)
+# A prompt that names a direction but not as one plain turn: both ways ("turning left and right",
+# "left, then right", "turning left or right?"), back and forth, a turn negated, or the other way
+# round. Its opposite would oppose some of what it asks for, so it gets no negative prompt.
+_AMBIGUOUS = re.compile(
+    r"\b(?:left\b.*\bright|right\b.*\bleft|back\s+and\s+forth|(?:and|then)\s+back|return|again|to\s+and\s+fro|(?:not|no|never|without|"
+    r"nor|stop(?:s|ped|ping)?|instead\s+of|rather\s+than)\b[\w\s,'-]*\bturn|clockwise|anticlockwise|"
+    r"counter-?clockwise|around|round|spin|rotat|sideways|both|either|altern|wiggl|wobbl|sway|shak)",
+    re.IGNORECASE,
+)
 
 
 def opposite_motion(prompt: str) -> str:
-    """``prompt`` with each motion of :data:`OPPOSITE_MOTIONS` it names swapped for its opposite
-    (``a teapot turning left`` → ``a teapot turning right``); empty when it names none."""
-    swapped, count = _MOTION_WORDS.subn(
-        lambda match: OPPOSITE_MOTIONS[match.group(1).lower()], prompt.strip()
-    )
-    return swapped if count else ""
+    """``prompt`` with the one turn of :data:`OPPOSITE_MOTIONS` it names swapped for its opposite
+    (``a teapot turning left`` → ``a teapot turning right``); empty when it names none, or when
+    it names its turn in a way an opposite would contradict (:data:`_AMBIGUOUS`: both directions,
+    a negated turn, a spin, a back-and-forth)."""
+    text = prompt.strip()
+    named = {match.lower() for match in _MOTION_WORDS.findall(text)}
+    if len(named) != 1 or _AMBIGUOUS.search(text):
+        return ""
+    return _MOTION_WORDS.sub(lambda match: OPPOSITE_MOTIONS[match.group(1).lower()], text)
 
 
 def is_toy(ref: str | None) -> bool:
