@@ -6,6 +6,7 @@ import dataclasses
 import math
 import types
 import typing
+import unicodedata
 from typing import Any, TypeVar
 
 from ..errors import Doodle4DError
@@ -81,6 +82,12 @@ def checked(value: Any, hint: Any, meta: Any, name: str) -> Any:
     elif hint is str:
         if not isinstance(value, str):
             raise Doodle4DError(f"The setting {name} must be text, not {shown(value)}.")
+        bad = control_character(value)
+        if bad is not None:
+            raise Doodle4DError(
+                f"The setting {name} holds the control character {bad!r} at position {value.index(bad)}: "
+                "remove it (text lands in SVG titles, USD data and Blender names)."
+            )
     check_bounds(value, meta, name)
     return value
 
@@ -95,7 +102,7 @@ def check_fields(settings: Any, where: str) -> None:
 
 def check_bounds(value: Any, meta: Any, name: str) -> None:
     """The ``min``, ``above``, ``max``, ``max_chars`` and ``choices`` of a field's metadata, as one
-    sentence."""
+    sentence; text may hold no control characters (they would land in SVG, USD and Blender names)."""
     label = f"The setting {name} ({meta['doc']})" if meta.get("doc") else f"The setting {name}"
     if "choices" in meta and value not in meta["choices"]:
         raise Doodle4DError(f"{label} must be one of {', '.join(meta['choices'])}, not {shown(value)}.")
@@ -107,6 +114,23 @@ def check_bounds(value: Any, meta: Any, name: str) -> None:
         raise Doodle4DError(f"{label} must be at most {meta['max']}, not {shown(value)}.")
     if "max_chars" in meta and len(value) > meta["max_chars"]:
         raise Doodle4DError(f"{label} must be at most {meta['max_chars']} characters, not {len(value)}.")
+
+
+def control_character(text: str) -> str | None:
+    """The first character of ``text`` that XML 1.0 cannot hold or that moves a terminal (C0 and
+    C1 controls, DEL, lone surrogates, U+FFFE/U+FFFF; tab and newline too: a prompt is one line),
+    or None."""
+    for char in text:
+        if unicodedata.category(char) in ("Cc", "Cs") or char in "\ufffe\uffff":
+            return char
+    return None
+
+
+def printable(text: str) -> str:
+    """``text`` with each character :func:`control_character` finds replaced by U+FFFD."""
+    if control_character(text) is None:
+        return text
+    return "".join("\ufffd" if control_character(char) else char for char in text)
 
 
 def shown(value: Any, limit: int = 40) -> str:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config.fields import shown
+from ..config.fields import printable, shown
 from ..config.settings import MAX_COORDINATE, MAX_FPS, MAX_SEED, MIN_FPS
 from ..config.settings import MAX_STROKES as MAX_STROKES_PER_RUN
 from ..errors import Doodle4DError
@@ -80,6 +80,8 @@ class SketchDocument:
         self.fps = float(fps)
         if not isinstance(self.prompt, str) or not isinstance(self.motion_prompt, str):
             raise Doodle4DError("The sketch's prompt and motion_prompt must be text.")
+        # What SVG, USD, glTF and Blender names cannot hold (a NUL, an ESC, a lone surrogate).
+        self.prompt, self.motion_prompt = printable(self.prompt), printable(self.motion_prompt)
         seed = self.seed
         if seed is not None and (
             isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED
