@@ -15,7 +15,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 import torch
-from PIL import Image
+from PIL import GifImagePlugin, Image
 
 from ..config.recorded import recorded_settings
 from ..config.requests import Stage2Settings
@@ -101,16 +101,25 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
         ]
         path = Path(folder) / name
         with atomic_path(path) as tmp:
-            pictures[0].save(
-                tmp,
-                format="GIF",
-                save_all=True,
-                append_images=pictures[1:],
-                duration=round(1000 / document.fps),
-                loop=0,
-            )
+            Path(tmp).write_bytes(gif_bytes(pictures, round(1000 / document.fps)))
         written.append(path)
     return written
+
+
+def gif_bytes(pictures: list[Image.Image], duration_ms: int) -> bytes:
+    """An endlessly looping GIF with one frame per picture, ``duration_ms`` each, on one palette
+    made from all of them. Written frame by frame with Pillow's GIF encoder
+    (``GifImagePlugin.getheader``/``getdata``): its ``save_all`` merges a frame equal to the one
+    before into it, so a motion that stands still for a while came out with fewer frames than the
+    animation has (a sketch that does not move: one)."""
+    strip = Image.new("RGB", (pictures[0].width, pictures[0].height * len(pictures)))
+    for index, picture in enumerate(pictures):
+        strip.paste(picture.convert("RGB"), (0, index * picture.height))
+    palette = strip.quantize(256, dither=Image.Dither.NONE)
+    frames = [p.convert("RGB").quantize(palette=palette, dither=Image.Dither.NONE) for p in pictures]
+    header, _ = GifImagePlugin.getheader(frames[0], info={"loop": 0, "duration": duration_ms})
+    data = [b"".join(GifImagePlugin.getdata(frame, duration=duration_ms)) for frame in frames]
+    return b"".join(header) + b"".join(data) + b";"
 
 
 def document_stage2_settings(document: SketchDocument) -> Stage2Settings:
