@@ -1,12 +1,16 @@
-"""Issue 42, class 10: the files written from a sketch say what the document says, as the
-libraries that read them see it. Each motion GIF has one frame per animation frame, read back
-with Pillow, also where the motion stands still or the sketch is a dot."""
+"""Issue 42, classes 10 and 11: the files written from a sketch say what the document says, as
+the libraries that read them see it. Each motion GIF has one frame per animation frame, read back
+with Pillow, also where the motion stands still or the sketch is a dot; the USD extent holds the
+extent USD itself computes (widths included) at the default time and at every time sample, static
+and animated, at several stroke widths, and passes usd-core's validators."""
 
 from __future__ import annotations
 
 import numpy as np
+import pygltflib
 import pytest
 from doodle4d.core.document.exports import write_motion_gifs, write_outputs
+from doodle4d.core.document.interchange import write_glb, write_usd
 from doodle4d.core.document.sketch import SketchDocument
 from PIL import Image
 
@@ -73,3 +77,65 @@ def test_a_moving_gif_shows_the_motion_frame_by_frame(tmp_path):
             pictures.append(np.asarray(image.convert("RGB"), dtype=np.int16))
     assert all(np.abs(pictures[k] - pictures[k - 1]).max() > 0 for k in range(1, 4))
     assert pictures[0].min() < 128 < pictures[0].max()  # strokes on a light page
+
+
+# --------------------------------------------------------------- 11. USD's extent holds the curves
+
+
+def usd_extents(path):
+    """(authored, computed) extents of /Sketch/Strokes at the default time and every time sample."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    curves = UsdGeom.BasisCurves(stage.GetPrimAtPath("/Sketch/Strokes"))
+    times = [Usd.TimeCode.Default()] + [Usd.TimeCode(t) for t in curves.GetPointsAttr().GetTimeSamples()]
+    pairs = []
+    for time in times:
+        authored = np.array(curves.GetExtentAttr().Get(time), dtype=np.float64)
+        computed = np.array(UsdGeom.Boundable.ComputeExtentFromPlugins(curves, time), dtype=np.float64)
+        pairs.append((authored, computed))
+    return pairs
+
+
+def with_width(document: SketchDocument, line_width: float) -> SketchDocument:
+    document.settings = {"stage1": {"raster": {"line_width": line_width}}}
+    return document
+
+
+@pytest.mark.parametrize("line_width", [0.002, 0.013, 0.1, 0.5])
+@pytest.mark.parametrize("animated", [False, True])
+def test_the_usd_extent_holds_what_usd_computes_at_every_time(animated, line_width, tmp_path):
+    points = strokes(5)
+    frames = np.stack([points * (1 + k) + 0.3 * k for k in range(4)]) if animated else None
+    document = with_width(SketchDocument(points, frames), line_width)
+    path = write_usd(document, tmp_path / "sketch.usda")
+    pairs = usd_extents(path)
+    assert len(pairs) == (5 if animated else 1)
+    for authored, computed in pairs:
+        tolerance = 1e-6 * max(1.0, np.abs(computed).max())
+        assert (authored[0] <= computed[0] + tolerance).all() and (
+            authored[1] >= computed[1] - tolerance
+        ).all()
+
+
+def test_the_usd_extent_of_a_moving_sketch_follows_each_frame_and_passes_usds_validators(tmp_path):
+    from pxr import Usd, UsdValidation
+
+    points = strokes(4)
+    frames = np.stack([points + np.array([2.0 * k, 0, 0], np.float32) for k in range(3)])
+    path = write_usd(with_width(SketchDocument(points, frames), 0.05), tmp_path / "sketch.usda")
+    for authored, computed in usd_extents(path):
+        np.testing.assert_allclose(authored, computed, rtol=1e-6, atol=1e-7)  # not one box of all frames
+    registry = UsdValidation.ValidationRegistry()
+    names = ("usdGeomValidators:", "usdValidation:")
+    validators = [v for v in registry.GetOrLoadAllValidators() if str(v.GetMetadata().name).startswith(names)]
+    assert len(validators) >= 4
+    stage = Usd.Stage.Open(str(path))
+    errors = [e for v in validators for e in v.Validate(stage)]
+    assert not errors, [e.GetMessage() for e in errors]
+
+
+def test_a_glb_of_the_same_sketch_still_loads(tmp_path):
+    points = strokes()
+    path = write_glb(SketchDocument(points, np.stack([points] * 3)), tmp_path / "sketch.glb")
+    assert pygltflib.GLTF2().load(str(path)).animations

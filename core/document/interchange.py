@@ -113,14 +113,24 @@ def write_usd(document: SketchDocument, path: str | Path) -> Path:
         stage.SetEndTimeCode(k - 1)
         for index, frame in enumerate(document.frames):
             points.Set(Vt.Vec3fArray.FromNumpy(_flat(frame)), Usd.TimeCode(index))
-    every = _flat(document.control_points if document.frames is None else document.frames)
-    curves.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([every.min(0), every.max(0)])))
+    _author_extent(curves, document.num_frames)
     with atomic_path(path) as tmp:
         layer = stage.GetRootLayer()
         args = {"format": "usda"} if path.suffix.lower() == ".usda" else {"format": "usdc"}
         if not layer.Export(str(tmp), args=args):
             raise Doodle4DError(f"USD could not write {path}.")
     return path
+
+
+def _author_extent(curves, frames: int) -> None:
+    """The extent USD itself computes (the control points' box grown by half the widths), at the
+    default time and at every frame's time code, so a renderer's culling box holds the strokes
+    whichever time it reads."""
+    from pxr import Usd, UsdGeom
+
+    extent = curves.CreateExtentAttr()
+    for time in [Usd.TimeCode.Default(), *(Usd.TimeCode(k) for k in range(frames))]:
+        extent.Set(UsdGeom.Boundable.ComputeExtentFromPlugins(curves, time), time)
 
 
 def _flat(points: np.ndarray) -> np.ndarray:
