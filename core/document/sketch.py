@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..config.fields import printable, shown
-from ..config.settings import MAX_COORDINATE, MAX_FPS, MAX_SEED, MIN_FPS
+from ..config.settings import MAX_COORDINATE, MAX_FPS, MAX_ITERATIONS, MAX_SEED, MIN_FPS
 from ..config.settings import MAX_STROKES as MAX_STROKES_PER_RUN
 from ..errors import Doodle4DError
 from ..files import MAX_JSON_BYTES, parse_json, write_atomic
@@ -32,6 +32,8 @@ VERSION = 1
 MAX_STROKES = 100_000
 MAX_FRAMES = 10_000
 MAX_FRAME_STROKES = 5_000_000  # frames × strokes: 480 MB of control points
+# A loss history: per stage at most this many terms, each one value per iteration of a run.
+MAX_HISTORY_STAGES, MAX_HISTORY_TERMS = 8, 64
 
 
 @dataclass
@@ -184,13 +186,28 @@ def _check_history(history: Any) -> dict[str, dict[str, list[float | None]]]:
     if not isinstance(history, dict):
         raise Doodle4DError(problem)
     checked = {}
+    if len(history) > MAX_HISTORY_STAGES:
+        raise Doodle4DError(
+            f"The sketch's 'history' has {len(history):,} stages; at most {MAX_HISTORY_STAGES} are read."
+        )
     for stage, terms in history.items():
         if not isinstance(stage, str) or not isinstance(terms, dict):
             raise Doodle4DError(problem)
+        if len(terms) > MAX_HISTORY_TERMS:
+            raise Doodle4DError(
+                f"The sketch's 'history' of {shown(stage)} has {len(terms):,} terms; at most "
+                f"{MAX_HISTORY_TERMS} are read."
+            )
         checked[stage] = {}
         for name, values in terms.items():
             if not isinstance(name, str) or not isinstance(values, list):
                 raise Doodle4DError(problem)
+            if len(values) > MAX_ITERATIONS:
+                raise Doodle4DError(
+                    f"The sketch's 'history' of {shown(stage)} holds {len(values):,} values of "
+                    f"{shown(name)}; at most {MAX_ITERATIONS:,} (one an iteration) are read: remove "
+                    "'history' from the file."
+                )
             for value in values:
                 if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
                     raise Doodle4DError(problem)

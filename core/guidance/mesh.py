@@ -31,6 +31,7 @@ from ..mesh.lines import (
     cover_with_strokes,
     feature_lines,
     join_polylines,
+    near_any,
     outline_pairs,
     polyline_length,
     segments_as_strokes,
@@ -141,9 +142,8 @@ class MeshGuidance(ImageTargetGuidance):
             t = torch.linspace(0, 1, 5, dtype=torch.float64)[:, None, None]
             ends = torch.as_tensor(self.mesh.vertices[base], dtype=torch.float64)  # (E, 2, 3)
             known = (ends[:, 0] * (1 - t) + ends[:, 1] * t).reshape(-1, 3)
-            middle = torch.as_tensor(self.mesh.vertices[extra].mean(1))
-            far = torch.cdist(middle, known).amin(1) > self.settings.join_gap * diagonal / 3
-            extra = extra[far.numpy()]
+            middle = self.mesh.vertices[extra].mean(1)
+            extra = extra[~near_any(middle, known.numpy(), self.settings.join_gap * diagonal / 3)]
         lines = [self.mesh.vertices[chain] for chain in chains(np.concatenate([base, extra]))]
         lines = join_polylines(lines, self.settings.join_gap * diagonal)
         return [line for line in lines if polyline_length(line) >= self.settings.min_line * diagonal]

@@ -6,6 +6,7 @@ line init of a mesh sketch).
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Sequence
 
 import numpy as np
@@ -67,62 +68,157 @@ def chains(pairs: np.ndarray) -> list[np.ndarray]:
     return out
 
 
+# The most pairs :func:`close_pairs` returns (about 100 MB of indices and distances), and the most
+# candidate pairs it measures at once: a mesh whose line ends crowd beyond the first is refused with
+# the settings that thin them out.
+MAX_CLOSE_PAIRS = 4_000_000
+CLOSE_PAIRS_CHUNK = 1_000_000
+
+
+def close_pairs(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pair of points ``a[i]``, ``b[j]`` at most ``radius`` apart, as ``(i, j, distance)``
+    (:func:`_close_chunks`), refused past :data:`MAX_CLOSE_PAIRS`."""
+    found, kept = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))], 0
+    for i, j, distance in _close_chunks(a, b, radius):
+        found.append((i, j, distance))
+        kept += len(i)
+        if kept > MAX_CLOSE_PAIRS:
+            raise Doodle4DError(
+                f"The mesh's lines have more than {MAX_CLOSE_PAIRS:,} pairs of ends within the join gap "
+                "of each other: lower mesh_sketch.join_gap or raise mesh_sketch.crease_deg."
+            )
+    i, j, distance = (np.concatenate(column) for column in zip(*found, strict=True))
+    return i, j, distance
+
+
+def near_any(a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
+    """(len(a),) bool: whether some point of ``b`` lies within ``radius`` of each point of ``a``."""
+    near = np.zeros(len(a), dtype=bool)
+    for i, _, _ in _close_chunks(a, b, radius):
+        near[i] = True
+    return near
+
+
+def _close_chunks(a: np.ndarray, b: np.ndarray, radius: float):
+    """The pairs of points ``a[i]``, ``b[j]`` at most ``radius`` apart, as ``(i, j, distance)``
+    chunks, found through a grid of cells at least ``radius`` wide (the 27 cells around a point
+    hold all its near ones) and measured about :data:`CLOSE_PAIRS_CHUNK` candidates at a time,
+    never as the (len(a), len(b)) array of all distances: a mesh of many parts has tens of
+    thousands of line ends."""
+    a, b = np.asarray(a, dtype=np.float64).reshape(-1, 3), np.asarray(b, dtype=np.float64).reshape(-1, 3)
+    if not len(a) or not len(b):
+        return
+    low = np.minimum(a.min(0), b.min(0))
+    span = float((np.maximum(a.max(0), b.max(0)) - low).max())
+    cell = max(radius, span / 2**18, 1e-300)  # ≤ 2¹⁸ + 3 cells an axis: a cell's number fits int64
+    size = int(span / cell) + 3
+    numbers = _cell_numbers(np.floor((b - low) / cell).astype(np.int64) + 1, size)
+    order = np.argsort(numbers, kind="stable")
+    numbers = numbers[order]
+    cells = np.floor((a - low) / cell).astype(np.int64) + 1
+    offsets = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1])).reshape(3, -1).T  # (27, 3)
+    near = np.stack([_cell_numbers(cells + offset, size) for offset in offsets])  # (27, len(a))
+    firsts = np.searchsorted(numbers, near, "left")
+    counts = np.searchsorted(numbers, near, "right") - firsts
+    starts = np.unique(
+        np.searchsorted(np.cumsum(counts.sum(0)), np.arange(1, counts.sum() + 1, CLOSE_PAIRS_CHUNK))
+    ).tolist()  # chunks of points with about CLOSE_PAIRS_CHUNK candidates each
+    for start, stop in zip(starts, [*starts[1:], len(a)][: len(starts)], strict=True):
+        index = np.arange(start, stop)
+        for first, count in zip(firsts[:, start:stop], counts[:, start:stop], strict=True):
+            i = np.repeat(index, count)
+            within = np.arange(len(i)) - np.repeat(np.cumsum(count) - count, count)
+            j = order[np.repeat(first, count) + within]
+            distance = np.linalg.norm(a[i] - b[j], axis=1)
+            keep = distance <= radius
+            yield i[keep], j[keep], distance[keep]
+
+
+def _cell_numbers(cells: np.ndarray, size: int) -> np.ndarray:
+    return (cells[:, 0] * size + cells[:, 1]) * size + cells[:, 2]
+
+
+# join_polylines looks for pairs of ends within gap / 2**JOIN_BANDS first, then within twice that,
+# and so on up to the gap, among the ends still open: most ends are joined at short range, so the
+# far pairs of ends that are joined already are never looked at.
+JOIN_BANDS = 10
+
+
 def join_polylines(polylines: Sequence[np.ndarray], gap: float) -> list[np.ndarray]:
     """Polylines whose ends lie within ``gap`` of each other joined into one (nearest ends
     first, reversing as needed): a mesh's silhouette comes in pieces where its contour zigzags.
 
     Greedy: the nearest two ends of different polylines are joined, the joined line goes to the
     end of the list, again until no two ends are within ``gap``; of equally near pairs, the first
-    in list order. The distances between ends are computed once and updated for each joined line
-    (a few hundred silhouette pieces: milliseconds instead of seconds)."""
+    in list order (an end's key: twice its line's place in the list, plus one for a line's last
+    point; the pair of least keys, the lesser first). An end never moves (a joined line's ends are
+    its parts' far ends), so the pairs are found by distance bands (:data:`JOIN_BANDS`,
+    :func:`close_pairs`) among the ends still open and taken from a heap, a pair whose line has
+    moved in the list put back under its new keys: memory and time grow with the near pairs of
+    open ends, not with the square of the ends (a mesh of 3,000 parts has 72,000)."""
     lines = [np.asarray(p, dtype=np.float64) for p in polylines if len(p) >= 2]
     if len(lines) < 2:
         return lines
-    ends = np.stack([np.stack([p[0], p[-1]]) for p in lines]).reshape(-1, 3)  # (2L, 3)
-    d = np.linalg.norm(ends[:, None] - ends[None], axis=-1)  # (2L, 2L)
-    owner = np.repeat(np.arange(len(lines)), 2)
-    d[owner[:, None] == owner[None]] = np.inf
-    rank = np.arange(len(lines))  # a slot's place in the list: a joined line goes last
-    slots: list[np.ndarray | None] = list(lines)
-    row_least = d.min(1)  # (2L,) kept up to date, so a join costs O(L), not a scan of all of d
-    while True:
-        i, j = _nearest_ends(d, row_least, rank)
-        if not d[i, j] <= gap:
-            break
-        a, b = slots[i // 2], slots[j // 2]
+    join = _Joins(lines)
+    for band in range(JOIN_BANDS, -1, -1):
+        join.within(gap / 2**band)
+    order = np.argsort(join.rank, kind="stable")
+    return [join.slots[k] for k in order if join.slots[k] is not None]
+
+
+class _Joins:
+    """The state of :func:`join_polylines`: the lines (``slots``, None once joined into another),
+    their places in the list (``rank``) and their ends (``ends``, two a line at first)."""
+
+    def __init__(self, lines: list[np.ndarray]) -> None:
+        self.slots: list[np.ndarray | None] = list(lines)
+        self.ends = np.stack([np.stack([p[0], p[-1]]) for p in lines]).reshape(-1, 3)  # (2L, 3)
+        self.slot_of = np.repeat(np.arange(len(lines)), 2).tolist()  # an open end's line
+        self.last = [0, 1] * len(lines)  # 1 where an open end is its line's last point
+        self.open_end = np.ones(len(self.ends), dtype=bool)
+        self.other_end = (np.arange(len(self.ends)) ^ 1).tolist()  # its line's other open end
+        self.rank = list(range(len(lines)))  # a line's place in the list: a joined line goes last
+        self.next_rank = len(lines)
+
+    def keys(self, i: int, j: int) -> tuple[tuple[int, int], int, int]:
+        ki = 2 * self.rank[self.slot_of[i]] + self.last[i]
+        kj = 2 * self.rank[self.slot_of[j]] + self.last[j]
+        return ((ki, kj), i, j) if ki < kj else ((kj, ki), j, i)
+
+    def within(self, radius: float) -> None:
+        """Join, nearest first, every pair of open ends of different lines within ``radius``."""
+        open_ends = np.flatnonzero(self.open_end)
+        first, second, distance = close_pairs(self.ends[open_ends], self.ends[open_ends], radius)
+        first, second = open_ends[first], open_ends[second]
+        mine = first < second
+        pairs = zip(distance[mine].tolist(), first[mine].tolist(), second[mine].tolist(), strict=True)
+        heap = [(d, *self.keys(i, j)) for d, i, j in pairs]
+        heapq.heapify(heap)
+        while heap:
+            d, pair_keys, i, j = heapq.heappop(heap)
+            if not (self.open_end[i] and self.open_end[j]) or self.slot_of[i] == self.slot_of[j]:
+                continue
+            now, row, col = self.keys(i, j)
+            if now != pair_keys:  # a line of the pair went to the end of the list
+                heapq.heappush(heap, (d, now, row, col))
+                continue
+            self.join(i, j)
+
+    def join(self, i: int, j: int) -> None:
+        """The line ending at ``i`` and the one starting at ``j`` (each turned as needed) as one,
+        in the first one's slot, last in the list."""
+        keep, drop = self.slot_of[i], self.slot_of[j]
+        a, b = self.slots[keep], self.slots[drop]
         assert a is not None and b is not None
-        a = a if i % 2 == 1 else a[::-1]  # a ends where it meets b
-        b = b if j % 2 == 0 else b[::-1]  # b starts there
-        joined, keep, drop = np.concatenate([a, b]), i // 2, j // 2
-        slots[keep], slots[drop] = joined, None
-        rank[keep] = rank.max() + 1
-        changed = np.array([2 * keep, 2 * keep + 1, 2 * drop, 2 * drop + 1])
-        # Rows whose least distance was to a changed end: it may have gone, so they are rescanned.
-        stale = (d[:, changed] == row_least[:, None]).any(1) & np.isfinite(row_least)
-        d[2 * drop : 2 * drop + 2] = d[:, 2 * drop : 2 * drop + 2] = np.inf
-        ends[2 * keep], ends[2 * keep + 1] = joined[0], joined[-1]
-        new = np.linalg.norm(ends[2 * keep : 2 * keep + 2, None] - ends[None], axis=-1)  # (2, 2L)
-        alive = np.repeat([s is not None for s in slots], 2)
-        new[:, ~alive] = np.inf
-        new[:, 2 * keep : 2 * keep + 2] = np.inf
-        d[2 * keep : 2 * keep + 2], d[:, 2 * keep : 2 * keep + 2] = new, new.T
-        row_least = np.minimum(row_least, d[:, changed].min(1))
-        stale[changed] = True
-        row_least[stale] = d[stale].min(1)
-    order = np.argsort(rank, kind="stable")
-    return [slots[k] for k in order if slots[k] is not None]
-
-
-def _nearest_ends(d: np.ndarray, row_least: np.ndarray, rank: np.ndarray) -> tuple[int, int]:
-    """The pair (i, j) of ends at the least distance (``row_least``: each row's least), the first
-    in list order (by ``rank`` of their slots, then start before end) among equals."""
-    least = row_least.min()
-    if not np.isfinite(least):
-        return 0, 0
-    rows = np.flatnonzero(row_least == least)
-    row = rows[np.argmin(2 * rank[rows // 2] + rows % 2)]
-    cols = np.flatnonzero(d[row] == least)
-    return int(row), int(cols[np.argmin(2 * rank[cols // 2] + cols % 2)])
+        a = a if self.last[i] else a[::-1]  # a ends where it meets b
+        b = b if not self.last[j] else b[::-1]  # b starts there
+        far_a, far_b = self.other_end[i], self.other_end[j]
+        self.slots[keep], self.slots[drop] = np.concatenate([a, b]), None
+        self.rank[keep], self.next_rank = self.next_rank, self.next_rank + 1
+        self.open_end[i] = self.open_end[j] = False
+        self.other_end[far_a], self.other_end[far_b] = far_b, far_a
+        self.slot_of[far_b] = keep
+        self.last[far_a], self.last[far_b] = 0, 1
 
 
 def polyline_length(points: np.ndarray) -> float:
