@@ -25,6 +25,13 @@ MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 MAX_MESH_FACES = 2_000_000
 MAX_MESH_FILE_BYTES = 1 << 30
 MIN_MESH_EXTENT = 1e-6
+# How far from its frame's centre a sketch of a mesh goes, in the unit frame (the mesh's bounding
+# sphere has radius 0.35 there, the cameras stand at 1.5): a mesh is read only where this ball, in
+# its own units, stays within MAX_COORDINATE, and the strokes a run would take farther (out where
+# a view sees them, if at all, as a speck) are brought back to it (:meth:`MeshFrame.from_unit`),
+# so a mesh that is read never ends in a sketch that the document refuses.
+SKETCH_REACH = 3.0
+UNIT_RADIUS = 0.35
 
 
 def to_blender_axes(vertices: np.ndarray, up: str = "y") -> np.ndarray:
@@ -67,7 +74,7 @@ def load_mesh(path: str | os.PathLike[str], up: str = "auto"):
         raw = _load(path, process=False)
         if hasattr(raw, "faces") and len(raw.faces):
             _check_vertices(raw.vertices[np.unique(raw.faces)], f"The mesh {path.name}")
-    loaded = _checked(loaded, path.name)
+    loaded = _checked(loaded, f"The mesh {path.name}")
     loaded.vertices = to_blender_axes(
         loaded.vertices, DEFAULT_UP[path.suffix.lower()] if up == "auto" else up
     )
@@ -136,6 +143,22 @@ def _check_vertices(vertices: np.ndarray, name: str) -> None:
             f"{name} is {extent:.3g} units across, too small to sketch (its vertices all but coincide): "
             "scale it up."
         )
+    _check_sketch_reach(vertices, name)
+
+
+def _check_sketch_reach(vertices: np.ndarray, name: str) -> None:
+    """Refuse a mesh whose sketch could leave the bound of a document: its frame's ball of
+    :data:`SKETCH_REACH` beyond MAX_COORDINATE (a sphere of radius 4e5 is inside the bound, its
+    sketch's ball of 3.4e6 is not)."""
+    frame = MeshFrame.fit(vertices, UNIT_RADIUS)
+    sketch_reach = float(np.abs(frame.center).max()) + frame.scale * SKETCH_REACH
+    if sketch_reach > MAX_COORDINATE:
+        fits = 2 * UNIT_RADIUS * frame.scale * MAX_COORDINATE / sketch_reach
+        raise Doodle4DError(
+            f"{name} is {2 * UNIT_RADIUS * frame.scale:.3g} units across and a sketch of it may reach "
+            f"{sketch_reach:.3g} from the origin, beyond the {MAX_COORDINATE:g} a sketch holds: scale it "
+            f"down to at most {fits:.3g} units across or move it nearer the origin."
+        )
 
 
 @dataclass(frozen=True)
@@ -160,7 +183,12 @@ class MeshFrame:
         return (np.asarray(points, dtype=np.float64) - np.asarray(self.center)) / self.scale
 
     def from_unit(self, points: np.ndarray) -> np.ndarray:
-        return np.asarray(points, dtype=np.float64) * self.scale + np.asarray(self.center)
+        """Unit-frame points in the mesh's coordinates; a point farther than
+        :data:`SKETCH_REACH` from the centre is brought back to that distance."""
+        points = np.asarray(points, dtype=np.float64)
+        distance = np.linalg.norm(points, axis=-1, keepdims=True)
+        points = points * np.minimum(1.0, SKETCH_REACH / np.maximum(distance, 1e-300))
+        return points * self.scale + np.asarray(self.center)
 
     def to_dict(self) -> dict:
         return {"center": list(self.center), "scale": self.scale}
