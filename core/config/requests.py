@@ -340,9 +340,13 @@ class GenerateRequest:
 
     def validate(self) -> None:
         """Every field's type and bounds (``core.config.check_fields``), then each stage's checks."""
+        from ..models import toy
         from .fields import check_fields
 
         check_fields(self, "generate")
+        toy.check_resolution(
+            self.image.model, self.image.resolution, "generate.image.resolution", "--sds-resolution"
+        )
         self.stage1.validate()
         self.mesh_sketch.validate()
 
@@ -367,9 +371,11 @@ class AnimateRequest:
 
     def validate(self) -> None:
         """Every field's type and bounds (``core.config.check_fields``), then Stage II's checks."""
+        from ..models import toy
         from .fields import check_fields
 
         check_fields(self, "animate")
+        toy.check_resolution(self.video.model, self.video.resolution, "animate.video.resolution")
         self.stage2.validate()
 
 

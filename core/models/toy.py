@@ -20,6 +20,8 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
+from ..errors import Doodle4DError
+
 TOY = "toy"
 FOLDER = Path(__file__).resolve().parent / "toy"
 KINDS = ("image", "video")
@@ -90,6 +92,23 @@ def opposite_motion(prompt: str) -> str:
     if len(named) != 1 or _AMBIGUOUS.search(text):
         return ""
     return _MOTION_WORDS.sub(lambda match: OPPOSITE_MOTIONS[match.group(1).lower()], text)
+
+
+# The toy priors were trained at 64 px (toy.json); the largest size they are run at is four times
+# that: at 2048 one iteration of the toy image prior held a CPU for minutes, for nothing the
+# model can see (it knows 64 px drawings).
+TRAINED_SIZE = 64
+MAX_SIZE = 4 * TRAINED_SIZE
+
+
+def check_resolution(ref: str, resolution: int | None, path: str, flag: str = "") -> None:
+    """Refuse a model ``resolution`` (the setting at ``path``, the batch's ``flag``) beyond
+    :data:`MAX_SIZE` when ``ref`` names a toy prior."""
+    if is_toy(ref) and resolution is not None and resolution > MAX_SIZE:
+        raise Doodle4DError(
+            f"The setting {path}{f' ({flag})' if flag else ''} must be at most {MAX_SIZE} with the "
+            f"toy priors, which were trained at {TRAINED_SIZE} px, not {resolution}."
+        )
 
 
 def is_toy(ref: str | None) -> bool:

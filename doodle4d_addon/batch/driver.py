@@ -9,7 +9,9 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import sys
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -41,15 +43,28 @@ class Interrupted(KeyboardInterrupt):
 
 
 # ------------------------------------------------------------------------------------- signals
+# How long a signal waits for the main thread before the batch stops at once: Python runs a
+# handler only between two of its own steps, and one torch call (an iteration of a model at many
+# times the size it was made for, on a CPU) can hold the main thread for minutes.
+STOP_WAIT_S = 10.0
+
+
 class Signals:
     """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread, once: a second signal
     while the batch cleans up is ignored, and one that arrives while a prompt's folder is being
-    renamed into place waits for the rename (:meth:`deferred`)."""
+    renamed into place waits for the rename (:meth:`deferred`). A watcher thread hears the signal
+    as it arrives (``signal.set_wakeup_fd``); if the main thread has not taken it ``wait_s``
+    later (it is inside one long computation), the batch says so in one line and ends at once
+    with the same exit status, as a killed batch would (the prompt's hidden partial folder is
+    cleared by the next run, the lock on the folder goes with the process)."""
 
-    def __init__(self) -> None:
+    def __init__(self, wait_s: float = STOP_WAIT_S) -> None:
         self.received: int | None = None
         self.deferring = False
         self.previous: dict[int, object] = {}
+        self.wait_s = wait_s
+        self.taken = threading.Event()
+        self.watch: tuple[socket.socket, socket.socket, int] | None = None
 
     def install(self) -> None:
         for signum in (signal.SIGINT, signal.SIGTERM):
@@ -57,13 +72,48 @@ class Signals:
                 self.previous[signum] = signal.signal(signum, self.handle)
             except ValueError:  # not the main thread (an embedding host): leave its handlers
                 return
+        self._start_watch()
 
     def restore(self) -> None:
         for signum, handler in self.previous.items():
             signal.signal(signum, handler)
         self.previous.clear()
+        if self.watch is not None:
+            reader, writer, previous = self.watch
+            self.watch = None
+            signal.set_wakeup_fd(previous)
+            self.taken.set()  # the watcher wakes, finds no watch, and ends
+            writer.send(b"\0")
+            writer.close()
+
+    def _start_watch(self) -> None:
+        reader, writer = socket.socketpair()
+        writer.setblocking(False)
+        previous = signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+        self.watch = (reader, writer, previous)
+        threading.Thread(target=self._watcher, args=(reader,), name="doodle4d-signals", daemon=True).start()
+
+    def _watcher(self, reader: socket.socket) -> None:
+        with reader:
+            while self.watch is not None:
+                data = reader.recv(1)
+                if not data or self.watch is None:
+                    return
+                if data[0] in (signal.SIGINT, signal.SIGTERM):
+                    break
+            if self.taken.wait(self.wait_s) or self.watch is None:
+                return
+            name = signal.Signals(data[0]).name
+            print(
+                f"\nbatch.py: interrupted by {name}: the running step had not ended {self.wait_s:g} s "
+                "later, so the batch stopped at once; rerun with --resume to finish",
+                file=sys.stderr,
+                flush=True,
+            )
+            os._exit(128 + data[0])
 
     def handle(self, signum: int, frame) -> None:
+        self.taken.set()
         if self.received is not None:
             return
         self.received = signum
