@@ -98,8 +98,10 @@ LIMITS_INTRO = """\
 ## Limits
 
 The largest sizes a request may ask for (`core.config.settings`): beyond them a run does not fail, it runs
-away (memory, hours, files of gigabytes). The message that refuses more names the setting and the
-limit. The limits of what is read (a sketch document, any JSON, a mesh) are with the readers:
+away (memory, hours, files of gigabytes); and the largest numbers it can use: beyond them (a
+guidance scale of 1e38) ε̂ overflows and a run ends in NaN strokes. The message that refuses more
+names the setting and the limit; every other setting's bounds are in its table below. The limits
+of what is read (a sketch document, any JSON, a mesh) are with the readers:
 [the sketch document](architecture.md#sketch-document) and [Sketching a mesh](batch.md#sketching-a-mesh).
 """
 
