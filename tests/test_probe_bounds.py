@@ -19,6 +19,8 @@ from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.optim.loop import Run, StepOutput, optimise
 from doodle4d.core.worker.service import main as worker_main
 
+from tests.helpers import ROOT, run_blender_script
+
 
 def one_sentence(text: str) -> str:
     assert text and "\n" not in text and "Traceback" not in text, text
@@ -179,3 +181,25 @@ def test_a_loss_that_stops_being_a_number_ends_the_run_naming_what_to_lower():
     text = one_sentence(str(caught.value))
     assert "iteration 3" in text and "--guidance-scale" in text, text
     assert torch.isfinite(point).all()  # Adam never stepped on the NaN gradient
+
+
+# ---------------------------------------------------------------- the panel and its operators
+
+
+@pytest.mark.blender
+def test_the_panel_ends_where_the_settings_end_and_generate_refuses_as_the_batch_does(
+    tmp_path, blender_python, extension_zip
+):
+    prompt = "a cat\x1b[31m"
+    with pytest.raises(Doodle4DError) as caught:
+        build_requests({}, prompt=prompt)
+    expected = {
+        "max": {name: OPTION[name].meta["max"] for name in ("guidance_scale", "motion_guidance_scale")},
+        "prompt": prompt,
+        "refusal": str(caught.value),
+    }
+    env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin"}
+    run_blender_script(
+        blender_python, ROOT / "tests" / "blender_scripts" / "probe_bounds.py", extension_zip,
+        json.dumps(expected), env=env, timeout=300,
+    )  # fmt: skip
