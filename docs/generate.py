@@ -21,6 +21,7 @@ import inspect
 import json
 import math
 import re
+import statistics
 import sys
 import typing
 from collections.abc import Callable, Iterator
@@ -485,6 +486,36 @@ def ray_batch_table(lines: Lines) -> str:
     return table((*head, "on a running Ray", "`--ray` alone (starts Ray)"), rows)
 
 
+def contention_table(lines: Lines) -> str:
+    """One row per path and tree: the median seconds quiet and beside 1 and 2 busy processes, each
+    busy time also as a multiple of the quiet one, and the threads the runs used."""
+    cells: dict[tuple[str, str], dict[int, list[float]]] = {}
+    threads: dict[tuple[str, str], set[str]] = {}
+    for line in lines:
+        key = (line["path"], line["tree"])
+        cells.setdefault(key, {}).setdefault(line["busy"], []).append(line["seconds"])
+        used = line.get("threads")
+        threads.setdefault(key, set()).add(
+            "default" if used is None else str(used if isinstance(used, int) else max(used.values()))
+        )
+    counts = sorted({line["busy"] for line in lines})
+    rows = []
+    for (path, tree), by in cells.items():
+        quiet = statistics.median(by[0]) if 0 in by else None
+        row = [f"`{path}`", tree]
+        for count in counts:
+            value = statistics.median(by[count]) if count in by else None
+            unit = "ms" if path == "raster" else "s"
+            number = None if value is None else fixed(value * 1e3) if unit == "ms" else fixed(value)
+            shown = "—" if number is None else f"{number} {unit}"
+            if count and value is not None and quiet:
+                shown += f" ({fixed(value / quiet, 2)}×)"
+            row.append(shown)
+        rows.append((*row, ", ".join(sorted(threads[(path, tree)]))))
+    head = ("path", "tree", *(("quiet" if c == 0 else f"beside {c} busy") for c in counts), "threads")
+    return table(head, rows)
+
+
 def fixed(value: float, places: int = 1) -> str:
     """``value`` with ``places`` decimals, halves rounded up as a person does (2.85 → 2.9)."""
     step = decimal.Decimal(1).scaleb(-places)
@@ -525,6 +556,7 @@ TABLES: dict[str, Callable[..., str]] = {
     "blender_import_animated": blender_import_animated_table,
     "bake_keys": bake_keys_table,
     "ray_batch": ray_batch_table,
+    "contention": contention_table,
 }
 
 
