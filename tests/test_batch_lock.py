@@ -5,15 +5,22 @@ setting or a model folder's files, and says which."""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
+import socket
+import stat
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 from doodle4d.batch.fingerprint import changes, fingerprint
 from doodle4d.batch.lock import LOCK_NAME, FolderBusy, FolderLock
+
+from tests.helpers import MESH, batch_in_process
 
 HOLD = """
 import sys, time
@@ -90,3 +97,162 @@ def test_a_fingerprint_names_what_changed(tmp_path):
         "the model image.model"
     ]
     assert changes(None, base) == ["it records no fingerprint (an older batch made it)"]
+
+
+# ------------------------------------------------------------- what is planted at the note's name
+def plant(out: Path, kind: str, elsewhere: Path) -> None:
+    """Something that is not a holder's note at ``out/.doodle4d.lock``; ``elsewhere`` is a user's
+    folder outside ``out`` holding ``theirs.txt`` (what a link points at)."""
+    note, theirs = out / LOCK_NAME, elsewhere / "theirs.txt"
+    if kind == "a link to a user's file":
+        note.symlink_to(theirs)
+    elif kind == "a hard link to a user's file":
+        os.link(theirs, note)
+    elif kind == "a dangling link":
+        note.symlink_to(elsewhere / "made-by-the-batch.txt")
+    elif kind == "a link to a folder":
+        note.symlink_to(elsewhere, target_is_directory=True)
+    elif kind == "a folder":
+        note.mkdir()
+        (note / "kept.txt").write_text("kept")
+    elif kind == "a FIFO":
+        os.mkfifo(note)
+    elif kind == "a socket":
+        with contextlib.chdir(out):  # a relative name: a socket's path is at most 108 bytes
+            server = socket.socket(socket.AF_UNIX)
+            server.bind(LOCK_NAME)
+            server.close()
+    elif kind == "a read-only user's file":
+        note.write_text("my notes, not a lock\n")
+        note.chmod(0o444)
+    elif kind == "a user's file of the same name":
+        note.write_text('{"mine": true}\n')
+
+
+PLANTED = {
+    "a link to a user's file": "a symbolic link",
+    "a hard link to a user's file": "a hard link",
+    "a dangling link": "a symbolic link",
+    "a link to a folder": "a symbolic link",
+    "a folder": "a folder",
+    "a FIFO": "a named pipe",
+    "a socket": "a socket",
+    "a read-only user's file": "a file that is not a holder's note",
+    "a user's file of the same name": "a file that is not a holder's note",
+}
+
+
+def state(root: Path) -> dict:
+    """Every entry under ``root`` (links not followed): its kind, mode and bytes."""
+    found = {}
+    for path in sorted(root.rglob("*")):
+        info = path.lstat()
+        data = (
+            path.read_bytes()
+            if stat.S_ISREG(info.st_mode)
+            else os.readlink(path)
+            if path.is_symlink()
+            else b""
+        )
+        found[str(path.relative_to(root))] = (stat.S_IFMT(info.st_mode), stat.S_IMODE(info.st_mode), data)
+    return found
+
+
+@pytest.mark.parametrize("kind", list(PLANTED))
+def test_anything_but_a_note_at_the_notes_name_is_refused_and_left_as_it_is(tmp_path, cube, kind):
+    out, elsewhere = tmp_path / "out", tmp_path / "elsewhere"
+    out.mkdir()
+    elsewhere.mkdir()
+    (elsewhere / "theirs.txt").write_text("the user's own words\n")
+    plant(out, kind, elsewhere)
+    before = state(tmp_path)
+    done = threading.Event()
+    result = []
+    runner = threading.Thread(
+        target=lambda: (result.append(batch_in_process("--mesh", str(cube), "--out", str(out), *MESH,
+                                                       cwd=tmp_path)), done.set()),
+        daemon=True,
+    )  # fmt: skip
+    runner.start()
+    assert done.wait(60), "the batch hangs on what is at the note's name"
+    (ran,) = result
+    assert ran.returncode == 2, ran.stderr[-2000:]
+    (line,) = ran.stderr.splitlines()  # one line, before anything ran
+    assert line.startswith(f"batch.py: error: {out / LOCK_NAME} is {PLANTED[kind]}"), line
+    assert line.endswith(f", where a batch names its holder: move it out of {out}, or choose another --out.")
+    assert state(tmp_path) == before  # nothing written through it, nothing removed, nothing made
+
+
+@pytest.mark.parametrize("note", ["", '{"pid": 1, "host": "gone", "since": "2026-01-01 00:00:00"}'])
+@pytest.mark.parametrize("mode", [0o644, 0o444])
+def test_a_stale_note_of_a_killed_batch_is_replaced_not_written_through(tmp_path, note, mode):
+    path = tmp_path / LOCK_NAME
+    path.write_text(note)
+    path.chmod(mode)
+    with FolderLock(tmp_path):
+        assert json.loads(path.read_text())["pid"] == os.getpid()
+    assert not os.path.lexists(path)
+
+
+def test_the_holder_removes_only_the_note_it_wrote(tmp_path):
+    (tmp_path / "theirs.txt").write_text("the user's own words\n")
+    lock = FolderLock(tmp_path)
+    lock.acquire()
+    (tmp_path / LOCK_NAME).unlink()
+    (tmp_path / LOCK_NAME).symlink_to(tmp_path / "theirs.txt")  # put there while the batch ran
+    lock.release()
+    assert (tmp_path / LOCK_NAME).is_symlink()
+    assert (tmp_path / "theirs.txt").read_text() == "the user's own words\n"
+
+
+@pytest.mark.parametrize("kind", ["a FIFO", "a link to a user's file"])
+def test_a_second_batch_reads_the_holders_name_without_following_or_hanging(tmp_path, kind):
+    out, elsewhere = tmp_path / "out", tmp_path / "elsewhere"
+    out.mkdir()
+    elsewhere.mkdir()
+    (elsewhere / "theirs.txt").write_text('{"pid": 99, "host": "theirs", "since": "then"}')
+    first = FolderLock(out)
+    first.acquire()
+    try:
+        (out / LOCK_NAME).unlink()
+        plant(out, kind, elsewhere)
+        raised = []
+        second = threading.Thread(target=lambda: raised.append(catch(FolderLock(out).acquire)), daemon=True)
+        second.start()
+        second.join(10)
+        assert raised, "the second batch hangs reading the holder's note"
+        assert isinstance(raised[0], FolderBusy) and "its holder has not written its name yet" in str(
+            raised[0]
+        )
+    finally:
+        first.release()
+
+
+def catch(call) -> BaseException | None:
+    try:
+        call()
+    except BaseException as exc:  # noqa: BLE001  (the test looks at what it was)
+        return exc
+    return None
+
+
+# ------------------------------------------------------------------------ a signal while it waits
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_while_wait_waits_for_the_folder_is_one_line_and_its_status(tmp_path, cube, signum):
+    out = tmp_path / "out"
+    out.mkdir()
+    holder_lock = FolderLock(out)
+    holder_lock.acquire()
+    note = (out / LOCK_NAME).read_bytes()
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signum))
+    timer.start()
+    try:
+        result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, "--wait", "60", cwd=tmp_path)
+    finally:
+        timer.cancel()
+        holder_lock.release()
+    assert result.returncode == 128 + signum, result.stderr[-2000:]
+    name = signal.Signals(signum).name
+    assert result.stderr.splitlines() == [f"batch.py: interrupted by {name} before any prompt ran"]
+    assert note  # the holder's note was there, and its holder removed it itself
+    assert sorted(p.name for p in out.iterdir()) == []

@@ -18,8 +18,8 @@ from ..core.errors import Doodle4DError
 from . import cluster  # the Ray flags (ray itself is imported only where a batch runs on it)
 from .driver import Signals, run_batch, run_ray
 from .inputs import overwritten_input
-from .lock import FolderBusy, FolderLock
-from .outputs import prepare_out
+from .lock import FolderBusy, FolderLock, NoteBlocked
+from .outputs import prepare_out, remove_made
 from .plan import (
     EXIT_REFUSED,
     Plan,
@@ -307,6 +307,14 @@ def plan_of(args: argparse.Namespace) -> Plan:
     return Plan(args, entries, source, backend, prepare_out(args.out))
 
 
+def interrupted_before(exc: KeyboardInterrupt) -> int:
+    """SIGINT or SIGTERM before any prompt ran (while the plan was checked, or while ``--wait``
+    waited for the folder): one line, and 130 or 143."""
+    signum = getattr(exc, "signum", signal.SIGINT)
+    print(f"batch.py: interrupted by {signal.Signals(signum).name} before any prompt ran", file=sys.stderr)
+    return 128 + signum
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:
         argv = sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else sys.argv[1:]
@@ -320,18 +328,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"batch.py: error: {exc}", file=sys.stderr)
             return EXIT_REFUSED
         except KeyboardInterrupt as exc:
-            signum = getattr(exc, "signum", signal.SIGINT)
-            print(
-                f"batch.py: interrupted by {signal.Signals(signum).name} before any prompt ran",
-                file=sys.stderr,
-            )
-            return 128 + signum
+            return interrupted_before(exc)
         try:
             lock = FolderLock(plan.out, wait=args.wait)
             lock.acquire()  # for the whole batch: nothing another batch writes here can mix with ours
-        except FolderBusy as exc:
+        except (FolderBusy, NoteBlocked) as exc:
             print(f"batch.py: error: {exc}", file=sys.stderr)
+            remove_made(plan.made)
             return EXIT_REFUSED
+        except KeyboardInterrupt as exc:  # a signal while --wait waits for the folder
+            remove_made(plan.made)
+            return interrupted_before(exc)
         try:
             print_estimate(args, plan.entries)  # before any weights load
             return (run_batch if args.ray is None else run_ray)(plan, signals)
