@@ -15,6 +15,7 @@ only where the process itself is what is tested (signals, a clean stdout, an inj
 
 from __future__ import annotations
 
+import codecs
 import io
 import json
 import re
@@ -472,10 +473,11 @@ def test_the_limits_themselves_are_accepted(monkeypatch):
         (['{"prompt": "a horse", "seed": NaN}'], "holds NaN, which is not a number"),
         (['{"prompt": ' + "[" * 100_000], "nested too deeply"),
         (['{"prompt": "a horse"'], "Line 1 of prompts.jsonl is not valid JSON"),
-        (['["a horse"]', '{"prompt": ["a horse"]}'], 'Line 2 of prompts.jsonl: "prompt" must be text'),
+        (['{"prompt": ["a horse"]}'], 'Line 1 of prompts.jsonl: "prompt" must be text'),
         (['"a horse"', "{}"], 'Line 2 of prompts.jsonl has no "prompt"'),
         (["{1: 2}"], "Line 1 of prompts.jsonl is not valid JSON"),
-        (["[" * 100_000], "Line 1 of prompts.jsonl: The setting generate.prompt"),  # 100k characters
+        (["x" * 100_000], "Line 1 of prompts.jsonl: The setting generate.prompt"),  # 100k characters
+        (["[" * 100_000], "Line 1 of prompts.jsonl is nested too deeply"),
         (
             ["a horse", "# fine", "", '{"prompt": "a cat", "seed": 3}', '{"prompt": "x", "seed": "3"}'],
             "Line 5",
@@ -491,6 +493,74 @@ def test_a_bad_prompts_file_is_refused_whole_in_one_line(tmp_path, lines, messag
     assert line.startswith("batch.py: error: Line ") and message in line, line
     assert len(line) < 400
     assert not (tmp_path / "out").exists()
+
+
+# JSON that is not a prompt entry is refused, not drawn as text (a line that starts with [ is JSON).
+NOT_ENTRIES = [
+    ('["a horse"]', "Line 1 of prompts.jsonl is not a prompt entry; write "),
+    ('[{"prompt": "a horse", "seed": 3}]', "Line 1 of prompts.jsonl is not a prompt entry"),
+    ("[1, 2", "Line 1 of prompts.jsonl is not valid JSON"),
+    ("[cinematic] a horse", "Line 1 of prompts.jsonl is not valid JSON"),
+    ('\ufeff{"prompt": "a horse",}', "Line 1 of prompts.jsonl is not valid JSON"),  # BOM, then bad JSON
+    ("\ufeff{'prompt': 'a horse'}", "Line 1 of prompts.jsonl is not valid JSON"),
+    ('\ufeff{"prompt": "a horse", "seed": "3"}', '"seed" must be an integer'),
+]
+
+
+@pytest.mark.parametrize("text, message", NOT_ENTRIES)
+def test_json_that_is_not_a_prompt_entry_is_refused_with_a_bom_or_without(tmp_path, text, message):
+    (tmp_path / "prompts.jsonl").write_bytes(text.encode("utf-8") + b"\n")
+    result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    (line,) = result.stderr.splitlines()
+    assert line.startswith("batch.py: error: ") and message in line, line
+    assert not (tmp_path / "out").exists()
+
+
+ENTRIES = '{"prompt": "a horse", "seed": 3}\n\n# a comment\na cat\n'
+ENCODED = {
+    "UTF-8 with a BOM (Notepad)": codecs.BOM_UTF8 + ENTRIES.encode("utf-8"),
+    "UTF-8 with a BOM, CRLF": codecs.BOM_UTF8 + ENTRIES.replace("\n", "\r\n").encode("utf-8"),
+    "UTF-8 with a BOM, a blank first line": codecs.BOM_UTF8 + b"\n  \n" + ENTRIES.encode("utf-8"),
+    "UTF-16 LE with a BOM (Notepad's Unicode)": ENTRIES.encode("utf-16"),
+    "UTF-16 BE with a BOM": codecs.BOM_UTF16_BE + ENTRIES.encode("utf-16-be"),
+    "UTF-32 LE with a BOM": codecs.BOM_UTF32_LE + ENTRIES.encode("utf-32-le"),
+    "UTF-32 BE with a BOM": codecs.BOM_UTF32_BE + ENTRIES.encode("utf-32-be"),
+    "two files joined, the second with a BOM": b'{"prompt": "a horse", "seed": 3}\n'
+    + codecs.BOM_UTF8
+    + b"a cat\n",
+}
+
+
+@pytest.mark.parametrize("encoding", list(ENCODED))
+def test_a_prompts_file_reads_the_same_whatever_its_byte_order_mark(tmp_path, monkeypatch, encoding):
+    batch = load_batch(monkeypatch)
+    (tmp_path / "p.jsonl").write_bytes(ENCODED[encoding])
+    args = batch.parse_args(["--prompts-file", str(tmp_path / "p.jsonl"), "--seed", "4"])
+    entries = [(e.prompt, e.motion, e.seed) for e in batch.read_entries(args)]
+    assert entries == [("a horse", "", 3), ("a cat", "", 4)]
+
+
+def test_a_json_line_ends_at_a_newline_only(tmp_path, monkeypatch):
+    batch = load_batch(monkeypatch)  # JSON may hold U+2028 and U+0085 unescaped; str.splitlines cuts there
+    text = '{"prompt": "a horse\u2028galloping", "seed": 3}\na cat\x85in a hat\n'
+    (tmp_path / "p.jsonl").write_text(text, encoding="utf-8")
+    args = batch.parse_args(["--prompts-file", str(tmp_path / "p.jsonl")])
+    assert [(e.prompt, e.seed) for e in batch.read_entries(args)] == [
+        ("a horse\u2028galloping", 3),
+        ("a cat\x85in a hat", 0),
+    ]
+
+
+@pytest.mark.parametrize("codec", ["utf-16-le", "utf-16-be"])
+def test_utf16_without_its_byte_order_mark_is_refused_in_one_line(tmp_path, codec):
+    (tmp_path / "prompts.jsonl").write_bytes('{"prompt": "a horse"}\na cat\n'.encode(codec))
+    result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.splitlines() == [
+        "batch.py: error: Line 1 of prompts.jsonl holds a NUL character (UTF-16 without its byte-order "
+        "mark?): save the file as UTF-8."
+    ]
 
 
 def test_prompts_file_entries_that_are_fine(tmp_path, monkeypatch):

@@ -6,6 +6,7 @@ Standard library only at import, as the whole batch's command line is."""
 from __future__ import annotations
 
 import argparse
+import codecs
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,15 +128,20 @@ def read_entries(args: argparse.Namespace, source: Source | None = None) -> list
         return [PromptEntry(args.prompt or "", args.motion, args.seed)]
     name = args.prompts_file
     try:
-        lines = name.read_text(encoding="utf-8").splitlines()
+        lines = decoded(name.read_bytes()).split("\n")  # JSON lines end at \n only, not at U+2028
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
         raise Refused(f"cannot read the prompts file {name}: {reason}") from exc
     entries = []
     for number, line in enumerate(lines, 1):
-        line = line.strip()
+        line = line.lstrip(BOM).strip()  # a BOM inside: files joined with cat
         if not line or line.startswith("#"):
             continue
+        if "\0" in line:
+            raise Refused(
+                f"Line {number} of {name} holds a NUL character (UTF-16 without its byte-order mark?): "
+                "save the file as UTF-8."
+            )
         try:
             entry = entry_of(line, f"Line {number} of {name}", args)
             requests(entry, args)  # its settings (a prompt too long, ...) refused now, not later
@@ -147,6 +153,25 @@ def read_entries(args: argparse.Namespace, source: Source | None = None) -> list
     if not entries:
         raise Refused(f"the prompts file {name} holds no prompts")
     return entries
+
+
+BOM = "\ufeff"
+ENCODINGS = (  # by byte-order mark; UTF-32's LE mark starts with UTF-16's, so it comes first
+    (codecs.BOM_UTF32_LE, "utf-32"),
+    (codecs.BOM_UTF32_BE, "utf-32"),
+    (codecs.BOM_UTF8, "utf-8-sig"),
+    (codecs.BOM_UTF16_LE, "utf-16"),
+    (codecs.BOM_UTF16_BE, "utf-16"),
+)
+
+
+def decoded(data: bytes) -> str:
+    """A prompts file's text: UTF-8, or what its byte-order mark says (Notepad writes UTF-8 with
+    one, and UTF-16 as "Unicode"); the mark itself is not text."""
+    for mark, encoding in ENCODINGS:
+        if data.startswith(mark):
+            return data.decode(encoding)
+    return data.decode("utf-8")
 
 
 def start_of(path: Path, lock: str, add: int) -> dict:
@@ -173,15 +198,17 @@ def start_of(path: Path, lock: str, add: int) -> dict:
 
 
 def entry_of(line: str, where: str, args: argparse.Namespace) -> PromptEntry:
-    """One line of a prompts file: plain text is the prompt; a ``{`` starts a JSON object with
-    "prompt" (text; may be empty with --mesh), and optionally "motion" (text) and "seed" (an integer
-    in [0, MAX_SEED]), nothing else."""
-    if not line.startswith("{"):
+    """One line of a prompts file: plain text is the prompt; a ``{`` (or a ``[``: JSON, but not an
+    entry) starts a JSON object with "prompt" (text; may be empty with --mesh), and optionally
+    "motion" (text) and "seed" (an integer in [0, MAX_SEED]), nothing else."""
+    if not line.startswith(("{", "[")):
         return PromptEntry(line, args.motion, args.seed)
-    entry = parse_json(line, where)
     example = '{"prompt": "a horse", "motion": "a horse galloping", "seed": 3}'
+    entry = parse_json(line, where)
     if not isinstance(entry, dict):
-        raise Doodle4DError(f"{where} is not a prompt entry; write {example}.")
+        raise Doodle4DError(
+            f"{where} is not a prompt entry; write {example} (a prompt that starts with [ too)."
+        )
     unknown = sorted(set(entry) - set(ENTRY_KEYS))
     if unknown:
         raise Doodle4DError(
