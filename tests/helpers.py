@@ -6,6 +6,7 @@ so that no test module imports another."""
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import os
@@ -230,6 +231,9 @@ def check_outputs(
     assert points.GetNumTimeSamples() == frames and len(points.Get()) == 4 * strokes
     marker = json.loads((folder / "done.json").read_text())  # written last: the folder is complete
     assert marker["files"] == {p.name: p.stat().st_size for p in folder.iterdir() if p.name != "done.json"}
+    assert marker["sha256"] == {
+        name: hashlib.sha256((folder / name).read_bytes()).hexdigest() for name in marker["files"]
+    }
     assert (marker["prompt"], marker["seed"]) == (prompt, document.seed)
     stages = {"stage1", "stage2"} if frames else {"stage1"}
     assert set(document.history) == stages and all(document.history[s]["loss"] for s in stages)

@@ -256,3 +256,47 @@ def test_a_signal_while_wait_waits_for_the_folder_is_one_line_and_its_status(tmp
     assert result.stderr.splitlines() == [f"batch.py: interrupted by {name} before any prompt ran"]
     assert note  # the holder's note was there, and its holder removed it itself
     assert sorted(p.name for p in out.iterdir()) == []
+
+
+# ---------------------------------------------------------------- contents, not sizes and times
+def replaced_keeping_size_and_time(path: Path) -> None:
+    """Another file of the same size at ``path``, with its old times (``cp -p``, ``rsync -a``)."""
+    info = path.stat()
+    path.write_bytes(bytes(255 - b for b in path.read_bytes()))
+    os.utime(path, ns=(info.st_atime_ns, info.st_mtime_ns))
+    assert (path.stat().st_size, path.stat().st_mtime_ns) == (info.st_size, info.st_mtime_ns)
+
+
+MODELS = {  # (request, key of the model, what changes) for each kind of local model
+    "an image model folder": ("generate", ("image", "model"), "unet/diffusion_pytorch_model.safetensors"),
+    "an image model single file": ("generate", ("image", "model"), ""),
+    "a video model folder": ("animate", ("video", "model"), "unet/diffusion_pytorch_model.safetensors"),
+    "a tiny encoder folder": (
+        "generate",
+        ("image", "tiny_encoder_model"),
+        "diffusion_pytorch_model.safetensors",
+    ),
+    "a model folder's config": ("generate", ("image", "model"), "scheduler/scheduler_config.json"),
+}
+
+
+@pytest.mark.parametrize("kind", list(MODELS))
+def test_a_model_file_replaced_with_its_size_and_time_kept_is_a_change(tmp_path, kind):
+    name, (part, key), inside = MODELS[kind]
+    model = tmp_path / ("sd.safetensors" if not inside else "model")
+    weight = model / inside if inside else model
+    weight.parent.mkdir(parents=True, exist_ok=True)
+    weight.write_bytes(b"weights of the first model")
+    requests = {name: {part: {key: str(model)}}}
+    base = fingerprint(requests, {})
+    replaced_keeping_size_and_time(weight)
+    assert changes(base, fingerprint(requests, {})) == [f"the model {part}.{key}"]
+
+
+@pytest.mark.parametrize("flag", ["init", "document", "mesh"])
+def test_an_input_replaced_with_its_size_and_time_kept_is_a_change_in_the_same_process(tmp_path, flag):
+    path = tmp_path / "input"
+    path.write_bytes(b"the first content")
+    base = fingerprint({}, {flag: path})  # hashed once, and kept for the rest of the process
+    replaced_keeping_size_and_time(path)
+    assert changes(base, fingerprint({}, {flag: path})) == [f"the --{flag} file's content"]

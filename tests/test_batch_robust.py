@@ -18,6 +18,7 @@ from __future__ import annotations
 import codecs
 import io
 import json
+import os
 import re
 import shutil
 import signal
@@ -205,6 +206,15 @@ def test_a_bad_output_folder_is_refused_before_anything_runs(tmp_path, tmpfs, cu
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
 
 
+def same_size_and_time(path: Path) -> None:
+    """Overwrite ``path`` with other bytes of its size and put its times back, as ``cp -p``,
+    ``rsync -a`` and ``tar x`` keep them."""
+    info = path.stat()
+    path.write_bytes(bytes((b + 1) % 256 for b in path.read_bytes()))
+    os.utime(path, ns=(info.st_atime_ns, info.st_mtime_ns))
+    assert (path.stat().st_size, path.stat().st_mtime_ns) == (info.st_size, info.st_mtime_ns)
+
+
 @pytest.mark.blender
 @pytest.mark.parametrize(
     "damage, why",
@@ -215,6 +225,16 @@ def test_a_bad_output_folder_is_refused_before_anything_runs(tmp_path, tmpfs, cu
         ("done.json for another prompt", 'for prompt "a horse", not ""'),
         ("done.json for another seed", "for seed 7, not 0"),
         ("done.json cut short", "not valid JSON"),
+        (
+            "sketch.json: garbage of its size, its time kept",
+            "sketch.json is not the file written",
+        ),
+        ("views.png: garbage of its size, its time kept", "views.png is not the file written"),
+        (
+            "scene.blend: garbage of its size, its time kept",
+            "scene.blend is not the file written",
+        ),
+        ("done.json without content hashes (an older batch)", "records no content hash of each file"),
     ],
 )
 def test_resume_trusts_only_a_matching_done_json(tmp_path, finished_cube, damage, why):
@@ -236,6 +256,10 @@ def test_resume_trusts_only_a_matching_done_json(tmp_path, finished_cube, damage
         (folder / "done.json").write_text(json.dumps({**marker, "seed": 7}))
     elif "cut short" in damage:
         (folder / "done.json").write_text(json.dumps(marker)[:40])
+    elif "garbage" in damage:
+        same_size_and_time(folder / damage.split(":")[0])
+    elif "without content hashes" in damage:
+        (folder / "done.json").write_text(json.dumps({k: v for k, v in marker.items() if k != "sha256"}))
     result = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     lines = said(result.stderr)

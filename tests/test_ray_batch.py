@@ -152,6 +152,7 @@ def test_three_prompts_on_ray_write_what_the_local_batch_writes(three_prompts):
         for done in (marker, local_marker):
             done.pop("seconds")
             done["files"] = sorted(done["files"])
+            done["sha256"] = {file: h for file, h in done["sha256"].items() if file not in BLENDER_FILES}
         assert marker == local_marker
     check_outputs(out / "a-horse", 6, "a horse", frames=5)
     lines = ray_said(on_ray.stderr)

@@ -3,9 +3,17 @@
 A fingerprint has three parts: each input file's content hash (the ``--init`` sketch, the
 ``--document``, the ``--mesh``), the resolved settings (both requests exactly as they run, with the
 entry's prompt, motion and seed), and the models (each model reference and, where it is a local
-folder or file, the names, sizes and modification times of its files: a weight replaced in place
-is a different model). ``changes`` says in words which part differs, for the line ``--resume``
+folder or file, the names and content hashes of its files: a weight replaced in place is a
+different model, even one of the same size whose time was kept, as ``cp -p``, ``rsync -a`` and
+``tar x`` keep it). ``changes`` says in words which part differs, for the line ``--resume``
 prints when it redoes a prompt.
+
+Contents are hashed, never trusted from sizes and times. A hash is kept for the rest of the
+process (a batch asks for the same model once per prompt) under the file's device, inode, size,
+modification time and status-change time: a write, a ``utime`` that puts an old time back, a
+rename or a replacement all give the file a new ctime (which no call sets back, short of the system
+clock), so a file that changes is hashed again. Nothing is kept between runs: a first hash per run
+costs about a second per GB (400 MB in 0.37 s on this project's 2-core machine).
 
 Standard library only.
 """
@@ -27,13 +35,15 @@ SHOWN_SETTINGS = 3  # settings named in a line before "and N more"
 
 
 def file_hash(path: Path) -> str:
-    """The SHA-256 of ``path``'s bytes, read once for as long as its size and time are unchanged."""
-    stat = Path(path).stat()
-    return _file_hash(str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns)
+    """The SHA-256 of ``path``'s bytes (a link: of the file it points at), read once in this
+    process for as long as the file's inode, size and times are unchanged (see the module's note)."""
+    found = Path(path).stat()
+    key = (found.st_dev, found.st_ino, found.st_size, found.st_mtime_ns, found.st_ctime_ns)
+    return _file_hash(str(Path(path).resolve()), key)
 
 
-@functools.lru_cache(maxsize=64)
-def _file_hash(path: str, size: int, mtime_ns: int) -> str:
+@functools.lru_cache(maxsize=4096)  # a model folder's files, for every model of a batch
+def _file_hash(path: str, key: tuple) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         while block := handle.read(CHUNK):
@@ -42,17 +52,14 @@ def _file_hash(path: str, size: int, mtime_ns: int) -> str:
 
 
 def model_state(ref: str) -> str:
-    """A model reference as it stands: a hub id as itself; a local folder or file with the names,
-    sizes and modification times of its files (no weights are read)."""
+    """A model reference as it stands: a hub id as itself; a local folder or file with the names
+    and content hashes of its files."""
     path = Path(ref).expanduser() if ref else None
     try:
         if path is None or not path.exists():
             return ref
         files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-        listing = [
-            (p.name if p == path else p.relative_to(path).as_posix(), p.stat().st_size, p.stat().st_mtime_ns)
-            for p in files
-        ]
+        listing = [(p.name if p == path else p.relative_to(path).as_posix(), file_hash(p)) for p in files]
     except OSError:
         return ref
     return f"{ref} {hashlib.sha256(json.dumps(listing).encode()).hexdigest()[:16]}"

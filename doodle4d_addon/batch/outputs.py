@@ -99,8 +99,10 @@ def write_prompt(
         verify_outputs(partial, objects)
         seconds += time.perf_counter() - start
         timings = {"seconds": round(seconds, 2), "frames": document.num_frames}
-        files = {p.name: p.stat().st_size for p in sorted(partial.iterdir())}
-        marker = {**entry_record(entry, plan), "files": files, **timings}
+        written = sorted(partial.iterdir())
+        files = {p.name: p.stat().st_size for p in written}
+        hashes = {p.name: file_hash(p) for p in written}
+        marker = {**entry_record(entry, plan), "files": files, "sha256": hashes, **timings}
         write_atomic(partial / MARKER, json.dumps(marker, indent=2))
         with signals.deferred():
             commit(partial, folder)

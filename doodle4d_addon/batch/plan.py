@@ -16,7 +16,7 @@ from ..core.config.requests import OPTIONS
 from ..core.config.settings import MAX_SEED
 from ..core.errors import Doodle4DError
 from ..core.files import parse_json, slug
-from .fingerprint import changes, fingerprint
+from .fingerprint import changes, file_hash, fingerprint
 
 MARKER = "done.json"  # written last into a prompt's folder: the folder is complete
 ERRORS_LOG = "errors.log"  # OUT/errors.log: the tracebacks of unexpected failures
@@ -326,12 +326,17 @@ def completion(folder: Path, entry: PromptEntry, plan: Plan) -> str | None:
         if marker.get(key) != value:
             found, wanted = short(json.dumps(marker.get(key))), short(json.dumps(value))
             return f"its {MARKER} is for {key} {found}, not {wanted}"
+    hashes = marker.get("sha256")
+    if not isinstance(hashes, dict) or set(hashes) != set(files):
+        return f"its {MARKER} records no content hash of each file (an older batch made it)"
     for name, size in files.items():
         path = folder / str(name)
         if path.is_symlink() or not path.is_file():
             return f"{name} is missing"
         if path.stat().st_size != size:
             return f"{name} has {path.stat().st_size} bytes, not the {size} written"
+        if file_hash(path) != hashes[name]:
+            return f"{name} is not the file written (its content changed)"
     changed = changes(marker.get("fingerprint"), record["fingerprint"])
     if changed:
         return f"what decides it changed: {'; '.join(changed)}"
