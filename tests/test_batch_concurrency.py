@@ -160,6 +160,81 @@ def test_an_input_in_a_folder_the_batch_does_not_write_is_read(tmp_path):
     assert keep.read_bytes() == mesh.read_bytes() and consistent(out / "cube")
 
 
+@pytest.mark.parametrize("where", ["out", "out/inputs"])
+def test_a_mesh_in_the_output_folder_itself_or_another_folder_of_it_is_read_and_kept(tmp_path, where):
+    out, mesh = tmp_path / "out", box(tmp_path)
+    keep = tmp_path / where / "cube.obj"
+    keep.parent.mkdir(parents=True)
+    keep.write_bytes(mesh.read_bytes())
+    result = batch_in_process("--mesh", str(keep), "--out", str(out), *MESH, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert keep.read_bytes() == mesh.read_bytes() and consistent(out / "cube")
+
+
+# ------------------------------------------------------------------------- a model is an input too
+def fake_model(folder: Path) -> Path:
+    """A model folder's files (what the batch must leave as they are; it is never loaded here)."""
+    (folder / "unet").mkdir(parents=True)
+    (folder / "unet" / "diffusion_pytorch_model.safetensors").write_bytes(b"weights")
+    (folder / "model_index.json").write_text('{"_class_name": "StableDiffusionPipeline"}')
+    return folder
+
+
+def tree(root: Path) -> dict:
+    return {
+        str(p.relative_to(root)): p.read_bytes() if p.is_file() else None for p in sorted(root.rglob("*"))
+    }
+
+
+MODEL_CASES = {  # flag, where the model is, --out (relative to tmp_path)
+    "--out is the image model folder": ("--image-model", "sd", "sd"),
+    "--out inside the image model folder": ("--image-model", "sd", "sd/unet"),
+    "--out deep inside the image model folder": ("--image-model", "sd", "sd/unet/new/out"),
+    "--out inside the video model folder": ("--video-model", "t2v", "t2v/out"),
+    "--out is the tiny encoder folder": ("--tiny-encoder-model", "taesd", "taesd"),
+    "--out is a link to the image model folder": ("--image-model", "sd", "link-to-sd"),
+    "an image model folder in a prompt's folder": ("--image-model", "out/unet/sd", "out"),
+    "an image model file in a prompt's folder": ("--image-model", "out/unet/sd.safetensors", "out"),
+    "a model folder in a hidden folder of out": ("--image-model", "out/.cache/sd", "out"),
+    "a video model folder in a prompt's folder": ("--video-model", "out/unet/t2v", "out"),
+}
+
+
+@pytest.mark.parametrize("case", list(MODEL_CASES))
+def test_a_local_model_where_the_batch_writes_is_refused_and_kept(tmp_path, case):
+    flag, model_at, out_at = MODEL_CASES[case]
+    model = tmp_path / model_at
+    if model.suffix:
+        model.parent.mkdir(parents=True)
+        model.write_bytes(b"weights")
+    else:
+        fake_model(model)
+    (tmp_path / "link-to-sd").symlink_to(tmp_path / "sd", target_is_directory=True)
+    before = tree(tmp_path)
+    out = tmp_path / out_at
+    args = ("--prompt", "unet", flag, str(model), "--out", str(out), "--iters", "1", "--size", "64")
+    result = batch_in_process(*args, cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    (line,) = result.stderr.splitlines()  # one line, before anything ran
+    assert line.startswith("batch.py: error: --"), line
+    assert flag in line and ("the batch would write into" in line or "which this batch replaces" in line), (
+        line
+    )
+    assert tree(tmp_path) == before  # not a file of the model moved, written or made
+
+
+def test_a_model_in_a_folder_of_out_the_batch_does_not_write_passes_the_check(tmp_path):
+    from doodle4d.batch.inputs import overwritten_model
+
+    model = fake_model(tmp_path / "out" / "models" / "sd")
+    models = {
+        "image-model": str(model),
+        "video-model": "ali-vilab/text-to-video-ms-1.7b",
+    }  # a hub id: no path
+    assert overwritten_model(models, tmp_path / "out", ["unet"]) is None
+    assert overwritten_model(models, tmp_path / "out", ["models"]) is not None
+
+
 def _sketch() -> str:
     from doodle4d.core.document.sketch import SketchDocument
 

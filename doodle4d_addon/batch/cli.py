@@ -17,7 +17,7 @@ from ..core.config.requests import OPTION, OPTIONS, Option, default_of, field_of
 from ..core.errors import Doodle4DError
 from . import cluster  # the Ray flags (ray itself is imported only where a batch runs on it)
 from .driver import Signals, run_batch, run_ray
-from .inputs import overwritten_input
+from .inputs import overwritten_input, overwritten_model
 from .lock import FolderBusy, FolderLock, NoteBlocked
 from .outputs import prepare_out, remove_made
 from .plan import (
@@ -293,6 +293,9 @@ def _seconds(text: str) -> float:
     return value
 
 
+MODEL_OPTIONS = ("image_model", "video_model", "tiny_encoder_model")  # a local folder or file is an input
+
+
 def plan_of(args: argparse.Namespace) -> Plan:
     """The batch the flags ask for, checked whole: its prompts, what they start from, the Python
     that runs them, ``--out`` made and written to; :class:`Refused` with why not."""
@@ -301,7 +304,9 @@ def plan_of(args: argparse.Namespace) -> Plan:
     backend = find_backend(args)
     inputs = {"init": args.init, "document": args.document, "mesh": args.mesh}
     inputs["prompts-file"] = args.prompts_file
-    problem = overwritten_input(inputs, args.out, folder_names(entries, args))
+    models = {OPTION[name].cli[2:]: getattr(args, name) for name in MODEL_OPTIONS}
+    folders = folder_names(entries, args)
+    problem = overwritten_input(inputs, args.out, folders) or overwritten_model(models, args.out, folders)
     if problem:
         raise Refused(problem)
     return Plan(args, entries, source, backend, prepare_out(args.out))
