@@ -10,7 +10,8 @@ only where the process itself is what is tested (signals, a clean stdout, an inj
 5. a prompts file is checked whole, each bad line in one sentence;
 6. links planted at the partial, final or old folder paths are never followed;
 7. SIGINT / SIGTERM stop the batch in one line with no partial folder (and SIGKILL then --resume);
-8. stdout stays empty (Blender's "Info: Saved as" is silenced).
+8. stdout stays empty (Blender's "Info: Saved as" is silenced);
+9. an --out Blender cannot save under (a backslash, a path past its 1,023 bytes) is refused first.
 """
 
 from __future__ import annotations
@@ -776,4 +777,65 @@ def test_resume_after_sigkill_removes_the_stale_partial_folder(tmp_path, cube):
     result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert sorted(p.name for p in out.iterdir()) == ["cube", "summary.json"]
+    check_outputs(out / "cube", 4, "")
+
+
+# -------------------------------------------------------------- 9. paths Blender cannot use
+def deep(base: Path, total_bytes: int, unit: str = "d") -> Path:
+    """A folder under ``base`` whose absolute path is ``total_bytes`` bytes (parts of ≤ 200 bytes)."""
+    path = str(base)
+    while len(os.fsencode(path)) < total_bytes:
+        room = total_bytes - len(os.fsencode(path)) - 1
+        part = unit * max(1, min(200, room) // len(unit.encode()))
+        path = os.path.join(path, part if room > 0 else "")
+    return Path(path)
+
+
+BLENDER_OUTS = {
+    "a backslash in --out": lambda tmp: tmp / "renders\\today",
+    "a 4,000-character --out": lambda tmp: deep(tmp, 4000),
+    "an --out past the system's own limit": lambda tmp: deep(tmp, 5000),
+    "an --out of 1,000 bytes in 500 characters": lambda tmp: deep(tmp, 1000, "é"),
+    "an --out that leaves no room for the prompt's files": lambda tmp: deep(tmp, 990),
+}
+
+
+@pytest.mark.parametrize("case", list(BLENDER_OUTS))
+def test_an_out_blender_cannot_save_under_is_refused_before_anything_runs(tmp_path, cube, case):
+    out = BLENDER_OUTS[case](tmp_path)
+    result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    (line,) = result.stderr.splitlines()  # one line, before anything ran: no Stage I
+    assert line.startswith("batch.py: error: --out ") and len(line) < 400, line
+    reason = "holds a backslash" if "backslash" in case else "is too long for Blender"
+    assert reason in line and line.endswith("--out without one." if "backslash" in case else "shorter --out.")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cube.obj"]  # no folder made
+
+
+def test_a_backslash_in_the_working_folder_counts_for_a_relative_out(tmp_path, cube):
+    here = tmp_path / "shots\\monday"
+    here.mkdir()
+    result = batch_in_process("--mesh", str(cube), "--out", "out", *MESH, cwd=here)
+    assert result.returncode == 2
+    assert "holds a backslash" in result.stderr and not (here / "out").exists()
+
+
+def test_the_longest_path_blender_takes_is_allowed_and_one_byte_more_is_not(tmp_path):
+    from doodle4d.batch.blend import BLENDER_PATH_BYTES, LONGEST_NAME, path_problem
+
+    name = "a-horse-galloping-through-the-snow"
+    room = BLENDER_PATH_BYTES - len(f"/.{name}.partial/") - LONGEST_NAME
+    at_limit = deep(tmp_path, room)
+    assert len(os.fsencode(str(at_limit / f".{name}.partial" / ("x" * LONGEST_NAME)))) == BLENDER_PATH_BYTES
+    assert path_problem(at_limit, ["cube", name]) is None
+    assert "1,024 bytes" in path_problem(Path(str(at_limit) + "x"), ["cube", name])
+
+
+@pytest.mark.blender
+def test_a_batch_at_the_longest_out_blender_takes_writes_every_file(tmp_path, cube):
+    from doodle4d.batch.blend import BLENDER_PATH_BYTES, LONGEST_NAME
+
+    out = deep(tmp_path, BLENDER_PATH_BYTES - len("/.cube.partial/") - LONGEST_NAME)
+    result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
     check_outputs(out / "cube", 4, "")

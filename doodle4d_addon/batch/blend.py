@@ -12,9 +12,36 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from ..core.files import atomic_path
-from .plan import PromptFailed, one_line
+from .plan import PromptFailed, one_line, short
 
 SCENE_FPS = 24
+BLENDER_PATH_BYTES = 1023  # Blender's FILE_MAX (1024, with the NUL): it cuts a longer path and saves there
+# The longest name Blender is handed in a prompt's partial folder: atomic_path's ".scene.<8>.partial.abc"
+# (scene.partial.blend, and the "scene.partial.blend@" Blender saves first, are shorter).
+LONGEST_NAME = len(".scene.12345678.partial.abc")
+
+
+def path_problem(out: Path, folders: list[str]) -> str | None:
+    """Why Blender cannot write ``scene.blend`` and ``scene.abc`` under ``out`` (one sentence
+    naming ``--out``), or None: a path with a backslash (Blender reads one as a separator, so the
+    saved file cannot be read back) or one longer than Blender's paths. Checked before anything
+    runs, as Blender itself would fail only after a prompt's whole run."""
+    where = os.path.abspath(out)  # Blender makes a relative path absolute from the working folder
+    shown = where if len(where) <= 80 else f"{where[:38]}…{where[-38:]}"
+    if os.sep == "/" and "\\" in where:
+        return (
+            f"--out {shown} holds a backslash, which Blender reads as a folder separator, so it cannot "
+            "read back the scene.blend it saves there: choose an --out without one."
+        )
+    longest = max(folders, key=lambda name: len(os.fsencode(name)), default="")
+    size = len(os.fsencode(os.path.join(where, f".{longest}.partial", "x" * LONGEST_NAME)))
+    if size > BLENDER_PATH_BYTES:
+        return (
+            f"--out {shown} is too long for Blender: its files for {short(longest)!r} would lie at a path "
+            f"of {size:,} bytes, and Blender's paths hold at most {BLENDER_PATH_BYTES:,}; choose a shorter "
+            "--out."
+        )
+    return None
 
 
 @contextmanager

@@ -16,6 +16,7 @@ from ..core.config.estimate import format_duration  # standard library only
 from ..core.config.requests import OPTION, OPTIONS, Option, default_of, field_of
 from ..core.errors import Doodle4DError
 from . import cluster  # the Ray flags (ray itself is imported only where a batch runs on it)
+from .blend import path_problem
 from .driver import Signals, run_batch, run_ray
 from .inputs import overwritten_input, overwritten_model
 from .lock import FolderBusy, FolderLock, NoteBlocked
@@ -307,6 +308,7 @@ def plan_of(args: argparse.Namespace) -> Plan:
     models = {OPTION[name].cli[2:]: getattr(args, name) for name in MODEL_OPTIONS}
     folders = folder_names(entries, args)
     problem = overwritten_input(inputs, args.out, folders) or overwritten_model(models, args.out, folders)
+    problem = problem or path_problem(args.out, folders)
     if problem:
         raise Refused(problem)
     return Plan(args, entries, source, backend, prepare_out(args.out))
