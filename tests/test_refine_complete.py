@@ -280,6 +280,16 @@ def test_batch_completes_a_sketch_with_its_locked_strokes_and_resume_knows_the_l
         (["--init", "{init}", "--lock", "9"], "Stroke 9 cannot be locked: the sketch has 4 strokes"),
         (["--init", "{init}", "--lock", "one"], "--lock takes 'all' or stroke indices"),
         (["--init", "{init}", "--lock", "all", "--add", "0"], "nothing to optimise"),
+        (
+            ["--init", "{init}", "--lock", ",", "--add", "2"],
+            "--lock takes 'all' or stroke indices like 0,2,5, not ','",
+        ),
+        (["--init", "{init}", "--lock", " ", "--add", "2"], "--lock takes 'all' or stroke indices"),
+        (["--init", "{init}", "--lock", "0,,2"], "not '0,,2'"),
+        (["--init", "{init}", "--lock", "0,"], "not '0,'"),
+        (["--init", "{init}", "--lock", "1.5"], "not '1.5'"),
+        (["--init", "{init}", "--add", "2"], "--add adds new strokes beside the locked ones; give"),
+        (["--add", "3"], "--add adds new strokes beside the locked ones"),
         (["--init", "{missing}"], "missing.json"),
     ],
 )

@@ -166,6 +166,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     cluster.check_arguments(parser, args)
     if args.lock and args.init is None:
         parser.error("--lock names strokes of the --init sketch; give --init sketch.json")
+    if "new_strokes" in args.given_options and not args.lock:  # it would be dropped without a word
+        parser.error("--add adds new strokes beside the locked ones; give --init sketch.json and --lock too")
     if args.document is not None:
         if args.mesh or args.no_motion:
             parser.error("--document animates a sketch: it takes neither --mesh nor --no-motion")

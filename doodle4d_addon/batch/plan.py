@@ -185,11 +185,11 @@ def start_of(path: Path, lock: str, add: int) -> dict:
         if lock.strip().lower() == "all":
             locked = list(range(len(points)))
         else:
-            try:
-                locked = [int(part) for part in lock.split(",") if part.strip()]
+            try:  # every part an index: "," or "0,,2" is a mistake, not "no lock"
+                locked = [int(part) for part in lock.split(",")] if lock else []
             except ValueError:
                 raise Doodle4DError(
-                    f"--lock takes 'all' or stroke indices like 0,2,5, not {short(lock)}."
+                    f"--lock takes 'all' or stroke indices like 0,2,5, not {short(lock)!r}."
                 ) from None
         locked = check_start(len(points), locked, add)
     except Doodle4DError as exc:
