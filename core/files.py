@@ -59,11 +59,25 @@ def slug(text: str, fallback: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:60] or fallback
 
 
+def file_to_write(path: str | os.PathLike[str], suffix: str = "") -> Path:
+    """``path`` as a file to write (with ``suffix`` added unless it ends so already, as Blender's
+    exporters add theirs), or :class:`Doodle4DError` in one sentence when it names none: empty (an
+    export with no file name chosen), or a folder (``out/``, ``.``, an existing folder)."""
+    text = os.fspath(path)
+    if not text.strip():
+        raise Doodle4DError("No file name was given to write to: choose a file.")
+    named = text + suffix if suffix and not text.lower().endswith(suffix.lower()) else text
+    if text.endswith(("/", os.sep)) or os.path.isdir(text) or os.path.isdir(named):
+        raise Doodle4DError(f"{text} is a folder, not a file: add a file name to write to.")
+    return Path(named)
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` (same suffix, so tools that look at it are happy);
-    once the ``with`` body returns, flush it to disk and rename it onto ``path``."""
-    path = Path(path)
+    once the ``with`` body returns, flush it to disk and rename it onto ``path``. A path that names
+    no file (:func:`file_to_write`) is refused before anything is made."""
+    path = file_to_write(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
     os.close(fd)
@@ -80,7 +94,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
 
 def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> Path:
     """Write ``data`` (text as UTF-8, or bytes) to ``path`` atomically; returns the path."""
-    path = Path(path)
+    path = file_to_write(path)  # before Path(), which reads "" as "." and drops a trailing "/"
     with atomic_path(path) as tmp:
         if isinstance(data, bytes):
             tmp.write_bytes(data)

@@ -146,6 +146,18 @@ def too_many_to_key(kind: str, name: str, document: SketchDocument) -> str | Non
     return None
 
 
+MAX_KEY_TOLERANCE = 0.1  # a tenth of the sketch's size: past it the keys no longer follow the motion
+
+
+def check_bake(frame_step: int, key_tolerance: float) -> None:
+    """The Frame Step and Key Tolerance a bake uses, refused in one sentence when out of bounds
+    (their properties have soft bounds only, so Blender does not clamp them silently)."""
+    if frame_step < 1:
+        raise Doodle4DError(f"Frame Step must be at least 1, not {frame_step}.")
+    if not 0.0 <= key_tolerance <= MAX_KEY_TOLERANCE:
+        raise Doodle4DError(f"Key Tolerance must be from 0 to {MAX_KEY_TOLERANCE}, not {key_tolerance:g}.")
+
+
 def bake_document(
     obj,
     document: SketchDocument,

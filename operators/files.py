@@ -11,6 +11,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from ..core.config.recorded import stroke_radius
 from ..core.document.sketch import SketchDocument
 from ..core.errors import Doodle4DError
+from ..core.files import file_to_write
 from ..ui.properties import BAKE_MODES, key_tolerance_property
 from . import documents, objects
 
@@ -33,7 +34,9 @@ class DOODLE4D_OT_bake(bpy.types.Operator):
 
     # Unset, these take the panel's values (``is_property_set``).
     start_frame: bpy.props.IntProperty(name="Start Frame", description="The first frame keyed", default=1)
-    frame_step: bpy.props.IntProperty(name="Frame Step", description="Frames between keys", default=3, min=1)
+    frame_step: bpy.props.IntProperty(
+        name="Frame Step", description="Frames between keys", default=3, soft_min=1
+    )
     bake_mode: bpy.props.EnumProperty(name="Bake Mode", items=BAKE_MODES, default="RIG")
     key_tolerance: key_tolerance_property()
 
@@ -62,6 +65,7 @@ class DOODLE4D_OT_bake(bpy.types.Operator):
         mode = self.bake_mode if given("bake_mode") else settings.bake_mode
         tolerance = self.key_tolerance if given("key_tolerance") else settings.key_tolerance
         try:
+            documents.check_bake(step, tolerance)
             # The motion as the keys show it (an animator's edits included), read at the frames it
             # was baked at, then keyed again at these.
             document = documents.with_baked_motion(obj, document)
@@ -89,13 +93,15 @@ class DOODLE4D_OT_export_sketch(bpy.types.Operator, ExportHelper):
         return sketch_selected(cls, context)
 
     def execute(self, context):
+        path = bpy.path.abspath(self.filepath)  # "//sketch.json": beside the .blend, not at /
         try:
+            file_to_write(path)
             document = documents.document_of(context.active_object)
-            document.save(self.filepath)
+            document.save(path)
         except (Doodle4DError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"Wrote {self.filepath}")
+        self.report({"INFO"}, f"Wrote {path}")
         return {"FINISHED"}
 
 
@@ -124,12 +130,13 @@ class DOODLE4D_OT_import_sketch(bpy.types.Operator, ImportHelper):
         return {"FINISHED"} if imported else {"CANCELLED"}
 
     def import_one(self, context, path: str) -> bool:
+        settings = context.scene.doodle4d
         try:
+            documents.check_bake(settings.frame_step, settings.key_tolerance)
             document = SketchDocument.load(path)
         except Doodle4DError as exc:
             self.report({"ERROR"}, str(exc))
             return False
-        settings = context.scene.doodle4d
         name = document.prompt or bpy.path.display_name_from_filepath(path)
         refusal = documents.too_many_to_key("CURVE", name, document)
         made = objects.build_sketch_objects(

@@ -510,6 +510,8 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
         motion = self.motion_prompt or s.motion_prompt or document.prompt
         if not motion.strip():
             raise Doodle4DError("The motion prompt is empty: describe the motion, e.g. 'a horse galloping'.")
+        if self.bake:  # refused now, not once the motion is made
+            documents.check_bake(s.frame_step, s.key_tolerance)
         keep = self.keep_keys if self.properties.is_property_set("keep_keys") else s.keep_keys
         values = option_values(self, context, ANIMATE_KEYWORDS)
         if not keep or document.frames is None:

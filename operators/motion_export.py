@@ -13,6 +13,7 @@ from bpy_extras.io_utils import ExportHelper
 
 from ..core.document.interchange import write_motion
 from ..core.errors import Doodle4DError
+from ..core.files import file_to_write
 from ..core.worker.protocol import Export, Exported
 from . import documents
 from .files import sketch_selected
@@ -63,7 +64,11 @@ class DOODLE4D_OT_export_motion(bpy.types.Operator, ExportHelper):
         return super().check(context)
 
     def execute(self, context):
-        path = bpy.path.ensure_ext(self.filepath, SUFFIX[self.file_format])
+        try:  # no file name at all would become a hidden ".glb" in the working folder
+            path = str(file_to_write(bpy.path.abspath(self.filepath), SUFFIX[self.file_format]))
+        except Doodle4DError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
         try:
             document = documents.document_of(context.active_object)
             try:

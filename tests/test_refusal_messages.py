@@ -5,7 +5,11 @@ Bake or Export answers with the product's sentence, not Blender's "context is in
 
 from __future__ import annotations
 
+import os
+
 import pytest
+
+from tests.helpers import ROOT, run_blender_script
 
 pytestmark = pytest.mark.blender  # ui.presets imports bpy
 
@@ -27,3 +31,18 @@ def test_a_good_preset_name_passes():
     from doodle4d.ui.presets import preset_name_problem
 
     assert preset_name_problem("My Look") is None and preset_name_problem("Draft 2") is None
+
+
+def test_the_panel_refuses_what_the_batch_refuses_and_an_export_needs_a_file_name(
+    tmp_path, blender_python, extension_zip
+):
+    """Every bounded option past either bound (operator keyword and panel value), text past its
+    limit, an unknown enum item, six presets, Bake's and Import's Frame Step and Key Tolerance:
+    refused in one sentence, nothing clamped, cut or applied; an export to an empty path or a folder
+    writes nothing, and "//" is beside the .blend (tests/blender_scripts/refused_not_clamped.py)."""
+    script = ROOT / "tests" / "blender_scripts" / "refused_not_clamped.py"
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
+    work = tmp_path / "work"
+    work.mkdir()
+    result = run_blender_script(blender_python, script, extension_zip, work, env=env, timeout=300)
+    assert "CASES 73" in result.stdout, result.stdout[-3000:]

@@ -119,7 +119,7 @@ def test_the_panel_and_operators_take_every_default_from_the_dataclasses(
     expected = {}
     for option in OPTIONS:
         want = {"default": option.default, "doc": option.doc, "keywords": KEYWORDS.get(option.name, {})}
-        want.update({key: option.meta[key] for key in ("min", "soft_max") if key in option.meta})
+        want.update({key: option.meta[key] for key in ("min", "max", "soft_max") if key in option.meta})
         expected[option.name] = want
     env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin"}
     run_blender_script(

@@ -320,3 +320,20 @@ def test_every_file_written_atomically_gets_the_permissions_open_would_give(tmp_
 def test_validation_messages_survive_values_too_long_to_print():
     text = refused(lambda: build_requests({"seed": 10**5000}), "digits")
     assert len(text) < 300
+
+
+@pytest.mark.parametrize(
+    ("path", "words"),
+    [("", "No file name was given to write to"), ("   ", "No file name was given to write to"),
+     (".", "is a folder, not a file"), ("{tmp}", "is a folder, not a file"), ("{tmp}/new/", "is a folder"),
+     ("{tmp}/sub", "is a folder")],
+)  # fmt: skip
+def test_a_path_that_names_no_file_is_one_sentence_and_nothing_is_written(tmp_path, monkeypatch, path, words):
+    (tmp_path / "sub").mkdir()
+    monkeypatch.chdir(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    with pytest.raises(Doodle4DError, match=words):
+        write_atomic(path.format(tmp=tmp_path), "{}")
+    with pytest.raises(Doodle4DError, match=words):
+        SketchDocument(np.zeros((1, 4, 3))).save(path.format(tmp=tmp_path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # no temporary file left, none renamed

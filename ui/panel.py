@@ -213,7 +213,7 @@ class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
         ):
             col.prop(s, name)
         # The toy priors, where the models are chosen: nothing to download, minutes on a CPU.
-        toy_preset = col.operator("script.execute_preset", text="Use Toy Priors (offline demo)", icon="PLAY")
+        toy_preset = col.operator("doodle4d.preset_apply", text="Use Toy Priors (offline demo)", icon="PLAY")
         toy_preset.filepath = str(presets.builtin_path("Toy Priors"))
         toy_preset.menu_idname = presets.MENU
         col.prop(s, "encoder")

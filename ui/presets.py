@@ -14,8 +14,10 @@ from pathlib import Path
 
 import bpy
 from bl_operators.presets import AddPresetBase
+from bpy.props import StringProperty
 
-from ..core.config.requests import OPTION
+from ..core.config.requests import OPTION, build_requests
+from ..core.errors import Doodle4DError
 from ..core.models import toy
 
 SUBDIR = "doodle4d"
@@ -70,11 +72,47 @@ def write_builtin() -> None:
         (folder / f"{name}.py").write_text(preset_text(values), encoding="utf-8")
 
 
+def panel_problem(settings) -> str | None:
+    """Why the panel's values cannot run (the settings' own one-sentence refusal), or None."""
+    try:
+        build_requests({name: getattr(settings, name) for name in OPTION})
+    except Doodle4DError as exc:
+        return str(exc)
+    return None
+
+
+class DOODLE4D_OT_preset_apply(bpy.types.Operator):
+    """Apply a 4-Doodle preset; one that sets a value a run would refuse changes nothing"""
+
+    bl_idname = "doodle4d.preset_apply"
+    bl_label = "Apply 4-Doodle Preset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH", options={"SKIP_SAVE"})
+    menu_idname: StringProperty(default=MENU, options={"SKIP_SAVE"})
+
+    def execute(self, context):
+        settings = context.scene.doodle4d
+        before, already = {name: getattr(settings, name) for name in OPTION}, panel_problem(settings)
+        try:  # Blender's own preset operator runs the file (and names it in the menu)
+            bpy.ops.script.execute_preset(filepath=self.filepath, menu_idname=self.menu_idname)
+            problem = panel_problem(settings)
+        except RuntimeError as exc:  # the file raised: the last line of its traceback says why
+            problem = str(exc).strip().splitlines()[-1]
+        if problem is None or problem == already:  # nothing the preset set is refused
+            return {"FINISHED"}
+        for name, value in before.items():
+            setattr(settings, name, value)
+        name = bpy.path.display_name_from_filepath(self.filepath)
+        self.report({"ERROR"}, f"The preset {name!r} was not applied: {problem.rstrip('.')}.")
+        return {"CANCELLED"}
+
+
 class DOODLE4D_MT_presets(bpy.types.Menu):
     bl_label = "Presets"
     bl_idname = MENU
     preset_subdir = SUBDIR
-    preset_operator = "script.execute_preset"
+    preset_operator = DOODLE4D_OT_preset_apply.bl_idname
 
     def draw(self, context):
         self.path_menu(
@@ -122,4 +160,4 @@ class DOODLE4D_OT_preset_add(AddPresetBase, bpy.types.Operator):
         return super().execute(context)
 
 
-classes = (DOODLE4D_MT_presets, DOODLE4D_OT_preset_add)
+classes = (DOODLE4D_OT_preset_apply, DOODLE4D_MT_presets, DOODLE4D_OT_preset_add)

@@ -53,7 +53,8 @@ BAKE_MODES = [
 
 def key_tolerance_property():
     """How far a baked F-curve may stray from the motion at any frame: as the panel, Bake and
-    Import take it."""
+    Import take it (its bound, :data:`operators.documents.MAX_KEY_TOLERANCE`, is checked where it
+    is used: Blender would clamp silently)."""
     return FloatProperty(
         name="Key Tolerance",
         description=(
@@ -61,12 +62,21 @@ def key_tolerance_property():
             "sketch's size (its bounding-box diagonal): fewer keys the larger; 0 keys every frame"
         ),
         default=DEFAULT_KEY_TOLERANCE,
-        min=0.0,
-        max=0.1,
+        soft_min=0.0,
         soft_max=0.01,
         precision=4,
         step=0.01,
     )
+
+
+def soft_bounds(meta) -> dict:
+    """A setting's ``min`` and ``max`` as a property's *soft* bounds: the slider's range. Hard
+    bounds would make Blender clamp a value typed, passed to an operator or set by a preset
+    (``strokes=5000`` would run 1,024 without a word); without them the value reaches the
+    settings' own check, which refuses it in one sentence, as the batch does."""
+    bounds = {"soft_min": meta["min"]} if "min" in meta else {}
+    highs = [meta[key] for key in ("max", "soft_max") if key in meta]
+    return {**bounds, "soft_max": min(highs)} if highs else bounds
 
 
 def option_property(option: Option):
@@ -74,7 +84,7 @@ def option_property(option: Option):
     are the settings dataclass's, so they are declared once."""
     default, meta = option.default, option.meta
     common = {"name": option.label, "description": option.doc}
-    bounds = {key: meta[key] for key in ("min", "max", "soft_max", "precision", "step") if key in meta}
+    bounds = {**soft_bounds(meta), **{key: meta[key] for key in ("precision", "step") if key in meta}}
     if "choices" in meta:
         items = ENUM_ITEMS[option.name]
         assert {item[0] for item in items} == set(meta["choices"]), option.name
@@ -119,7 +129,7 @@ _annotations = {
     "output": EnumProperty(name="Output", items=OUTPUTS, default="CURVE"),
     "depth_colours": BoolProperty(name="Depth Colours", description="Colour strokes by depth", default=True),
     "start_frame": IntProperty(name="Start Frame", default=1),
-    "frame_step": IntProperty(name="Frame Step", default=3, min=1),
+    "frame_step": IntProperty(name="Frame Step", default=3, soft_min=1),
     "bake_mode": EnumProperty(
         name="Bake Mode",
         description="How a Curve's motion is keyed (Bake, Animate and Import)",

@@ -158,7 +158,6 @@ class SketchDocument:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the document as JSON; atomically, so a crash never leaves a half-written file."""
-        path = Path(path)
         return write_atomic(path, self.to_json())
 
     @classmethod

@@ -1,9 +1,9 @@
 """In a fresh Blender with the extension installed: every option's panel property (and the
 Generate / Animate / Sketch Selected Mesh operators' keyword arguments for it) has the default,
-description and bounds that the settings dataclasses declare. Each check asserts with a message;
-prints ``OK`` at the end.
+description and bounds that the settings dataclasses declare (as soft bounds: nothing is clamped).
+Each check asserts with a message; prints ``OK`` at the end.
 
-argv: zip, JSON of {option name: {"default", "doc", "min", "soft_max", "keywords": {operator: property}}}
+argv: zip, JSON of {option name: {"default", "doc", "min", "max", "soft_max", "keywords": {op: property}}}
 """
 
 import json
@@ -36,10 +36,17 @@ for name, want in expected.items():
         else:
             assert default == want["default"], f"{where} {name}: default {default!r} != {want['default']!r}"
         assert prop.description == want["doc"], f"{where} {name}: description {prop.description!r}"
+        # The bounds are the slider's (soft): hard ones would clamp a value silently, where the
+        # settings refuse it in one sentence. Blender stores float bounds in single precision.
         if "min" in want:
-            # Blender stores float bounds in single precision.
-            close = math.isclose(prop.hard_min, want["min"], rel_tol=1e-6)
-            assert close, f"{where} {name}: min {prop.hard_min}"
-        if "soft_max" in want:
-            assert math.isclose(prop.soft_max, want["soft_max"], rel_tol=1e-6), f"{where} {name}: soft max"
+            close = math.isclose(prop.soft_min, want["min"], rel_tol=1e-6)
+            assert close, f"{where} {name}: soft min {prop.soft_min}"
+        highs = [want[key] for key in ("max", "soft_max") if key in want]
+        if highs:
+            assert math.isclose(prop.soft_max, min(highs), rel_tol=1e-6), f"{where} {name}: soft max"
+        if prop.type in ("INT", "FLOAT"):
+            full = (-(2**31), 2**31 - 1) if prop.type == "INT" else (-3.4e38, 3.4e38)
+            assert prop.hard_min <= full[0] and prop.hard_max >= full[1] * (1 - 1e-6), (
+                f"{where} {name}: hard bounds {prop.hard_min}..{prop.hard_max} would clamp"
+            )
 print("OK")
