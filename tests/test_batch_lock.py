@@ -300,3 +300,22 @@ def test_an_input_replaced_with_its_size_and_time_kept_is_a_change_in_the_same_p
     base = fingerprint({}, {flag: path})  # hashed once, and kept for the rest of the process
     replaced_keeping_size_and_time(path)
     assert changes(base, fingerprint({}, {flag: path})) == [f"the --{flag} file's content"]
+
+
+@pytest.mark.parametrize("kind", ["a link to a user's file", "a hard link to a user's file", "a FIFO"])
+def test_a_traceback_is_never_appended_through_what_is_planted_at_errors_log(tmp_path, kind):
+    from doodle4d.batch.outputs import failure_line
+    from doodle4d.batch.plan import PromptEntry
+
+    out, elsewhere = tmp_path / "out", tmp_path / "elsewhere"
+    out.mkdir()
+    elsewhere.mkdir()
+    (elsewhere / "theirs.txt").write_text("the user's own words\n")
+    log = out / "errors.log"
+    {"a link to a user's file": lambda: log.symlink_to(elsewhere / "theirs.txt"),
+     "a hard link to a user's file": lambda: os.link(elsewhere / "theirs.txt", log),
+     "a FIFO": lambda: os.mkfifo(log)}[kind]()  # fmt: skip
+    before = state(tmp_path)
+    line = failure_line("ValueError: boom", "Traceback ...", out / "cube", PromptEntry("", "", 0), log)
+    assert line.startswith("ValueError: boom (its traceback could not be written to ") and "\n" not in line
+    assert state(tmp_path) == before

@@ -5,9 +5,11 @@ Ray) writes through here, so ``OUT/`` is the same whichever ran the prompt."""
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
+import stat
 import sys
 import tempfile
 import time
@@ -211,13 +213,30 @@ def failure_line(
     if not trace:
         return flat(message)
     stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+    header = f"--- {stamp} {folder.name} (prompt {entry.prompt!r}, seed {entry.seed}{where})"
     try:
-        with open(log, "a", encoding="utf-8") as handle:
-            header = f"--- {stamp} {folder.name} (prompt {entry.prompt!r}, seed {entry.seed}{where})"
-            handle.write(f"{header}\n{trace}\n")
+        append_to_log(log, f"{header}\n{trace}\n")
     except OSError as log_exc:
         return flat(f"{message} (its traceback could not be written to {log}: {log_exc.strerror})")
     return flat(f"{message} (traceback in {log})")
+
+
+LOG_FLAGS = (
+    os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+)
+
+
+def append_to_log(log: Path, text: str) -> None:
+    """Append ``text`` to OUT/errors.log, a plain file of its own: never through a link (nor a
+    hard link's other name), never into a pipe or device planted at its name (an ``OSError``)."""
+    fd = os.open(log, LOG_FLAGS, 0o666)
+    try:
+        found = os.fstat(fd)
+        if not stat.S_ISREG(found.st_mode) or found.st_nlink > 1:
+            raise OSError(errno.EPERM, "it is not a plain file of its own", str(log))
+        os.write(fd, text.encode("utf-8"))
+    finally:
+        os.close(fd)
 
 
 def failure_message(exc: BaseException, folder: Path, entry: PromptEntry, log: Path) -> str:
