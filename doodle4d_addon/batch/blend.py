@@ -19,6 +19,7 @@ BLENDER_PATH_BYTES = 1023  # Blender's FILE_MAX (1024, with the NUL): it cuts a 
 # The longest name Blender is handed in a prompt's partial folder: atomic_path's ".scene.<8>.partial.abc"
 # (scene.partial.blend, and the "scene.partial.blend@" Blender saves first, are shorter).
 LONGEST_NAME = len(".scene.12345678.partial.abc")
+FULL_DISK_BYTES = 64 << 20  # below this much free space a .blend cut short is blamed on the disk
 
 
 def path_problem(out: Path, folders: list[str]) -> str | None:
@@ -100,10 +101,11 @@ def save_blend(document, path: Path, name: str, output: str) -> list[str]:
         if defect is None:
             save_alembic(document, path.with_name("scene.abc"), step, [o for o in made if o.type == "CURVE"])
     if defect is not None:
-        free = shutil.disk_usage(path.parent).free
-        raise PromptFailed(
-            f"scene.blend was not written whole ({defect}; {free:,} bytes are free on its disk: is it full?)"
-        )
+        free = shutil.disk_usage(
+            path.parent
+        ).free  # a disk that filled has little left, the partial file on it
+        full = f"; {free:,} bytes are free on its disk: is it full?" if free < FULL_DISK_BYTES else ""
+        raise PromptFailed(f"scene.blend was not written whole ({defect}{full})")
     partial.replace(path)
     return names
 
