@@ -832,6 +832,7 @@ def test_the_longest_path_blender_takes_is_allowed_and_one_byte_more_is_not(tmp_
 
 
 @pytest.mark.blender
+@pytest.mark.slow
 def test_a_batch_at_the_longest_out_blender_takes_writes_every_file(tmp_path, cube):
     from doodle4d.batch.blend import BLENDER_PATH_BYTES, LONGEST_NAME
 
