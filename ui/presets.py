@@ -94,6 +94,8 @@ class DOODLE4D_OT_preset_apply(bpy.types.Operator):
     def execute(self, context):
         settings = context.scene.doodle4d
         before, already = {name: getattr(settings, name) for name in OPTION}, panel_problem(settings)
+        menu = getattr(bpy.types, self.menu_idname, None)
+        label = getattr(menu, "bl_label", None)  # Blender's operator names the preset chosen there
         try:  # Blender's own preset operator runs the file (and names it in the menu)
             bpy.ops.script.execute_preset(filepath=self.filepath, menu_idname=self.menu_idname)
             problem = panel_problem(settings)
@@ -103,6 +105,8 @@ class DOODLE4D_OT_preset_apply(bpy.types.Operator):
             return {"FINISHED"}
         for name, value in before.items():
             setattr(settings, name, value)
+        if menu is not None and label is not None:
+            menu.bl_label = label
         name = bpy.path.display_name_from_filepath(self.filepath)
         self.report({"ERROR"}, f"The preset {name!r} was not applied: {problem.rstrip('.')}.")
         return {"CANCELLED"}

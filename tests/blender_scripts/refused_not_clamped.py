@@ -156,6 +156,7 @@ for label, body in presets.items():
     def unchanged(before=before):
         now = {o.name: getattr(s, o.name) for o in requests.OPTIONS}
         assert now == before, f"the panel changed: {sorted(k for k in now if now[k] != before[k])}"
+        assert bpy.types.DOODLE4D_MT_presets.bl_label == "Presets", "the menu names the refused preset"
 
     check(f"preset {label}", lambda path=path: bpy.ops.doodle4d.preset_apply(filepath=str(path)),
           f"The preset '{label}' was not applied", after=unchanged)  # fmt: skip
