@@ -319,3 +319,20 @@ def test_a_traceback_is_never_appended_through_what_is_planted_at_errors_log(tmp
     line = failure_line("ValueError: boom", "Traceback ...", out / "cube", PromptEntry("", "", 0), log)
     assert line.startswith("ValueError: boom (its traceback could not be written to ") and "\n" not in line
     assert state(tmp_path) == before
+
+
+@pytest.mark.parametrize("name", ["summary.json", "errors.log"])
+def test_a_folder_where_the_batch_writes_its_summary_or_log_is_refused_before_anything_runs(
+    tmp_path, cube, name
+):
+    out = tmp_path / "out"
+    (out / name).mkdir(parents=True)
+    (out / name / "kept.txt").write_text("kept")
+    before = state(tmp_path)
+    result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert result.stderr.splitlines() == [
+        f"batch.py: error: {out / name} is a folder, where the batch writes its {name}: move it out of "
+        f"{out}, or choose another --out"
+    ]
+    assert state(tmp_path) == before

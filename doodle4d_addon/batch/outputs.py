@@ -31,6 +31,12 @@ def prepare_out(out: Path) -> list[Path]:
     written in. Returns the folders it made (removed again if the batch writes nothing)."""
     if out.exists() and not out.is_dir():
         raise Refused(f"--out {out} is a file, not a folder; name a folder")
+    for name in ("summary.json", "errors.log"):  # written at the end: found out at the start
+        if (out / name).is_dir() and not (out / name).is_symlink():
+            raise Refused(
+                f"{out / name} is a folder, where the batch writes its {name}: move it out of {out}, "
+                "or choose another --out"
+            )
     made = [p for p in (out, *out.parents) if not os.path.lexists(p)]
     try:
         out.mkdir(parents=True, exist_ok=True)
