@@ -93,16 +93,8 @@ class FolderLock:
             fd = os.open(self.folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
         else:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        deadline = time.monotonic() + self.wait
         try:
-            while not _try_lock(fd):
-                if time.monotonic() >= deadline:
-                    holder = holder_of(self.path)
-                    raise FolderBusy(
-                        f"{self.path.parent} is in use by another batch ({holder}): wait for it to finish, "
-                        "pass --wait SECONDS to wait for it, or choose another --out."
-                    )
-                time.sleep(POLL_SECONDS)
+            self._wait_for(fd)
         except BaseException:  # refused, or a signal while it waited
             os.close(fd)
             raise
@@ -114,9 +106,20 @@ class FolderLock:
             raise
         self.fd = fd
 
+    def _wait_for(self, fd: int) -> None:
+        """Take the lock, waiting up to ``self.wait`` seconds: :class:`FolderBusy` if it stays held."""
+        deadline = time.monotonic() + self.wait
+        while not _try_lock(fd):
+            if time.monotonic() >= deadline:
+                raise FolderBusy(
+                    f"{self.path.parent} is in use by another batch ({holder_of(self.path)}): wait for it "
+                    "to finish, pass --wait SECONDS to wait for it, or choose another --out."
+                )
+            time.sleep(POLL_SECONDS)
+
     def _write_note(self, fd: int) -> None:
-        """Name this batch as the holder: a fresh file renamed over a stale note (never written
-        through a link or into someone's file: :class:`NoteBlocked`)."""
+        """Name this batch as the holder: a fresh file renamed over a stale note, never written
+        through a link or into someone's file (:class:`NoteBlocked`)."""
         since = time.strftime("%Y-%m-%d %H:%M:%S")
         command = " ".join(sys.argv)[:300]
         record = {"pid": os.getpid(), "host": socket.gethostname(), "since": since, "command": command}
@@ -125,19 +128,18 @@ class FolderLock:
             os.write(fd, json.dumps(record).encode())
             return
         what = not_a_note(self.path)
-        if what is None:
-            try:
-                write_atomic(self.path, json.dumps(record))
-                found = os.lstat(self.path)
-            except OSError as exc:
-                what = f"a name it cannot write its note at ({exc.strerror or exc})"
-            else:
-                _WRITTEN.add(identity(found))
-                return
-        raise NoteBlocked(
-            f"{self.path} is {what}, where a batch names its holder: move it out of {self.folder}, "
-            "or choose another --out."
-        )
+        if what is not None:
+            raise NoteBlocked(
+                f"{self.path} is {what}, where a batch names its holder: move it out of {self.folder}, "
+                "or choose another --out."
+            )
+        try:
+            write_atomic(self.path, json.dumps(record))
+            _WRITTEN.add(identity(os.lstat(self.path)))
+        except OSError as exc:
+            raise NoteBlocked(
+                f"cannot write the holder's note {self.path} ({exc.strerror or exc}): choose another --out."
+            ) from exc
 
     def release(self) -> None:
         if self.fd is None:
