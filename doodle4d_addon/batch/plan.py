@@ -115,44 +115,59 @@ def read_entries(args: argparse.Namespace, source: Source | None = None) -> list
     """The batch's prompts; a prompts file is read and checked whole (every line, as its requests
     would be built) before anything runs, so a bad line refuses the file: :class:`Refused`."""
     if args.document is not None:
-        static = (source or read_source(args)).static
-        entry = PromptEntry(static.prompt, args.motion or static.motion_prompt, args.seed)
-        if not motion_of(entry, args).strip():
-            raise Refused(f"{args.document} has no prompt or motion prompt; say how it moves with --motion")
-        try:
-            requests(entry, args)
-        except Doodle4DError as exc:
-            raise Refused(str(exc).rstrip(".")) from exc
-        return [entry]
+        return [document_entry(args, (source or read_source(args)).static)]
     if args.prompts_file is None:
         return [PromptEntry(args.prompt or "", args.motion, args.seed)]
-    name = args.prompts_file
+    entries = [
+        entry for number, line in prompt_lines(args.prompts_file) if (entry := line_entry(number, line, args))
+    ]
+    if not entries:
+        raise Refused(f"the prompts file {args.prompts_file} holds no prompts")
+    return entries
+
+
+def document_entry(args: argparse.Namespace, static) -> PromptEntry:
+    """The one entry of ``--document``: its prompt, and its motion prompt unless ``--motion``."""
+    entry = PromptEntry(static.prompt, args.motion or static.motion_prompt, args.seed)
+    if not motion_of(entry, args).strip():
+        raise Refused(f"{args.document} has no prompt or motion prompt; say how it moves with --motion")
+    try:
+        requests(entry, args)
+    except Doodle4DError as exc:
+        raise Refused(str(exc).rstrip(".")) from exc
+    return entry
+
+
+def prompt_lines(name: Path) -> list[tuple[int, str]]:
+    """The numbered lines of a prompts file that hold something (no blank line, no ``#`` comment),
+    stripped and without a byte-order mark; :class:`Refused` when it cannot be read as text."""
     try:
         lines = decoded(name.read_bytes()).split("\n")  # JSON lines end at \n only, not at U+2028
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
         raise Refused(f"cannot read the prompts file {name}: {reason}") from exc
-    entries = []
+    found = []
     for number, line in enumerate(lines, 1):
         line = line.lstrip(BOM).strip()  # a BOM inside: files joined with cat
-        if not line or line.startswith("#"):
-            continue
-        if "\0" in line:
-            raise Refused(
-                f"Line {number} of {name} holds a NUL character (UTF-16 without its byte-order mark?): "
-                "save the file as UTF-8."
-            )
-        try:
-            entry = entry_of(line, f"Line {number} of {name}", args)
-            requests(entry, args)  # its settings (a prompt too long, ...) refused now, not later
-        except Doodle4DError as exc:
-            message = str(exc)
-            where = f"Line {number} of {name}"
-            raise Refused(message if message.startswith(where) else f"{where}: {message}") from exc
-        entries.append(entry)
-    if not entries:
-        raise Refused(f"the prompts file {name} holds no prompts")
-    return entries
+        if line and not line.startswith("#"):
+            found.append((number, line))
+    return found
+
+
+def line_entry(number: int, line: str, args: argparse.Namespace) -> PromptEntry:
+    """The entry of line ``number`` of the prompts file, its requests checked as a run builds them."""
+    where = f"Line {number} of {args.prompts_file}"
+    if "\0" in line:
+        raise Refused(
+            f"{where} holds a NUL character (UTF-16 without its byte-order mark?): save the file as UTF-8."
+        )
+    try:
+        entry = entry_of(line, where, args)
+        requests(entry, args)  # its settings (a prompt too long, ...) refused now, not later
+    except Doodle4DError as exc:
+        message = str(exc)
+        raise Refused(message if message.startswith(where) else f"{where}: {message}") from exc
+    return entry
 
 
 BOM = "\ufeff"
