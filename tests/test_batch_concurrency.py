@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -272,3 +273,25 @@ def test_resume_redoes_a_prompt_whose_inputs_or_settings_changed_and_says_what(t
         "mesh_sketch.iterations 10 → 12" in line
     ), line
     assert consistent(out / "cube")["fingerprint"]["settings"]["generate"]["mesh_sketch"]["iterations"] == 12
+
+
+@pytest.mark.models
+@pytest.mark.slow
+def test_resume_redoes_a_prompt_whose_model_weight_was_replaced_with_its_size_and_time(tmp_path, tiny_sd_eps):
+    model = tmp_path / "sd"
+    shutil.copytree(tiny_sd_eps, model)
+    out = str(tmp_path / "out")
+    args = ("--prompt", "a cat", "--image-model", str(model), "--no-motion", "--out", out, "--resume",
+            "--strokes", "4", "--iters", "2", "--size", "64", "--sds-resolution", "64")  # fmt: skip
+    assert batch_in_process(*args, cwd=tmp_path).returncode == 0
+    weight = next((model / "unet").glob("*.safetensors"))
+    info = weight.stat()
+    data = bytearray(weight.read_bytes())
+    data[-1] ^= 1  # another weight of the same size (the safetensors header is at the start)
+    weight.write_bytes(bytes(data))
+    os.utime(weight, ns=(info.st_atime_ns, info.st_mtime_ns))  # its time kept, as cp -p and rsync -a do
+    again = batch_in_process(*args, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert said(again.stderr)[0] == (
+        "batch.py: a-cat: not done (what decides it changed: the model image.model); running it again"
+    )
