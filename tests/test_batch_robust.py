@@ -10,13 +10,16 @@ only where the process itself is what is tested (signals, a clean stdout, an inj
 5. a prompts file is checked whole, each bad line in one sentence;
 6. links planted at the partial, final or old folder paths are never followed;
 7. SIGINT / SIGTERM stop the batch in one line with no partial folder (and SIGKILL then --resume);
-8. stdout stays empty (Blender's "Info: Saved as" is silenced).
+8. stdout stays empty (Blender's "Info: Saved as" is silenced);
+9. an --out Blender cannot save under (a backslash, a path past its 1,023 bytes) is refused first.
 """
 
 from __future__ import annotations
 
+import codecs
 import io
 import json
+import os
 import re
 import shutil
 import signal
@@ -204,6 +207,15 @@ def test_a_bad_output_folder_is_refused_before_anything_runs(tmp_path, tmpfs, cu
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
 
 
+def same_size_and_time(path: Path) -> None:
+    """Overwrite ``path`` with other bytes of its size and put its times back, as ``cp -p``,
+    ``rsync -a`` and ``tar x`` keep them."""
+    info = path.stat()
+    path.write_bytes(bytes((b + 1) % 256 for b in path.read_bytes()))
+    os.utime(path, ns=(info.st_atime_ns, info.st_mtime_ns))
+    assert (path.stat().st_size, path.stat().st_mtime_ns) == (info.st_size, info.st_mtime_ns)
+
+
 @pytest.mark.blender
 @pytest.mark.parametrize(
     "damage, why",
@@ -214,6 +226,16 @@ def test_a_bad_output_folder_is_refused_before_anything_runs(tmp_path, tmpfs, cu
         ("done.json for another prompt", 'for prompt "a horse", not ""'),
         ("done.json for another seed", "for seed 7, not 0"),
         ("done.json cut short", "not valid JSON"),
+        (
+            "sketch.json: garbage of its size, its time kept",
+            "sketch.json is not the file written",
+        ),
+        ("views.png: garbage of its size, its time kept", "views.png is not the file written"),
+        (
+            "scene.blend: garbage of its size, its time kept",
+            "scene.blend is not the file written",
+        ),
+        ("done.json without content hashes (an older batch)", "records no content hash of each file"),
     ],
 )
 def test_resume_trusts_only_a_matching_done_json(tmp_path, finished_cube, damage, why):
@@ -235,6 +257,10 @@ def test_resume_trusts_only_a_matching_done_json(tmp_path, finished_cube, damage
         (folder / "done.json").write_text(json.dumps({**marker, "seed": 7}))
     elif "cut short" in damage:
         (folder / "done.json").write_text(json.dumps(marker)[:40])
+    elif "garbage" in damage:
+        same_size_and_time(folder / damage.split(":")[0])
+    elif "without content hashes" in damage:
+        (folder / "done.json").write_text(json.dumps({k: v for k, v in marker.items() if k != "sha256"}))
     result = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     lines = said(result.stderr)
@@ -472,10 +498,11 @@ def test_the_limits_themselves_are_accepted(monkeypatch):
         (['{"prompt": "a horse", "seed": NaN}'], "holds NaN, which is not a number"),
         (['{"prompt": ' + "[" * 100_000], "nested too deeply"),
         (['{"prompt": "a horse"'], "Line 1 of prompts.jsonl is not valid JSON"),
-        (['["a horse"]', '{"prompt": ["a horse"]}'], 'Line 2 of prompts.jsonl: "prompt" must be text'),
+        (['{"prompt": ["a horse"]}'], 'Line 1 of prompts.jsonl: "prompt" must be text'),
         (['"a horse"', "{}"], 'Line 2 of prompts.jsonl has no "prompt"'),
         (["{1: 2}"], "Line 1 of prompts.jsonl is not valid JSON"),
-        (["[" * 100_000], "Line 1 of prompts.jsonl: The setting generate.prompt"),  # 100k characters
+        (["x" * 100_000], "Line 1 of prompts.jsonl: The setting generate.prompt"),  # 100k characters
+        (["[" * 100_000], "Line 1 of prompts.jsonl is nested too deeply"),
         (
             ["a horse", "# fine", "", '{"prompt": "a cat", "seed": 3}', '{"prompt": "x", "seed": "3"}'],
             "Line 5",
@@ -491,6 +518,74 @@ def test_a_bad_prompts_file_is_refused_whole_in_one_line(tmp_path, lines, messag
     assert line.startswith("batch.py: error: Line ") and message in line, line
     assert len(line) < 400
     assert not (tmp_path / "out").exists()
+
+
+# JSON that is not a prompt entry is refused, not drawn as text (a line that starts with [ is JSON).
+NOT_ENTRIES = [
+    ('["a horse"]', "Line 1 of prompts.jsonl is not a prompt entry; write "),
+    ('[{"prompt": "a horse", "seed": 3}]', "Line 1 of prompts.jsonl is not a prompt entry"),
+    ("[1, 2", "Line 1 of prompts.jsonl is not valid JSON"),
+    ("[cinematic] a horse", "Line 1 of prompts.jsonl is not valid JSON"),
+    ('\ufeff{"prompt": "a horse",}', "Line 1 of prompts.jsonl is not valid JSON"),  # BOM, then bad JSON
+    ("\ufeff{'prompt': 'a horse'}", "Line 1 of prompts.jsonl is not valid JSON"),
+    ('\ufeff{"prompt": "a horse", "seed": "3"}', '"seed" must be an integer'),
+]
+
+
+@pytest.mark.parametrize("text, message", NOT_ENTRIES)
+def test_json_that_is_not_a_prompt_entry_is_refused_with_a_bom_or_without(tmp_path, text, message):
+    (tmp_path / "prompts.jsonl").write_bytes(text.encode("utf-8") + b"\n")
+    result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    (line,) = result.stderr.splitlines()
+    assert line.startswith("batch.py: error: ") and message in line, line
+    assert not (tmp_path / "out").exists()
+
+
+ENTRIES = '{"prompt": "a horse", "seed": 3}\n\n# a comment\na cat\n'
+ENCODED = {
+    "UTF-8 with a BOM (Notepad)": codecs.BOM_UTF8 + ENTRIES.encode("utf-8"),
+    "UTF-8 with a BOM, CRLF": codecs.BOM_UTF8 + ENTRIES.replace("\n", "\r\n").encode("utf-8"),
+    "UTF-8 with a BOM, a blank first line": codecs.BOM_UTF8 + b"\n  \n" + ENTRIES.encode("utf-8"),
+    "UTF-16 LE with a BOM (Notepad's Unicode)": ENTRIES.encode("utf-16"),
+    "UTF-16 BE with a BOM": codecs.BOM_UTF16_BE + ENTRIES.encode("utf-16-be"),
+    "UTF-32 LE with a BOM": codecs.BOM_UTF32_LE + ENTRIES.encode("utf-32-le"),
+    "UTF-32 BE with a BOM": codecs.BOM_UTF32_BE + ENTRIES.encode("utf-32-be"),
+    "two files joined, the second with a BOM": b'{"prompt": "a horse", "seed": 3}\n'
+    + codecs.BOM_UTF8
+    + b"a cat\n",
+}
+
+
+@pytest.mark.parametrize("encoding", list(ENCODED))
+def test_a_prompts_file_reads_the_same_whatever_its_byte_order_mark(tmp_path, monkeypatch, encoding):
+    batch = load_batch(monkeypatch)
+    (tmp_path / "p.jsonl").write_bytes(ENCODED[encoding])
+    args = batch.parse_args(["--prompts-file", str(tmp_path / "p.jsonl"), "--seed", "4"])
+    entries = [(e.prompt, e.motion, e.seed) for e in batch.read_entries(args)]
+    assert entries == [("a horse", "", 3), ("a cat", "", 4)]
+
+
+def test_a_json_line_ends_at_a_newline_only(tmp_path, monkeypatch):
+    batch = load_batch(monkeypatch)  # JSON may hold U+2028 and U+0085 unescaped; str.splitlines cuts there
+    text = '{"prompt": "a horse\u2028galloping", "seed": 3}\na cat\x85in a hat\n'
+    (tmp_path / "p.jsonl").write_text(text, encoding="utf-8")
+    args = batch.parse_args(["--prompts-file", str(tmp_path / "p.jsonl")])
+    assert [(e.prompt, e.seed) for e in batch.read_entries(args)] == [
+        ("a horse\u2028galloping", 3),
+        ("a cat\x85in a hat", 0),
+    ]
+
+
+@pytest.mark.parametrize("codec", ["utf-16-le", "utf-16-be"])
+def test_utf16_without_its_byte_order_mark_is_refused_in_one_line(tmp_path, codec):
+    (tmp_path / "prompts.jsonl").write_bytes('{"prompt": "a horse"}\na cat\n'.encode(codec))
+    result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.splitlines() == [
+        "batch.py: error: Line 1 of prompts.jsonl holds a NUL character (UTF-16 without its byte-order "
+        "mark?): save the file as UTF-8."
+    ]
 
 
 def test_prompts_file_entries_that_are_fine(tmp_path, monkeypatch):
@@ -682,4 +777,66 @@ def test_resume_after_sigkill_removes_the_stale_partial_folder(tmp_path, cube):
     result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert sorted(p.name for p in out.iterdir()) == ["cube", "summary.json"]
+    check_outputs(out / "cube", 4, "")
+
+
+# -------------------------------------------------------------- 9. paths Blender cannot use
+def deep(base: Path, total_bytes: int, unit: str = "d") -> Path:
+    """A folder under ``base`` whose absolute path is ``total_bytes`` bytes (parts of ≤ 200 bytes)."""
+    path = str(base)
+    while len(os.fsencode(path)) < total_bytes:
+        room = total_bytes - len(os.fsencode(path)) - 1
+        part = unit * max(1, min(200, room) // len(unit.encode()))
+        path = os.path.join(path, part if room > 0 else "")
+    return Path(path)
+
+
+BLENDER_OUTS = {
+    "a backslash in --out": lambda tmp: tmp / "renders\\today",
+    "a 4,000-character --out": lambda tmp: deep(tmp, 4000),
+    "an --out past the system's own limit": lambda tmp: deep(tmp, 5000),
+    "an --out of 1,000 bytes in 500 characters": lambda tmp: deep(tmp, 1000, "é"),
+    "an --out that leaves no room for the prompt's files": lambda tmp: deep(tmp, 990),
+}
+
+
+@pytest.mark.parametrize("case", list(BLENDER_OUTS))
+def test_an_out_blender_cannot_save_under_is_refused_before_anything_runs(tmp_path, cube, case):
+    out = BLENDER_OUTS[case](tmp_path)
+    result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    (line,) = result.stderr.splitlines()  # one line, before anything ran: no Stage I
+    assert line.startswith("batch.py: error: --out ") and len(line) < 400, line
+    reason = "holds a backslash" if "backslash" in case else "is too long for Blender"
+    assert reason in line and line.endswith("--out without one." if "backslash" in case else "shorter --out.")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cube.obj"]  # no folder made
+
+
+def test_a_backslash_in_the_working_folder_counts_for_a_relative_out(tmp_path, cube):
+    here = tmp_path / "shots\\monday"
+    here.mkdir()
+    result = batch_in_process("--mesh", str(cube), "--out", "out", *MESH, cwd=here)
+    assert result.returncode == 2
+    assert "holds a backslash" in result.stderr and not (here / "out").exists()
+
+
+def test_the_longest_path_blender_takes_is_allowed_and_one_byte_more_is_not(tmp_path):
+    from doodle4d.batch.blend import BLENDER_PATH_BYTES, LONGEST_NAME, path_problem
+
+    name = "a-horse-galloping-through-the-snow"
+    room = BLENDER_PATH_BYTES - len(f"/.{name}.partial/") - LONGEST_NAME
+    at_limit = deep(tmp_path, room)
+    assert len(os.fsencode(str(at_limit / f".{name}.partial" / ("x" * LONGEST_NAME)))) == BLENDER_PATH_BYTES
+    assert path_problem(at_limit, ["cube", name]) is None
+    assert "1,024 bytes" in path_problem(Path(str(at_limit) + "x"), ["cube", name])
+
+
+@pytest.mark.blender
+@pytest.mark.slow
+def test_a_batch_at_the_longest_out_blender_takes_writes_every_file(tmp_path, cube):
+    from doodle4d.batch.blend import BLENDER_PATH_BYTES, LONGEST_NAME
+
+    out = deep(tmp_path, BLENDER_PATH_BYTES - len("/.cube.partial/") - LONGEST_NAME)
+    result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
     check_outputs(out / "cube", 4, "")

@@ -16,10 +16,11 @@ from ..core.config.estimate import format_duration  # standard library only
 from ..core.config.requests import OPTION, OPTIONS, Option, default_of, field_of
 from ..core.errors import Doodle4DError
 from . import cluster  # the Ray flags (ray itself is imported only where a batch runs on it)
+from .blend import path_problem
 from .driver import Signals, run_batch, run_ray
-from .inputs import overwritten_input
-from .lock import FolderBusy, FolderLock
-from .outputs import prepare_out
+from .inputs import overwritten_input, overwritten_model
+from .lock import FolderBusy, FolderLock, NoteBlocked
+from .outputs import prepare_out, remove_made
 from .plan import (
     EXIT_REFUSED,
     Plan,
@@ -165,6 +166,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     cluster.check_arguments(parser, args)
     if args.lock and args.init is None:
         parser.error("--lock names strokes of the --init sketch; give --init sketch.json")
+    if "new_strokes" in args.given_options and not args.lock:  # it would be dropped without a word
+        parser.error("--add adds new strokes beside the locked ones; give --init sketch.json and --lock too")
     if args.document is not None:
         if args.mesh or args.no_motion:
             parser.error("--document animates a sketch: it takes neither --mesh nor --no-motion")
@@ -293,6 +296,9 @@ def _seconds(text: str) -> float:
     return value
 
 
+MODEL_OPTIONS = ("image_model", "video_model", "tiny_encoder_model")  # a local folder or file is an input
+
+
 def plan_of(args: argparse.Namespace) -> Plan:
     """The batch the flags ask for, checked whole: its prompts, what they start from, the Python
     that runs them, ``--out`` made and written to; :class:`Refused` with why not."""
@@ -301,10 +307,21 @@ def plan_of(args: argparse.Namespace) -> Plan:
     backend = find_backend(args)
     inputs = {"init": args.init, "document": args.document, "mesh": args.mesh}
     inputs["prompts-file"] = args.prompts_file
-    problem = overwritten_input(inputs, args.out, folder_names(entries, args))
+    models = {OPTION[name].cli[2:]: getattr(args, name) for name in MODEL_OPTIONS}
+    folders = folder_names(entries, args)
+    problem = overwritten_input(inputs, args.out, folders) or overwritten_model(models, args.out, folders)
+    problem = problem or path_problem(args.out, folders)
     if problem:
         raise Refused(problem)
     return Plan(args, entries, source, backend, prepare_out(args.out))
+
+
+def interrupted_before(exc: KeyboardInterrupt) -> int:
+    """SIGINT or SIGTERM before any prompt ran (while the plan was checked, or while ``--wait``
+    waited for the folder): one line, and 130 or 143."""
+    signum = getattr(exc, "signum", signal.SIGINT)
+    print(f"batch.py: interrupted by {signal.Signals(signum).name} before any prompt ran", file=sys.stderr)
+    return 128 + signum
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -320,18 +337,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"batch.py: error: {exc}", file=sys.stderr)
             return EXIT_REFUSED
         except KeyboardInterrupt as exc:
-            signum = getattr(exc, "signum", signal.SIGINT)
-            print(
-                f"batch.py: interrupted by {signal.Signals(signum).name} before any prompt ran",
-                file=sys.stderr,
-            )
-            return 128 + signum
+            return interrupted_before(exc)
         try:
             lock = FolderLock(plan.out, wait=args.wait)
             lock.acquire()  # for the whole batch: nothing another batch writes here can mix with ours
-        except FolderBusy as exc:
+        except (FolderBusy, NoteBlocked) as exc:
             print(f"batch.py: error: {exc}", file=sys.stderr)
+            remove_made(plan.made)
             return EXIT_REFUSED
+        except KeyboardInterrupt as exc:  # a signal while --wait waits for the folder
+            remove_made(plan.made)
+            return interrupted_before(exc)
         try:
             print_estimate(args, plan.entries)  # before any weights load
             return (run_batch if args.ray is None else run_ray)(plan, signals)

@@ -5,9 +5,11 @@ Ray) writes through here, so ``OUT/`` is the same whichever ran the prompt."""
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
+import stat
 import sys
 import tempfile
 import time
@@ -29,6 +31,12 @@ def prepare_out(out: Path) -> list[Path]:
     written in. Returns the folders it made (removed again if the batch writes nothing)."""
     if out.exists() and not out.is_dir():
         raise Refused(f"--out {out} is a file, not a folder; name a folder")
+    for name in ("summary.json", "errors.log"):  # written at the end: found out at the start
+        if (out / name).is_dir() and not (out / name).is_symlink():
+            raise Refused(
+                f"{out / name} is a folder, where the batch writes its {name}: move it out of {out}, "
+                "or choose another --out"
+            )
     made = [p for p in (out, *out.parents) if not os.path.lexists(p)]
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -99,8 +107,10 @@ def write_prompt(
         verify_outputs(partial, objects)
         seconds += time.perf_counter() - start
         timings = {"seconds": round(seconds, 2), "frames": document.num_frames, **threads_used(document)}
-        files = {p.name: p.stat().st_size for p in sorted(partial.iterdir())}
-        marker = {**entry_record(entry, plan), "files": files, **timings}
+        written = sorted(partial.iterdir())
+        files = {p.name: p.stat().st_size for p in written}
+        hashes = {p.name: file_hash(p) for p in written}
+        marker = {**entry_record(entry, plan), "files": files, "sha256": hashes, **timings}
         write_atomic(partial / MARKER, json.dumps(marker, indent=2))
         with signals.deferred():
             commit(partial, folder)
@@ -221,13 +231,30 @@ def failure_line(
     if not trace:
         return flat(message)
     stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+    header = f"--- {stamp} {folder.name} (prompt {entry.prompt!r}, seed {entry.seed}{where})"
     try:
-        with open(log, "a", encoding="utf-8") as handle:
-            header = f"--- {stamp} {folder.name} (prompt {entry.prompt!r}, seed {entry.seed}{where})"
-            handle.write(f"{header}\n{trace}\n")
+        append_to_log(log, f"{header}\n{trace}\n")
     except OSError as log_exc:
         return flat(f"{message} (its traceback could not be written to {log}: {log_exc.strerror})")
     return flat(f"{message} (traceback in {log})")
+
+
+LOG_FLAGS = (
+    os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+)
+
+
+def append_to_log(log: Path, text: str) -> None:
+    """Append ``text`` to OUT/errors.log, a plain file of its own: never through a link (nor a
+    hard link's other name), never into a pipe or device planted at its name (an ``OSError``)."""
+    fd = os.open(log, LOG_FLAGS, 0o666)
+    try:
+        found = os.fstat(fd)
+        if not stat.S_ISREG(found.st_mode) or found.st_nlink > 1:
+            raise OSError(errno.EPERM, "it is not a plain file of its own", str(log))
+        os.write(fd, text.encode("utf-8"))
+    finally:
+        os.close(fd)
 
 
 def failure_message(exc: BaseException, folder: Path, entry: PromptEntry, log: Path) -> str:

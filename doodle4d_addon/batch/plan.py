@@ -6,6 +6,7 @@ Standard library only at import, as the whole batch's command line is."""
 from __future__ import annotations
 
 import argparse
+import codecs
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +16,7 @@ from ..core.config.requests import OPTIONS
 from ..core.config.settings import MAX_SEED
 from ..core.errors import Doodle4DError
 from ..core.files import parse_json, slug
-from .fingerprint import changes, fingerprint
+from .fingerprint import changes, file_hash, fingerprint
 
 MARKER = "done.json"  # written last into a prompt's folder: the folder is complete
 ERRORS_LOG = "errors.log"  # OUT/errors.log: the tracebacks of unexpected failures
@@ -114,39 +115,78 @@ def read_entries(args: argparse.Namespace, source: Source | None = None) -> list
     """The batch's prompts; a prompts file is read and checked whole (every line, as its requests
     would be built) before anything runs, so a bad line refuses the file: :class:`Refused`."""
     if args.document is not None:
-        static = (source or read_source(args)).static
-        entry = PromptEntry(static.prompt, args.motion or static.motion_prompt, args.seed)
-        if not motion_of(entry, args).strip():
-            raise Refused(f"{args.document} has no prompt or motion prompt; say how it moves with --motion")
-        try:
-            requests(entry, args)
-        except Doodle4DError as exc:
-            raise Refused(str(exc).rstrip(".")) from exc
-        return [entry]
+        return [document_entry(args, (source or read_source(args)).static)]
     if args.prompts_file is None:
         return [PromptEntry(args.prompt or "", args.motion, args.seed)]
-    name = args.prompts_file
+    entries = [
+        entry for number, line in prompt_lines(args.prompts_file) if (entry := line_entry(number, line, args))
+    ]
+    if not entries:
+        raise Refused(f"the prompts file {args.prompts_file} holds no prompts")
+    return entries
+
+
+def document_entry(args: argparse.Namespace, static) -> PromptEntry:
+    """The one entry of ``--document``: its prompt, and its motion prompt unless ``--motion``."""
+    entry = PromptEntry(static.prompt, args.motion or static.motion_prompt, args.seed)
+    if not motion_of(entry, args).strip():
+        raise Refused(f"{args.document} has no prompt or motion prompt; say how it moves with --motion")
     try:
-        lines = name.read_text(encoding="utf-8").splitlines()
+        requests(entry, args)
+    except Doodle4DError as exc:
+        raise Refused(str(exc).rstrip(".")) from exc
+    return entry
+
+
+def prompt_lines(name: Path) -> list[tuple[int, str]]:
+    """The numbered lines of a prompts file that hold something (no blank line, no ``#`` comment),
+    stripped and without a byte-order mark; :class:`Refused` when it cannot be read as text."""
+    try:
+        lines = decoded(name.read_bytes()).split("\n")  # JSON lines end at \n only, not at U+2028
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
         raise Refused(f"cannot read the prompts file {name}: {reason}") from exc
-    entries = []
+    found = []
     for number, line in enumerate(lines, 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        try:
-            entry = entry_of(line, f"Line {number} of {name}", args)
-            requests(entry, args)  # its settings (a prompt too long, ...) refused now, not later
-        except Doodle4DError as exc:
-            message = str(exc)
-            where = f"Line {number} of {name}"
-            raise Refused(message if message.startswith(where) else f"{where}: {message}") from exc
-        entries.append(entry)
-    if not entries:
-        raise Refused(f"the prompts file {name} holds no prompts")
-    return entries
+        line = line.lstrip(BOM).strip()  # a BOM inside: files joined with cat
+        if line and not line.startswith("#"):
+            found.append((number, line))
+    return found
+
+
+def line_entry(number: int, line: str, args: argparse.Namespace) -> PromptEntry:
+    """The entry of line ``number`` of the prompts file, its requests checked as a run builds them."""
+    where = f"Line {number} of {args.prompts_file}"
+    if "\0" in line:
+        raise Refused(
+            f"{where} holds a NUL character (UTF-16 without its byte-order mark?): save the file as UTF-8."
+        )
+    try:
+        entry = entry_of(line, where, args)
+        requests(entry, args)  # its settings (a prompt too long, ...) refused now, not later
+    except Doodle4DError as exc:
+        message = str(exc)
+        raise Refused(message if message.startswith(where) else f"{where}: {message}") from exc
+    return entry
+
+
+BOM = "\ufeff"
+ENCODINGS = (  # by byte-order mark; UTF-32's LE mark starts with UTF-16's, so it comes first
+    (codecs.BOM_UTF32_LE, "utf-32"),
+    (codecs.BOM_UTF32_BE, "utf-32"),
+    (codecs.BOM_UTF8, "utf-8-sig"),
+    (codecs.BOM_UTF16_LE, "utf-16"),
+    (codecs.BOM_UTF16_BE, "utf-16"),
+)
+
+
+def decoded(data: bytes) -> str:
+    """A prompts file's text: UTF-8, or what its byte-order mark says (Notepad writes UTF-8 with
+    one, and UTF-16 as "Unicode"); the mark itself is not text."""
+    for mark, encoding in ENCODINGS:
+        if data.startswith(mark):
+            return data.decode(encoding)
+    return data.decode("utf-8")
 
 
 def start_of(path: Path, lock: str, add: int) -> dict:
@@ -160,11 +200,11 @@ def start_of(path: Path, lock: str, add: int) -> dict:
         if lock.strip().lower() == "all":
             locked = list(range(len(points)))
         else:
-            try:
-                locked = [int(part) for part in lock.split(",") if part.strip()]
+            try:  # every part an index: "," or "0,,2" is a mistake, not "no lock"
+                locked = [int(part) for part in lock.split(",")] if lock else []
             except ValueError:
                 raise Doodle4DError(
-                    f"--lock takes 'all' or stroke indices like 0,2,5, not {short(lock)}."
+                    f"--lock takes 'all' or stroke indices like 0,2,5, not {short(lock)!r}."
                 ) from None
         locked = check_start(len(points), locked, add)
     except Doodle4DError as exc:
@@ -173,15 +213,17 @@ def start_of(path: Path, lock: str, add: int) -> dict:
 
 
 def entry_of(line: str, where: str, args: argparse.Namespace) -> PromptEntry:
-    """One line of a prompts file: plain text is the prompt; a ``{`` starts a JSON object with
-    "prompt" (text; may be empty with --mesh), and optionally "motion" (text) and "seed" (an integer
-    in [0, MAX_SEED]), nothing else."""
-    if not line.startswith("{"):
+    """One line of a prompts file: plain text is the prompt; a ``{`` (or a ``[``: JSON, but not an
+    entry) starts a JSON object with "prompt" (text; may be empty with --mesh), and optionally
+    "motion" (text) and "seed" (an integer in [0, MAX_SEED]), nothing else."""
+    if not line.startswith(("{", "[")):
         return PromptEntry(line, args.motion, args.seed)
-    entry = parse_json(line, where)
     example = '{"prompt": "a horse", "motion": "a horse galloping", "seed": 3}'
+    entry = parse_json(line, where)
     if not isinstance(entry, dict):
-        raise Doodle4DError(f"{where} is not a prompt entry; write {example}.")
+        raise Doodle4DError(
+            f"{where} is not a prompt entry; write {example} (a prompt that starts with [ too)."
+        )
     unknown = sorted(set(entry) - set(ENTRY_KEYS))
     if unknown:
         raise Doodle4DError(
@@ -299,12 +341,17 @@ def completion(folder: Path, entry: PromptEntry, plan: Plan) -> str | None:
         if marker.get(key) != value:
             found, wanted = short(json.dumps(marker.get(key))), short(json.dumps(value))
             return f"its {MARKER} is for {key} {found}, not {wanted}"
+    hashes = marker.get("sha256")
+    if not isinstance(hashes, dict) or set(hashes) != set(files):
+        return f"its {MARKER} records no content hash of each file (an older batch made it)"
     for name, size in files.items():
         path = folder / str(name)
         if path.is_symlink() or not path.is_file():
             return f"{name} is missing"
         if path.stat().st_size != size:
             return f"{name} has {path.stat().st_size} bytes, not the {size} written"
+        if file_hash(path) != hashes[name]:
+            return f"{name} is not the file written (its content changed)"
     changed = changes(marker.get("fingerprint"), record["fingerprint"])
     if changed:
         return f"what decides it changed: {'; '.join(changed)}"
