@@ -568,13 +568,17 @@ def test_a_prompts_file_reads_the_same_whatever_its_byte_order_mark(tmp_path, mo
 
 def test_a_json_line_ends_at_a_newline_only(tmp_path, monkeypatch):
     batch = load_batch(monkeypatch)  # JSON may hold U+2028 and U+0085 unescaped; str.splitlines cuts there
-    text = '{"prompt": "a horse\u2028galloping", "seed": 3}\na cat\x85in a hat\n'
+    text = '{"prompt": "a horse\u2028galloping", "seed": 3}\na cat\u2029in a hat\n'
     (tmp_path / "p.jsonl").write_text(text, encoding="utf-8")
     args = batch.parse_args(["--prompts-file", str(tmp_path / "p.jsonl")])
     assert [(e.prompt, e.seed) for e in batch.read_entries(args)] == [
         ("a horse\u2028galloping", 3),
-        ("a cat\x85in a hat", 0),
+        ("a cat\u2029in a hat", 0),
     ]
+    # U+0085 does not cut its line either: the line is one prompt, refused for its control character
+    (tmp_path / "p.jsonl").write_text("a cat\x85in a hat\n", encoding="utf-8")
+    with pytest.raises(batch.plan.Refused, match=r"Line 1 .*control character '\\x85' at position 5"):
+        batch.read_entries(args)
 
 
 @pytest.mark.parametrize("codec", ["utf-16-le", "utf-16-be"])
