@@ -31,17 +31,19 @@ IMAGE_DEFAULTS: dict[str, Any] = {
     "size": 128,  # rendered at 128 px, handed to the model at its own 64 (bilinear)
     "sds_resolution": 64,
     "strokes": 16,
-    "iterations": 400,
+    "iterations": 200,
     "guidance_scale": 7.5,
 }
 # Settings with no option, which follow the toy image prior: a larger step and strokes that start
-# 0.15 long rather than the paper's dots (its 4000 steps grow them; the toy's 400 must move faster).
+# 0.15 long rather than the paper's dots (its 4000 steps grow them; the toy's 200 must move faster).
+# 200 steps of 0.015 draw the prompted object as often as 400 of 0.01 did (bench/prompt_following.py,
+# 30 runs: views named right 92.0 % against 91.3 %, nearest mesh 83 % against 87 %; docs/models.md).
 # The CPU's memory and speed knobs for a real model (docs/performance.md) cost a model this small
 # time and save it nothing: the VAE's gradient checkpointing (off: a third less time per iteration,
 # the same bits), its slicing and channels-last weights (both off: a Stage I iteration 79-94 ->
 # 49-52 ms, a Stage II one 381-402 -> 208 ms on one thread; docs/models.md).
 IMAGE_PATHS: dict[str, Any] = {
-    "generate.stage1.lr": 0.01,
+    "generate.stage1.lr": 0.015,
     "generate.stage1.init.max_displacement": 0.05,
     "generate.image.gradient_checkpointing": False,
     "generate.image.enable_vae_slicing": False,
@@ -51,10 +53,12 @@ IMAGE_PATHS: dict[str, Any] = {
 VIDEO_DEFAULTS: dict[str, Any] = {
     "frames": 8,
     "motion_size": 128,
-    "motion_iterations": 150,
+    "motion_iterations": 100,
     "motion_guidance_scale": 10.0,
 }
-# The model's own 64 px, a step ten times the paper's (the toy's 150 iterations move the sketch), and
+# 100 iterations: the motions show as often as at 150 and turn as far (36 runs: the prompted motion
+# 9/9, 9/9, 9/9 and 5/9 against 9/9, 8/9, 9/9 and 4/9; docs/models.md).
+# The model's own 64 px, a step ten times the paper's (the toy's 100 iterations move the sketch), and
 # the frames it was trained on: strokes coloured by depth, which tell a turn's direction. A negative
 # prompt (a turn's opposite, :func:`opposite_motion`) works through Perp-Neg, weight 1. Its first
 # frame is left free (``anchor_first`` off): held at rest, the turns grew from a few degrees to tens
