@@ -1,6 +1,9 @@
 """Speed beside other work: the product's paths quiet and beside one and two busy processes (pure
 Python loops this bench starts and ends itself), with another commit side by side.
 
+Busy processes: Python loops (one core each, as Blender's own Python or a render), and torch jobs
+on torch's default threads (``1t``: another batch of a version without the thread policy).
+
 Paths, each run in a fresh process:
 
 - ``toy_stage1``: the toy Stage I, ``--prompt "a cone" --no-motion --image-model toy --iters 40``;
@@ -36,7 +39,12 @@ from pathlib import Path
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 PATHS = ("toy_stage1", "toy_job", "mesh", "tiny", "raster")
-SPIN = "while True: pass"
+# What keeps a core busy: a Python loop (one core, as Blender's own Python or a render's), or a torch
+# job on torch's default threads (another batch of a version without the thread policy).
+SPINNERS = {
+    "python": "while True: pass",
+    "torch": "import torch\na = torch.randn(384, 384)\nwhile True: a @ a",
+}
 RASTER = r"""
 import json, statistics, time, torch
 from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
@@ -99,11 +107,12 @@ def tiny_model(scratch: Path) -> Path:
 
 
 @contextmanager
-def busy(count: int):
-    """``count`` processes that keep one core each busy until the block ends."""
-    spinners = [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(count)]
+def busy(count: int, kind: str = "python"):
+    """``count`` busy processes of ``kind`` (:data:`SPINNERS`) until the block ends."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    spinners = [subprocess.Popen([sys.executable, "-c", SPINNERS[kind]], env=env) for _ in range(count)]
     try:
-        time.sleep(0.5 if count else 0)  # running before the measured process starts
+        time.sleep((3.0 if kind == "torch" else 0.5) if count else 0)  # busy before the measured run
         yield
     finally:
         for spinner in spinners:
@@ -170,7 +179,9 @@ def load_average() -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.contention", description=__doc__.split("\n\n")[0])
     parser.add_argument("--paths", default=",".join(PATHS))
-    parser.add_argument("--busy", default="0,1,2", help="how many busy processes beside each run")
+    parser.add_argument(
+        "--busy", default="0,1,2,1t", help="busy processes beside each run: N Python loops, Nt torch jobs"
+    )
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--baseline", default="", help="a git revision to run side by side")
     parser.add_argument("--results", type=Path, help="append the JSON lines here")
@@ -189,16 +200,18 @@ def main(argv: list[str] | None = None) -> int:
         for path in paths:  # built once, before anything is timed
             if path in ("mesh", "tiny"):
                 batch_args(path, scratch / "unused", scratch)
-        for count in (int(c) for c in args.busy.split(",")):
+        for level in args.busy.split(","):
+            count, kind = int(level.rstrip("t")), "torch" if level.endswith("t") else "python"
             for path in paths:
                 for repeat in range(args.repeats):
                     order = trees if repeat % 2 == 0 else trees[::-1]
                     for tree, name in order:
-                        with busy(count):
+                        with busy(count, kind):
                             load = load_average()
                             measured = run_path(path, tree, scratch, sys.executable)
                         line = {"bench": "contention", "path": path, "tree": name, "busy": count,
-                                "cores": os.cpu_count(), "load_before": load, **measured}  # fmt: skip
+                                "busy_kind": kind, "cores": os.cpu_count(), "load_before": load,
+                                **measured}  # fmt: skip
                         print(json.dumps(line), flush=True)
                         if args.results:
                             with args.results.open("a", encoding="utf-8") as handle:

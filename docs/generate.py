@@ -493,26 +493,33 @@ def contention_table(lines: Lines) -> str:
     threads: dict[tuple[str, str], set[str]] = {}
     for line in lines:
         key = (line["path"], line["tree"])
-        cells.setdefault(key, {}).setdefault(line["busy"], []).append(line["seconds"])
+        level = f"{line['busy']}{'t' if line.get('busy_kind') == 'torch' else ''}"
+        cells.setdefault(key, {}).setdefault(level, []).append(line["seconds"])
         used = line.get("threads")
         threads.setdefault(key, set()).add(
             "default" if used is None else str(used if isinstance(used, int) else max(used.values()))
         )
-    counts = sorted({line["busy"] for line in lines})
+    counts = sorted({level for by in cells.values() for level in by}, key=lambda c: (c.endswith("t"), c))
     rows = []
     for (path, tree), by in cells.items():
-        quiet = statistics.median(by[0]) if 0 in by else None
+        quiet = statistics.median(by["0"]) if "0" in by else None
         row = [f"`{path}`", tree]
         for count in counts:
             value = statistics.median(by[count]) if count in by else None
             unit = "ms" if path == "raster" else "s"
             number = None if value is None else fixed(value * 1e3) if unit == "ms" else fixed(value)
             shown = "—" if number is None else f"{number} {unit}"
-            if count and value is not None and quiet:
+            if count != "0" and value is not None and quiet:
                 shown += f" ({fixed(value / quiet, 2)}×)"
             row.append(shown)
         rows.append((*row, ", ".join(sorted(threads[(path, tree)]))))
-    head = ("path", "tree", *(("quiet" if c == 0 else f"beside {c} busy") for c in counts), "threads")
+
+    def title(level: str) -> str:
+        if level == "0":
+            return "quiet"
+        return f"beside {level.rstrip('t')} torch job" if level.endswith("t") else f"beside {level} busy"
+
+    head = ("path", "tree", *(title(c) for c in counts), "threads")
     return table(head, rows)
 
 

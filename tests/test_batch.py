@@ -122,9 +122,10 @@ def test_batch_with_a_mesh_and_no_model_works_offline(tmp_path, cube):
 
 
 @pytest.mark.blender
-def test_the_summary_and_the_document_say_how_many_threads_each_stage_used(tmp_path, cube):
+def test_the_summary_and_the_document_say_how_many_threads_each_stage_used(tmp_path, cube, monkeypatch):
     import torch
 
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # a cap the policy keeps to
     before = torch.get_num_threads()
     try:
         result = batch_in_process(*mesh_run(cube, tmp_path / "out", iterations=3), cwd=tmp_path)
@@ -133,7 +134,8 @@ def test_the_summary_and_the_document_say_how_many_threads_each_stage_used(tmp_p
         assert summary["prompts"][0]["threads"] == {"stage1": 1}
         document = json.loads((tmp_path / "out" / "cube" / "sketch.json").read_text())
         assert document["settings"]["threads_used"]["count"] == 1
-        assert document["settings"]["threads_used"]["reason"] == "small work"  # a mesh alone: no model
+        assert document["settings"]["threads_used"]["reason"] == "small work"  # 64 px views, no model
+        assert document["settings"]["threads_used"]["counts_used"] == [1]
         again = batch_in_process(*mesh_run(cube, tmp_path / "two", 3), "--threads", "2", cwd=tmp_path)
         assert again.returncode == 0, again.stderr[-3000:]
         used = json.loads((tmp_path / "two" / "cube" / "sketch.json").read_text())["settings"]["threads_used"]

@@ -3,13 +3,12 @@ are free when the job starts, or set by the ``threads`` setting.
 
 Torch's default is one thread per core, each spinning while it waits for the others. Beside
 another busy process that collapses: on a 2-core machine the toy Stage I ran 10× slower on two
-threads than on one (docs/performance.md, "Beside other work"). Small work (the toy priors, the
-mesh path, tiny models, the rasterizer at a few strokes) gains nothing from a second thread on a
-quiet machine either, so it runs on one; large work (Stable Diffusion at full size on a CPU) takes
-the cores no other process is using. On CUDA and MPS the thread count is left as it is.
+threads than on one (docs/performance.md, "Beside other work"). So a stage takes the cores other
+processes leave free when it starts, and follows them while it runs (:class:`ThreadPolicy`); work
+too small to pay for a second thread runs on one. On CUDA and MPS the thread count is left as it is.
 
 :func:`choose_threads` decides from given numbers (tested without timing anything);
-:func:`busy_cores` reads the machine; :func:`apply_thread_policy` does both and sets torch.
+:func:`busy_cores` reads the machine; :class:`ThreadPolicy` does both and sets torch.
 Standard library only, but for :func:`apply_thread_policy`'s torch.
 """
 
@@ -20,13 +19,15 @@ import os
 import time
 from dataclasses import dataclass
 
-# Multiply-adds per iteration below which one thread is as fast as two on a quiet machine. The toy
-# image prior's UNet at its 8 × 8 latents, batch 8, is 1.2e9 (one thread 28-41 ms, two 32-35 ms);
-# at 16 × 16 latents, 4.9e9, two threads were 1.5× faster (docs/performance.md).
-SMALL_WORK = 2.5e9
-# What one rendered pixel costs, in the same multiply-adds (the rasterizer's splat, its backward
-# and the per-pixel image ops): 4 views × 512² with 16 strokes, which gains nothing from a second
-# thread, come to 2.1e9.
+# Multiply-adds per iteration below which a second thread cannot pay for itself, so the stage runs
+# on one whatever the machine. Above it a stage takes the cores other processes leave free and
+# follows them (:class:`ThreadPolicy`): on the quiet 2-core machine two threads were faster for the
+# rasterizer at 4 × 512² (2.1e9: 17.6 against 23.2 ms) and the mesh path (6e8: 5.5 against 6.0 s),
+# about even for the toy image prior's UNet at its 8 × 8 latents (1.2e9: 28-41 against 32-35 ms)
+# and 1.5× faster at 16 × 16 (4.9e9; docs/performance.md).
+SMALL_WORK = 1e8
+# What one rendered pixel costs, roughly, in the same multiply-adds (the rasterizer's splat, its
+# backward and the per-pixel image ops): 4 views × 512² come to 2.1e9.
 PIXEL_WORK = 2000.0
 SAMPLE_SECONDS = 0.1  # how long the machine's CPU use is watched before a job
 
@@ -132,26 +133,86 @@ def work_of(prior_work: float, pixels: int) -> float:
     return prior_work + PIXEL_WORK * pixels
 
 
-def apply_thread_policy(setting: int, device_type: str, work: float) -> ThreadChoice:
-    """Choose the thread count for a job (:func:`choose_threads`, the machine read now) and set
-    torch's intra-op threads to it; the inter-op pool, which this project's jobs do not use, gets
-    one thread once per process. Returns the choice."""
-    import torch
+class ThreadPolicy:
+    """The thread policy over one stage: :meth:`start` chooses the count (:func:`choose_threads`,
+    the machine read now) and sets torch to it; :meth:`tick`, called once per iteration, reads the
+    machine again every ``interval`` seconds (no waiting: the busy time since the last reading) and
+    follows it, so a job that started on a quiet machine gives cores back when another process
+    starts, and takes them again when it ends. Small work, a ``threads`` setting and a GPU stay as
+    chosen. The inter-op pool, which these jobs do not use, gets one thread once per process."""
 
-    measure = setting <= 0 and device_type == "cpu" and work >= SMALL_WORK
-    busy = busy_cores() if measure else None
-    choice = choose_threads(
-        setting=setting,
-        device_type=device_type,
-        work=work,
-        cores=usable_cores(),
-        busy=busy,
-        cap=environment_cap(),
-    )
-    if choice.threads is not None:
-        torch.set_num_threads(choice.threads)
+    def __init__(self, setting: int, device_type: str, work: float, interval: float = 1.0) -> None:
+        self.setting, self.device_type, self.work, self.interval = setting, device_type, work, interval
+        self.adapts = setting <= 0 and device_type == "cpu" and work >= SMALL_WORK
+        self.choice: ThreadChoice | None = None
+        self.used: set[int] = set()
+        self._reading: tuple[tuple[int, int], float, float] | None = None
+
+    def start(self) -> ThreadChoice:
+        busy = busy_cores() if self.adapts else None
+        self.choice = self._choose(busy)
         try:
-            torch.set_num_interop_threads(1)
-        except RuntimeError:  # set already, or inter-op work started: it can be set once only
-            pass
-    return choice
+            self._reading = (_machine_ticks(), _own_cpu(), time.monotonic())
+        except OSError:
+            self.adapts = False  # no /proc: the count chosen at the start stays
+        return self.choice
+
+    def tick(self) -> None:
+        if not self.adapts or self._reading is None:
+            return
+        ticks, own, when = self._reading
+        now = time.monotonic()
+        if now - when < self.interval:
+            return
+        current = (_machine_ticks(), _own_cpu(), now)
+        self._reading = current
+        share = (current[0][0] - ticks[0]) / max(current[0][1] - ticks[1], 1)
+        self.follow(max(0.0, share * (os.cpu_count() or 1) - (current[1] - own) / max(now - when, 1e-6)))
+
+    def follow(self, busy: float) -> int | None:
+        """Take the count for ``busy`` cores used by other processes (what :meth:`tick` read);
+        returns the count set (None on a GPU)."""
+        if not self.adapts:
+            return None if self.choice is None else self.choice.threads
+        return self._choose(busy).threads
+
+    def watching(self, progress):
+        """``progress`` (or nothing) with :meth:`tick` run before it, for the optimisation loop."""
+
+        def report(event) -> None:
+            self.tick()
+            if progress is not None:
+                progress(event)
+
+        return report
+
+    def record(self) -> dict:
+        """What the document records: the choice at the start, and every count the stage ran on."""
+        assert self.choice is not None, "start() first"
+        return {**self.choice.record(), "counts_used": sorted(self.used) or [None]}
+
+    def _choose(self, busy: float | None) -> ThreadChoice:
+        import torch
+
+        choice = choose_threads(
+            setting=self.setting,
+            device_type=self.device_type,
+            work=self.work,
+            cores=usable_cores(),
+            busy=busy,
+            cap=environment_cap(),
+        )
+        if choice.threads is not None:
+            if choice.threads != torch.get_num_threads():
+                torch.set_num_threads(choice.threads)
+            self.used.add(choice.threads)
+            try:
+                torch.set_num_interop_threads(1)
+            except RuntimeError:  # set already, or inter-op work started: it can be set once only
+                pass
+        return choice
+
+
+def apply_thread_policy(setting: int, device_type: str, work: float) -> ThreadChoice:
+    """:class:`ThreadPolicy` started once, without following the machine afterwards."""
+    return ThreadPolicy(setting, device_type, work).start()

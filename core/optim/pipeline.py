@@ -27,7 +27,7 @@ from ..guidance.mesh import MeshGuidance
 from ..guidance.registry import build_guidance
 from ..mesh.loading import MeshFrame
 from ..models.devices import release_memory, resolve_device
-from ..models.threads import ThreadChoice, apply_thread_policy, work_of
+from ..models.threads import ThreadPolicy, work_of
 from .loop import CancelToken, Progress, ProgressCallback
 from .stage1 import STAGE, run_stage1
 from .stage2 import run_stage2
@@ -80,7 +80,8 @@ def generate(
         from_lines = True
     if frame is not None:
         progress = _in_frame(progress, frame)
-    threads = apply_thread_policy(request.threads, device.type, stage1_work(guidance, settings))
+    threads = ThreadPolicy(request.threads, device.type, stage1_work(guidance, settings))
+    threads.start()
     if from_lines and progress is not None:  # the strokes on the mesh's lines, shown before iteration 1
         start = np.asarray(init_points)
         progress(
@@ -96,7 +97,7 @@ def generate(
         locked=keep,
         add_strokes=request.new_strokes if keep else 0,
         device=device,
-        progress=progress,
+        progress=threads.watching(progress),
         cancel=cancel,
         checkpoint=checkpoint,
     )
@@ -166,14 +167,15 @@ def animate(
         pins = {k: initial[k] for k in document.pinned}
     if frame is not None:
         progress = _in_frame(progress, frame)
-    threads = apply_thread_policy(request.threads, device.type, stage2_work(guidance, request.stage2))
+    threads = ThreadPolicy(request.threads, device.type, stage2_work(guidance, request.stage2))
+    threads.start()
     result = run_stage2(
         guidance,
         points,
         request.stage2,
         seed=request.seed,
         device=device,
-        progress=progress,
+        progress=threads.watching(progress),
         cancel=cancel,
         checkpoint=checkpoint,
         initial=initial,
@@ -217,10 +219,10 @@ def settings_record(
     request: GenerateRequest | AnimateRequest,
     device: torch.device,
     guidance: Guidance,
-    threads: ThreadChoice | None = None,
+    threads: ThreadPolicy | None = None,
 ) -> dict:
     """What a document records of its run: the request, the device it ran on, the CPU threads it
-    used and why (``"threads_used"``, :class:`core.models.threads.ThreadChoice`) and, for a model
+    used and why (``"threads_used"``, :meth:`core.models.threads.ThreadPolicy.record`) and, for a model
     guidance, what ``precision="auto"`` became (``"model_dtype": "bfloat16"``)."""
     settings = {**to_dict(request), "device": str(device)}
     if threads is not None:
