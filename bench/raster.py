@@ -52,14 +52,30 @@ def sketch(num_strokes: int, seed: int = 0) -> torch.Tensor:
     return torch.cat([start[:, None], start[:, None] + steps.cumsum(1)], 1)  # (N, 4, 3)
 
 
+# Where the rasterizer lay before the core had rooms, and how its imports read then.
+FLAT_RASTER_FILE = "core/raster.py"
+FLAT_IMPORTS = {
+    "from .cameras import": "from ..geometry.cameras import",
+    "from .settings import": "from ..config.settings import",
+}
+
+
 def baseline_file(spec: str) -> tuple[Path, str]:
     """A rasterizer file and what it is: ``spec`` is a path, or a git revision whose
-    core/render/raster.py is written to a temporary file."""
+    core/render/raster.py (or, before the core had rooms, core/raster.py with its imports read
+    as they are now) is written to a temporary file."""
     if Path(spec).is_file():
         return Path(spec).resolve(), str(Path(spec).resolve())
     commit = git("rev-parse", spec).strip()
     path = Path(tempfile.mkdtemp(prefix="raster-baseline-")) / "raster.py"
-    path.write_text(git("show", f"{commit}:{RASTER_FILE}"), encoding="utf-8")
+    files = git("ls-tree", "-r", "--name-only", commit, "core").split()
+    if RASTER_FILE in files:
+        text = git("show", f"{commit}:{RASTER_FILE}")
+    else:
+        text = git("show", f"{commit}:{FLAT_RASTER_FILE}")
+        for old, new in FLAT_IMPORTS.items():
+            text = text.replace(old, new)
+    path.write_text(text, encoding="utf-8")
     return path, f"{spec} ({commit[:10]})"
 
 

@@ -45,4 +45,4 @@ def test_the_panel_refuses_what_the_batch_refuses_and_an_export_needs_a_file_nam
     work = tmp_path / "work"
     work.mkdir()
     result = run_blender_script(blender_python, script, extension_zip, work, env=env, timeout=300)
-    assert "CASES 73" in result.stdout, result.stdout[-3000:]
+    assert "CASES 78" in result.stdout, result.stdout[-3000:]

@@ -23,13 +23,4 @@ else:
     from . import main
 
 if __name__ == "__main__":
-    code = main()
-    if __package__ and "torch" in sys.modules:
-        # python -m doodle4d.batch, done and its files written: the interpreter's own teardown of
-        # torch's and diffusers' modules (0.8-1.4 s here) does nothing for the batch, so skip it.
-        import os
-
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-    sys.exit(code)
+    sys.exit(main())

@@ -82,8 +82,11 @@ class Signals:
             reader, writer, previous = self.watch
             self.watch = None
             signal.set_wakeup_fd(previous)
-            self.taken.set()  # the watcher wakes, finds no watch, and ends
-            writer.send(b"\0")
+            try:
+                writer.send(b"\0")  # a watcher still reading wakes, finds no watch, and ends
+            except OSError:  # it had heard a signal and ended already, its end of the pair closed
+                pass
+            self.taken.set()  # a watcher waiting on a signal's fate ends too
             writer.close()
 
     def _start_watch(self) -> None:
