@@ -16,11 +16,17 @@ _cli_handle = None
 
 def _cli(argv: list[str]) -> int:
     import os
+    import sys
 
     from . import batch, preferences
+    from .core.errors import Doodle4DError
 
     if "--backend-python" not in argv and not os.environ.get("DOODLE4D_BACKEND_PYTHON"):
-        configured = preferences.backend_python()
+        try:
+            configured = preferences.backend_python()
+        except Doodle4DError as exc:
+            print(f"4-Doodle: {exc}", file=sys.stderr)
+            return 1
         argv = [*argv, "--backend-python", configured]
     return batch.main(argv)
 
@@ -28,10 +34,10 @@ def _cli(argv: list[str]) -> int:
 def register() -> None:
     import bpy
 
-    from . import operators, preferences, ui
+    from . import operators, ui
 
     global _cli_handle
-    for cls in preferences.classes:
+    for cls in _preference_classes():
         bpy.utils.register_class(cls)
     ui.register()
     operators.register()
@@ -42,7 +48,7 @@ def register() -> None:
 def unregister() -> None:
     import bpy
 
-    from . import operators, preferences, ui
+    from . import operators, ui
 
     global _cli_handle
     if _cli_handle is not None:
@@ -50,5 +56,17 @@ def unregister() -> None:
         _cli_handle = None
     operators.unregister()
     ui.unregister()
-    for cls in reversed(preferences.classes):
+    for cls in reversed(_preference_classes()):
         bpy.utils.unregister_class(cls)
+
+
+def _preference_classes() -> tuple:
+    """The preferences' classes, with Install Backend and Download Models in the self-hosted build
+    (the listing build has no ``online`` module)."""
+    from . import preferences
+
+    if not preferences.ONLINE:
+        return preferences.classes
+    from . import online
+
+    return (*online.classes, *preferences.classes)

@@ -1,50 +1,44 @@
-"""Add-on preferences: which Python runs the core (the "backend"), installing one, and the models.
+"""Add-on preferences: which Python runs the core (the "backend"), how to get one, and the models.
 
 A stock Blender has no torch, so the core runs in a worker process with a Python that has torch
-and diffusers: either one the user points at, or one installed into this extension's user folder
-(``bpy.utils.extension_path_user``) with *Install Backend*. The models folder is the Hugging Face
-cache the worker downloads hub models into and loads them from; *Download Models* fills it
-ahead of a job. Going online (pip, the hub) is refused while Blender's *Allow Online Access* is off.
+and diffusers: one the user points at or, in the self-hosted build, one installed into this
+extension's user folder (``bpy.utils.extension_path_user``) with *Install Backend* (``online.py``).
+The models folder is the Hugging Face cache the worker loads hub models from. The listing build
+for extensions.blender.org installs and downloads nothing (build.py ``--listing`` leaves
+``online.py`` out): the preferences show the one command that makes a backend and fetches the
+panel's models, and the worker never goes online (``HF_HUB_OFFLINE=1``).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import sys
-import time
 from pathlib import Path
 
 import bpy
 from bpy.props import EnumProperty, StringProperty
 
-from .core.worker.protocol import Download, Downloaded, Progress, Stage
+from .core.errors import Doodle4DError
 from .operators import worker_client
-from .operators.backend_install import LOG_NAME, BackendInstall, install_steps, venv_python
-from .operators.worker_client import (
-    WorkerFailed,
-    WorkerJob,
-    download_status_text,
-    downloaded_text,
-    probe_backend,
-)
+from .operators.backend_requirements import setup_command, venv_python
+from .operators.worker_client import probe_backend
 
 PACKAGE = __package__
+ONLINE = importlib.util.find_spec(f"{PACKAGE}.online") is not None
+"""True in the self-hosted build (Install Backend, Download Models); False in the listing build."""
 GPU_NAME = "GPU (Metal)" if sys.platform == "darwin" else "GPU (CUDA)"
 GPU_DESCRIPTION = (
     "torch with Metal (MPS), PyPI's default macOS wheel"
     if sys.platform == "darwin"
     else "torch for NVIDIA GPUs (CUDA 12.8 wheels)"
 )
-TICK_S = 0.5
-INSTALL_OFFLINE = (
-    "Online access is off: allow it in Preferences > System > Network to install the backend, or point "
-    "4-Doodle at a Python that has torch and diffusers."
-)
-DOWNLOAD_OFFLINE = (
-    "Online access is off: allow it in Preferences > System > Network to download models, or set the "
-    "models to local folders."
-)
-# The install or download this Blender runs now: one of each at a time.
-_RUNNING: dict[str, bpy.types.Operator | None] = {"install": None, "download": None}
+FLAVOUR_ITEMS = [("GPU", GPU_NAME, GPU_DESCRIPTION), ("CPU", "CPU", "torch for the processor only")]
+NO_BACKEND = {
+    True: "No backend Python is set: press Install Backend in Preferences > Add-ons > 4-Doodle, or set "
+    "Backend Python there to a Python with torch and diffusers.",
+    False: "No backend Python is set: run the command that Copy Setup Command (Preferences > Add-ons > "
+    "4-Doodle) puts on the clipboard, then set Backend Python there to the Python it makes.",
+}
 
 
 def _prefs(context=None):
@@ -52,7 +46,8 @@ def _prefs(context=None):
 
 
 def backend_folder(create: bool = False) -> Path:
-    """Where *Install Backend* makes the environment: the extension's user folder."""
+    """Where *Install Backend* makes the environment, and the setup command's default: the
+    extension's user folder."""
     return Path(bpy.utils.extension_path_user(PACKAGE, path="backend", create=create))
 
 
@@ -61,20 +56,35 @@ def installed_backend_python() -> Path:
 
 
 def backend_python() -> str:
-    """The configured backend, else the installed one, else this Python (works when it has torch)."""
+    """The configured backend, else the installed one, else (self-hosted build) this Python when it
+    has torch (the bpy module in a torch environment); with none, a :class:`Doodle4DError` saying
+    what to do. The listing build runs only the backend the user set."""
     prefs = _prefs()
     if prefs.backend_python:
         return bpy.path.abspath(prefs.backend_python)
     installed = installed_backend_python()
-    return str(installed) if installed.exists() else sys.executable
+    if installed.exists():
+        return str(installed)
+    if ONLINE and importlib.util.find_spec("torch") is not None:
+        return sys.executable
+    raise Doodle4DError(NO_BACKEND[ONLINE])
+
+
+def backend_shown() -> str:
+    """The backend in words for the preferences: its path, or that none is set."""
+    try:
+        return backend_python()
+    except Doodle4DError:
+        return "none yet"
 
 
 def worker_environment() -> dict[str, str]:
     """What every worker adds to Blender's environment: the models folder as ``HF_HUB_CACHE``,
-    and ``HF_HUB_OFFLINE=1`` while online access is off."""
+    and ``HF_HUB_OFFLINE=1`` while online access is off, and always in the listing build."""
     addon = bpy.context.preferences.addons.get(PACKAGE)
     folder = addon.preferences.models_folder if addon is not None else ""
-    return worker_client.worker_environment(bpy.path.abspath(folder) if folder else "", bpy.app.online_access)
+    online = ONLINE and bpy.app.online_access
+    return worker_client.worker_environment(bpy.path.abspath(folder) if folder else "", online)
 
 
 worker_client.set_environment(worker_environment)
@@ -87,82 +97,11 @@ def download_status() -> str:
     return addon.preferences.models_status if addon is not None else ""
 
 
-def download_running() -> bool:
-    return _RUNNING["download"] is not None
-
-
 def _redraw_preferences() -> None:
     for window in bpy.context.window_manager.windows:
         for area in window.screen.areas if window.screen else ():
             if area.type in {"PREFERENCES", "VIEW_3D"}:
                 area.tag_redraw()
-
-
-class _SteppedOperator:
-    """A job done in ticks: from a timer while Blender has a UI, so it stays responsive for the
-    minutes pip or a download take, and at once, blocking, in background mode
-    (``bpy.app.background``), where timers never fire. Subclasses say how to begin, tick, end."""
-
-    slot = ""
-
-    def begin(self, context) -> bool:
-        """Set the job up; False (after reporting why) refuses it."""
-        raise NotImplementedError
-
-    def tick(self, context) -> bool:
-        """Move the job on without waiting; True once it is over."""
-        raise NotImplementedError
-
-    def end(self, context) -> tuple[str, str]:
-        """The report once it is over: (level, one sentence)."""
-        raise NotImplementedError
-
-    def stop(self) -> None:
-        """End the job's subprocess now."""
-        raise NotImplementedError
-
-    def _tick(self, context) -> bool:
-        try:
-            return self.tick(context)
-        except BaseException:  # a bug must not leave the slot taken and a subprocess running on
-            self.cancel(context)
-            raise
-
-    def cancel(self, context) -> None:
-        """Blender ends the modal run (a file loads, the window closes): stop the job with it."""
-        self.stop()
-        _RUNNING[self.slot] = None
-
-    def execute(self, context):
-        if _RUNNING[self.slot] is not None:
-            self.report({"ERROR"}, f"4-Doodle is already running a {self.slot}; wait for it to end.")
-            return {"CANCELLED"}
-        if not self.begin(context):
-            return {"CANCELLED"}
-        _RUNNING[self.slot] = self
-        if bpy.app.background or context.window is None:
-            while not self._tick(context):
-                time.sleep(0.2)
-            return self._finish(context)
-        self._timer = context.window_manager.event_timer_add(TICK_S, window=context.window)
-        context.window_manager.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        over = self._tick(context)
-        _redraw_preferences()
-        if not over:
-            return {"PASS_THROUGH"}
-        context.window_manager.event_timer_remove(self._timer)
-        return self._finish(context)
-
-    def _finish(self, context):
-        _RUNNING[self.slot] = None
-        level, text = self.end(context)
-        self.report({level}, text)
-        return {"FINISHED"} if level == "INFO" else {"CANCELLED"}
 
 
 class DOODLE4D_OT_check_backend(bpy.types.Operator):
@@ -175,7 +114,7 @@ class DOODLE4D_OT_check_backend(bpy.types.Operator):
         prefs = _prefs(context)
         try:
             info = probe_backend(backend_python())
-        except RuntimeError as exc:
+        except (Doodle4DError, RuntimeError) as exc:
             prefs.backend_status = str(exc)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -187,128 +126,36 @@ class DOODLE4D_OT_check_backend(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class DOODLE4D_OT_install_backend(_SteppedOperator, bpy.types.Operator):
-    """Create a Python environment with torch and diffusers in this extension's user folder"""
+class DOODLE4D_OT_copy_setup_command(bpy.types.Operator):
+    """Copy to the clipboard the one command that makes a backend Python with torch and diffusers
+    and fetches the panel's models; run it in a terminal, then set Backend Python"""
 
-    bl_idname = "doodle4d.install_backend"
-    bl_label = "Install Backend"
-    slot = "install"
+    bl_idname = "doodle4d.copy_setup_command"
+    bl_label = "Copy Setup Command"
 
-    flavour: EnumProperty(
-        name="Torch",
-        items=[("GPU", GPU_NAME, GPU_DESCRIPTION), ("CPU", "CPU", "torch for the processor only")],
-        default="GPU",
-    )
-    # For scripts and tests, not the UI: where to install and what, instead of the defaults.
-    target: StringProperty(
-        name="Folder",
-        description="The folder to make the environment in; empty: the extension's user folder",
-        subtype="DIR_PATH",
-        options={"HIDDEN", "SKIP_SAVE"},
-    )
-    packages: StringProperty(
-        name="Packages",
-        description="Requirements to install, separated by spaces, instead of torch and the core's packages",
-        options={"HIDDEN", "SKIP_SAVE"},
-    )
+    flavour: EnumProperty(name="Torch", items=FLAVOUR_ITEMS, default="GPU")
 
-    def begin(self, context) -> bool:
-        if not bpy.app.online_access:
-            self.report({"ERROR"}, INSTALL_OFFLINE)
-            return False
-        self._target = Path(bpy.path.abspath(self.target)) if self.target else backend_folder(create=True)
-        steps = install_steps(sys.executable, self._target, sys.platform, self.flavour, self.packages.split())
-        try:
-            self._install = BackendInstall(steps, self._target / LOG_NAME)
-        except OSError as exc:
-            self.report(
-                {"ERROR"},
-                f"Cannot write to {self._target} ({exc.strerror}): choose a folder you can write to.",
-            )
-            return False
-        self._shown = ""
-        return True
-
-    def tick(self, context) -> bool:
-        over = self._install.advance()
-        if not over and self._install.status != self._shown:
-            self._shown = _prefs(context).backend_status = self._install.status
-            if bpy.app.background:  # a headless install says what it is doing
-                print(f"4-Doodle: installing the backend, {self._shown}", flush=True)
-        return over
-
-    def stop(self) -> None:
-        self._install.stop()
-
-    def end(self, context) -> tuple[str, str]:
-        error = self._install.error
-        text = error or f"Backend installed in {self._target}; press Check Backend to see what it has."
-        _prefs(context).backend_status = text
-        return ("ERROR", text) if error else ("INFO", text)
+    def execute(self, context):
+        command = _prefs(context).setup_command = backend_setup_command(context, self.flavour)
+        context.window_manager.clipboard = command
+        self.report(
+            {"INFO"},
+            f"Copied: run it in a terminal, then set Backend Python to {installed_backend_python()}.",
+        )
+        return {"FINISHED"}
 
 
-class DOODLE4D_OT_download_models(_SteppedOperator, bpy.types.Operator):
-    """Download the panel's image and video models into the models folder, with progress
-    (Esc stops it; it resumes where it stopped)"""
+def backend_setup_command(context, flavour: str) -> str:
+    """The setup command for this platform: a backend in the extension's user folder, and the
+    panel's hub models (not local folders or files) into the models folder or the default cache."""
+    from .core.models.loading import REPO_ID
 
-    bl_idname = "doodle4d.download_models"
-    bl_label = "Download Models"
-    slot = "download"
-
-    def begin(self, context) -> bool:
-        if not bpy.app.online_access:
-            self.report({"ERROR"}, DOWNLOAD_OFFLINE)
-            return False
-        s = context.scene.doodle4d
-        models = [
-            bpy.path.abspath(ref) if ref.startswith("//") else ref for ref in (s.image_model, s.video_model)
-        ]
-        models = list(dict.fromkeys(ref.strip() for ref in models if ref.strip()))
-        if not models:
-            self.report(
-                {"ERROR"}, "No models are set: enter the image and video models in the 4-Doodle panel."
-            )
-            return False
-        try:
-            self._job = WorkerJob(backend_python(), Download(models=models))
-        except RuntimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return False
-        self._outcome: tuple[str, str] | None = None
-        _prefs(context).models_status = "starting the download"
-        return True
-
-    def tick(self, context) -> bool:
-        prefs = _prefs(context)
-
-        def progress(message: Progress) -> None:
-            if message.stage == Stage.DOWNLOAD:
-                prefs.models_status = download_status_text(message)
-                if bpy.app.background:
-                    print(f"4-Doodle: {prefs.models_status}", flush=True)
-
-        try:
-            answer = self._job.step(progress, answers=(Downloaded.kind,))
-        except WorkerFailed as exc:  # its error, or its exit (after Esc: the outcome is said)
-            self._outcome = self._outcome or ("ERROR", str(exc))
-            return True
-        if answer is not None:
-            self._outcome = ("INFO", downloaded_text(answer))
-        return answer is not None
-
-    def modal(self, context, event):
-        if event.type == "ESC" and _RUNNING["download"] is self:
-            self.stop()  # the hub client keeps the partial files: the next download resumes
-            self._outcome = ("WARNING", "Download stopped; press Download Models again to resume it.")
-        return super().modal(context, event)
-
-    def stop(self) -> None:
-        self._job.kill()
-
-    def end(self, context) -> tuple[str, str]:
-        level, text = self._outcome
-        _prefs(context).models_status = text
-        return level, text
+    s = context.scene.doodle4d
+    refs = [ref.strip() for ref in (s.image_model, s.video_model)]
+    hub = [ref for ref in dict.fromkeys(refs) if REPO_ID.match(ref) and not Path(ref).expanduser().exists()]
+    folder = _prefs(context).models_folder
+    cache = bpy.path.abspath(folder) if folder else ""
+    return setup_command(sys.platform, flavour, str(backend_folder()), hub, cache)
 
 
 class Doodle4DPreferences(bpy.types.AddonPreferences):
@@ -329,31 +176,47 @@ class Doodle4DPreferences(bpy.types.AddonPreferences):
         default="",
     )
     models_status: StringProperty(name="Models", default="")
+    setup_command: StringProperty(
+        name="Setup Command",
+        description="What Copy Setup Command copied: run it in a terminal (Ctrl+C over the field copies it)",
+        default="",
+        options={"SKIP_SAVE"},
+    )
 
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "backend_python")
         row = layout.row()
         row.operator(DOODLE4D_OT_check_backend.bl_idname, icon="CHECKMARK")
-        row.operator_menu_enum(
-            DOODLE4D_OT_install_backend.bl_idname, "flavour", text="Install Backend", icon="IMPORT"
-        )
-        layout.label(text=f"Using: {backend_python()}")
+        if ONLINE:
+            row.operator_menu_enum(
+                "doodle4d.install_backend", "flavour", text="Install Backend", icon="IMPORT"
+            )
+        else:
+            row.operator_menu_enum(
+                DOODLE4D_OT_copy_setup_command.bl_idname,
+                "flavour",
+                text="Copy Setup Command",
+                icon="COPYDOWN",
+            )
+        layout.label(text=f"Using: {backend_shown()}")
         layout.label(text=self.backend_status)
+        if not ONLINE:
+            if self.setup_command:
+                layout.prop(self, "setup_command")
+            layout.label(text="This build installs and downloads nothing: run the copied command in a")
+            layout.label(text=f"terminal, then set Backend Python to {installed_backend_python()}.")
         layout.separator()
         layout.prop(self, "models_folder")
-        layout.operator(DOODLE4D_OT_download_models.bl_idname, icon="IMPORT")
+        if ONLINE:
+            layout.operator("doodle4d.download_models", icon="IMPORT")
         if self.models_status:
             layout.label(text=self.models_status)
-        if not bpy.app.online_access:
+        if ONLINE and not bpy.app.online_access:
             layout.label(
                 text="Online access is off: installing and model downloads are disabled.", icon="ERROR"
             )
 
 
-classes = (
-    DOODLE4D_OT_check_backend,
-    DOODLE4D_OT_install_backend,
-    DOODLE4D_OT_download_models,
-    Doodle4DPreferences,
-)
+classes = (DOODLE4D_OT_check_backend, DOODLE4D_OT_copy_setup_command, Doodle4DPreferences)
+"""The preferences' classes; the self-hosted build registers ``online.classes`` too."""

@@ -16,55 +16,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-# What the core imports besides torch (pyproject.toml's dependencies and its "models" extra).
-BACKEND_REQUIREMENTS = [
-    "numpy",
-    "trimesh",
-    "pillow",
-    "tqdm",
-    "matplotlib",
-    "usd-core",
-    "pygltflib",
-    "diffusers",
-    "transformers",
-    "accelerate",
-    "safetensors",
-]
-# PyTorch's own wheel indexes; PyPI's Linux wheel is a CUDA build too, but of whichever CUDA that
-# release picked, and Windows gets only CPU wheels from PyPI.
-TORCH_INDEX = {
-    "GPU": "https://download.pytorch.org/whl/cu128",
-    "CPU": "https://download.pytorch.org/whl/cpu",
-}
-FLAVOURS = tuple(TORCH_INDEX)
+from .backend_requirements import (  # noqa: F401  (the torch build and packages, named here too)
+    BACKEND_REQUIREMENTS,
+    FLAVOURS,
+    TORCH_INDEX,
+    torch_label,
+    torch_pip_args,
+    venv_python,
+)
+
 LOG_NAME = "install.log"
-
-
-def torch_pip_args(platform: str, flavour: str) -> list[str]:
-    """``pip install`` arguments for torch on ``platform`` (``sys.platform``: ``linux``, ``win32``,
-    ``darwin``) in ``flavour`` (``GPU`` or ``CPU``).
-
-    Linux and Windows: CUDA 12.8 wheels from PyTorch's cu128 index for the GPU, its CPU index for
-    the CPU (no CUDA libraries to download). macOS: the default PyPI wheel either way, which has
-    the Metal (MPS) backend; there is no CUDA build for macOS.
-    """
-    if flavour not in TORCH_INDEX:
-        raise ValueError(f"unknown torch flavour {flavour!r}; expected one of {', '.join(FLAVOURS)}")
-    if platform == "darwin":
-        return ["torch"]
-    return ["torch", "--index-url", TORCH_INDEX[flavour]]
-
-
-def torch_label(platform: str, flavour: str) -> str:
-    """What the torch step installs, in words: "torch (CUDA 12.8)", "torch (Metal)", "torch (CPU)"."""
-    if flavour == "CPU":
-        return "torch (CPU)"
-    return "torch (Metal)" if platform == "darwin" else "torch (CUDA 12.8)"
-
-
-def venv_python(target: Path, platform: str) -> Path:
-    """The Python of the virtual environment in ``target``."""
-    return target / ("Scripts/python.exe" if platform == "win32" else "bin/python")
 
 
 @dataclass(frozen=True)

@@ -200,7 +200,7 @@ class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw_settings(self, context, s, col) -> None:
-        from ..preferences import download_status
+        from ..preferences import ONLINE, download_status
 
         for name in (
             "image_model",
@@ -222,7 +222,8 @@ class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
             col.prop(s, "tiny_encoder_model")
         for line, warn in estimate_lines(s):
             col.label(text=line, icon="ERROR" if warn else "TIME")
-        col.operator("doodle4d.download_models", icon="IMPORT")
+        if ONLINE:  # the listing build downloads nothing
+            col.operator("doodle4d.download_models", icon="IMPORT")
         status = download_status()
         if status:
             col.label(text=status)

@@ -20,7 +20,8 @@ from typing import Any
 from ..config.fields import shown
 from ..config.settings import MAX_MODEL_REF_CHARS
 from ..errors import Doodle4DError
-from ..worker.protocol import Downloaded, Progress, Stage
+from ..worker.protocol import Downloaded, Progress
+from ..worker.protocol import download_progress as progress_event
 from . import toy
 from .loading import REPO_ID, cached_snapshot, first_line, hub_offline
 
@@ -70,13 +71,6 @@ def download_models(refs: Sequence[str], emit: Emit) -> Downloaded:
         status, path = _fetch(str(ref).strip(), k, len(refs), emit)
         results.append({"model": ref, "status": status, "path": path})
     return Downloaded(models=results)
-
-
-def progress_event(model: str, k: int, n: int, **fields: Any) -> Progress:
-    """A ``progress`` event of stage ``download`` (the same keys as every progress event, so any
-    reader of the protocol can show it): ``iteration``/``total`` count models, ``bytes``/
-    ``bytes_total`` and ``files``/``files_total`` are set where the hub client reports them."""
-    return Progress(stage=Stage.DOWNLOAD, iteration=k, total=n, loss=0.0, model=model, **fields)
 
 
 def _fetch(ref: str, k: int, n: int, emit: Emit) -> tuple[str, str]:

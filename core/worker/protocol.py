@@ -519,3 +519,10 @@ def _is(value: Any, cls: type) -> bool:
     if cls is float:
         return isinstance(value, (int, float)) and (not isinstance(value, int) or value.bit_length() <= 1024)
     return isinstance(value, cls)
+
+
+def download_progress(model: str, k: int, n: int, **fields: Any) -> Progress:
+    """A ``progress`` event of stage ``download`` (the same keys as every progress event, so any
+    reader of the protocol can show it): ``iteration``/``total`` count models, ``bytes``/
+    ``bytes_total`` and ``files``/``files_total`` are set where the hub client reports them."""
+    return Progress(stage=Stage.DOWNLOAD, iteration=k, total=n, loss=0.0, model=model, **fields)

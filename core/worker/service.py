@@ -34,7 +34,6 @@ from typing import IO, Any
 
 from ..config.fields import from_dict
 from ..errors import Doodle4DError
-from ..models.download import download_models, progress_event
 from ..models.hub import quiet_model_libraries
 from ..models.loading import on_download
 from ..optim.loop import CancelToken, Progress
@@ -54,6 +53,7 @@ from .protocol import (
     Ready,
     Result,
     decode,
+    download_progress,
     encode,
 )
 
@@ -208,7 +208,7 @@ def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
     except Exception as exc:  # e.g. a line of gigabytes (MemoryError is not an Exception: it ends us)
         emit(Error(f"The worker cannot read its request: {type(exc).__name__}: {exc}"))
         return 2
-    on_download(lambda what, ref: emit(progress_event(ref, 0, 0, what=what)))
+    on_download(lambda what, ref: emit(download_progress(ref, 0, 0, what=what)))
     if not getattr(message, "keep_alive", None):
         cancel = CancelToken()
         if isinstance(message, Job):
@@ -260,6 +260,18 @@ def warm_up() -> None:
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
 
+def _download(models: list[str], emit: Callable[[Message], None]) -> Message:
+    """The models fetched; the listing build (build.py ``--listing``) has no downloader."""
+    try:
+        from ..models.download import download_models
+    except ModuleNotFoundError as exc:
+        raise Doodle4DError(
+            "This build of 4-Doodle downloads no models: fetch them with the command that Copy Setup "
+            "Command (Preferences > Add-ons > 4-Doodle) gives."
+        ) from exc
+    return download_models(models, emit)
+
+
 def answer(message: Message, emit: Callable[[Message], None], cancel: CancelToken) -> int:
     """Answer one request: a probe, an export, a download, or a job (``ready``, its progress,
     then its ``result``); any failure is one ``error``. Returns the exit status it means."""
@@ -273,7 +285,7 @@ def answer(message: Message, emit: Callable[[Message], None], cancel: CancelToke
             emit(export(message))
             return 0
         if isinstance(message, Download):
-            emit(download_models(message.models, emit))
+            emit(_download(message.models, emit))
             return 0
         import torch
 
