@@ -1,12 +1,25 @@
-"""Assemble the installable Blender extension: ``dist/doodle4d-<version>.zip``.
+"""Assemble the installable Blender extension and a static extension repository for it.
 
 The zip's root is the extension package: ``blender_manifest.toml`` and the files of
 ``doodle4d_addon/`` (its ``__init__.py`` holds ``register()``), with ``core/``, ``operators/``
 and ``ui/`` beside them as subpackages, so the code's relative imports (``from ..core import ...``)
-resolve inside Blender. ``--validate`` runs Blender's own extension validator on the result.
+resolve inside Blender. Two builds of the same tree:
 
-    python build.py                       # writes dist/doodle4d-<version>.zip
-    python build.py --validate            # ... and validates it (needs Blender or the bpy module)
+- self-hosted (the default): ``dist/repo/doodle4d-<version>.zip`` and, beside it, Blender's own
+  repository listing (``index.json``, ``index.html``, from ``extension server-generate``): add the
+  folder's URL (``https://...`` or ``file://...``) as a repository in Blender and it lists, installs
+  and updates the extension. A new version built into the same folder replaces the old zip there,
+  and Blender offers it as an update.
+- listing (``--listing``): ``dist/doodle4d-<version>-listing.zip`` for extensions.blender.org, whose
+  rules forbid an add-on that installs packages or downloads components: the files that do
+  (:data:`LISTING_LEAVES_OUT`) are left out, and so is the network permission.
+
+The version is the manifest's (``pyproject.toml`` reads it through ``setup.py``). Both builds are
+pure Python with no wheels, so one zip serves every platform. ``--validate`` runs Blender's own
+extension validator on each zip.
+
+    python build.py                       # dist/repo/: the zip, index.json, index.html
+    python build.py --listing --validate  # dist/doodle4d-<version>-listing.zip, validated
     python build.py --validate --blender-ext /path/to/bl_pkg/cli/blender_ext.py
 """
 
@@ -14,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import re
 import subprocess
 import sys
 import tomllib
@@ -24,6 +38,8 @@ ROOT = Path(__file__).resolve().parent
 PACKAGES = ("core", "operators", "ui")
 SKIP_DIRS = {"__pycache__", ".pytest_cache", ".ruff_cache"}
 SKIP_SUFFIXES = {".pyc", ".pyo", ".blend1"}
+# What installs the backend or downloads models (names in the zip): not in the listing build.
+LISTING_LEAVES_OUT = frozenset({"online.py", "operators/backend_install.py", "core/models/download.py"})
 
 
 def manifest() -> dict:
@@ -31,9 +47,20 @@ def manifest() -> dict:
         return tomllib.load(handle)
 
 
-def package_files() -> list[tuple[Path, str]]:
-    """(source, name in the zip) for every file of the extension, in a stable order."""
-    files = [(ROOT / "blender_manifest.toml", "blender_manifest.toml")]
+def manifest_text(listing: bool = False, version: str | None = None) -> str:
+    """The manifest a build ships: the repository's, without the network permission for the
+    listing build, with ``version`` in place of its own when given (a test's newer release)."""
+    text = (ROOT / "blender_manifest.toml").read_text(encoding="utf-8")
+    if listing:
+        text = re.sub(r"(?m)^network = .*\n", "", text)
+    if version is not None:
+        text = re.sub(r'(?m)^version = ".*"$', f'version = "{version}"', text)
+    return text
+
+
+def package_files(listing: bool = False) -> list[tuple[Path, str]]:
+    """(source, name in the zip) for every file of the extension but its manifest, in a stable order."""
+    files = []
     for path in sorted((ROOT / "doodle4d_addon").rglob("*")):
         if _wanted(path):
             files.append((path, path.relative_to(ROOT / "doodle4d_addon").as_posix()))
@@ -41,23 +68,39 @@ def package_files() -> list[tuple[Path, str]]:
         for path in sorted((ROOT / package).rglob("*")):
             if _wanted(path):
                 files.append((path, path.relative_to(ROOT).as_posix()))
-    return files
+    return [(path, name) for path, name in files if not (listing and name in LISTING_LEAVES_OUT)]
 
 
 def _wanted(path: Path) -> bool:
     return path.is_file() and not (SKIP_DIRS & set(path.parts)) and path.suffix not in SKIP_SUFFIXES
 
 
-def build(out_dir: Path) -> Path:
-    info = manifest()
+def build(out_dir: Path, listing: bool = False, version: str | None = None) -> Path:
+    """Write the zip into ``out_dir`` (atomically) and return its path."""
+    text = manifest_text(listing, version)
+    info = tomllib.loads(text)
     out_dir.mkdir(parents=True, exist_ok=True)
-    target = out_dir / f"{info['id']}-{info['version']}.zip"
+    suffix = "-listing" if listing else ""
+    target = out_dir / f"{info['id']}-{info['version']}{suffix}.zip"
     partial = target.with_suffix(".zip.partial")
     with zipfile.ZipFile(partial, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        for source, name in package_files():
+        archive.writestr("blender_manifest.toml", text)
+        for source, name in package_files(listing):
             archive.write(source, name)
     partial.replace(target)
     return target
+
+
+def repository(repo_dir: Path, validator: Path | None = None, version: str | None = None) -> Path:
+    """Build the self-hosted zip into ``repo_dir`` in place of any earlier version's (a listing
+    holds one version of an extension: Blender offers it as an update to an older one) and
+    (re)write Blender's listing there, ``index.json`` and ``index.html``; returns the zip."""
+    archive = build(repo_dir, version=version)
+    for older in repo_dir.glob(f"{manifest()['id']}-*.zip"):
+        if older != archive:
+            older.unlink()
+    blender_ext(validator, "server-generate", "--repo-dir", str(repo_dir), "--html")
+    return archive
 
 
 def find_validator() -> Path | None:
@@ -72,23 +115,36 @@ def find_validator() -> Path | None:
     return None
 
 
-def validate(archive: Path, validator: Path | None) -> None:
+def blender_ext(validator: Path | None, *args: str) -> None:
+    """Run Blender's extension tool (``blender_ext.py``) with ``args``."""
     validator = validator or find_validator()
     if validator is None:
         raise SystemExit(
-            "build.py: Blender's validator was not found; install the bpy module "
+            "build.py: Blender's extension tool was not found; install the bpy module "
             "(pip install bpy==5.0.1) or pass --blender-ext PATH/TO/blender_ext.py."
         )
-    subprocess.run([sys.executable, str(validator), "validate", str(archive)], check=True)
+    subprocess.run([sys.executable, str(validator), *args], check=True, stdout=subprocess.DEVNULL)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description="Build the 4-Doodle Blender extension zip.")
+def validate(archive: Path, validator: Path | None) -> None:
+    blender_ext(validator, "validate", str(archive))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Build the 4-Doodle Blender extension and its repository.")
     parser.add_argument("--out", type=Path, default=ROOT / "dist", help="output folder (default: dist/)")
+    parser.add_argument(
+        "--listing",
+        action="store_true",
+        help="the extensions.blender.org build: no backend install, no downloads, no repository",
+    )
     parser.add_argument("--validate", action="store_true", help="run Blender's extension validator")
     parser.add_argument("--blender-ext", type=Path, default=None, help="path to blender_ext.py")
-    args = parser.parse_args()
-    archive = build(args.out)
+    args = parser.parse_args(argv)
+    if args.listing:
+        archive = build(args.out, listing=True)
+    else:
+        archive = repository(args.out / "repo", args.blender_ext)
     print(archive)
     if args.validate:
         validate(archive, args.blender_ext)

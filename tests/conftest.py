@@ -39,6 +39,7 @@ FIXTURE_TIERS = {
     "v_components": "models",
     "components": "models",
     "blender_python": "blender",
+    "extension_repository": "blender",  # Blender's own server-generate writes its listing
 }
 BLENDER_MODULES = {"bpy", "bpy_extras", "bmesh", "mathutils"}
 
@@ -167,12 +168,29 @@ def blender_python(request: pytest.FixtureRequest) -> Path:
 
 
 @pytest.fixture(scope="session")
-def extension_zip(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The installable extension, built once per session by build.py (tests install it, read-only,
-    into their own BLENDER_USER_RESOURCES)."""
+def extension_repository(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The self-hosted repository build.py writes (the zip, index.json, index.html), built once per
+    session; a test that publishes into it works on a copy."""
     import build
 
-    return build.build(tmp_path_factory.mktemp("dist"))
+    folder = tmp_path_factory.mktemp("dist") / "repo"
+    build.repository(folder)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def extension_zip(extension_repository: Path) -> Path:
+    """The installable extension, the repository's zip (tests install it, read-only, into their own
+    BLENDER_USER_RESOURCES)."""
+    return next(extension_repository.glob("*.zip"))
+
+
+@pytest.fixture(scope="session")
+def listing_zip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The listing build for extensions.blender.org (build.py --listing), built once per session."""
+    import build
+
+    return build.build(tmp_path_factory.mktemp("listing"), listing=True)
 
 
 @pytest.fixture
