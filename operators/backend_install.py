@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from .backend_requirements import (  # noqa: F401  (the torch build and packages
 )
 
 LOG_NAME = "install.log"
+NO_BUILD = "No matching distribution found"  # pip's words for a package without a wheel here
 
 
 @dataclass(frozen=True)
@@ -145,4 +147,17 @@ class BackendInstall:
         return reason.rstrip(".")
 
     def _failure(self, reason: str) -> str:
-        return f"Installing the backend failed at {self.status} ({reason}); the full output is in {self.log}."
+        failed = f"Installing the backend failed at {self.status} ({reason}){_remedy(reason)}"
+        return f"{failed}; the full output is in {self.log}."
+
+
+def _remedy(reason: str) -> str:
+    """What to do about a package with no wheel for this Python (Blender's Python moves: 3.11 in
+    4.2-5.0, 3.13 in 5.1), which made the environment: Install Backend runs Blender's own."""
+    if NO_BUILD not in reason:
+        return ""
+    python = f"Python {sys.version_info.major}.{sys.version_info.minor}"
+    return (
+        f": the package index has no build of it for {python} on this system, so set Backend Python to "
+        "a Python that has torch and diffusers"
+    )

@@ -128,3 +128,19 @@ def test_install_backend_and_download_models_in_blender(tmp_path, blender_python
     scratch.mkdir()
     script = ROOT / "tests" / "blender_scripts" / "backend_install.py"
     run_blender_script(blender_python, script, extension_zip, sys.executable, scratch, env=env, timeout=600)
+
+
+def test_a_package_with_no_build_for_this_python_says_to_point_at_another_python(tmp_path):
+    """Blender's Python moves (3.11 in 4.2-5.0, 3.13 in 5.1): a release without wheels for it is
+    refused in one sentence that says what to do, not only pip's words."""
+    no_wheel = "print('ERROR: No matching distribution found for torch'); raise SystemExit(1)"
+    steps = [InstallStep("installing torch (CPU)", [sys.executable, "-c", no_wheel])]
+    install = BackendInstall(steps, tmp_path / "install.log")
+    install.run(poll_s=0.05)
+    python = f"Python {sys.version_info.major}.{sys.version_info.minor}"
+    assert install.error.startswith(
+        "Installing the backend failed at step 1 of 1: installing torch (CPU) (No matching distribution "
+        f"found for torch): the package index has no build of it for {python} on this system"
+    ), install.error
+    assert "set Backend Python to a Python that has torch and diffusers" in install.error
+    assert install.error.count(". ") == 0 and "\n" not in install.error
