@@ -12,7 +12,8 @@ resolve inside Blender. Two builds of the same tree:
   and Blender offers it as an update.
 - listing (``--listing``): ``dist/doodle4d-<version>-listing.zip`` for extensions.blender.org, whose
   rules forbid an add-on that installs packages or downloads components: the files that do
-  (:data:`LISTING_LEAVES_OUT`) are left out, and so is the network permission.
+  (:data:`LISTING_LEAVES_OUT`) are left out, and its network permission names only the batch's
+  Ray runner.
 
 The version is the manifest's (``pyproject.toml`` reads it through ``setup.py``). Both builds are
 pure Python with no wheels, so one zip serves every platform. ``--validate`` runs Blender's own
@@ -40,6 +41,8 @@ SKIP_DIRS = {"__pycache__", ".pytest_cache", ".ruff_cache"}
 SKIP_SUFFIXES = {".pyc", ".pyo", ".blend1"}
 # What installs the backend or downloads models (names in the zip): not in the listing build.
 LISTING_LEAVES_OUT = frozenset({"online.py", "operators/backend_install.py", "core/models/download.py"})
+# The listing build's only network use: the batch's Ray runner, at an address the user gives.
+LISTING_NETWORK = "Reach a Ray cluster when the batch runs with --ray"
 
 
 def manifest() -> dict:
@@ -48,11 +51,11 @@ def manifest() -> dict:
 
 
 def manifest_text(listing: bool = False, version: str | None = None) -> str:
-    """The manifest a build ships: the repository's, without the network permission for the
-    listing build, with ``version`` in place of its own when given (a test's newer release)."""
+    """The manifest a build ships: the repository's, with the listing build's network permission
+    (:data:`LISTING_NETWORK`), and ``version`` in place of its own when given (a test's newer release)."""
     text = (ROOT / "blender_manifest.toml").read_text(encoding="utf-8")
     if listing:
-        text = re.sub(r"(?m)^network = .*\n", "", text)
+        text = re.sub(r'(?m)^network = ".*"$', f'network = "{LISTING_NETWORK}"', text)
     if version is not None:
         text = re.sub(r'(?m)^version = ".*"$', f'version = "{version}"', text)
     return text

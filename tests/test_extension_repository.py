@@ -13,6 +13,7 @@ machinery (tests/blender_scripts/repository_update.py); the listing build withou
 from __future__ import annotations
 
 import ast
+import json
 import os
 import runpy
 import shutil
@@ -107,9 +108,10 @@ def test_every_path_either_zip_holds_is_the_packages(listing_zip, tmp_path):
         assert name.split("/")[0] in {*build.PACKAGES, "batch"} or "/" not in name, name
 
 
-def test_the_listing_build_asks_no_network_permission_and_the_self_hosted_one_says_why():
-    assert "network" not in tomllib.loads(build.manifest_text(listing=True))["permissions"]
-    assert "network" in tomllib.loads(build.manifest_text())["permissions"]
+def test_the_listing_builds_network_permission_names_only_the_ray_runner():
+    listing = tomllib.loads(build.manifest_text(listing=True))["permissions"]
+    assert listing["network"] == build.LISTING_NETWORK and "Ray" in listing["network"]
+    assert "Download models" in tomllib.loads(build.manifest_text())["permissions"]["network"]
 
 
 def test_the_listing_build_has_no_code_that_installs_packages_or_downloads(listing_zip, tmp_path):
@@ -159,6 +161,12 @@ def test_the_repository_installs_and_updates_the_extension_keeping_presets_and_p
 ):
     """build.py's repository as a file:// URL: synced, installed and enabled, its operators
     registered; a newer version built into it is offered and installed over the old one."""
+    listing = json.loads((extension_repository / "index.json").read_text())["data"]
+    zipped = next(extension_repository.glob("*.zip"))
+    assert [(p["id"], p["archive_url"], p["archive_size"]) for p in listing] == [
+        ("doodle4d", f"./{zipped.name}", zipped.stat().st_size)
+    ]
+    assert zipped.name in (extension_repository / "index.html").read_text(), "the HTML page lists no zip"
     repo = shutil.copytree(extension_repository, tmp_path / "repo")
     newer = _newer(build.manifest()["version"])
     args = [repo, ROOT / "build.py", newer]
