@@ -14,6 +14,7 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, StringProperty
 
+from .core.errors import Doodle4DError
 from .core.worker.protocol import Download, Downloaded, Progress, Stage
 from .operators.backend_install import LOG_NAME, BackendInstall, install_steps
 from .operators.worker_client import WorkerFailed, WorkerJob, download_status_text, downloaded_text
@@ -30,10 +31,6 @@ DOWNLOAD_OFFLINE = (
 )
 # The install or download this Blender runs now: one of each at a time.
 _RUNNING: dict[str, bpy.types.Operator | None] = {"install": None, "download": None}
-
-
-def download_running() -> bool:
-    return _RUNNING["download"] is not None
 
 
 class _SteppedOperator:
@@ -183,7 +180,7 @@ class DOODLE4D_OT_download_models(_SteppedOperator, bpy.types.Operator):
             return False
         try:
             self._job = WorkerJob(backend_python(), Download(models=models))
-        except RuntimeError as exc:
+        except (Doodle4DError, RuntimeError) as exc:  # no backend set, or it cannot start
             self.report({"ERROR"}, str(exc))
             return False
         self._outcome: tuple[str, str] | None = None

@@ -3,11 +3,13 @@ user gets it from a self-hosted repository, through Blender's own extension mach
 repository folder build.py wrote as a file:// URL, sync it, install and enable 4-Doodle from it;
 set a preference and save a preset; publish a newer version into the same folder with build.py,
 sync again, see it offered as an update, install it over the old one, and find the preference and
-the preset kept. Each check asserts with a message; prints ``OK`` at the end.
+the preset kept. Where this Python has no torch, Generate with no backend set refuses first.
+Each check asserts with a message; prints ``OK`` at the end.
 
 argv: the repository folder, build.py, the newer version
 """
 
+import importlib.util
 import runpy
 import sys
 from pathlib import Path
@@ -57,6 +59,16 @@ assert MODULE in bpy.context.preferences.addons, f"{MODULE} is not enabled after
 missing = [name for name in OPERATORS if not hasattr(bpy.types, f"DOODLE4D_OT_{name}")]
 assert not missing, f"operators not registered: {missing}"
 assert installed_version() == f'version = "{first}"', f"{installed_version()}, listed {first!r}"
+
+if importlib.util.find_spec("torch") is None:  # a stock Blender's Python (here: the 4.5 module)
+    try:
+        bpy.ops.doodle4d.generate(prompt="a horse")
+    except RuntimeError as exc:  # an operator's error report reaches a script as a RuntimeError
+        text = str(exc).strip().removeprefix("Error:").strip()
+    else:
+        raise AssertionError("Generate ran with no backend")
+    expected = sys.modules[f"{MODULE}.preferences"].NO_BACKEND[True]
+    assert text == expected and "Install Backend" in text, f"Generate with no backend said {text!r}"
 
 bpy.context.preferences.addons[MODULE].preferences.backend_python = "/opt/backend/bin/python"
 assert bpy.ops.doodle4d.preset_add(name="My Look") == {"FINISHED"}
