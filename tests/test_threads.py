@@ -54,6 +54,9 @@ def test_a_threads_setting_wins_over_the_policy_and_the_environment():
 def test_omp_num_threads_caps_the_automatic_choice():
     choice = choose_threads(setting=0, device_type="cpu", work=SD21_STAGE1, cores=16, busy=0.0, cap=4)
     assert (choice.threads, choice.reason) == (4, "OMP_NUM_THREADS")
+    for busy in (0.0, 1.3, 5.0):  # one thread, for the same reason, whatever the machine does
+        choice = choose_threads(setting=0, device_type="cpu", work=SD21_STAGE1, cores=2, busy=busy, cap=1)
+        assert (choice.threads, choice.reason) == (1, "OMP_NUM_THREADS")
 
 
 @pytest.mark.parametrize("device_type", ["cuda", "mps"])
@@ -90,8 +93,7 @@ def test_applying_the_policy_sets_torch_and_says_what_it_chose(monkeypatch):
         choice = threads.apply_thread_policy(0, "cpu", TINY)
         assert torch.get_num_threads() == choice.threads == 1
         assert choice.record() == {
-            "count": 1, "reason": "small work", "setting": 0, "cores": threads.usable_cores(),
-            "busy_cores": None, "work": 4e7,
+            "count": 1, "reason": "small work", "setting": 0, "cores": threads.usable_cores(), "work": 4e7,
         }  # fmt: skip
         assert threads.apply_thread_policy(2, "cpu", TINY).threads == torch.get_num_threads() == 2
     finally:

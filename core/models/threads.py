@@ -48,13 +48,14 @@ class ThreadChoice:
     cap: int | None = None
 
     def record(self) -> dict:
-        """What a document records of it (``settings["threads"]``)."""
+        """What a document records of it (``settings["threads_used"]``): not the busy cores
+        measured, which differ from run to run, so a document repeats byte for byte wherever its
+        thread count does."""
         return {
             "count": self.threads,
             "reason": self.reason,
             "setting": self.setting,
             "cores": self.cores,
-            "busy_cores": None if self.busy is None else round(self.busy, 2),
             "work": float(f"{self.work:.3g}"),
         }
 
@@ -71,13 +72,13 @@ def choose_threads(
     if setting > 0:
         return ThreadChoice(setting, "the threads setting", **facts)
     if work < SMALL_WORK:
-        threads, reason = 1, "small work"
-    else:
-        threads = max(1, min(cores, math.floor(cores - (busy or 0.0) + 0.5)))
-        reason = "the cores other processes leave free"
+        return ThreadChoice(1, "small work", **facts)
+    if cap == 1:  # whatever the machine does, as the tests and Ray's one-CPU workers have it
+        return ThreadChoice(1, "OMP_NUM_THREADS", **facts)
+    threads = max(1, min(cores, math.floor(cores - (busy or 0.0) + 0.5)))
     if cap is not None and threads > cap:
-        threads, reason = cap, "OMP_NUM_THREADS"
-    return ThreadChoice(threads, reason, **facts)
+        return ThreadChoice(cap, "OMP_NUM_THREADS", **facts)
+    return ThreadChoice(threads, "the cores other processes leave free", **facts)
 
 
 def usable_cores() -> int:
