@@ -88,6 +88,7 @@ def load_baseline(path: Path) -> ModuleType:
     """The file as a module inside the package, so that its relative imports resolve."""
     spec = importlib.util.spec_from_file_location("doodle4d.core.render.raster_baseline", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up while they are made
     spec.loader.exec_module(module)
     return module
 
