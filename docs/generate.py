@@ -492,7 +492,9 @@ def contention_table(lines: Lines) -> str:
     cells: dict[tuple[str, str], dict[int, list[float]]] = {}
     threads: dict[tuple[str, str], set[str]] = {}
     for line in lines:
-        key = (line["path"], line["tree"])
+        # this tree's runs, at whichever commit they were made (the docs say which), as one row
+        tree = "this commit" if line["tree"].startswith("this tree") else line["tree"]
+        key = (line["path"], tree)
         level = f"{line['busy']}{'t' if line.get('busy_kind') == 'torch' else ''}"
         cells.setdefault(key, {}).setdefault(level, []).append(line["seconds"])
         used = line.get("threads")
