@@ -224,9 +224,26 @@ def main() -> None:
         path, label = baseline_file(args.baseline)
         baseline = ["--baseline", label, "--baseline-path", str(path)]
     for strokes in args.strokes:
-        cmd = [sys.executable, __file__, "--one", "--device", args.device, "--size", str(args.size),
-               "--strokes", str(strokes), "--repeats", str(args.repeats), "--warmup", str(args.warmup),
-               "--dense-repeats", str(args.dense_repeats), "--threads", str(args.threads), *baseline]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--one",
+            "--device",
+            args.device,
+            "--size",
+            str(args.size),
+            "--strokes",
+            str(strokes),
+            "--repeats",
+            str(args.repeats),
+            "--warmup",
+            str(args.warmup),
+            "--dense-repeats",
+            str(args.dense_repeats),
+            "--threads",
+            str(args.threads),
+            *baseline,
+        ]
         subprocess.run(cmd, check=True)
 
 

@@ -90,5 +90,3 @@ def gp_ink_material(name: str = "4-Doodle GP Ink") -> bpy.types.Material:
 
 
 # --- Curve objects --------------------------------------------------------------------------------
-
-

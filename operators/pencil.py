@@ -154,5 +154,3 @@ def bake_grease_pencil_frames(
 
 
 # --- one sketch, its objects ----------------------------------------------------------------------
-
-

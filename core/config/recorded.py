@@ -51,5 +51,3 @@ def frame_scale(recorded: Any) -> float:
     except (KeyError, TypeError, ValueError):
         return 1.0
     return scale if math.isfinite(scale) and scale > 0 else 1.0
-
-

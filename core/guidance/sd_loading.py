@@ -237,5 +237,3 @@ def _guess_single_file_config(path: Path, keys: dict[str, object]) -> str:
         f"'{path.name}' is not a Stable Diffusion 1.x/2.x checkpoint (it looks like {model_type}): "
         "use an SD 1.x/2.x model, or set single_file_config to a diffusers folder that matches it."
     )
-
-

@@ -33,6 +33,7 @@ for operator, sentence in [
     else:
         raise AssertionError(f"{operator} ran with nothing selected")
 
+
 # A bad preset name writes nothing; a good one is saved.
 def preset_files():
     from pathlib import Path
@@ -41,8 +42,11 @@ def preset_files():
 
 
 before = preset_files()
-for name, words in [("", "Give the preset a name."), ("two\nlines", "line break"),
-                    ("Draft", "'Draft' is a built-in preset")]:  # (a longer name: Blender cuts it at 64)
+for name, words in [
+    ("", "Give the preset a name."),
+    ("two\nlines", "line break"),
+    ("Draft", "'Draft' is a built-in preset"),
+]:  # (a longer name: Blender cuts it at 64)
     try:  # an operator's error report reaches a script as a RuntimeError with its sentence
         bpy.ops.doodle4d.preset_add(name=name)
     except RuntimeError as exc:

@@ -9,7 +9,6 @@ argv: zip, JSON of {"max": {option: bound}, "prompt": text, "refusal": the batch
 """
 
 import json
-import math
 import sys
 
 import bpy
@@ -20,7 +19,9 @@ scene = bpy.context.scene.doodle4d
 for name, bound in expected["max"].items():
     props = [scene.bl_rna.properties[name], bpy.ops.doodle4d.generate.get_rna_type().properties.get(name)]
     for prop in [p for p in props if p is not None]:
-        assert prop.soft_max <= bound * (1 + 1e-6), f"{name}: the slider ends at {prop.soft_max}, past {bound}"
+        assert prop.soft_max <= bound * (1 + 1e-6), (
+            f"{name}: the slider ends at {prop.soft_max}, past {bound}"
+        )
     default = getattr(scene, name)
     setattr(scene, name, 1e38)  # typed past the slider: kept as typed, refused when run (not clamped)
     try:
