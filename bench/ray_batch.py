@@ -1,9 +1,9 @@
-"""The batch on Ray (``batch.py --ray``): prompts per minute with 1 and with 2 Ray workers on this
+"""The batch on Ray (``doodle4d.batch --ray``): prompts per minute with 1 and with 2 Ray workers on this
 machine, and what Ray costs against the local batch for one prompt.
 
 It builds the tiny random models the tests use (tests/tiny_models.py, tests/tiny_video_model.py),
 starts a local Ray cluster (``ray.init(num_cpus=WORKERS)``, as a head started with ``ray start``),
-and times whole batch runs as a user starts them, each a fresh ``batch.py`` process, from the
+and times whole batch runs as a user starts them, each a fresh ``doodle4d.batch`` process, from the
 command to its exit (Python start, joining the cluster, the workers' start and model loading, the
 prompts, the files written and verified):
 
@@ -53,7 +53,9 @@ def run(args: list[str], cwd: Path) -> tuple[float, dict]:
     )
     seconds = time.perf_counter() - start
     if done.returncode != 0:
-        raise SystemExit(f"batch.py {' '.join(args)} exited with {done.returncode}:\n{done.stderr[-3000:]}")
+        raise SystemExit(
+            f"doodle4d.batch {' '.join(args)} exited with {done.returncode}:\n{done.stderr[-3000:]}"
+        )
     out = cwd / args[args.index("--out") + 1]
     return seconds, json.loads((out / "summary.json").read_text())
 

@@ -89,9 +89,9 @@ OPTIONS_INTRO = """\
 ## The options of the panel and the batch
 
 `core.config.requests.OPTIONS` is the one table of the knobs an artist or a pipeline sets: the panel's
-properties, the operators' keyword arguments and `batch.py`'s options are made from it and take
+properties, the operators' keyword arguments and `doodle4d.batch`'s options are made from it and take
 their defaults, descriptions and bounds from the first field each option sets (a test checks the
-panel, the operators and `batch.py --help` against the dataclasses, in both Blenders). The
+panel, the operators and `doodle4d.batch --help` against the dataclasses, in both Blenders). The
 batch's other options (what to draw, where to write, `--resume`, `--ray`) are in
 [Batch use](batch.md#options).
 """

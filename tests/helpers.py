@@ -83,7 +83,7 @@ def batch_in_process(*args: str, cwd: Path) -> subprocess.CompletedProcess:
             code = batch.main(list(args))
         except SystemExit as exc:
             code = exc.code if isinstance(exc.code, int) else 1
-    return subprocess.CompletedProcess(["batch.py", *args], code, stdout.getvalue(), stderr.getvalue())
+    return subprocess.CompletedProcess(["doodle4d.batch", *args], code, stdout.getvalue(), stderr.getvalue())
 
 
 def load_batch(monkeypatch: pytest.MonkeyPatch):
@@ -94,7 +94,7 @@ def load_batch(monkeypatch: pytest.MonkeyPatch):
 
 def said(stderr: str) -> list[str]:
     """The batch's own lines on stderr (the progress bars' lines start otherwise)."""
-    return [line for line in stderr.splitlines() if line.startswith("batch.py:")]
+    return [line for line in stderr.splitlines() if line.startswith("doodle4d.batch:")]
 
 
 def leftovers(out: Path) -> list[Path]:

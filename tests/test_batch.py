@@ -168,8 +168,8 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, args, message):
     assert result.returncode == 2
     errors = [line for line in result.stderr.splitlines() if "error" in line]
     assert len(errors) == 1 and message in errors[0]
-    assert result.stderr.splitlines()[-1] == errors[0] and errors[0].startswith("batch.py: error: ")
-    assert result.stderr.startswith("usage: batch.py ") == (args[:1] != ["--prompts-file"])
+    assert result.stderr.splitlines()[-1] == errors[0] and errors[0].startswith("doodle4d.batch: error: ")
+    assert result.stderr.startswith("usage: doodle4d.batch ") == (args[:1] != ["--prompts-file"])
     assert not (tmp_path / "out").exists()
 
 

@@ -75,7 +75,9 @@ def test_a_second_batch_is_refused_in_one_line_naming_the_holder(tmp_path):
         holder.wait()
     assert result.returncode == 2
     lines = said(result.stderr)
-    assert len(lines) == 1 and lines[0].startswith(f"batch.py: error: {out} is in use by another batch (pid ")
+    assert len(lines) == 1 and lines[0].startswith(
+        f"doodle4d.batch: error: {out} is in use by another batch (pid "
+    )
     assert f"pid {holder.pid} on " in lines[0] and "--wait SECONDS" in lines[0]
     assert sorted(p.name for p in out.iterdir()) == [".doodle4d.lock"]  # the holder's note, nothing of ours
 
@@ -146,7 +148,7 @@ def test_an_input_where_the_batch_writes_is_refused_and_kept(tmp_path, kind):
     result = batch_in_process(*flags, "--out", str(out), cwd=tmp_path)
     assert result.returncode == 2, result.stderr[-2000:]
     line = said(result.stderr)[-1]
-    assert line.startswith("batch.py: error: --"), line
+    assert line.startswith("doodle4d.batch: error: --"), line
     assert " lies inside " in line or "this batch writes" in line, line
     assert inside.read_bytes() == before
 
@@ -217,7 +219,7 @@ def test_a_local_model_where_the_batch_writes_is_refused_and_kept(tmp_path, case
     result = batch_in_process(*args, cwd=tmp_path)
     assert result.returncode == 2, result.stderr[-2000:]
     (line,) = result.stderr.splitlines()  # one line, before anything ran
-    assert line.startswith("batch.py: error: --"), line
+    assert line.startswith("doodle4d.batch: error: --"), line
     assert flag in line and ("the batch would write into" in line or "which this batch replaces" in line), (
         line
     )
@@ -245,7 +247,7 @@ def _sketch() -> str:
 
 # ---------------------------------------------------------------------- resume compares contents
 def resumed_line(result) -> str:
-    lines = [line for line in said(result.stderr) if line.startswith("batch.py: cube:")]
+    lines = [line for line in said(result.stderr) if line.startswith("doodle4d.batch: cube:")]
     return lines[0]
 
 
@@ -255,7 +257,7 @@ def test_resume_redoes_a_prompt_whose_inputs_or_settings_changed_and_says_what(t
     args = ("--mesh", str(mesh), "--out", str(out), "--resume", *MESH)
     assert batch_in_process(*args, cwd=tmp_path).returncode == 0
     again = batch_in_process(*args, cwd=tmp_path)
-    assert resumed_line(again) == "batch.py: cube: already done, skipped (--resume)"
+    assert resumed_line(again) == "doodle4d.batch: cube: already done, skipped (--resume)"
     summary = json.loads((out / "summary.json").read_text())
     kept = summary["prompts"][0]["made_with"]
     assert kept["generate"]["mesh_sketch"]["iterations"] == 10  # what the kept result was made with
@@ -264,12 +266,13 @@ def test_resume_redoes_a_prompt_whose_inputs_or_settings_changed_and_says_what(t
     trimesh.creation.box(extents=(1.0, 2.0, 1.0)).export(mesh)  # the same path, edited in place
     edited = batch_in_process(*args, cwd=tmp_path)
     assert resumed_line(edited) == (
-        "batch.py: cube: not done (what decides it changed: the --mesh file's content); running it again"
+        "doodle4d.batch: cube: not done (what decides it changed: the --mesh file's content); "
+        "running it again"
     )
     longer = batch_in_process(*args[:-len(MESH)], "--mesh-strokes", "4", "--mesh-iters", "12", "--size", "64",
                               cwd=tmp_path)  # fmt: skip
     line = resumed_line(longer)
-    assert line.startswith("batch.py: cube: not done (what decides it changed: the settings (") and (
+    assert line.startswith("doodle4d.batch: cube: not done (what decides it changed: the settings (") and (
         "mesh_sketch.iterations 10 → 12" in line
     ), line
     assert consistent(out / "cube")["fingerprint"]["settings"]["generate"]["mesh_sketch"]["iterations"] == 12
@@ -293,5 +296,5 @@ def test_resume_redoes_a_prompt_whose_model_weight_was_replaced_with_its_size_an
     again = batch_in_process(*args, cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-2000:]
     assert said(again.stderr)[0] == (
-        "batch.py: a-cat: not done (what decides it changed: the model image.model); running it again"
+        "doodle4d.batch: a-cat: not done (what decides it changed: the model image.model); running it again"
     )

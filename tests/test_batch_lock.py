@@ -178,7 +178,7 @@ def test_anything_but_a_note_at_the_notes_name_is_refused_and_left_as_it_is(tmp_
     (ran,) = result
     assert ran.returncode == 2, ran.stderr[-2000:]
     (line,) = ran.stderr.splitlines()  # one line, before anything ran
-    assert line.startswith(f"batch.py: error: {out / LOCK_NAME} is {PLANTED[kind]}"), line
+    assert line.startswith(f"doodle4d.batch: error: {out / LOCK_NAME} is {PLANTED[kind]}"), line
     assert line.endswith(f", where a batch names its holder: move it out of {out}, or choose another --out.")
     assert state(tmp_path) == before  # nothing written through it, nothing removed, nothing made
 
@@ -253,7 +253,7 @@ def test_a_signal_while_wait_waits_for_the_folder_is_one_line_and_its_status(tmp
         holder_lock.release()
     assert result.returncode == 128 + signum, result.stderr[-2000:]
     name = signal.Signals(signum).name
-    assert result.stderr.splitlines() == [f"batch.py: interrupted by {name} before any prompt ran"]
+    assert result.stderr.splitlines() == [f"doodle4d.batch: interrupted by {name} before any prompt ran"]
     assert note  # the holder's note was there, and its holder removed it itself
     assert sorted(p.name for p in out.iterdir()) == []
 
@@ -332,7 +332,7 @@ def test_a_folder_where_the_batch_writes_its_summary_or_log_is_refused_before_an
     result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
     assert result.returncode == 2, result.stderr[-2000:]
     assert result.stderr.splitlines() == [
-        f"batch.py: error: {out / name} is a folder, where the batch writes its {name}: move it out of "
+        f"doodle4d.batch: error: {out / name} is a folder, where the batch writes its {name}: move it out of "
         f"{out}, or choose another --out"
     ]
     assert state(tmp_path) == before

@@ -129,9 +129,11 @@ def test_a_full_disk_at_scene_blend_marks_nothing_done_and_resume_redoes_it(tmp_
     assert "Stage I  cube" in result.stderr  # it ran, and failed only at the .blend
     (line,) = said(result.stderr)
     truncated = (
-        line.startswith("batch.py: cube: scene.blend was not written whole (") and "is it full?" in line
+        line.startswith("doodle4d.batch: cube: scene.blend was not written whole (") and "is it full?" in line
     )
-    refused = line.startswith("batch.py: cube: scene.blend cannot be saved: ") and "No space left" in line
+    refused = (
+        line.startswith("doodle4d.batch: cube: scene.blend cannot be saved: ") and "No space left" in line
+    )
     assert truncated or refused, line
     assert "Traceback" not in result.stderr
     assert not (out / "cube").exists() and not list(disk.rglob("done.json")) and not leftovers(out)
@@ -199,7 +201,7 @@ def test_a_bad_output_folder_is_refused_before_anything_runs(tmp_path, tmpfs, cu
     assert result.returncode == 2
     assert said(result.stderr) == result.stderr.splitlines()  # one line, nothing else: no Stage I
     (line,) = said(result.stderr)
-    assert line.startswith("batch.py: error: ") and message in line and str(out) in line
+    assert line.startswith("doodle4d.batch: error: ") and message in line and str(out) in line
     if "full" in case:
         assert "No space left on device" in line
     if "read-only" in case:
@@ -264,8 +266,8 @@ def test_resume_trusts_only_a_matching_done_json(tmp_path, finished_cube, damage
     result = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     lines = said(result.stderr)
-    assert lines[0].startswith("batch.py: cube: not done (") and why in lines[0], lines
-    assert lines[0].endswith("; running it again") and lines[1].startswith("batch.py: cube: wrote ")
+    assert lines[0].startswith("doodle4d.batch: cube: not done (") and why in lines[0], lines
+    assert lines[0].endswith("; running it again") and lines[1].startswith("doodle4d.batch: cube: wrote ")
     assert "Stage I  cube" in result.stderr
     check_outputs(folder, 4, "")
 
@@ -277,7 +279,7 @@ def test_resume_skips_a_complete_folder_without_running(tmp_path, finished_cube)
     shutil.copytree(template, out / "cube")
     result = batch_in_process("--mesh", str(mesh), "--out", str(out), *MESH, "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert said(result.stderr) == ["batch.py: cube: already done, skipped (--resume)"]
+    assert said(result.stderr) == ["doodle4d.batch: cube: already done, skipped (--resume)"]
     assert "Stage I" not in result.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert [(p["folder"], p["status"]) for p in summary["prompts"]] == [("cube", "skipped")]
@@ -333,8 +335,10 @@ def test_an_unexpected_exception_is_one_line_and_the_batch_goes_on(tmp_path, cub
         tmp_path, cube, "doodle4d.core.document.exports", "write_glb", 'RuntimeError("injected fault")', [1]
     )
     lines = said(result.stderr)
-    assert lines[0] == f"batch.py: cube: RuntimeError: injected fault (traceback in {out / 'errors.log'})"
-    assert lines[1].startswith("batch.py: cube-2: wrote ") and len(lines) == 2
+    assert (
+        lines[0] == f"doodle4d.batch: cube: RuntimeError: injected fault (traceback in {out / 'errors.log'})"
+    )
+    assert lines[1].startswith("doodle4d.batch: cube-2: wrote ") and len(lines) == 2
     log = (out / "errors.log").read_text()
     assert log.count("Traceback (most recent call last)") == 1 and "RuntimeError: injected fault" in log
     assert "cube (prompt '', seed 1)" in log and "write_outputs" in log
@@ -343,7 +347,7 @@ def test_an_unexpected_exception_is_one_line_and_the_batch_goes_on(tmp_path, cub
         ("cube", "failed"),
         ("cube-2", "done"),
     ]
-    assert summary["prompts"][0]["error"] == lines[0].removeprefix("batch.py: cube: ")
+    assert summary["prompts"][0]["error"] == lines[0].removeprefix("doodle4d.batch: cube: ")
     assert not (out / "cube").exists() and not leftovers(out)
     check_outputs(out / "cube-2", 4, "")
 
@@ -356,8 +360,8 @@ def test_an_exception_on_the_blender_side_fails_each_prompt_alone(tmp_path, cube
     )
     log = out / "errors.log"
     assert said(result.stderr) == [
-        f"batch.py: cube: MemoryError (traceback in {log})",
-        f"batch.py: cube-2: MemoryError (traceback in {log})",
+        f"doodle4d.batch: cube: MemoryError (traceback in {log})",
+        f"doodle4d.batch: cube-2: MemoryError (traceback in {log})",
     ]
     text = log.read_text()
     assert text.count("Traceback (most recent call last)") == 2 and "save_blend" in text
@@ -415,8 +419,8 @@ def test_entries_that_slug_alike_get_their_own_folders_and_resume_finds_them(tmp
     again = batch_in_process(*args, "--resume", cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert said(again.stderr) == [
-        "batch.py: cube: already done, skipped (--resume)",
-        "batch.py: cube-2: already done, skipped (--resume)",
+        "doodle4d.batch: cube: already done, skipped (--resume)",
+        "doodle4d.batch: cube-2: already done, skipped (--resume)",
     ]
 
 
@@ -461,8 +465,8 @@ def test_out_of_range_options_are_refused_naming_the_flag_and_the_limit(tmp_path
     result = batch_in_process(*base, *args, "--out", str(tmp_path / "out"), cwd=tmp_path)
     assert result.returncode == 2
     lines = result.stderr.splitlines()
-    assert lines[0].startswith("usage: batch.py ") and "Traceback" not in result.stderr
-    errors = [line for line in lines if line.startswith("batch.py: error: ")]
+    assert lines[0].startswith("usage: doodle4d.batch ") and "Traceback" not in result.stderr
+    errors = [line for line in lines if line.startswith("doodle4d.batch: error: ")]
     assert errors == [lines[-1]] and message in lines[-1], lines[-1]
     assert len(lines[-1]) < 400  # even for a 5000-digit seed
     assert not (tmp_path / "out").exists()
@@ -515,7 +519,7 @@ def test_a_bad_prompts_file_is_refused_whole_in_one_line(tmp_path, lines, messag
     assert result.returncode == 2
     assert "Traceback" not in result.stderr and "Stage I" not in result.stderr
     (line,) = result.stderr.splitlines()  # one line: nothing ran
-    assert line.startswith("batch.py: error: Line ") and message in line, line
+    assert line.startswith("doodle4d.batch: error: Line ") and message in line, line
     assert len(line) < 400
     assert not (tmp_path / "out").exists()
 
@@ -538,7 +542,7 @@ def test_json_that_is_not_a_prompt_entry_is_refused_with_a_bom_or_without(tmp_pa
     result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
     assert result.returncode == 2, result.stderr[-2000:]
     (line,) = result.stderr.splitlines()
-    assert line.startswith("batch.py: error: ") and message in line, line
+    assert line.startswith("doodle4d.batch: error: ") and message in line, line
     assert not (tmp_path / "out").exists()
 
 
@@ -587,7 +591,7 @@ def test_utf16_without_its_byte_order_mark_is_refused_in_one_line(tmp_path, code
     result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
     assert result.returncode == 2
     assert result.stderr.splitlines() == [
-        "batch.py: error: Line 1 of prompts.jsonl holds a NUL character (UTF-16 without its byte-order "
+        "doodle4d.batch: error: Line 1 of prompts.jsonl holds a NUL character (UTF-16 without its byte-order "
         "mark?): save the file as UTF-8."
     ]
 
@@ -610,7 +614,7 @@ def test_an_unreadable_prompts_file_is_one_line(tmp_path):
     result = batch_in_process("--prompts-file", "prompts.jsonl", "--out", "out", cwd=tmp_path)
     assert result.returncode == 2
     (line,) = result.stderr.splitlines()
-    assert line.startswith("batch.py: error: cannot read the prompts file prompts.jsonl: ")
+    assert line.startswith("doodle4d.batch: error: cannot read the prompts file prompts.jsonl: ")
 
 
 # --------------------------------------------------------------------------------------- 6. links
@@ -673,7 +677,7 @@ def test_a_signal_during_stage_one_ends_the_batch_in_one_line(tmp_path, cube, si
     assert code == 128 + signum, batch.stderr[-3000:]
     name = signal.Signals(signum).name
     assert said(batch.stderr) == [
-        f"batch.py: interrupted by {name} after 0 of 1 prompts; rerun with --resume to finish"
+        f"doodle4d.batch: interrupted by {name} after 0 of 1 prompts; rerun with --resume to finish"
     ]
     assert "Traceback" not in batch.stderr and "KeyboardInterrupt" not in batch.stderr
     assert not out.exists()  # the batch made it, nothing finished: no partial, no summary, no folder
@@ -713,9 +717,9 @@ def test_a_signal_that_cuts_a_progress_bar_leaves_the_batchs_next_line_on_its_ow
         bars.close()  # as run_here's ``finally`` closes them on the way out
     except KeyboardInterrupt:  # the cut came in this close: the batch goes on to say so
         pass
-    print("batch.py: interrupted by SIGTERM after 1 of 3 prompts", file=stream)
+    print("doodle4d.batch: interrupted by SIGTERM after 1 of 3 prompts", file=stream)
     assert stream.writes >= cut_at and "cube-2" in stream.getvalue()
-    assert stream.getvalue().splitlines()[-1] == "batch.py: interrupted by SIGTERM after 1 of 3 prompts"
+    assert stream.getvalue().splitlines()[-1] == "doodle4d.batch: interrupted by SIGTERM after 1 of 3 prompts"
 
 
 @pytest.mark.blender
@@ -725,11 +729,14 @@ def test_sigterm_between_prompts_keeps_what_finished_and_resume_does_the_rest(tm
     prompts = mesh_prompts(tmp_path, 1, 2, 3)
     args = ("--prompts-file", str(prompts), "--mesh", str(cube), "--out", str(out))
     batch = Running(*args, "--mesh-strokes", "4", "--mesh-iters", "20", "--size", "64", cwd=tmp_path)
-    batch.wait_for("batch.py: cube: wrote ")
+    batch.wait_for("doodle4d.batch: cube: wrote ")
     batch.process.send_signal(signal.SIGTERM)  # while the second prompt runs
     assert batch.finish() == 143, batch.stderr[-3000:]
     lines = said(batch.stderr)
-    assert lines[-1] == "batch.py: interrupted by SIGTERM after 1 of 3 prompts; rerun with --resume to finish"
+    assert (
+        lines[-1]
+        == "doodle4d.batch: interrupted by SIGTERM after 1 of 3 prompts; rerun with --resume to finish"
+    )
     assert "Traceback" not in batch.stderr
     assert sorted(p.name for p in out.iterdir()) == ["cube", "summary.json"]  # no cube-2, no partial
     summary = json.loads((out / "summary.json").read_text())
@@ -761,7 +768,7 @@ def test_sigterm_in_worker_mode_stops_the_worker_too(tmp_path, cube):
     batch.process.send_signal(signal.SIGTERM)
     assert batch.finish() == 143, batch.stderr[-3000:]
     assert said(batch.stderr) == [
-        "batch.py: interrupted by SIGTERM after 0 of 1 prompts; rerun with --resume to finish"
+        "doodle4d.batch: interrupted by SIGTERM after 0 of 1 prompts; rerun with --resume to finish"
     ]
     deadline = time.monotonic() + 10
     while running(workers[0]) and time.monotonic() < deadline:
@@ -810,7 +817,7 @@ def test_an_out_blender_cannot_save_under_is_refused_before_anything_runs(tmp_pa
     result = batch_in_process("--mesh", str(cube), "--out", str(out), *MESH, cwd=tmp_path)
     assert result.returncode == 2, result.stderr[-2000:]
     (line,) = result.stderr.splitlines()  # one line, before anything ran: no Stage I
-    assert line.startswith("batch.py: error: --out ") and len(line) < 400, line
+    assert line.startswith("doodle4d.batch: error: --out ") and len(line) < 400, line
     reason = "holds a backslash" if "backslash" in case else "is too long for Blender"
     assert reason in line and line.endswith("--out without one." if "backslash" in case else "shorter --out.")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cube.obj"]  # no folder made

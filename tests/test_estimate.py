@@ -312,7 +312,7 @@ def test_the_batch_shows_the_estimate_of_both_stages_before_anything_loads(capsy
     assert lines[1].startswith("Warning: Stage I needs about ") and lines[1].count(". ") == 0
     assert lines[2].startswith("Estimate per prompt, Stage II: about ")
     assert lines[-1].startswith("Estimate: about ") and lines[-1].endswith(" for 2 prompts")
-    assert not any(line.startswith("batch.py:") for line in lines)  # those report what happened
+    assert not any(line.startswith("doodle4d.batch:") for line in lines)  # those report what happened
 
 
 def test_without_tqdm_the_batch_says_the_time_left_at_the_measured_rate(capsys, monkeypatch):

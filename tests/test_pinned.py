@@ -119,6 +119,6 @@ def test_the_batch_animates_a_document_again_around_its_pins(tmp_path, tiny_t2v_
         refused = batch_in_process(
             *args, "--out", str(tmp_path / "o2"), "--video-model", str(tiny_t2v_eps), cwd=tmp_path
         )
-        lines = [line for line in refused.stderr.splitlines() if line.startswith("batch.py:")]
+        lines = [line for line in refused.stderr.splitlines() if line.startswith("doodle4d.batch:")]
         assert refused.returncode in (1, 2) and len(lines) == 1 and needle in lines[0], refused.stderr[-2000:]
         assert "Traceback" not in refused.stderr

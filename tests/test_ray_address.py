@@ -50,7 +50,7 @@ def test_an_address_that_refuses_fails_in_one_line(tmp_path, cube, scheme):
     run = batch(tmp_path, cube, address, "--ray-timeout", "5")
     stdout, stderr = run.communicate(timeout=120)
     assert run.returncode == 2 and stdout == ""
-    assert said(stderr)[-1].startswith(f"batch.py: error: Cannot reach the Ray cluster '{address}' (")
+    assert said(stderr)[-1].startswith(f"doodle4d.batch: error: Cannot reach the Ray cluster '{address}' (")
     assert "Traceback" not in stderr and not (tmp_path / "out" / "cube").exists()
 
 
@@ -64,7 +64,9 @@ def test_an_address_that_never_answers_gives_up_after_the_timeout(tmp_path, cube
     finally:
         server.close()
     assert run.returncode == 2, stderr[-2000:]
-    assert said(stderr)[-1].startswith(f"batch.py: error: Cannot reach the Ray cluster '127.0.0.1:{port}' (")
+    assert said(stderr)[-1].startswith(
+        f"doodle4d.batch: error: Cannot reach the Ray cluster '127.0.0.1:{port}' ("
+    )
     assert waited < 60, f"gave up after {waited:.1f} s"  # the bound the flag sets, with Ray's import
 
 
@@ -86,4 +88,3 @@ def test_a_signal_while_waiting_for_the_cluster_stops_the_batch(tmp_path, cube, 
             run.kill()
     assert run.returncode == status, stderr[-2000:]
     assert "Traceback" not in stderr and not list((tmp_path / "out").glob(".*.partial"))
-

@@ -1,4 +1,4 @@
-"""The batch on a Ray cluster (``batch.py --ray``, doodle4d_addon/batch/cluster.py): a real local
+"""The batch on a Ray cluster (``doodle4d.batch --ray``, doodle4d_addon/batch/cluster.py): a real local
 Ray cluster that this module starts (``ray.init(num_cpus=2)``) and shuts down, the batch run as a
 real subprocess that joins it by address (as a driver joins a cluster made with ``ray start
 --head``), real tiny models, real files, a worker process really killed.
@@ -80,7 +80,9 @@ def ray_address():
 def ray_said(stderr: str) -> list[str]:
     """The batch's lines about its prompts and its workers (not the estimate printed before them)."""
     return [
-        line for line in said(stderr) if not line.startswith(("batch.py: estimate", "batch.py: warning: "))
+        line
+        for line in said(stderr)
+        if not line.startswith(("doodle4d.batch: estimate", "doodle4d.batch: warning: "))
     ]
 
 
@@ -156,7 +158,7 @@ def test_three_prompts_on_ray_write_what_the_local_batch_writes(three_prompts):
         assert marker == local_marker
     check_outputs(out / "a-horse", 6, "a horse", frames=5)
     lines = ray_said(on_ray.stderr)
-    assert lines[0] == "batch.py: 3 prompts on 2 Ray workers (one CPU each)"
+    assert lines[0] == "doodle4d.batch: 3 prompts on 2 Ray workers (one CPU each)"
     assert sorted(line.split(":")[1].strip() for line in lines[1:]) == ["a-cat", "a-dog", "a-horse"]
     prompts = summary_of(out)["prompts"]
     assert [(p["folder"], p["status"], p["attempts"]) for p in prompts] == [
@@ -189,9 +191,9 @@ def test_resume_over_a_half_done_ray_batch_runs_only_what_is_missing(tmp_path, t
     assert result.returncode == 0, result.stderr[-3000:]
     lines = ray_said(result.stderr)
     assert lines[:3] == [
-        "batch.py: a-horse: already done, skipped (--resume)",
-        "batch.py: a-dog: not done (no done.json: it was not finished); running it again",
-        "batch.py: 2 prompts on 2 Ray workers (one CPU each)",
+        "doodle4d.batch: a-horse: already done, skipped (--resume)",
+        "doodle4d.batch: a-dog: not done (no done.json: it was not finished); running it again",
+        "doodle4d.batch: 2 prompts on 2 Ray workers (one CPU each)",
     ]
     assert sorted(line.split(":")[1].strip() for line in lines[3:]) == ["a-cat", "a-dog"]
     assert {p.name: p.stat().st_mtime_ns for p in (out / "a-horse").iterdir()} == horse  # untouched
@@ -233,15 +235,15 @@ def test_a_killed_worker_is_retried_and_a_broken_model_fails_only_its_prompt(
     os.kill(killed, signal.SIGKILL)
     assert batch.finish(timeout=300) == 1, batch.stderr[-3000:]
     lines = ray_said(batch.stderr)
-    assert lines[0] == "batch.py: 3 prompts on 1 Ray worker (one CPU each)"
+    assert lines[0] == "doodle4d.batch: 3 prompts on 1 Ray worker (one CPU each)"
     again = rf"running it again \(attempt 2 of {RETRIES + 1}\)"
     assert re.fullmatch(rf"batch\.py: cube: its Ray worker died \(\w+Error: .*\); {again}", lines[1]), lines[
         1
     ]
-    assert lines[2].startswith("batch.py: cube: wrote ")
-    failed = [line for line in lines if line.startswith("batch.py: a-horse:")]
+    assert lines[2].startswith("doodle4d.batch: cube: wrote ")
+    failed = [line for line in lines if line.startswith("doodle4d.batch: a-horse:")]
     assert failed == [lines[3]] and f"'{model}'" in lines[3], lines  # one line, no retry
-    assert lines[4].startswith("batch.py: cube-2: wrote ") and len(lines) == 5
+    assert lines[4].startswith("doodle4d.batch: cube-2: wrote ") and len(lines) == 5
     assert "Traceback" not in batch.stderr
     prompts = summary_of(out)["prompts"]
     assert [(p["folder"], p["status"], p["attempts"]) for p in prompts] == [
@@ -249,7 +251,7 @@ def test_a_killed_worker_is_retried_and_a_broken_model_fails_only_its_prompt(
         ("a-horse", "failed", 1),
         ("cube-2", "done", 1),
     ]
-    assert prompts[1]["error"] == lines[3].removeprefix("batch.py: a-horse: ")
+    assert prompts[1]["error"] == lines[3].removeprefix("doodle4d.batch: a-horse: ")
     assert prompts[0]["worker"].rpartition(":")[2] != str(killed)  # it completed on the restarted worker
     assert sorted(folders(out)) == ["cube", "cube-2"] and not leftovers(out)
     check_outputs(out / "cube", 4, "")
@@ -271,13 +273,13 @@ def test_interrupting_the_driver_leaves_only_complete_folders(tmp_path, cube):
         "--prompts-file", str(prompts), "--mesh", str(cube), "--out", str(out), "--mesh-strokes", "4",
         "--mesh-iters", "150", "--size", "64", "--ray", "--ray-workers", "1", cwd=tmp_path,
     )  # fmt: skip
-    batch.wait_for("batch.py: cube: wrote ")
+    batch.wait_for("doodle4d.batch: cube: wrote ")
     batch.process.send_signal(signal.SIGINT)
     assert batch.finish(timeout=120) == 130, batch.stderr[-3000:]
     done = sorted(folders(out))
     assert done in (["cube"], ["cube", "cube-2"]), done
     assert ray_said(batch.stderr)[-1] == (
-        f"batch.py: interrupted by SIGINT after {len(done)} of 3 prompts; rerun with --resume to finish"
+        f"doodle4d.batch: interrupted by SIGINT after {len(done)} of 3 prompts; rerun with --resume to finish"
     )
     assert "Traceback" not in batch.stderr and not leftovers(out)
     summary = summary_of(out)
@@ -308,7 +310,7 @@ def test_blender_without_ray_drives_the_cluster_through_its_backend(tmp_path, cu
     script = ROOT / "tests" / "blender_scripts" / "cli_command.py"
     args = ["--mesh", str(cube), "--out", str(tmp_path / "out"), *MESH, "--ray", ray_address]
     result = run_blender_script(BPY45, script, archive, sys.executable, *args, env=env, timeout=600)
-    assert "batch.py: 1 prompt on 1 Ray worker (one CPU each)" in result.stderr
+    assert "doodle4d.batch: 1 prompt on 1 Ray worker (one CPU each)" in result.stderr
     assert "Stage I  cube: 10/10" in result.stderr  # no tqdm here: a line per tenth of the stage
     check_outputs(tmp_path / "out" / "cube", 4, "")
 
@@ -323,7 +325,9 @@ def test_a_python_without_ray_and_no_backend_is_refused_in_one_line(tmp_path):
     )  # fmt: skip
     assert result.returncode == 2
     (line,) = result.stderr.splitlines()
-    assert line.startswith("batch.py: error: ray is not importable in this Python (a stock Blender has none)")
+    assert line.startswith(
+        "doodle4d.batch: error: ray is not importable in this Python (a stock Blender has none)"
+    )
     assert "--backend-python" in line and not (tmp_path / "out").exists()
 
 
@@ -352,7 +356,7 @@ def test_a_driver_without_bpy_has_the_workers_build_the_blend(tmp_path, cube, ra
         cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
-    assert ray_said(result.stderr)[-1].startswith("batch.py: cube: wrote ")
+    assert ray_said(result.stderr)[-1].startswith("doodle4d.batch: cube: wrote ")
     check_outputs(out / "cube", 4, "")
 
 
@@ -395,4 +399,4 @@ def test_bad_ray_flags_are_refused_in_one_line(monkeypatch, capsys, args, messag
     with pytest.raises(SystemExit) as exit_:
         batch.parse_args(["--prompt", "a horse", *args])
     assert exit_.value.code == 2
-    assert capsys.readouterr().err.splitlines()[-1] == f"batch.py: error: {message}"
+    assert capsys.readouterr().err.splitlines()[-1] == f"doodle4d.batch: error: {message}"

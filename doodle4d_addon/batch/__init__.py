@@ -17,13 +17,13 @@ the prompt, motion and seed).
 Nothing lost, nothing corrupted, every bad input one sentence:
 
 - everything is checked before anything runs (arguments and their bounds, every line of a prompts
-  file, the output folder: made and written to); a refusal is one ``batch.py: error: ...`` line
+  file, the output folder: made and written to); a refusal is one ``doodle4d.batch: error: ...`` line
   (argparse's usage line first for a bad argument) and exit status 2;
 - a prompt is written into a fresh hidden ``OUT/.<folder>.partial/`` (links found there are removed,
   never followed), every file is verified (``scene.blend`` reopened), ``done.json`` is written last
   and the folder is renamed into place; ``--resume`` skips only folders whose ``done.json`` matches
   the entry and its files;
-- any exception in one prompt is that prompt's one line, ``batch.py: <folder>: <message>``
+- any exception in one prompt is that prompt's one line, ``doodle4d.batch: <folder>: <message>``
   (unexpected ones with their traceback in ``OUT/errors.log``), and the batch goes on; the exit
   status is 1 if any prompt failed;
 - SIGINT (Ctrl-C) and SIGTERM stop the batch in one line, leave no partial folder, write

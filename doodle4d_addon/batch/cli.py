@@ -115,7 +115,7 @@ def given_options(parser: argparse.ArgumentParser, argv: list[str]) -> frozenset
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="batch.py", description="4-Doodle headless batch: prompts → 4D sketches."
+        prog="doodle4d.batch", description="4-Doodle headless batch: prompts → 4D sketches."
     )
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--prompt", help="what to draw, e.g. 'a horse'")
@@ -241,7 +241,7 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
     """Each stage's expected time and peak memory per prompt (core.estimate: the benchmarks'
     table, no torch), and a one-sentence warning when this machine's device has less memory free.
     The prompts share every setting, so the first one stands for all. Like the progress lines,
-    these are not ``batch.py:`` lines (those report what happened)."""
+    these are not ``doodle4d.batch:`` lines (those report what happened)."""
     from ..core.config.estimate import available_memory, estimate, resolve_device
     from ..core.config.fields import from_dict
     from ..core.config.requests import AnimateRequest, GenerateRequest
@@ -269,7 +269,7 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
 
 
 def say_toy(args: argparse.Namespace, generate: dict, animate: dict | None) -> None:
-    """One ``batch.py:`` line when a toy prior runs: what it knows and what it set (core.models.toy)."""
+    """One ``doodle4d.batch:`` line when a toy prior runs: what it knows and what it set (core.models.toy)."""
     from ..core.models import toy
 
     stage1 = args.document is None and bool(generate["prompt"].strip())  # a mesh alone loads no model
@@ -279,7 +279,7 @@ def say_toy(args: argparse.Namespace, generate: dict, animate: dict | None) -> N
         return
     applied = [*(generate["toy_defaults"] if stage1 else []), *(animate or {}).get("toy_defaults", [])]
     pairs = [tuple(item.split("=", 1)) for item in applied]
-    print(f"batch.py: {toy.announcement(models, pairs)}", file=sys.stderr)
+    print(f"doodle4d.batch: {toy.announcement(models, pairs)}", file=sys.stderr)
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -320,7 +320,9 @@ def interrupted_before(exc: KeyboardInterrupt) -> int:
     """SIGINT or SIGTERM before any prompt ran (while the plan was checked, or while ``--wait``
     waited for the folder): one line, and 130 or 143."""
     signum = getattr(exc, "signum", signal.SIGINT)
-    print(f"batch.py: interrupted by {signal.Signals(signum).name} before any prompt ran", file=sys.stderr)
+    print(
+        f"doodle4d.batch: interrupted by {signal.Signals(signum).name} before any prompt ran", file=sys.stderr
+    )
     return 128 + signum
 
 
@@ -334,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             plan = plan_of(args)
         except Refused as exc:
-            print(f"batch.py: error: {exc}", file=sys.stderr)
+            print(f"doodle4d.batch: error: {exc}", file=sys.stderr)
             return EXIT_REFUSED
         except KeyboardInterrupt as exc:
             return interrupted_before(exc)
@@ -342,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             lock = FolderLock(plan.out, wait=args.wait)
             lock.acquire()  # for the whole batch: nothing another batch writes here can mix with ours
         except (FolderBusy, NoteBlocked) as exc:
-            print(f"batch.py: error: {exc}", file=sys.stderr)
+            print(f"doodle4d.batch: error: {exc}", file=sys.stderr)
             remove_made(plan.made)
             return EXIT_REFUSED
         except KeyboardInterrupt as exc:  # a signal while --wait waits for the folder

@@ -1,6 +1,6 @@
-"""The batch on a Ray cluster (``batch.py --ray [ADDRESS]``): one prompt, one Ray task, one GPU.
+"""The batch on a Ray cluster (``doodle4d.batch --ray [ADDRESS]``): one prompt, one Ray task, one GPU.
 
-    driver (batch.py, driver.run_ray)                 cluster (Ray)
+    driver (doodle4d.batch, driver.run_ray)          cluster (Ray)
     resume check, one job per prompt          ──▶    PromptWorker actors, one per GPU (per CPU
                                                       where the cluster has none); a prompt is one
                                                       call: Stage I then II (pipeline), the files
@@ -68,7 +68,7 @@ POLL_SECONDS = 0.25  # how long the driver waits for an event before it looks at
 
 @dataclass
 class ClusterSettings:
-    """How the batch runs on Ray. Each default is declared here, once; batch.py's flags, their
+    """How the batch runs on Ray. Each default is declared here, once; doodle4d.batch's flags, their
     help and the README read them from here."""
 
     address: str = field(

@@ -162,18 +162,18 @@ class Report:
             return False
         why = completion(folder, entry, self.plan)
         if why is None:
-            print(f"batch.py: {name}: already done, skipped (--resume)", file=sys.stderr)
+            print(f"doodle4d.batch: {name}: already done, skipped (--resume)", file=sys.stderr)
             self.record(index, entry, name, "skipped", made_with=kept_settings(folder))
             return True
         if os.path.lexists(folder):
-            print(f"batch.py: {name}: not done ({why}); running it again", file=sys.stderr)
+            print(f"doodle4d.batch: {name}: not done ({why}); running it again", file=sys.stderr)
         return False
 
     def interrupted(self, exc: KeyboardInterrupt) -> int:
         signum = getattr(exc, "signum", signal.SIGINT)
         name = signal.Signals(signum).name
         print(
-            f"batch.py: interrupted by {name} after {len(self.records)} of {len(self.plan.entries)} "
+            f"doodle4d.batch: interrupted by {name} after {len(self.records)} of {len(self.plan.entries)} "
             "prompts; rerun with --resume to finish",
             file=sys.stderr,
         )
@@ -182,7 +182,7 @@ class Report:
 
     def refused(self, exc: Doodle4DError) -> int:
         """The runner could not go on (the Ray cluster cannot be reached, or its relay stopped)."""
-        print(f"batch.py: error: {exc}", file=sys.stderr)
+        print(f"doodle4d.batch: error: {exc}", file=sys.stderr)
         write_summary(self.plan.out, self.summary(), self.plan.made)
         return 1 if self.records else EXIT_REFUSED
 
@@ -210,11 +210,11 @@ def run_batch(plan: Plan, signals: Signals) -> int:
                 raise
             except Exception as exc:  # noqa: BLE001  (any failure is this prompt's one line)
                 message = failure_message(exc, folder, entry, report.log)
-                print(f"batch.py: {name}: {message}", file=sys.stderr)
+                print(f"doodle4d.batch: {name}: {message}", file=sys.stderr)
                 report.record(index, entry, name, "failed", error=message)
                 continue
             report.record(index, entry, name, "done", **timings)
-            print(f"batch.py: {name}: wrote {folder} ({json.dumps(timings)})", file=sys.stderr)
+            print(f"doodle4d.batch: {name}: wrote {folder} ({json.dumps(timings)})", file=sys.stderr)
         signals.check()
     except KeyboardInterrupt as exc:
         return report.interrupted(exc)
@@ -283,7 +283,7 @@ def run_ray(plan: Plan, signals: Signals) -> int:
                         where = f"{event['num_gpus']:g} GPU" if "num_gpus" in event else "one CPU"
                         count, workers = len(jobs), event["workers"]
                         bar.say(
-                            f"batch.py: {count} prompt{'s' * (count != 1)} on {workers} Ray "
+                            f"doodle4d.batch: {count} prompt{'s' * (count != 1)} on {workers} Ray "
                             f"worker{'s' * (workers != 1)} ({where} each)"
                         )
                         continue
@@ -309,7 +309,7 @@ def on_event(
     elif kind == "retry":
         bar.retried(name)
         bar.say(
-            f"batch.py: {name}: its Ray worker died ({event['reason']}); running it again "
+            f"doodle4d.batch: {name}: its Ray worker died ({event['reason']}); running it again "
             f"(attempt {event['attempts'] + 1} of {retries + 1})"
         )
     elif kind == "error":
@@ -318,7 +318,7 @@ def on_event(
             where=", on a Ray worker", limit=None,
         )  # fmt: skip
         bar.finished(name, done=False)
-        bar.say(f"batch.py: {name}: {message}")
+        bar.say(f"doodle4d.batch: {name}: {message}")
         report.record(index, entry, name, "failed", error=message, attempts=event["attempts"])
     elif kind == "result":
         try:
@@ -328,11 +328,11 @@ def on_event(
         except Exception as exc:  # noqa: BLE001  (any failure is this prompt's one line)
             message = failure_message(exc, folder, entry, report.log)
             bar.finished(name, done=False)
-            bar.say(f"batch.py: {name}: {message}")
+            bar.say(f"doodle4d.batch: {name}: {message}")
             report.record(index, entry, name, "failed", error=message, attempts=event["attempts"])
             return
         bar.finished(name, done=True)
-        bar.say(f"batch.py: {name}: wrote {folder} ({json.dumps(timings)})")
+        bar.say(f"doodle4d.batch: {name}: wrote {folder} ({json.dumps(timings)})")
         report.record(index, entry, name, "done", **timings, attempts=event["attempts"],
                       worker=event["worker"], models_loaded=event["models_loaded"])  # fmt: skip
 

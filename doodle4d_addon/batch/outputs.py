@@ -271,6 +271,9 @@ def write_summary(out: Path, summary: dict, made: list) -> bool:
     try:
         write_atomic(out / "summary.json", json.dumps(summary, indent=2))
     except OSError as exc:
-        print(f"batch.py: error: cannot write {out / 'summary.json'}: {exc.strerror or exc}", file=sys.stderr)
+        print(
+            f"doodle4d.batch: error: cannot write {out / 'summary.json'}: {exc.strerror or exc}",
+            file=sys.stderr,
+        )
         return False
     return True

@@ -79,7 +79,7 @@ class Plan:
 
 
 class Refused(Exception):
-    """Input refused before anything ran: ``main`` prints ``batch.py: error: <message>``, exits 2."""
+    """Input refused before anything ran: ``main`` prints ``doodle4d.batch: error: <message>``, exits 2."""
 
 
 class PromptFailed(Exception):

@@ -1,5 +1,5 @@
 """The batch's progress on stderr: tqdm bars where tqdm is installed, else (a stock Blender's
-Python) a line at every tenth of a stage. Like the estimate, these are not ``batch.py:`` lines
+Python) a line at every tenth of a stage. Like the estimate, these are not ``doodle4d.batch:`` lines
 (those report what happened)."""
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class Bars:
             print(f"{self.label}: {done}/{total} loss {loss:.4g}{eta}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
-        """Close the stage's bar, ending its line, so that the next ``batch.py:`` line is one of
+        """Close the stage's bar, ending its line, so that the next ``doodle4d.batch:`` line is one of
         its own: also when a signal cut in as tqdm was making the bar (drawn, never returned)."""
         bar, cut = self.bar, self.drawing and self.bar is None
         self.bar, self.shown, self.drawing = None, -1, False
