@@ -237,9 +237,8 @@ def test_a_killed_worker_is_retried_and_a_broken_model_fails_only_its_prompt(
     lines = ray_said(batch.stderr)
     assert lines[0] == "doodle4d.batch: 3 prompts on 1 Ray worker (one CPU each)"
     again = rf"running it again \(attempt 2 of {RETRIES + 1}\)"
-    assert re.fullmatch(rf"batch\.py: cube: its Ray worker died \(\w+Error: .*\); {again}", lines[1]), lines[
-        1
-    ]
+    died = rf"doodle4d\.batch: cube: its Ray worker died \(\w+Error: .*\); {again}"
+    assert re.fullmatch(died, lines[1]), lines[1]
     assert lines[2].startswith("doodle4d.batch: cube: wrote ")
     failed = [line for line in lines if line.startswith("doodle4d.batch: a-horse:")]
     assert failed == [lines[3]] and f"'{model}'" in lines[3], lines  # one line, no retry
