@@ -267,6 +267,22 @@ class Stage2Settings:
     raster: RasterSettings = field(default_factory=RasterSettings)
     depth_colour: bool = False
     anchor_first: bool = False
+    rigid_alpha: bool = False
+    global_lr: float = setting(
+        0.0, doc="Learning rate of the global part (0: the same as lr)", min=0.0, max=MAX_LEARNING_RATE
+    )
+    rotation_gain: float = setting(
+        1.0, doc="Gain of the global rotation (its step per iteration)", above=0.0, max=1000.0
+    )
+    translation_gain: float = setting(
+        1.0, doc="Gain of the global translation (its step per iteration)", above=0.0, max=1000.0
+    )
+    max_translation: float = setting(
+        0.0, doc="Largest global translation per axis, in sketch radii (0: unbounded)", min=0.0, max=100.0
+    )
+    max_scale_change: float = setting(
+        0.0, doc="Largest change of the global scale, a fraction (0: unbounded)", min=0.0, max=0.99
+    )
 
     def validate(self) -> None:
         _positive_int(self.iterations, "The number of Stage II iterations")

@@ -23,7 +23,7 @@ from ..errors import Doodle4DError
 from ..files import atomic_path, write_atomic
 from ..geometry.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
 from ..mesh.loading import MeshFrame
-from ..render.raster import RasterSettings, depth_cue_rgb, render
+from ..render.raster import RasterSettings, bezier_basis, depth_cue_rgb, render
 from ..worker.protocol import Stage, stage_label
 from .interchange import write_glb, write_usd
 from .sketch import SketchDocument
@@ -81,14 +81,18 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
     """``motion_front.gif`` and ``motion_side.gif``: the frames seen from the front and the right,
     strokes depth-coloured, one GIF frame per animation frame at the document's fps.
 
-    They are framed as the video prior saw them: Stage II's cameras
-    (:func:`core.cameras.motion_cameras`) for the document's static control points and its recorded
-    Stage II settings (:func:`document_stage2_settings`), at ``size``² pixels, with its stroke
-    width (a fraction of the image height, so the same at any size)."""
+    They are framed on the moving sketch (:func:`motion_framing`): the views of Stage II (front and
+    right, orthographic) with one centre and extent for every frame and both views, so that the
+    strokes of all frames fill most of each picture and none leaves it, at ``size``² pixels, with
+    the document's recorded stroke width (a fraction of the image height, so the same at any size).
+    A perspective Stage II camera is kept as the run had it."""
     if document.frames is None:
         raise Doodle4DError("This sketch has no motion to write as GIFs; animate it first.")
     stage2 = document_stage2_settings(document)
-    stage2 = replace(stage2, camera=replace(stage2.camera, width=size, height=size))
+    camera = replace(stage2.camera, width=size, height=size)
+    if camera.orthographic:
+        camera = motion_framing(document.frames, camera)
+    stage2 = replace(stage2, camera=camera)
     cameras = motion_cameras(document.control_points, stage2)
     frames = torch.tensor(document.frames, dtype=torch.float32)  # (K, N, 4, 3)
     out = render(frames, cameras, stage2.raster, with_depth=True)
@@ -104,6 +108,32 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
             Path(tmp).write_bytes(gif_bytes(pictures, round(1000 / document.fps)))
         written.append(path)
     return written
+
+
+def motion_framing(frames: np.ndarray, camera: CameraSettings, margin: float = 0.08) -> CameraSettings:
+    """An orthographic ``camera`` aimed at the moving sketch: frames (K, N, 4, 3) sampled along
+    every stroke, their bounding box over all frames; the target its centre and the half-extent
+    the larger half-side of its front (x, z) and side (y, z) faces, times 1 + ``margin``. Every
+    stroke of every frame is then in both views (up to the stroke's own width), and the
+    sketch's largest extent fills the picture but for the margin."""
+    points = torch.as_tensor(np.asarray(frames, dtype=np.float32))
+    basis, _ = bezier_basis(torch.linspace(0.0, 1.0, 16))
+    samples = torch.einsum("sj,knjc->knsc", basis, points).reshape(-1, 3)  # (K·N·16, 3)
+    finite = samples[torch.isfinite(samples).all(-1)]
+    if finite.shape[0] == 0:
+        raise Doodle4DError("The motion has no finite control points to frame.")
+    low, high = finite.amin(0), finite.amax(0)
+    centre, half = (low + high) / 2, (high - low) / 2
+    extent = float(half.max()) * (1.0 + margin)
+    if extent <= 0:  # every stroke at one point: the camera's own extent
+        extent = camera.visible_height() / 2
+    return replace(
+        camera,
+        orthographic=True,
+        target=tuple(float(c) for c in centre),
+        ortho_half_extent=extent,
+        distance=max(camera.distance, 2.0 * extent + float((high - low).norm())),
+    )
 
 
 def gif_bytes(pictures: list[Image.Image], duration_ms: int) -> bytes:

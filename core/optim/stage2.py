@@ -111,20 +111,16 @@ class MotionField(nn.Module):
         return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
 
     def displacement(self, k: int, alpha: float = 1.0, local: float = 1.0) -> torch.Tensor:
-        """Δp for K frames: (K, N, 4, 3); ``local`` weighs the local part (0 leaves it out)."""
+        """Δp for K frames: (K, N, 4, 3); ``local`` weighs the local part (0 leaves it out).
+
+        α scales the displacement (the paper's), or with ``rigid_alpha`` the global part's rotation,
+        log scale and translation, so that every frame of the growing motion is a rigid copy."""
         static = self.static
         n = static.shape[0]
         time = self.time_features(k)  # (K, 2F)
         total = static.new_zeros(k, n, 4, 3)
         if self.settings.global_motion:
-            params = self.global_(time)  # (K, 7)
-            if self.anchored:  # identity rotation, unit scale, no translation at frame 0
-                params = params - params[:1]
-            rotation = axis_angle_matrix(params[:, :3])  # (K, 3, 3)
-            scale = torch.exp(params[:, 3]).view(k, 1, 1, 1)
-            relative = static - static.reshape(-1, 3).mean(0)  # about the centre
-            turned = torch.einsum("kij,npj->knpi", rotation, relative) * scale  # exactly `relative` at rest
-            total = total + (turned - relative) + params[:, 4:].view(k, 1, 1, 3)
+            total = total + self.rigid(self.global_(time), alpha if self.settings.rigid_alpha else 1.0)
         if self.settings.local_motion and local > 0:
             planes = []
             for index, view in enumerate(MOTION_VIEWS):
@@ -135,8 +131,35 @@ class MotionField(nn.Module):
                 if self.anchored:
                     out = out - out[:1]
                 planes.append(out.view(k, n, 4, 2))
-            total = total + local * self.settings.local_weight * recombine(planes[0], planes[1])
-        return alpha * total
+            deformation = local * self.settings.local_weight * recombine(planes[0], planes[1])
+            total = total + (alpha * deformation if self.settings.rigid_alpha else deformation)
+        return total if self.settings.rigid_alpha else alpha * total
+
+    def rigid(self, params: torch.Tensor, alpha: float = 1.0) -> torch.Tensor:
+        """The global part's displacement (K, N, 4, 3) from its (K, 7) parameters (rotation vector,
+        log scale, translation) times ``alpha``, about the sketch's centre."""
+        k = params.shape[0]
+        if self.anchored:  # identity rotation, unit scale, no translation at frame 0
+            params = params - params[:1]
+        params = alpha * params
+        settings = self.settings
+        rotvec = params[:, :3] if settings.rotation_gain == 1 else settings.rotation_gain * params[:, :3]
+        log_scale = params[:, 3]
+        if settings.max_scale_change > 0:  # a smooth clamp of the scale to [1 / (1 + b), 1 + b]
+            limit = math.log1p(settings.max_scale_change)
+            log_scale = limit * torch.tanh(log_scale / limit)
+        translation = params[:, 4:]
+        if settings.translation_gain != 1:
+            translation = settings.translation_gain * translation
+        relative = self.static - self.static.reshape(-1, 3).mean(0)  # about the centre
+        if settings.max_translation > 0:  # a smooth clamp of each axis to ± that many radii
+            radius = float(relative.reshape(-1, 3).norm(dim=-1).max().clamp_min(1e-6))
+            limit = settings.max_translation * radius
+            translation = limit * torch.tanh(translation / limit)
+        rotation = axis_angle_matrix(rotvec)  # (K, 3, 3)
+        scale = torch.exp(log_scale).view(k, 1, 1, 1)
+        turned = torch.einsum("kij,npj->knpi", rotation, relative) * scale  # exactly `relative` at rest
+        return (turned - relative) + translation.view(k, 1, 1, 3)
 
     def frames(self, k: int, alpha: float = 1.0, local: float = 1.0) -> torch.Tensor:
         """Absolute control points of every frame, p^(0) + Δp^(k): (K, N, 4, 3)."""
@@ -225,7 +248,10 @@ def run_stage2(
     pinned, pin_values = _pins(pins, k, static)
     if initial is not None:
         _warm_start(field_, _as_frames(initial, k, static, "initial"), settings)
-    optimizer = torch.optim.Adam(field_.parameters(), lr=settings.lr)
+    groups = [{"params": list(field_.local.parameters())}, {"params": list(field_.global_.parameters())}]
+    if settings.global_lr > 0:
+        groups[1]["lr"] = settings.global_lr
+    optimizer = torch.optim.Adam(groups, lr=settings.lr)
     generator = torch.Generator().manual_seed(int(seed))
     cameras = motion_cameras(static.cpu(), settings).to(device)  # framed once, on the static sketch
     existing = initial is not None or bool(pinned.any())
