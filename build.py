@@ -22,15 +22,25 @@ extension validator on each zip.
     python build.py                       # dist/repo/: the zip, index.json, index.html
     python build.py --listing --validate  # dist/doodle4d-<version>-listing.zip, validated
     python build.py --validate --blender-ext /path/to/bl_pkg/cli/blender_ext.py
+    python build.py --lint-imports        # the import contracts (pyproject.toml) on the zip's tree
+
+The import contracts (import-linter's, ``[tool.importlinter]`` in ``pyproject.toml``: the rooms'
+layers of docs/architecture.md and what Blender's side may never import) are checked on the tree
+the zip holds, staged under its one package name (:func:`stage`): in the repository setuptools
+maps ``core/``, ``operators/`` and ``ui/`` into the package by a finder that import-linter does
+not follow, so a plain ``lint-imports`` would see ``doodle4d_addon/`` alone.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import re
+import shutil
 import subprocess
 import sys
+import tempfile
 import tomllib
 import zipfile
 from pathlib import Path
@@ -40,7 +50,7 @@ PACKAGES = ("core", "operators", "ui")
 SKIP_DIRS = {"__pycache__", ".pytest_cache", ".ruff_cache"}
 SKIP_SUFFIXES = {".pyc", ".pyo", ".blend1"}
 # What installs the backend or downloads models (names in the zip): not in the listing build.
-LISTING_LEAVES_OUT = frozenset({"online.py", "operators/backend_install.py", "core/models/download.py"})
+LISTING_LEAVES_OUT = frozenset({"online.py", "backend/install.py", "core/models/download.py"})
 # The listing build's only network use: the batch's Ray runner, at an address the user gives.
 LISTING_NETWORK = "Reach a Ray cluster when the batch runs with --ray"
 
@@ -133,6 +143,34 @@ def validate(archive: Path, validator: Path | None) -> None:
     blender_ext(validator, "validate", str(archive))
 
 
+def stage(out_dir: Path, listing: bool = False) -> Path:
+    """Copy the extension's files into ``out_dir/<id>/`` as the zip lays them out (the package
+    under its one name, ``doodle4d``); returns that folder."""
+    package = out_dir / manifest()["id"]
+    for source, name in package_files(listing):
+        target = package / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source, target)
+    return package
+
+
+def lint_imports(tree: Path | None = None) -> subprocess.CompletedProcess:
+    """Run import-linter's ``lint-imports`` with this repository's contracts on ``tree`` (a folder
+    holding the package, as :func:`stage` writes it; default: the zip's tree, staged in a
+    temporary folder); its output is captured, its return code 0 when every contract holds."""
+    with tempfile.TemporaryDirectory() as scratch:
+        if tree is None:
+            tree = stage(Path(scratch)).parent
+        command = [sys.executable, "-c", "from importlinter.cli import lint_imports_command as c; c()"]
+        return subprocess.run(
+            [*command, str(ROOT / "pyproject.toml"), "--no-cache"],
+            cwd=tree,  # on sys.path first (lint-imports puts it there): the staged package, not the checkout's
+            env={**os.environ, "PYTHONPATH": str(tree)},
+            capture_output=True,
+            text=True,
+        )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Build the 4-Doodle Blender extension and its repository.")
     parser.add_argument("--out", type=Path, default=ROOT / "dist", help="output folder (default: dist/)")
@@ -143,7 +181,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--validate", action="store_true", help="run Blender's extension validator")
     parser.add_argument("--blender-ext", type=Path, default=None, help="path to blender_ext.py")
+    parser.add_argument(
+        "--lint-imports", action="store_true", help="check the import contracts (pyproject.toml) and build nothing"
+    )
     args = parser.parse_args(argv)
+    if args.lint_imports:
+        result = lint_imports()
+        print(result.stdout + result.stderr, end="")
+        raise SystemExit(result.returncode)
     if args.listing:
         archive = build(args.out, listing=True)
     else:

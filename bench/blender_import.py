@@ -1,11 +1,11 @@
-"""Seconds to import a sketch into Blender, by stroke count: ``operators.objects.build_sketch_objects``.
+"""Seconds to import a sketch into Blender, by stroke count: ``blender_data.objects.build_sketch_objects``.
 
     .venv/bin/python -m bench.blender_import       # 2000, 8000, 20000 strokes; curve, then both
     .venv45/bin/python -m bench.blender_import     # the same in Blender 4.5
     .venv/bin/python -m bench.blender_import --strokes 200000 --output curve
     .venv/bin/python -m bench.blender_import --strokes 2000 --frames 24 --output curve,gpencil
 
-What is timed is what ``doodle4d.import_sketch`` (``operators/files.py``) and the batch's
+What is timed is what ``doodle4d.import_sketch`` (``operators/sketch_files.py``) and the batch's
 ``save_blend`` (``doodle4d_addon/batch/blend.py``) run for a document: ``build_sketch_objects`` with the
 document's control points, its JSON (stored on each object), its frames when it has any (baked as
 keyframes / one drawing per frame) and its stroke radius, from a fresh empty scene
@@ -33,9 +33,9 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+from doodle4d.blender_data import objects
 from doodle4d.core.config.recorded import stroke_radius
 from doodle4d.core.document.sketch import SketchDocument
-from doodle4d.operators import objects
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from doodle4d.core.config import toy_settings
 from doodle4d.core.config.requests import build_requests, set_path
 from doodle4d.core.config.settings import CameraSettings, RasterSettings, Schedule
 from doodle4d.core.document.sketch import SketchDocument
@@ -58,7 +59,7 @@ from bench import toy_data
 from bench.toy_recognizer import Recognizer, nearest_mesh
 
 # On the toy priors, one CPU thread unless --threads says otherwise: runs repeat bit for bit.
-TOY = {"image_model": toy.TOY, "video_model": toy.TOY, "threads": 1}
+TOY = {"image_model": toy_settings.TOY, "video_model": toy_settings.TOY, "threads": 1}
 MESH_FOLDER = Path(tempfile.gettempdir()) / f"doodle4d-toy-meshes-{os.getpid()}"  # the five shapes' STL files
 MOTION_OBJECTS = ("teapot", "suzanne", "beetle")
 

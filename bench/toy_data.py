@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from doodle4d.core.config.requests import Stage2Settings, build_requests
 from doodle4d.core.config.settings import CameraSettings, RasterSettings
 from doodle4d.core.geometry.cameras import canonical_cameras, motion_cameras
-from doodle4d.core.mesh.loading import MeshFrame
+from doodle4d.core.geometry.unit_frame import MeshFrame
 from doodle4d.core.optim.pipeline import generate
 from doodle4d.core.render.raster import render, render_depth_colour
 

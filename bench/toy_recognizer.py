@@ -68,7 +68,7 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 def unit_points(points: np.ndarray) -> np.ndarray:
     """Points (P, 3) centred on their bounding box and scaled to a bounding sphere of 0.35, as
-    :class:`core.mesh.loading.MeshFrame` frames a mesh."""
+    :class:`core.geometry.unit_frame.MeshFrame` frames a mesh."""
     points = np.asarray(points, dtype=np.float64)
     centre = (points.min(0) + points.max(0)) / 2
     radius = np.linalg.norm(points - centre, axis=1).max()

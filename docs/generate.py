@@ -28,6 +28,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from doodle4d.core.config import limits
 from doodle4d.core.config.requests import OPTIONS, REQUESTS, Stage2Settings
 from doodle4d.core.config.settings import Schedule
 
@@ -38,12 +39,12 @@ REGENERATE = "run python docs/generate.py"
 
 # ------------------------------------------------------------------------------ the settings page
 
-# What each limit of core/config/settings.py bounds; a new MAX_* constant without a line here stops the
+# What each limit of core/config/limits.py bounds; a new MAX_* constant without a line here stops the
 # generator, so the page never leaves one out.
 LIMITS = {
-    "MAX_STROKES": "strokes of a run (text, a mesh alone, Complete's new strokes)",
+    "MAX_RUN_STROKES": "strokes of a run (text, a mesh alone, Complete's new strokes)",
     "MAX_ITERATIONS": "Stage I, Stage II and mesh iterations",
-    "MAX_FRAMES": "animation frames",
+    "MAX_RUN_FRAMES": "animation frames",
     "MAX_IMAGE_SIZE": "Stage I render size and the image model's resolution, pixels",
     "MAX_VIDEO_SIZE": "Stage II video size, pixels",
     "MAX_THREADS": "CPU threads a job may ask for",
@@ -139,8 +140,7 @@ def options_table() -> str:
 def limits_table() -> str:
     constants = {
         name: value
-        # core.config.settings, whatever its name
-        for name, value in vars(inspect.getmodule(Schedule)).items()
+        for name, value in vars(limits).items()
         if name.startswith("MAX_") and isinstance(value, (int, float))
     }
     missing = sorted(set(constants) - set(LIMITS))

@@ -18,10 +18,10 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, StringProperty
 
+from .backend import worker_client
+from .backend.requirements import setup_command, venv_python
+from .backend.worker_client import probe_backend
 from .core.errors import Doodle4DError
-from .operators import worker_client
-from .operators.backend_requirements import setup_command, venv_python
-from .operators.worker_client import probe_backend
 
 PACKAGE = __package__
 ONLINE = importlib.util.find_spec(f"{PACKAGE}.online") is not None

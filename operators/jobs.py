@@ -32,27 +32,26 @@ import bpy
 from bpy.app.handlers import persistent
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
+from ..backend.worker_client import WorkerJob, current_environment, download_status_text
+from ..blender_data import documents, objects
 from ..core.config.estimate import RateTracker
 from ..core.config.fields import to_dict
 from ..core.config.recorded import stroke_radius
 from ..core.config.requests import OPTION, build_requests
+from ..core.config.stages import Stage
 from ..core.document.sketch import SketchDocument
 from ..core.errors import Doodle4DError
-from ..core.worker.protocol import Animate, Error, Exit, Generate, Probe, Progress, Ready, Result, Stage
-from ..ui.properties import OUTPUTS, option_property
-from . import documents, objects
-from .job_requests import (
+from ..core.worker.protocol import Animate, Error, Exit, Generate, Probe, Progress, Ready, Result
+from ..properties.groups import OUTPUTS, option_property
+from ..properties.job_requests import (
     ANIMATE_KEYWORDS,
     MESH_TYPES,
     PREVIEW_EVERY,
-    mesh_of,  # noqa: F401  (read here: jobs.mesh_of)
     option_values,
-    selected_sketches,  # noqa: F401  (read here by ui.panel)
     sketch_mesh_request,
     stage1_request,
 )
-from .job_requests import settings as _settings
-from .worker_client import WorkerJob, current_environment, download_status_text
+from ..properties.job_requests import settings as _settings
 
 CANCEL_GRACE_S = 1.0  # after Esc, how long the worker may take to answer before it is killed
 STOP_WAIT_S = 2.0  # how long a stopped worker may take to exit before it is left to the OS

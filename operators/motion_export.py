@@ -11,13 +11,13 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
+from ..backend.worker_client import WorkerFailed, WorkerJob
+from ..blender_data import documents
 from ..core.document.interchange import write_motion
 from ..core.errors import Doodle4DError
 from ..core.files import file_to_write
 from ..core.worker.protocol import Export, Exported
-from . import documents
-from .files import sketch_selected
-from .worker_client import WorkerFailed, WorkerJob
+from .sketch_files import sketch_selected
 
 FORMATS = (
     ("GLB", "glTF Binary (.glb)", "Tube meshes, a morph target per frame and one weights animation", ".glb"),

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from doodle4d.core.config.settings import AugmentSettings, Schedule
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import CameraSettings
-from doodle4d.core.optim.loop import CancelToken, Progress
+from doodle4d.core.optim.loop import CancelToken, ProgressReport
 from doodle4d.core.render.augment import (
     augment,
     crop_matrix,
@@ -326,7 +326,7 @@ def test_stage2_with_augmentation_resumes_bit_identically(
 
     token = CancelToken()
 
-    def cancel_at_two(event: Progress) -> None:
+    def cancel_at_two(event: ProgressReport) -> None:
         if event.iteration == 2:
             token.cancel()
 

@@ -14,7 +14,7 @@ import os
 import sys
 
 import pytest
-from doodle4d.operators.backend_install import (
+from doodle4d.backend.install import (
     BACKEND_REQUIREMENTS,
     TORCH_INDEX,
     BackendInstall,
@@ -23,7 +23,7 @@ from doodle4d.operators.backend_install import (
     torch_pip_args,
     venv_python,
 )
-from doodle4d.operators.worker_client import worker_environment
+from doodle4d.backend.worker_client import worker_environment
 
 from tests.helpers import ROOT, run_blender_script
 

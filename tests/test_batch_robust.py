@@ -356,7 +356,7 @@ def test_an_unexpected_exception_is_one_line_and_the_batch_goes_on(tmp_path, cub
 def test_an_exception_on_the_blender_side_fails_each_prompt_alone(tmp_path, cube):
     """A MemoryError while the .blend is built: every prompt gets its line and its traceback."""
     out, result = two_prompts_with_fault(
-        tmp_path, cube, "doodle4d.operators.objects", "build_sketch_objects", "MemoryError()", [1, 2]
+        tmp_path, cube, "doodle4d.blender_data.objects", "build_sketch_objects", "MemoryError()", [1, 2]
     )
     log = out / "errors.log"
     assert said(result.stderr) == [

@@ -29,7 +29,7 @@ def test_the_glb_size_is_known_before_it_is_built(tmp_path, strokes, frames):
 
 
 def test_the_largest_run_fits_and_a_larger_document_is_refused_before_the_work(tmp_path):
-    assert glb_bytes(1024, 240) <= MAX_GLB_BYTES  # MAX_STROKES × MAX_FRAMES of a run
+    assert glb_bytes(1024, 240) <= MAX_GLB_BYTES  # MAX_RUN_STROKES × MAX_RUN_FRAMES
     big = document(100_000, 3)  # within the document's bounds: an 810 MiB GLB
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     refusal = r"^The animated GLB of 100,000 strokes × 3 frames would be 810 MiB"

@@ -59,7 +59,7 @@ def test_artist_workflow_refine_complete_run_state_presets_drop(
     from doodle4d.core.config.settings import InitSettings
     from doodle4d.core.document.sketch import SketchDocument
     from doodle4d.core.geometry.initialization import random_strokes
-    from doodle4d.core.mesh.loading import MeshFrame
+    from doodle4d.core.geometry.unit_frame import MeshFrame
     from doodle4d.core.optim.pipeline import STROKE_FRAME_RADIUS
 
     rng = np.random.default_rng(5)

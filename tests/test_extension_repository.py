@@ -23,7 +23,7 @@ from importlib.metadata import version as installed_version
 from pathlib import Path
 
 import pytest
-from doodle4d.operators.backend_requirements import BACKEND_REQUIREMENTS, setup_command
+from doodle4d.backend.requirements import BACKEND_REQUIREMENTS, setup_command
 
 import build
 from tests.helpers import ROOT, SCRIPTS, moving_sketch, run_blender_script
@@ -105,7 +105,8 @@ def test_every_path_either_zip_holds_is_the_packages(listing_zip, tmp_path):
     assert build.LISTING_LEAVES_OUT <= set(expected), "a left-out file is not in the package"
     for name in expected:
         assert not name.startswith(("/", "..")) and "__pycache__" not in name and not name.endswith(".pyc")
-        assert name.split("/")[0] in {*build.PACKAGES, "batch"} or "/" not in name, name
+        rooms = {*build.PACKAGES, "batch", "backend", "bake", "blender_data", "properties"}
+        assert name.split("/")[0] in rooms or "/" not in name, name
 
 
 def test_the_listing_builds_network_permission_names_only_the_ray_runner():
@@ -118,8 +119,8 @@ def test_the_listing_build_has_no_code_that_installs_packages_or_downloads(listi
     assert fetching_code(listing_zip) == {}
     # The same check sees what the self-hosted build does: pip in a subprocess, hub downloads.
     found = fetching_code(build.build(tmp_path))
-    assert set(found) == {"operators/backend_install.py", "core/models/download.py"}, found
-    assert any("Popen" in call for call in found["operators/backend_install.py"])
+    assert set(found) == {"backend/install.py", "core/models/download.py"}, found
+    assert any("Popen" in call for call in found["backend/install.py"])
     assert any("snapshot_download" in call for call in found["core/models/download.py"])
 
 

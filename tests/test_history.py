@@ -14,7 +14,7 @@ from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
 from doodle4d.core.guidance.targets import ImageTargetGuidance
-from doodle4d.core.optim.loop import CancelToken, Progress
+from doodle4d.core.optim.loop import CancelToken, ProgressReport
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.render.raster import RasterSettings, render
 from PIL import Image
@@ -40,7 +40,7 @@ def settings(iterations: int = 12) -> Stage1Settings:
 
 
 def test_every_iteration_is_recorded_and_matches_the_progress_reports():
-    events: list[Progress] = []
+    events: list[ProgressReport] = []
     result = run_stage1(target_guidance(), settings(), seed=0, progress=events.append)
     history = result.history
     assert set(history) == {"loss", "image", "geometric", "top"}
@@ -58,7 +58,7 @@ def test_a_resumed_run_keeps_the_history_of_the_first_part(tmp_path):
     full = run_stage1(target_guidance(), settings(), seed=1)
     token, ckpt = CancelToken(), tmp_path / "stage1.ckpt"
 
-    def stop_at_seven(event: Progress) -> None:
+    def stop_at_seven(event: ProgressReport) -> None:
         if event.iteration == 7:
             token.cancel()
 

@@ -19,10 +19,11 @@ from doodle4d.core.config.settings import InitSettings, MeshSettings, PlateauSet
 from doodle4d.core.document.exports import document_camera
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
+from doodle4d.core.geometry.unit_frame import MeshFrame
 from doodle4d.core.guidance.mesh import MeshGuidance
 from doodle4d.core.guidance.targets import ImageTargetGuidance
 from doodle4d.core.mesh import cache
-from doodle4d.core.mesh.cache import cache_stats, lines_cached
+from doodle4d.core.mesh.cache import cache_stats
 from doodle4d.core.mesh.lines import (
     chains,
     contour_pairs,
@@ -34,9 +35,9 @@ from doodle4d.core.mesh.lines import (
     outline_pairs,
     projection_mask,
 )
-from doodle4d.core.mesh.loading import MeshFrame, load_mesh, mesh_from_arrays, to_blender_axes
+from doodle4d.core.mesh.loading import load_mesh, mesh_from_arrays, to_blender_axes
 from doodle4d.core.mesh.metrics import bezier_points, sketch_precision, sketch_recall
-from doodle4d.core.optim.loop import Progress
+from doodle4d.core.optim.loop import ProgressReport
 from doodle4d.core.optim.pipeline import generate
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.render.raster import RasterSettings, render
@@ -152,7 +153,7 @@ def test_the_sketch_lands_on_the_mesh_in_its_own_units(tmp_path):
     request, _ = build_requests({"mesh_iterations": 120, "size": 128}, mesh=str(path))
     previews: list[np.ndarray] = []
 
-    def progress(event: Progress) -> None:
+    def progress(event: ProgressReport) -> None:
         if event.control_points is not None:
             previews.append(event.control_points)
 
@@ -385,7 +386,7 @@ def test_a_run_stops_once_its_loss_plateaus():
         plateau=rule,
     )
     start = known.numpy() + 0.03
-    events: list[Progress] = []
+    events: list[ProgressReport] = []
     result = run_stage1(guidance, settings, init_points=start, progress=events.append)
     done = result.iterations_done
     assert done < 3000 and done % 25 == 0 and not result.cancelled
@@ -430,13 +431,13 @@ def test_a_second_run_on_an_unchanged_mesh_file_skips_the_extraction_and_draws_t
     l_shape().export(path)
     request, _ = build_requests({"mesh_iterations": 6, "size": 48}, mesh=str(path))
     mesh = load_mesh(path)
-    assert not lines_cached(mesh, request)
+    assert not MeshGuidance.is_cached(mesh, request)
     first, _ = generate(request)
-    assert lines_cached(load_mesh(path), request)  # a fresh load of the same file: the same content
+    assert MeshGuidance.is_cached(load_mesh(path), request)  # a fresh load of the same file: the same content
     second, _ = generate(request)
     assert cache_stats()["hits"] == 1 and np.array_equal(first.control_points, second.control_points)
     request.mesh_sketch.min_line = 0.2  # a line setting changed: extracted again
-    assert not lines_cached(mesh, request)
+    assert not MeshGuidance.is_cached(mesh, request)
 
 
 @pytest.mark.slow
@@ -519,7 +520,7 @@ def test_a_sketch_of_a_mesh_moves_in_its_unit_frame_and_comes_back_in_the_meshs_
     request = AnimateRequest(motion_prompt="moves", stage2=stage2, device="cpu")
     previews: list[np.ndarray] = []
 
-    def progress(event: Progress) -> None:
+    def progress(event: ProgressReport) -> None:
         if event.control_points is not None:
             previews.append(event.control_points)
 

@@ -17,9 +17,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from doodle4d.core.models.download import _Reporter, files_to_fetch, progress_event
+from doodle4d.backend.worker_client import WorkerJob, download_status_text, downloaded_text
+from doodle4d.core.models.download import _Reporter, files_to_fetch
 from doodle4d.core.models.loading import cached_snapshot, load_model, locate, on_download
-from doodle4d.operators.worker_client import WorkerJob, download_status_text, downloaded_text
+from doodle4d.core.worker.protocol import download_progress as progress_event
 
 from tests.helpers import generate_request, run_to_end
 
@@ -142,7 +143,11 @@ def test_the_hub_clients_byte_bars_become_progress_events(monkeypatch):
 
     monkeypatch.setattr(download_module, "REPORT_EVERY_S", 0.0)
     events: list[dict] = []
-    reporter = _Reporter("owner/name", 1, 2, events.append, bytes_total=1000)
+
+    def step(model: str, k: int, n: int, **fields) -> None:  # as the worker turns each step into a message
+        events.append(progress_event(model, k, n, **fields))
+
+    reporter = _Reporter("owner/name", 1, 2, step, bytes_total=1000)
     bar_class = reporter.bar_class()
     files = bar_class(total=3, desc="Fetching 3 files")
     with bar_class(total=1000, unit="B", unit_scale=True, name="ignored by a plain tqdm") as bar:

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import pytest
 from doodle4d.core.config.fields import from_dict
+from doodle4d.core.config.limits import MAX_MODEL_REF_CHARS
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest
-from doodle4d.core.config.settings import MAX_MODEL_REF_CHARS
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.models.loading import locate
 
@@ -38,6 +38,6 @@ def test_a_download_of_a_name_no_hub_holds_is_one_short_sentence(ref):
     from doodle4d.core.models.download import download_models
 
     with pytest.raises(Doodle4DError) as caught:
-        download_models([ref], lambda event: None)
+        download_models([ref], lambda *step, **fields: None)
     message = str(caught.value)
     assert "neither a local folder or file nor a hub id" in message and len(message) < 300, message

@@ -1,4 +1,4 @@
-"""operators.objects on every Blender module at hand: Curve and Grease Pencil v3 sketches, built,
+"""blender_data.objects on every Blender module at hand: Curve and Grease Pencil v3 sketches, built,
 baked, saved and reopened in a fresh subprocess (tests/blender_scripts/objects_check.py).
 
 The extension claims Blender 4.5 LTS and 5.0, whose animation and Grease Pencil APIs differ, so the
@@ -54,15 +54,15 @@ def imported_names(path: Path) -> set[str]:
 def test_module_imports_only_bpy_numpy_stdlib_strokes_and_rig(module: str) -> None:
     """The object builders run inside a stock Blender (which ships numpy): no torch or ``core`` at
     import."""
-    names = imported_names(ROOT / "operators" / module)
-    allowed = {"__future__", "json", "collections", "bpy", "bpy_extras", "numpy", ".", ".strokes", ".rig",
-               ".object_data", ".pencil"}  # fmt: skip
+    names = imported_names(ROOT / "doodle4d_addon" / "blender_data" / module)
+    allowed = {"__future__", "json", "collections", "bpy", "bpy_extras", "numpy", "..bake", ".object_data",
+               ".pencil"}  # fmt: skip
     assert names <= allowed, names
 
 
 def test_rig_imports_no_blender() -> None:
     """rig.py, the numbers of a bake, is numpy and the standard library only (tested without bpy)."""
-    assert imported_names(ROOT / "operators" / "rig.py") <= {
+    assert imported_names(ROOT / "doodle4d_addon" / "bake" / "rig.py") <= {
         "__future__",
         "math",
         "dataclasses",

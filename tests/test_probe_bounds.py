@@ -13,8 +13,8 @@ import pytest
 import torch
 from doodle4d import batch
 from doodle4d.core.config.fields import from_dict
+from doodle4d.core.config.limits import MAX_GUIDANCE_SCALE, MAX_PERP_NEG
 from doodle4d.core.config.requests import OPTION, AnimateRequest, GenerateRequest, build_requests
-from doodle4d.core.config.settings import MAX_GUIDANCE_SCALE, MAX_PERP_NEG
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.optim.loop import Run, StepOutput, optimise
 from doodle4d.core.worker.service import main as worker_main

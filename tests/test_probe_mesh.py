@@ -10,8 +10,8 @@ import tracemalloc
 import numpy as np
 import pytest
 import trimesh
+from doodle4d.core.config.limits import MAX_ITERATIONS
 from doodle4d.core.config.requests import build_requests
-from doodle4d.core.config.settings import MAX_ITERATIONS
 from doodle4d.core.document.sketch import MAX_HISTORY_STAGES, MAX_HISTORY_TERMS, SketchDocument
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.mesh.lines import chains, close_pairs, join_polylines, near_any

@@ -8,11 +8,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from doodle4d.core.config.limits import MAX_COORDINATE
 from doodle4d.core.config.requests import build_requests
-from doodle4d.core.config.settings import MAX_COORDINATE
 from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.core.errors import Doodle4DError
-from doodle4d.core.mesh.loading import SKETCH_REACH, MeshFrame, load_mesh, mesh_from_arrays
+from doodle4d.core.geometry.unit_frame import SKETCH_REACH, MeshFrame
+from doodle4d.core.mesh.loading import load_mesh, mesh_from_arrays
 
 # --------------------------------------------------- 13. a mesh whose sketch would leave the bound
 

@@ -6,8 +6,8 @@ what the prompt asks for)."""
 from __future__ import annotations
 
 import pytest
+from doodle4d.core.config import toy_settings
 from doodle4d.core.config.requests import build_requests
-from doodle4d.core.models import toy
 
 AMBIGUOUS = [
     "a teapot turning left and right",  # the issue's own: it got "a teapot turning right and right"
@@ -42,12 +42,12 @@ PLAIN = [
 
 @pytest.mark.parametrize("motion", AMBIGUOUS)
 def test_a_motion_prompt_that_names_its_turn_ambiguously_gets_no_negative_prompt(motion):
-    assert toy.opposite_motion(motion) == ""
+    assert toy_settings.opposite_motion(motion) == ""
 
 
 @pytest.mark.parametrize(("motion", "negative"), PLAIN)
 def test_a_plain_turn_still_gets_the_opposite_turn(motion, negative):
-    assert toy.opposite_motion(motion) == negative
+    assert toy_settings.opposite_motion(motion) == negative
 
 
 @pytest.mark.parametrize("motion", ["a teapot turning left and right", "a cube not turning right"])

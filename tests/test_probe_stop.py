@@ -14,10 +14,10 @@ import time
 import pytest
 from doodle4d import batch
 from doodle4d.batch import driver
+from doodle4d.core.config import toy_settings
 from doodle4d.core.config.fields import from_dict
 from doodle4d.core.config.requests import AnimateRequest, build_requests
 from doodle4d.core.errors import Doodle4DError
-from doodle4d.core.models import toy
 
 from tests.helpers import ROOT
 
@@ -33,7 +33,7 @@ def refusal(fn) -> str:
 # -------------------------------------------------------- class 16: a size that fits the toy model
 
 
-@pytest.mark.parametrize("size", [toy.MAX_SIZE + 1, 2048, 4096])
+@pytest.mark.parametrize("size", [toy_settings.MAX_SIZE + 1, 2048, 4096])
 def test_the_toy_image_prior_refuses_a_model_resolution_far_beyond_what_it_was_trained_at(size):
     text = refusal(lambda: build_requests({"image_model": "toy", "sds_resolution": size}))
     assert "generate.image.resolution" in text and "--sds-resolution" in text and "64" in text, text
@@ -47,8 +47,8 @@ def test_the_batch_refuses_the_toy_at_2048_before_work_naming_the_flag(tmp_path,
 
 
 def test_the_toy_prior_still_takes_sizes_up_to_four_times_its_own_and_real_models_any():
-    generate, _ = build_requests({"image_model": "toy", "sds_resolution": toy.MAX_SIZE})
-    assert generate.image.resolution == toy.MAX_SIZE
+    generate, _ = build_requests({"image_model": "toy", "sds_resolution": toy_settings.MAX_SIZE})
+    assert generate.image.resolution == toy_settings.MAX_SIZE
     generate, _ = build_requests({"sds_resolution": 2048})
     assert generate.image.resolution == 2048
 

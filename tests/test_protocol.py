@@ -8,9 +8,10 @@ import subprocess
 import sys
 
 import pytest
+from doodle4d.core.config.stages import Stage, stage_label
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.worker import protocol
-from doodle4d.core.worker.protocol import Stage, decode, encode
+from doodle4d.core.worker.protocol import decode, encode
 
 DOCUMENT = {"format": "4doodle", "control_points": [[[0.0, 0.0, 0.0]] * 4]}
 EXAMPLES = {
@@ -154,8 +155,8 @@ def test_the_stages_keep_their_wire_spelling_and_labels():
     assert [s.value for s in Stage] == ["stage1", "stage2", "download"]
     assert Stage.STAGE1 == "stage1" and json.dumps({Stage.STAGE2: Stage.STAGE2}) == '{"stage2": "stage2"}'
     assert [s.label for s in Stage] == ["Stage I", "Stage II", "Downloading"]
-    assert Stage.numbered(2) is Stage.STAGE2 and protocol.stage_label("stage1") == "Stage I"
-    assert protocol.stage_label("stage3") == "stage3"  # a newer worker's stage is shown as it is spelt
+    assert Stage.numbered(2) is Stage.STAGE2 and stage_label("stage1") == "Stage I"
+    assert stage_label("stage3") == "stage3"  # a newer worker's stage is shown as it is spelt
     event = decode(encode(protocol.Progress("stage2", 1, 2, 0.0)))
     assert event.stage is Stage.STAGE2
 

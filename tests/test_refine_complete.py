@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from doodle4d.core.config.limits import locked_strokes
 from doodle4d.core.config.requests import GenerateRequest, SDSettings
 from doodle4d.core.config.settings import (
     CameraSettings,
@@ -22,7 +23,6 @@ from doodle4d.core.config.settings import (
     ReseedSettings,
     Stage1Settings,
 )
-from doodle4d.core.document.sketch import locked_strokes
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.initialization import random_strokes, starting_strokes
 from doodle4d.core.mesh.loading import mesh_from_arrays

@@ -1,7 +1,7 @@
 """The rig bake: a sketch's motion as the object's transform plus the points' deformation, with only
 the keys a tolerance needs, and edits read back.
 
-Without Blender (``operators.rig``, numpy): the similarity fit recovers a known turn, scale and
+Without Blender (``bake.rig``, numpy): the similarity fit recovers a known turn, scale and
 move about the centre; Euler angles stay continuous through whole turns; the local points undo the
 transform; each channel's keys keep every sample within the tolerance on the curve the replica of
 Blender's auto-clamped F-curve draws (0 keys every sample; a channel within the tolerance of its
@@ -48,9 +48,11 @@ SCRIPT = ROOT / "tests" / "blender_scripts" / "rig_bake.py"
 
 
 def load(name: str) -> ModuleType:
-    """An ``operators`` module from its file, not through the package (whose ``__init__`` imports
-    bpy), so any ``import bpy`` in it fails: it must run in a plain Python."""
-    spec = importlib.util.spec_from_file_location(f"doodle4d_{name}", ROOT / "operators" / f"{name}.py")
+    """A ``bake`` module from its file, not through the package, so any ``import bpy`` in it
+    fails: it must run in a plain Python."""
+    spec = importlib.util.spec_from_file_location(
+        f"doodle4d_{name}", ROOT / "doodle4d_addon" / "bake" / f"{name}.py"
+    )
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)

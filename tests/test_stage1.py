@@ -12,7 +12,7 @@ from doodle4d.core.geometry.initialization import InitSettings
 from doodle4d.core.guidance.base import GuidanceOutput
 from doodle4d.core.guidance.sd import StableDiffusionGuidance
 from doodle4d.core.mesh.loading import mesh_from_arrays
-from doodle4d.core.optim.loop import CancelToken, Progress
+from doodle4d.core.optim.loop import CancelToken, ProgressReport
 from doodle4d.core.optim.stage1 import Stage1Settings, geometric_loss, run_stage1
 
 ITERATIONS = 8
@@ -36,7 +36,7 @@ def settings(**changes) -> Stage1Settings:
 
 @pytest.mark.models
 def test_end_to_end_with_tiny_sd(sd_guidance):
-    events: list[Progress] = []
+    events: list[ProgressReport] = []
     result = run_stage1(sd_guidance, settings(), seed=3, progress=events.append)
     assert result.control_points.shape == (16, 4, 3)
     assert np.isfinite(result.control_points).all()
@@ -53,7 +53,9 @@ def test_end_to_end_with_tiny_sd(sd_guidance):
     assert not np.allclose(start, result.control_points)  # the guidance moved the strokes
     doc = result.document("a horse", 3, {"iterations": ITERATIONS})
     assert doc.num_strokes == 16 and doc.prompt == "a horse"
-    assert events[0].to_dict()["type"] == "progress"
+    from doodle4d.core.worker.service import progress_message
+
+    assert progress_message(events[0]).wire()["type"] == "progress"
 
 
 @pytest.mark.models
@@ -71,7 +73,7 @@ def test_cancel_stops_within_one_iteration_and_resume_equals_uninterrupted(sd_gu
     token = CancelToken()
     seen: list[int] = []
 
-    def cancel_at_three(event: Progress) -> None:
+    def cancel_at_three(event: ProgressReport) -> None:
         seen.append(event.iteration)
         if event.iteration == 3:
             token.cancel()
@@ -96,7 +98,7 @@ def test_resume_after_a_crash_from_the_periodic_checkpoint(sd_guidance, tmp_path
     full = run_stage1(sd_guidance, settings(), seed=6)
     ckpt = tmp_path / "stage1.ckpt"
 
-    def crash_at_six(event: Progress) -> None:
+    def crash_at_six(event: ProgressReport) -> None:
         if event.iteration == 6:
             raise RuntimeError("worker killed")
 

@@ -15,7 +15,7 @@ from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import motion_cameras
 from doodle4d.core.guidance.video import VideoSDSettings, VideoSDSGuidance
 from doodle4d.core.guidance.video_targets import VideoTargetGuidance
-from doodle4d.core.optim.loop import CancelToken, Progress
+from doodle4d.core.optim.loop import CancelToken, ProgressReport
 from doodle4d.core.optim.stage2 import (
     MotionField,
     Stage2Settings,
@@ -211,7 +211,7 @@ def tiny_settings(**changes) -> Stage2Settings:
 @pytest.mark.models
 def test_end_to_end_with_tiny_video_model(video_guidance):
     static = sketch(6)
-    events: list[Progress] = []
+    events: list[ProgressReport] = []
     result = run_stage2(video_guidance, static, tiny_settings(), seed=1, progress=events.append)
     assert result.frames.shape == (8, 6, 4, 3) and np.isfinite(result.frames).all()
     assert [e.iteration for e in events] == list(range(1, ITERATIONS + 1))
@@ -246,7 +246,7 @@ def test_seeds_cancel_and_resume(video_guidance, tmp_path):
     token = CancelToken()
     ckpt = tmp_path / "stage2.ckpt"
 
-    def cancel_at_two(event: Progress) -> None:
+    def cancel_at_two(event: ProgressReport) -> None:
         if event.iteration == 2:
             token.cancel()
 

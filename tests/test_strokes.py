@@ -1,4 +1,4 @@
-"""operators/strokes.py without Blender: the geometry and colours the Blender objects are made of.
+"""doodle4d_addon/bake/strokes.py without Blender: the geometry and colours the Blender objects are made of.
 
 The module is loaded from its file, not through the ``operators`` package (whose ``__init__`` imports
 bpy), with ``bpy`` made unimportable: it must run in a plain Python.
@@ -16,7 +16,7 @@ import pytest
 
 from tests.helpers import ROOT
 
-PATH = ROOT / "operators" / "strokes.py"
+PATH = ROOT / "doodle4d_addon" / "bake" / "strokes.py"
 
 
 def load_strokes() -> ModuleType:

@@ -1,6 +1,7 @@
-"""The toy priors (core.models.toy): the model name ``toy``, the defaults it brings, the shipped
-folders loaded through the one loader, the training script's quick mode, and the proof that on
-them the prompt decides the sketch and the motion (bench/prompt_following.py's short checks)."""
+"""The toy priors (core.config.toy_settings, core.models.toy): the model name ``toy``, the
+defaults it brings, the shipped folders loaded through the one loader, the training script's
+quick mode, and the proof that on them the prompt decides the sketch and the motion
+(bench/prompt_following.py's short checks)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import subprocess
 import sys
 
 import pytest
+from doodle4d.core.config import toy_settings
 from doodle4d.core.config.estimate import estimate
 from doodle4d.core.config.requests import OPTION, build_requests
 from doodle4d.core.models import toy
@@ -17,10 +19,15 @@ from tests.helpers import ENV, ROOT, batch_in_process
 
 
 def test_toy_names_the_shipped_folders_in_any_case():
-    assert toy.is_toy("toy") and toy.is_toy(" Toy ") and not toy.is_toy("toy/model") and not toy.is_toy(None)
+    assert (
+        toy_settings.is_toy("toy")
+        and toy_settings.is_toy(" Toy ")
+        and not toy_settings.is_toy("toy/model")
+        and not toy_settings.is_toy(None)
+    )
     assert toy.resolve("TOY", "image") == str(toy.FOLDER / "image")
     assert toy.resolve("some/model", "video") == "some/model"
-    for kind in toy.KINDS:
+    for kind in toy_settings.KINDS:
         folder = toy.folder(kind)
         assert (folder / "model_index.json").is_file() and (folder / "unet" / "config.json").is_file()
     world = toy.world()
@@ -37,9 +44,13 @@ def test_toy_defaults_fill_only_what_the_user_did_not_set():
     values = {"image_model": "toy", "video_model": "toy", "iterations": 50}
     generate, animate = build_requests(values, prompt="a teapot", given=given)
     assert generate.stage1.iterations == 50  # the user's
-    assert generate.image.resolution == toy.IMAGE_DEFAULTS["sds_resolution"]
-    assert generate.stage1.camera.width == generate.stage1.camera.height == toy.IMAGE_DEFAULTS["size"]
-    assert animate.stage2.num_frames == toy.VIDEO_DEFAULTS["frames"] and animate.video.resolution == 64
+    assert generate.image.resolution == toy_settings.IMAGE_DEFAULTS["sds_resolution"]
+    assert (
+        generate.stage1.camera.width == generate.stage1.camera.height == toy_settings.IMAGE_DEFAULTS["size"]
+    )
+    assert (
+        animate.stage2.num_frames == toy_settings.VIDEO_DEFAULTS["frames"] and animate.video.resolution == 64
+    )
     assert "iterations=50" not in generate.toy_defaults and "sds_resolution=64" in generate.toy_defaults
     assert "frames=8" in animate.toy_defaults
     # Every option in values counts as set when `given` is not said (the panel: the preset sets them).
@@ -82,7 +93,7 @@ def test_only_the_toy_model_brings_its_defaults():
     ],
 )
 def test_a_toy_turn_gets_the_opposite_turn_as_its_negative_prompt(motion: str, negative: str):
-    assert toy.opposite_motion(motion) == negative
+    assert toy_settings.opposite_motion(motion) == negative
     _, animate = build_requests({"video_model": "toy"}, motion_prompt=motion, given={"video_model"})
     assert animate.video.negative_prompt == negative
     assert (f"motion_negative_prompt={negative}" in animate.toy_defaults) == bool(negative)
@@ -158,7 +169,7 @@ def test_the_training_script_quick_mode_runs_from_scratch(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     stages = {json.loads(line)["stage"] for line in done.stdout.splitlines() if line.startswith("{")}
     assert {"vae", "image", "video-vae", "video", "recognizer", "done"} <= stages
-    for kind in toy.KINDS:
+    for kind in toy_settings.KINDS:
         assert (out / kind / "unet" / "diffusion_pytorch_model.safetensors").is_file()
     assert (out / "training.png").stat().st_size > 1000 and json.loads((out / "toy.json").read_text())[
         "objects"

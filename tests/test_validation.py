@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import trimesh
 from doodle4d.core.config.fields import from_dict, to_dict
+from doodle4d.core.config.limits import MAX_SEED
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest, build_requests
-from doodle4d.core.config.settings import MAX_SEED
-from doodle4d.core.document.sketch import MAX_FRAME_STROKES, MAX_STROKES, SketchDocument
+from doodle4d.core.document.sketch import MAX_DOCUMENT_STROKES, MAX_FRAME_STROKES, SketchDocument
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.files import atomic_path, parse_json, write_atomic
 from doodle4d.core.geometry.initialization import strokes_from_array
@@ -95,7 +95,10 @@ def test_the_worker_path_bounds_the_same_sizes():
 
 
 def test_a_document_too_large_to_build_is_refused_before_blender_sees_it(tmp_path):
-    refused(lambda: SketchDocument(np.zeros((MAX_STROKES + 1, 4, 3))), f"{MAX_STROKES:,} strokes")
+    refused(
+        lambda: SketchDocument(np.zeros((MAX_DOCUMENT_STROKES + 1, 4, 3))),
+        f"{MAX_DOCUMENT_STROKES:,} strokes",
+    )
     frames = MAX_FRAME_STROKES // 1000 + 1
     refused(
         lambda: SketchDocument(np.zeros((1000, 4, 3)), frames=np.zeros((frames, 1000, 4, 3))),

@@ -5,10 +5,11 @@ their extraction; the strokes on the lines are shown before the first iteration.
 import sys
 
 import pytest
+from doodle4d.backend.worker_client import WorkerJob
 from doodle4d.core.config.fields import to_dict
 from doodle4d.core.config.requests import build_requests
-from doodle4d.core.worker.protocol import Generate, Stage
-from doodle4d.operators.worker_client import WorkerJob
+from doodle4d.core.config.stages import Stage
+from doodle4d.core.worker.protocol import Generate
 
 pytestmark = pytest.mark.slow
 

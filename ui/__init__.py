@@ -2,11 +2,12 @@
 
 import bpy
 
-from . import panel, presets, properties
+from ..properties import groups
+from . import panel, presets
 
 
 def register() -> None:
-    properties.register()
+    groups.register()
     for cls in (*presets.classes, *panel.classes):
         bpy.utils.register_class(cls)
     presets.write_builtin()
@@ -15,4 +16,4 @@ def register() -> None:
 def unregister() -> None:
     for cls in reversed((*presets.classes, *panel.classes)):
         bpy.utils.unregister_class(cls)
-    properties.unregister()
+    groups.unregister()

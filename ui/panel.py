@@ -11,7 +11,7 @@ import functools
 import bpy
 
 from ..core.config.estimate import format_duration
-from ..core.worker.protocol import Stage, stage_label
+from ..core.config.stages import Stage, stage_label
 from . import presets
 from .presets import MENU, DOODLE4D_OT_preset_add
 
@@ -109,7 +109,7 @@ class VIEW3D_PT_doodle4d_prompt(_SubPanel, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_doodle4d_prompt"
 
     def draw_settings(self, context, s, col) -> None:
-        from ..operators.jobs import selected_sketches
+        from ..properties.job_requests import selected_sketches
 
         col.prop(s, "prompt")
         col.prop(s, "motion_prompt")

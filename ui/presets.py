@@ -16,9 +16,9 @@ import bpy
 from bl_operators.presets import AddPresetBase
 from bpy.props import StringProperty
 
+from ..core.config import toy_settings
 from ..core.config.requests import OPTION, build_requests
 from ..core.errors import Doodle4DError
-from ..core.models import toy
 
 SUBDIR = "doodle4d"
 MENU = "DOODLE4D_MT_presets"
@@ -44,8 +44,14 @@ PAPER = {name: OPTION[name].default for name in PRESET_OPTIONS}
 # resolution); everything else as the paper.
 DRAFT = {**PAPER, "iterations": 800, "motion_iterations": 200, "frames": 16, "size": 256}
 # The offline demo: the one preset that sets the models too, the toy priors shipped with the
-# extension (core.models.toy), with the settings they were trained for.
-TOY = {**PAPER, **toy.IMAGE_DEFAULTS, **toy.VIDEO_DEFAULTS, "image_model": toy.TOY, "video_model": toy.TOY}
+# extension (core.models.toy), with the settings they were trained for (core.config.toy_settings).
+TOY = {
+    **PAPER,
+    **toy_settings.IMAGE_DEFAULTS,
+    **toy_settings.VIDEO_DEFAULTS,
+    "image_model": toy_settings.TOY,
+    "video_model": toy_settings.TOY,
+}
 BUILTIN = {"Draft": DRAFT, "Paper": PAPER, "Toy Priors": TOY}
 
 

@@ -41,8 +41,8 @@ from typing import Any
 
 from ..errors import Doodle4DError
 from ..files import parse_json
-from ..worker.protocol import Stage
 from .requests import AnimateRequest, GenerateRequest, stage1_settings
+from .stages import Stage
 
 TABLE_PATH = Path(__file__).with_name("estimate_table.json")
 MOTION_VIEWS = 2  # Stage II renders the front and the side video
@@ -155,9 +155,9 @@ def estimate(
     model (a mesh alone). ``device``: where it runs ("cpu", "cuda:0"; default the request's own,
     "auto" resolved by :func:`resolve_device`); ``device_memory``: bytes free there (e.g.
     :func:`available_memory`), for the warning; ``table``: the shipped one by default. The toy
-    priors (:mod:`core.models.toy`) get None too: the table is made for the real models' sizes,
+    priors (:mod:`core.config.toy_settings`) get None too: the table is made for the real models' sizes,
     and a toy run takes seconds to a few minutes (docs/models.md)."""
-    from ..models.toy import is_toy
+    from .toy_settings import is_toy
 
     if is_toy((request.image if isinstance(request, GenerateRequest) else request.video).model):
         return None

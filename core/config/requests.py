@@ -13,14 +13,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..errors import Doodle4DError
-from .settings import (
-    DEFAULT_IMAGE_MODEL,
-    DEFAULT_TINY_ENCODER,
-    DEFAULT_VIDEO_MODEL,
-    DEVICES,
-    ENCODERS,
+from .limits import (
     MAX_FPS,
-    MAX_FRAMES,
     MAX_GUIDANCE_SCALE,
     MAX_IMAGE_SIZE,
     MAX_ITERATIONS,
@@ -28,12 +22,20 @@ from .settings import (
     MAX_MODEL_REF_CHARS,
     MAX_PERP_NEG,
     MAX_PROMPT_CHARS,
+    MAX_RUN_FRAMES,
+    MAX_RUN_STROKES,
     MAX_SEED,
-    MAX_STROKES,
     MAX_THREADS,
     MAX_VIDEO_SIZE,
     MAX_WEIGHT,
     MIN_FPS,
+)
+from .settings import (
+    DEFAULT_IMAGE_MODEL,
+    DEFAULT_TINY_ENCODER,
+    DEFAULT_VIDEO_MODEL,
+    DEVICES,
+    ENCODERS,
     PRECISIONS,
     AugmentSettings,
     CameraSettings,
@@ -240,7 +242,7 @@ class Stage2Settings:
 
     iterations: int = setting(1000, doc="Stage II iterations", min=1, max=MAX_ITERATIONS)
     lr: float = setting(1e-4, doc="Stage II learning rate (Adam)", above=0.0, max=MAX_LEARNING_RATE)
-    num_frames: int = setting(24, doc="Animation frames", min=2, soft_max=48, max=MAX_FRAMES)
+    num_frames: int = setting(24, doc="Animation frames", min=2, soft_max=48, max=MAX_RUN_FRAMES)
     fps: float = setting(8.0, doc="Frames per second of the motion", min=MIN_FPS, max=MAX_FPS)
     lambda_smooth: float = setting(0.1, doc="Weight of the smoothness loss (λ_s)", min=0.0, max=MAX_WEIGHT)
     alpha: Schedule = field(default_factory=lambda: Schedule(0.0, 1.0, "exp", rate=5.0))
@@ -338,22 +340,22 @@ class GenerateRequest:
         doc="Complete: new strokes added around the locked ones (only when some strokes are locked)",
         min=0,
         soft_max=64,
-        max=MAX_STROKES,
+        max=MAX_RUN_STROKES,
     )
     stage1: Stage1Settings = field(default_factory=Stage1Settings)
     mesh_sketch: MeshSettings = field(default_factory=MeshSettings)
     image: SDSettings = field(default_factory=SDSettings)
     # "name=value" for each setting the toy image prior chose because the user had not
-    # (core.models.toy): recorded so a document says which values were the product's choice.
+    # (core.config.toy_settings): recorded so a document says which values were the product's choice.
     toy_defaults: tuple[str, ...] = ()
 
     def validate(self) -> None:
         """Every field's type and bounds (``core.config.check_fields``), then each stage's checks."""
-        from ..models import toy
+        from . import toy_settings
         from .fields import check_fields
 
         check_fields(self, "generate")
-        toy.check_resolution(
+        toy_settings.check_resolution(
             self.image.model, self.image.resolution, "generate.image.resolution", "--sds-resolution"
         )
         self.stage1.validate()
@@ -381,11 +383,11 @@ class AnimateRequest:
 
     def validate(self) -> None:
         """Every field's type and bounds (``core.config.check_fields``), then Stage II's checks."""
-        from ..models import toy
+        from . import toy_settings
         from .fields import check_fields
 
         check_fields(self, "animate")
-        toy.check_resolution(self.video.model, self.video.resolution, "animate.video.resolution")
+        toy_settings.check_resolution(self.video.model, self.video.resolution, "animate.video.resolution")
         self.stage2.validate()
 
 
@@ -524,8 +526,8 @@ def build_requests(
 
     With the ``toy`` image or video model, the options not in ``given`` (the options the user
     set; default: every option in ``values``) take the toy priors' defaults
-    (:func:`core.models.toy.apply_defaults`), listed in the requests' ``toy_defaults``."""
-    from ..models import toy
+    (:func:`core.config.toy_settings.apply_defaults`), listed in the requests' ``toy_defaults``."""
+    from . import toy_settings
 
     unknown = sorted(set(values) - set(OPTION))
     if unknown:
@@ -541,7 +543,7 @@ def build_requests(
     for name, value in values.items():
         set_option(name, value)
     models = {name: values.get(name, OPTION[name].default) for name in ("image_model", "video_model")}
-    applied = toy.apply_defaults(
+    applied = toy_settings.apply_defaults(
         set_option,
         models,
         set(values) if given is None else set(given),

@@ -19,12 +19,12 @@ from PIL import GifImagePlugin, Image
 
 from ..config.recorded import recorded_settings
 from ..config.requests import Stage2Settings
+from ..config.stages import Stage, stage_label
 from ..errors import Doodle4DError
 from ..files import atomic_path, write_atomic
 from ..geometry.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
-from ..mesh.loading import MeshFrame
+from ..geometry.unit_frame import MeshFrame
 from ..render.raster import RasterSettings, depth_cue_rgb, render
-from ..worker.protocol import Stage, stage_label
 from .interchange import write_glb, write_usd
 from .sketch import SketchDocument
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,8 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..config.fields import printable, shown
-from ..config.settings import MAX_COORDINATE, MAX_FPS, MAX_ITERATIONS, MAX_SEED, MIN_FPS
-from ..config.settings import MAX_STROKES as MAX_STROKES_PER_RUN
+from ..config.limits import MAX_COORDINATE, MAX_FPS, MAX_ITERATIONS, MAX_SEED, MIN_FPS
 from ..errors import Doodle4DError
 from ..files import MAX_JSON_BYTES, parse_json, write_atomic
 
@@ -29,8 +27,8 @@ VERSION = 1
 # The largest document read: beyond these a file is not a sketch anyone drew, and building it in
 # Blender or rendering its previews would run for hours. Coordinates are metres (or the mesh's
 # units): a thousand kilometres is not a sketch either, and larger values overflow the cameras.
-MAX_STROKES = 100_000
-MAX_FRAMES = 10_000
+MAX_DOCUMENT_STROKES = 100_000
+MAX_DOCUMENT_FRAMES = 10_000
 MAX_FRAME_STROKES = 5_000_000  # frames × strokes: 480 MB of control points
 # A loss history: per stage at most this many terms, each one value per iteration of a run.
 MAX_HISTORY_STAGES, MAX_HISTORY_TERMS = 8, 64
@@ -290,8 +288,8 @@ def _check_points(value: Any, ndim: int, name: str) -> np.ndarray:
         )
     if ndim == 4 and array.shape[1] == 0:
         raise Doodle4DError(f"The sketch's {name!r} holds no strokes.")
-    counts = [(array.shape[-3], MAX_STROKES, "strokes")] + (
-        [(array.shape[0], MAX_FRAMES, "frames")] if ndim == 4 else []
+    counts = [(array.shape[-3], MAX_DOCUMENT_STROKES, "strokes")] + (
+        [(array.shape[0], MAX_DOCUMENT_FRAMES, "frames")] if ndim == 4 else []
     )
     for count, most, what in counts:
         if count > most:
@@ -306,37 +304,3 @@ def _check_points(value: Any, ndim: int, name: str) -> np.ndarray:
             f"{MAX_COORDINATE:g} (metres, or the mesh's units) are read."
         )
     return array
-
-
-def locked_strokes(locked: Sequence[int], count: int) -> list[int]:
-    """``locked`` checked against ``count`` given strokes: distinct stroke indices, sorted."""
-    keep: list[int] = []
-    for index in locked:
-        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
-            raise Doodle4DError(f"A locked stroke is named by its index (0, 1, …), not {index!r}.")
-        if not 0 <= index < count:
-            raise Doodle4DError(
-                f"Stroke {index} cannot be locked: the sketch has {count} strokes (0 to {count - 1})."
-            )
-        keep.append(int(index))
-    if len(set(keep)) != len(keep):
-        raise Doodle4DError("A stroke is named twice among the locked strokes.")
-    return sorted(keep)
-
-
-def check_start(count: int, locked: Sequence[int], add: int) -> list[int]:
-    """The locked strokes of a run from ``count`` given strokes that adds ``add`` new ones when
-    any is locked (*Complete*), checked as the batch and the panel check them before a run."""
-    keep = locked_strokes(locked, count)
-    added = add if keep else 0
-    if count + added > MAX_STROKES_PER_RUN:
-        raise Doodle4DError(
-            f"{count} given and {added} new strokes are more than the {MAX_STROKES_PER_RUN} a run may "
-            "optimise."
-        )
-    if len(keep) == count + added:
-        raise Doodle4DError(
-            "Every stroke is locked and none is added, so there is nothing to optimise: unlock some "
-            "strokes or add new ones."
-        )
-    return keep

@@ -14,8 +14,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ..config.settings import MAX_STROKES, InitSettings
-from ..document.sketch import check_start
+from ..config.limits import MAX_RUN_STROKES, check_start
+from ..config.settings import InitSettings
 from ..errors import Doodle4DError
 
 
@@ -47,9 +47,9 @@ def strokes_from_array(points: np.ndarray | torch.Tensor) -> torch.Tensor:
         tensor = torch.as_tensor(np.asarray(points, dtype=np.float32))
     except (TypeError, ValueError) as exc:
         raise Doodle4DError(f"Starting strokes must be lists of (x, y, z) numbers ({exc}).") from exc
-    if tensor.ndim == 3 and tensor.shape[0] > MAX_STROKES:
+    if tensor.ndim == 3 and tensor.shape[0] > MAX_RUN_STROKES:
         raise Doodle4DError(
-            f"There are {tensor.shape[0]:,} starting strokes; at most {MAX_STROKES} are refined."
+            f"There are {tensor.shape[0]:,} starting strokes; at most {MAX_RUN_STROKES} are refined."
         )
     if tensor.ndim != 3 or tensor.shape[1:] != (4, 3) or tensor.shape[0] == 0:
         raise Doodle4DError(

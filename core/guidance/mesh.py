@@ -25,6 +25,7 @@ from ..config.requests import stage1_settings
 from ..config.settings import MeshSettings
 from ..errors import Doodle4DError
 from ..geometry.cameras import VIEW_NAMES, CameraSettings, canonical_cameras
+from ..geometry.unit_frame import MeshFrame
 from ..mesh import cache
 from ..mesh.lines import (
     chains,
@@ -36,7 +37,6 @@ from ..mesh.lines import (
     polyline_length,
     segments_as_strokes,
 )
-from ..mesh.loading import MeshFrame
 from ..render.raster import RasterSettings, render
 from .targets import ImageTargetGuidance
 

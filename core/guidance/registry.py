@@ -17,8 +17,8 @@ from typing import Any
 import torch
 
 from ..config.requests import AnimateRequest, GenerateRequest, stage1_settings
+from ..config.stages import Stage
 from ..errors import Doodle4DError
-from ..worker.protocol import Stage
 from .base import Guidance
 
 Factory = Callable[[Any, torch.device, dict[str, Any]], "tuple[Guidance, float] | None"]

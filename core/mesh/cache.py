@@ -6,8 +6,8 @@ them here instead of extracting them again. An entry is keyed by the mesh's cont
 vertices and faces, so an edited or reloaded-and-changed mesh misses) and by every setting that
 decides the lines or the targets (the crease angle, the feature line count, the gap and length
 limits, the views, the cameras, the unit frame's radius; the raster settings for the targets).
-The Blender side asks :func:`lines_cached` whether a run would skip the extraction; each
-:class:`core.guidance.mesh.MeshGuidance` says whether it did (``cache_hit``).
+Each :class:`core.guidance.mesh.MeshGuidance` says whether a run would skip the extraction
+(``MeshGuidance.is_cached``) and whether it did (``cache_hit``).
 """
 
 from __future__ import annotations
@@ -91,11 +91,3 @@ def clear() -> None:
     """Forget every entry and the counts (e.g. to measure a cold run)."""
     _ENTRIES.clear()
     _STATS.update(hits=0, misses=0)
-
-
-def lines_cached(mesh, request) -> bool:
-    """Whether a run of ``request`` (a :class:`core.config.requests.GenerateRequest`) on ``mesh``
-    (loaded, in Blender's axes) would find its lines and targets here."""
-    from ..guidance.mesh import MeshGuidance
-
-    return MeshGuidance.is_cached(mesh, request)

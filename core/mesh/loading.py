@@ -1,22 +1,19 @@
 """A mesh file read in Blender's axes, checked (faces, finite and bounded vertices, a size worth
-sketching), and the unit frame a mesh is sketched in (:class:`MeshFrame`: centred on its bounding
-box, its bounding sphere of radius 0.35, as a generated sketch); the triangle count is read from the
-file before it is loaded (:mod:`.declared`).
+sketching), and a copy in the unit frame it is sketched in (:class:`core.geometry.unit_frame.MeshFrame`);
+the triangle count is read from the file before it is loaded (:mod:`.declared`).
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from ..config.recorded import frame_scale
+from ..config.limits import MAX_COORDINATE
 from ..config.settings import DEFAULT_UP, MESH_UP_AXES
-from ..document.sketch import MAX_COORDINATE
 from ..errors import Doodle4DError
+from ..geometry.unit_frame import SKETCH_REACH, UNIT_RADIUS, MeshFrame
 from .declared import declared_triangles
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
@@ -25,13 +22,6 @@ MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 MAX_MESH_FACES = 2_000_000
 MAX_MESH_FILE_BYTES = 1 << 30
 MIN_MESH_EXTENT = 1e-6
-# How far from its frame's centre a sketch of a mesh goes, in the unit frame (the mesh's bounding
-# sphere has radius 0.35 there, the cameras stand at 1.5): a mesh is read only where this ball, in
-# its own units, stays within MAX_COORDINATE, and the strokes a run would take farther (out where
-# a view sees them, if at all, as a speck) are brought back to it (:meth:`MeshFrame.from_unit`),
-# so a mesh that is read never ends in a sketch that the document refuses.
-SKETCH_REACH = 3.0
-UNIT_RADIUS = 0.35
 
 
 def to_blender_axes(vertices: np.ndarray, up: str = "y") -> np.ndarray:
@@ -159,58 +149,6 @@ def _check_sketch_reach(vertices: np.ndarray, name: str) -> None:
             f"{sketch_reach:.3g} from the origin, beyond the {MAX_COORDINATE:g} a sketch holds: scale it "
             f"down to at most {fits:.3g} units across or move it nearer the origin."
         )
-
-
-@dataclass(frozen=True)
-class MeshFrame:
-    """The unit frame a mesh is sketched in: mesh point = ``center`` + ``scale`` × unit point."""
-
-    center: tuple[float, float, float]
-    scale: float
-
-    @classmethod
-    def fit(cls, vertices: np.ndarray, radius: float = 0.35) -> MeshFrame:
-        """Centred on the bounding box centre, scaled so the bounding sphere has ``radius``."""
-        vertices = np.asarray(vertices, dtype=np.float64)
-        lo, hi = vertices.min(0), vertices.max(0)
-        centre = (lo + hi) / 2
-        extent = float(np.linalg.norm(vertices - centre, axis=1).max())
-        if not extent > 0:
-            raise Doodle4DError("The mesh has no extent: all its vertices coincide.")
-        return cls(tuple(float(c) for c in centre), extent / radius)
-
-    def to_unit(self, points: np.ndarray) -> np.ndarray:
-        return (np.asarray(points, dtype=np.float64) - np.asarray(self.center)) / self.scale
-
-    def from_unit(self, points: np.ndarray) -> np.ndarray:
-        """Unit-frame points in the mesh's coordinates; a point farther than
-        :data:`SKETCH_REACH` from the centre is brought back to that distance."""
-        points = np.asarray(points, dtype=np.float64)
-        distance = np.linalg.norm(points, axis=-1, keepdims=True)
-        points = points * np.minimum(1.0, SKETCH_REACH / np.maximum(distance, 1e-300))
-        return points * self.scale + np.asarray(self.center)
-
-    def to_dict(self) -> dict:
-        return {"center": list(self.center), "scale": self.scale}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> MeshFrame:
-        return cls(tuple(float(c) for c in data["center"]), float(data["scale"]))
-
-    @classmethod
-    def recorded(cls, settings: Any) -> MeshFrame | None:
-        """The frame a document's settings record (``settings["mesh_frame"]``), or None for a
-        sketch that is not of a mesh; the scale read as :func:`core.config.frame_scale` reads it."""
-        data = settings.get("mesh_frame") if isinstance(settings, dict) else None
-        if not isinstance(data, dict):
-            return None
-        return cls(tuple(float(c) for c in data.get("center", (0.0, 0.0, 0.0))), frame_scale(settings))
-
-    def unit_mesh(self, mesh):
-        """A copy of ``mesh`` in this frame's unit coordinates."""
-        mesh = mesh.copy()
-        mesh.vertices = self.to_unit(mesh.vertices)
-        return mesh
 
 
 def normalized(mesh, radius: float = 0.35):

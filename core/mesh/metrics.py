@@ -11,9 +11,9 @@ import numpy as np
 import torch
 
 from ..geometry.cameras import CameraSettings, canonical_cameras
+from ..geometry.unit_frame import MeshFrame
 from ..render.raster import bezier_basis
 from .lines import outline, projection_mask
-from .loading import MeshFrame
 
 
 def bezier_points(control_points: np.ndarray, samples: int = 64) -> np.ndarray:

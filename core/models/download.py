@@ -17,11 +17,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from ..config import toy_settings
 from ..config.fields import shown
-from ..config.settings import MAX_MODEL_REF_CHARS
+from ..config.limits import MAX_MODEL_REF_CHARS
 from ..errors import Doodle4DError
-from ..worker.protocol import Downloaded, Progress
-from ..worker.protocol import download_progress as progress_event
 from . import toy
 from .loading import REPO_ID, cached_snapshot, first_line, hub_offline
 
@@ -30,7 +29,9 @@ LOADED_WEIGHTS = (".safetensors", ".bin")  # what from_pretrained reads, in orde
 SMALL_SUFFIXES = (".json", ".txt", ".model")  # configs, tokenizer vocabularies and merges
 REPORT_EVERY_S = 0.5
 
-Emit = Callable[[Progress], None]
+# Told of each step: (model, k, n, **fields): model k of n, and its status or bytes and files so far;
+# the worker turns it into its ``progress`` message of stage ``download``.
+Emit = Callable[..., None]
 
 
 def files_to_fetch(names: Sequence[str]) -> list[str]:
@@ -62,22 +63,22 @@ def files_to_fetch(names: Sequence[str]) -> list[str]:
     return sorted(set(chosen))
 
 
-def download_models(refs: Sequence[str], emit: Emit) -> Downloaded:
-    """Fetch each reference in turn, emitting ``progress`` events of stage ``download``; returns
-    the ``downloaded`` message: for each model its status (``local``, ``cached``, ``downloaded``)
-    and its folder or file."""
+def download_models(refs: Sequence[str], emit: Emit) -> list[dict[str, str]]:
+    """Fetch each reference in turn, telling ``emit`` of each step; returns for each model its
+    status (``local``, ``cached``, ``downloaded``) and its folder or file (the worker's
+    ``downloaded`` message)."""
     results = []
     for k, ref in enumerate(refs, start=1):
         status, path = _fetch(str(ref).strip(), k, len(refs), emit)
         results.append({"model": ref, "status": status, "path": path})
-    return Downloaded(models=results)
+    return results
 
 
 def _fetch(ref: str, k: int, n: int, emit: Emit) -> tuple[str, str]:
     if not ref:
         raise Doodle4DError("A model to download is empty: set the image and video models in the panel.")
-    if toy.is_toy(ref):  # shipped with the extension: nothing to fetch
-        emit(progress_event(ref, k, n, status="local"))
+    if toy_settings.is_toy(ref):  # shipped with the extension: nothing to fetch
+        emit(ref, k, n, status="local")
         return "local", str(toy.FOLDER)
     path = Path(ref).expanduser()
     try:
@@ -85,7 +86,7 @@ def _fetch(ref: str, k: int, n: int, emit: Emit) -> tuple[str, str]:
     except OSError:  # a name the system will not open (too long a component): not a local model
         exists = False
     if exists:
-        emit(progress_event(ref, k, n, status="local"))
+        emit(ref, k, n, status="local")
         return "local", str(path)
     if not REPO_ID.match(ref):
         raise Doodle4DError(
@@ -100,7 +101,7 @@ def _fetch(ref: str, k: int, n: int, emit: Emit) -> tuple[str, str]:
                 "online access in Blender's preferences (System > Network), or set the model to a "
                 "local folder."
             )
-        emit(progress_event(ref, k, n, status="cached"))
+        emit(ref, k, n, status="cached")
         return "cached", str(snapshot)
     return "downloaded", _from_hub(ref, k, n, emit)
 
@@ -148,7 +149,7 @@ def _hub_failure(ref: str, err: BaseException) -> str:
 
 
 class _Reporter:
-    """Turns the hub client's progress bars into ``progress`` events, at most every
+    """Turns the hub client's progress bars into steps told to ``emit``, at most every
     ``REPORT_EVERY_S`` (the bars update from several download threads at once)."""
 
     def __init__(self, model: str, k: int, n: int, emit: Emit, bytes_total: int) -> None:
@@ -174,7 +175,7 @@ class _Reporter:
             }
             if files:
                 fields["files"], fields["files_total"] = int(files[-1].n), int(files[-1].total or 0)
-            self.emit(progress_event(self.model, self.k, self.n, **fields))
+            self.emit(self.model, self.k, self.n, **fields)
 
     def bar_class(self) -> type:
         from tqdm.auto import tqdm

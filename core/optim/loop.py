@@ -2,7 +2,7 @@
 cancellation, checkpoints.
 
 Stage I and Stage II take a ``progress`` callback and a :class:`CancelToken`; the worker process
-turns each :class:`Progress` into a JSON line, the Blender add-on into a progress bar and a live
+turns each :class:`ProgressReport` into a JSON line, the Blender add-on into a progress bar and a live
 preview, the batch CLI into a tqdm bar. A checkpoint holds everything the loop needs to go on
 (parameters, optimizer state, random generator state, iteration), so a resumed run ends bit for bit
 where an uninterrupted one would.
@@ -21,13 +21,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..config.stages import stage_label
 from ..errors import Doodle4DError
 from ..files import atomic_path
-from ..worker import protocol
 
 
 @dataclass
-class Progress:
+class ProgressReport:
     """One progress report. ``control_points`` ((N, 4, 3), or (K, N, 4, 3) frames in Stage II) is
     set every ``preview_every`` iterations and on the last one, for a live preview; Stage I from a
     mesh's lines also shows them at iteration 0, ``lines_cached`` saying whether their extraction
@@ -41,24 +41,8 @@ class Progress:
     control_points: np.ndarray | None = None
     lines_cached: bool | None = None
 
-    def to_message(self) -> protocol.Progress:
-        """The worker's ``progress`` message (the control points as nested lists)."""
-        points = None if self.control_points is None else self.control_points.tolist()
-        return protocol.Progress(
-            self.stage,
-            self.iteration,
-            self.total,
-            self.loss,
-            self.terms,
-            points,
-            lines_cached=self.lines_cached,
-        )
 
-    def to_dict(self) -> dict[str, Any]:
-        return self.to_message().wire()
-
-
-ProgressCallback = Callable[[Progress], None]
+ProgressCallback = Callable[[ProgressReport], None]
 
 
 class CancelToken:
@@ -213,8 +197,7 @@ def check_finite(run: Run, iteration: int, loss: torch.Tensor) -> None:
     value = float(loss.detach())
     if not math.isfinite(value):
         raise Doodle4DError(
-            f"{protocol.stage_label(run.stage)}'s loss became {value} at iteration {iteration + 1}: "
-            f"{run.diverged}."
+            f"{stage_label(run.stage)}'s loss became {value} at iteration {iteration + 1}: {run.diverged}."
         )
 
 
@@ -269,7 +252,7 @@ def optimise(
         if progress is not None:
             preview = done % run.preview_every == 0 or finished
             progress(
-                Progress(
+                ProgressReport(
                     stage=run.stage,
                     iteration=done,
                     total=run.total,

@@ -16,19 +16,20 @@ import numpy as np
 import torch
 
 from ..config.fields import to_dict
+from ..config.limits import locked_strokes
 from ..config.requests import AnimateRequest, GenerateRequest, Stage2Settings, stage1_settings
 from ..config.settings import Stage1Settings
-from ..document.sketch import SketchDocument, locked_strokes
+from ..document.sketch import SketchDocument
 from ..errors import Doodle4DError
 from ..geometry.initialization import strokes_from_array
+from ..geometry.unit_frame import MeshFrame
 from ..guidance.base import Guidance
 from ..guidance.combined import guidance_parts
 from ..guidance.mesh import MeshGuidance
 from ..guidance.registry import build_guidance
-from ..mesh.loading import MeshFrame
 from ..models.devices import release_memory, resolve_device
 from ..models.threads import ThreadPolicy, work_of
-from .loop import CancelToken, Progress, ProgressCallback
+from .loop import CancelToken, ProgressCallback, ProgressReport
 from .stage1 import STAGE, run_stage1
 from .stage2 import run_stage2
 
@@ -48,7 +49,7 @@ def generate(
     to sketch instead of ``request.mesh``'s file). Returns the document and whether it was
     cancelled.
 
-    With a mesh, Stage I runs in the mesh's unit frame (:class:`core.mesh.MeshFrame`): the
+    With a mesh, Stage I runs in the mesh's unit frame (:class:`core.geometry.unit_frame.MeshFrame`): the
     strokes start on its lines, and the document's control points, ``init_points`` and the
     live preview's points are in the mesh's own coordinates (the document records the frame as
     ``settings["mesh_frame"]``).
@@ -85,7 +86,7 @@ def generate(
     if from_lines and progress is not None:  # the strokes on the mesh's lines, shown before iteration 1
         start = np.asarray(init_points)
         progress(
-            Progress(
+            ProgressReport(
                 STAGE, 0, settings.iterations, 0.0, control_points=start, lines_cached=meshes[0].cache_hit
             )
         )
@@ -134,7 +135,7 @@ def _in_frame(progress: ProgressCallback | None, frame) -> ProgressCallback | No
     if progress is None:
         return None
 
-    def report(event: Progress) -> None:
+    def report(event: ProgressReport) -> None:
         if event.control_points is not None:
             event = dataclasses.replace(event, control_points=frame.from_unit(event.control_points))
         progress(event)

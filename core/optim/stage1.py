@@ -17,12 +17,12 @@ import numpy as np
 import torch
 
 from ..config.settings import Stage1Settings
+from ..config.stages import Stage
 from ..document.sketch import SketchDocument
 from ..geometry.cameras import canonical_cameras
 from ..geometry.initialization import starting_strokes
 from ..guidance.base import Guidance
 from ..render.raster import render
-from ..worker.protocol import Stage
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
 from .reseed import reseed_strokes
 

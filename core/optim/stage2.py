@@ -27,12 +27,12 @@ import torch
 from torch import nn
 
 from ..config.requests import Stage2Settings
+from ..config.stages import Stage
 from ..document.sketch import SketchDocument
 from ..errors import Doodle4DError
 from ..geometry.cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, motion_cameras
 from ..guidance.base import Guidance
 from ..render.raster import render, render_depth_colour
-from ..worker.protocol import Stage
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
 
 STAGE = Stage.STAGE2

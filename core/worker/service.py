@@ -36,12 +36,13 @@ from ..config.fields import from_dict
 from ..errors import Doodle4DError
 from ..models.hub import quiet_model_libraries
 from ..models.loading import on_download
-from ..optim.loop import CancelToken, Progress
+from ..optim.loop import CancelToken, ProgressReport
 from .protocol import (
     REQUESTS,
     Animate,
     Cancel,
     Download,
+    Downloaded,
     Error,
     Export,
     Exported,
@@ -50,6 +51,7 @@ from .protocol import (
     Pipeline,
     Probe,
     ProbeInfo,
+    Progress,
     Ready,
     Result,
     decode,
@@ -137,9 +139,24 @@ def export(message: Export) -> Exported:
     return Exported(path=str(write_motion(SketchDocument.from_dict(message.document), message.path)))
 
 
+def progress_message(report: ProgressReport) -> Progress:
+    """The worker's ``progress`` message of one report of the loop (the control points as nested
+    lists)."""
+    points = None if report.control_points is None else report.control_points.tolist()
+    return Progress(
+        report.stage,
+        report.iteration,
+        report.total,
+        report.loss,
+        report.terms,
+        points,
+        lines_cached=report.lines_cached,
+    )
+
+
 def run_job(message: Job, emit: Callable[[Message], None], cancel: CancelToken):
     """Carry out one ``generate``, ``animate`` or ``pipeline`` message: its progress emitted as
-    protocol messages (``emit(progress.to_message())``), its files written into the folder its
+    protocol messages (:func:`progress_message`), its files written into the folder its
     ``outputs`` names (unless cancelled); returns the document and whether it was cancelled. The
     worker (:func:`main`, which emits the result), the batch in process and its Ray workers all
     run their jobs here."""
@@ -148,8 +165,8 @@ def run_job(message: Job, emit: Callable[[Message], None], cancel: CancelToken):
     from ..document.sketch import SketchDocument
     from ..optim.pipeline import animate, generate, pipeline
 
-    def progress(event: Progress) -> None:
-        emit(event.to_message())
+    def progress(event: ProgressReport) -> None:
+        emit(progress_message(event))
 
     if isinstance(message, Generate):
         request = request_from(GenerateRequest, message.request, "request")
@@ -269,7 +286,11 @@ def _download(models: list[str], emit: Callable[[Message], None]) -> Message:
             "This build of 4-Doodle downloads no models: fetch them with the command that Copy Setup "
             "Command (Preferences > Add-ons > 4-Doodle) gives."
         ) from exc
-    return download_models(models, emit)
+
+    def step(model: str, k: int, n: int, **fields: Any) -> None:
+        emit(download_progress(model, k, n, **fields))
+
+    return Downloaded(models=download_models(models, step))
 
 
 def answer(message: Message, emit: Callable[[Message], None], cancel: CancelToken) -> int:

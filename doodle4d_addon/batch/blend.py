@@ -70,8 +70,8 @@ def save_blend(document, path: Path, name: str, output: str) -> list[str]:
     saves a truncated file), so the file is read back and checked: :class:`PromptFailed`."""
     import bpy
 
+    from ..blender_data import objects
     from ..core.config.recorded import stroke_radius
-    from ..operators import objects
 
     with quiet_stdout():
         bpy.ops.wm.read_homefile(use_empty=True)
@@ -117,7 +117,8 @@ def save_alembic(document, path: Path, step: int, curves: list) -> None:
     reduction once scene.blend is saved, so the file holds the frames themselves."""
     import bpy
 
-    from ..operators import objects, rig
+    from ..bake import rig
+    from ..blender_data import objects
 
     if not curves:
         return

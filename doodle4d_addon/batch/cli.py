@@ -103,7 +103,7 @@ def flag_of(message: str) -> str | None:
 
 def given_options(parser: argparse.ArgumentParser, argv: list[str]) -> frozenset[str]:
     """The options of OPTIONS that ``argv`` sets (a flag given with its default value counts):
-    the toy priors' defaults (core.models.toy) fill only the others."""
+    the toy priors' defaults (core.config.toy_settings) fill only the others."""
     unset = object()
     parser.set_defaults(**{option.name: unset for option in OPTIONS})
     try:
@@ -270,12 +270,13 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
 
 def say_toy(args: argparse.Namespace, generate: dict, animate: dict | None) -> None:
     """One ``doodle4d.batch:`` line when a toy prior runs: what it knows and what it set (core.models.toy)."""
+    from ..core.config import toy_settings
     from ..core.models import toy
 
     stage1 = args.document is None and bool(generate["prompt"].strip())  # a mesh alone loads no model
     models = {"image_model": args.image_model if stage1 else ""}
     models["video_model"] = args.video_model if animate else ""
-    if not any(toy.is_toy(ref) for ref in models.values()):
+    if not any(toy_settings.is_toy(ref) for ref in models.values()):
         return
     applied = [*(generate["toy_defaults"] if stage1 else []), *(animate or {}).get("toy_defaults", [])]
     pairs = [tuple(item.split("=", 1)) for item in applied]

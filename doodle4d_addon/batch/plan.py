@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..core.config.limits import MAX_SEED
 from ..core.config.requests import OPTIONS
-from ..core.config.settings import MAX_SEED
 from ..core.errors import Doodle4DError
 from ..core.files import parse_json, slug
 from .fingerprint import changes, file_hash, fingerprint
@@ -65,10 +65,11 @@ class Plan:
     def settings(self) -> dict[str, str]:
         """summary.json's "settings": every flag, then what the prompts start from, and which toy
         priors ran (core.models.toy: their shipped folders)."""
+        from ..core.config import toy_settings
         from ..core.models import toy
 
         values = {key: value for key, value in vars(self.args).items() if key != "given_options"}
-        kinds = [kind for kind in toy.KINDS if toy.is_toy(values.get(f"{kind}_model"))]
+        kinds = [kind for kind in toy_settings.KINDS if toy_settings.is_toy(values.get(f"{kind}_model"))]
         if kinds:
             values["toy_priors"] = "; ".join(f"{kind}: {toy.folder(kind)}" for kind in kinds)
         if self.source.static is not None:
@@ -193,7 +194,8 @@ def start_of(path: Path, lock: str, add: int) -> dict:
     """The strokes ``--init`` starts from and those ``--lock`` keeps, as the worker's generate
     message carries them (``init_points``, ``locked``; ``add`` new strokes join locked ones);
     :class:`Refused` with why when the file or the lock is not right."""
-    from ..core.document.sketch import SketchDocument, check_start
+    from ..core.config.limits import check_start
+    from ..core.document.sketch import SketchDocument
 
     try:
         points = SketchDocument.load(path).control_points

@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 
 from ..core.config.estimate import RateTracker, format_duration  # standard library only
-from ..core.worker.protocol import stage_label
+from ..core.config.stages import stage_label
 
 
 def padded_label(stage: str) -> str:

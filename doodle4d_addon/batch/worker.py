@@ -22,8 +22,8 @@ def run_in_worker(
     """The same job in a worker process: how a stock Blender (no torch) runs the batch. Whatever
     ends the wait (an error, an interruption) kills the worker and waits for it, so it writes
     nothing more into ``folder`` (:meth:`WorkerJob.run_until_done`)."""
+    from ..backend.worker_client import WorkerFailed, WorkerJob
     from ..core.document.sketch import SketchDocument
-    from ..operators.worker_client import WorkerFailed, WorkerJob
 
     message = job_message(generate, animate, folder, static, start)
     try:

@@ -24,9 +24,9 @@ MODULE = "bl_ext.user_default.doodle4d"
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
 bpy.context.preferences.addons[MODULE].preferences.backend_python = python
 jobs = sys.modules[MODULE + ".operators.jobs"]
-objects = sys.modules[MODULE + ".operators.objects"]
-pencil = sys.modules[MODULE + ".operators.pencil"]
-documents = sys.modules[MODULE + ".operators.documents"]
+objects = sys.modules[MODULE + ".blender_data.objects"]
+pencil = sys.modules[MODULE + ".blender_data.pencil"]
+documents = sys.modules[MODULE + ".blender_data.documents"]
 presets = sys.modules[MODULE + ".ui.presets"]
 expected = json.loads(Path(expected_path).read_text())
 TINY = dict(iterations=3, image_model=sd_model, device="cpu", size=64, sds_resolution=64, seed=0)

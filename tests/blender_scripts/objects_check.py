@@ -1,4 +1,4 @@
-"""Build, bake, save and reopen sketch objects with operators.objects, and check what the .blend holds.
+"""Build, bake, save and reopen sketch objects with blender_data.objects, and check what the .blend holds.
 
 Run as ``python objects_check.py OUT_DIR [VERSION_PREFIX]`` with a Python that has ``bpy`` (any
 Blender version under test). The checks run *after* the saved file is reopened, so they are on saved
@@ -15,7 +15,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 from bpy_extras import anim_utils
-from doodle4d.operators import objects, strokes  # the installed project (both venvs)
+from doodle4d.bake import strokes  # the installed project (both venvs)
+from doodle4d.blender_data import objects
 
 N, K, START, STEP, SAMPLES = 5, 6, 1, 3, 16
 GP_BUILD_FRAME = 50  # the animated Grease Pencil object is built here, outside the baked span

@@ -27,7 +27,7 @@ assert MODULE in bpy.context.preferences.addons, f"{MODULE} not enabled after in
 # No backend: a request that is not refused fails to start a worker (it never runs for minutes).
 bpy.context.preferences.addons[MODULE].preferences.backend_python = str(work / "no-such-python")
 requests = __import__(f"{MODULE}.core.config.requests", fromlist=["OPTIONS"])
-job_requests = __import__(f"{MODULE}.operators.job_requests", fromlist=["GENERATE_KEYWORDS"])
+job_requests = __import__(f"{MODULE}.properties.job_requests", fromlist=["GENERATE_KEYWORDS"])
 
 bpy.ops.wm.read_homefile(use_empty=True)
 scene = bpy.context.scene

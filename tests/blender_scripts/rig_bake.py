@@ -1,6 +1,6 @@
 """In a fresh Blender (BLENDER_USER_RESOURCES empty): install the extension zip and check the rig
 bake, its fewer keys and the edits read back, through the operators (``bpy.ops.doodle4d.bake``,
-``import_sketch``, ``export_sketch``) and ``operators.documents``. Every position is what Blender
+``import_sketch``, ``export_sketch``) and ``blender_data.documents``. Every position is what Blender
 evaluates (``scene.frame_set``, world space: the object's transform applied to its spline points).
 Each check asserts with a message; the script prints ``OK`` once all have passed.
 
@@ -23,9 +23,9 @@ assert bpy.app.version_string.startswith(version), f"Blender {bpy.app.version_st
 MODULE = "bl_ext.user_default.doodle4d"
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
 assert MODULE in bpy.context.preferences.addons, f"{MODULE} not enabled after install"
-objects = importlib.import_module(f"{MODULE}.operators.objects")
-documents = importlib.import_module(f"{MODULE}.operators.documents")
-rig = importlib.import_module(f"{MODULE}.operators.rig")
+objects = importlib.import_module(f"{MODULE}.blender_data.objects")
+documents = importlib.import_module(f"{MODULE}.blender_data.documents")
+rig = importlib.import_module(f"{MODULE}.bake.rig")
 SketchDocument = importlib.import_module(f"{MODULE}.core.document.sketch").SketchDocument
 
 N, K = 16, 24

@@ -94,6 +94,7 @@ bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
 assert MODULE in bpy.context.preferences.addons, f"{MODULE} not enabled after install"
 bpy.context.preferences.addons[MODULE].preferences.backend_python = python
 jobs = importlib.import_module(MODULE + ".operators.jobs")
+job_requests = importlib.import_module(MODULE + ".properties.job_requests")
 panel = importlib.import_module(MODULE + ".ui.panel")
 ProbeInfo = importlib.import_module(MODULE + ".core.worker.protocol").ProbeInfo
 bpy.ops.wm.read_homefile(use_empty=True)
@@ -154,7 +155,7 @@ bpy.context.view_layer.update()
 tree, surface_vertices = world_surface(cube)
 
 # The worker's mesh: the evaluated (modified) surface, in world space, as triangles.
-mesh = jobs.mesh_of(cube, bpy.context.evaluated_depsgraph_get())
+mesh = job_requests.mesh_of(cube, bpy.context.evaluated_depsgraph_get())
 assert mesh["name"] == "Cube", mesh["name"]
 assert len(mesh["vertices"]) == 16 and len(mesh["faces"]) == 24, (
     f"{len(mesh['vertices'])} vertices and {len(mesh['faces'])} triangles: not the Array's 16 and 24"
@@ -164,7 +165,9 @@ assert worst < 1e-5, f"mesh vertices are {worst} from the world-space ones"
 assert all(len(f) == 3 and all(0 <= i < 16 for i in f) for f in mesh["faces"]), "faces are not triangles"
 text = bpy.data.objects.new("Text", bpy.data.curves.new("Text", type="FONT"))
 scene.collection.objects.link(text)
-assert len(jobs.mesh_of(text, bpy.context.evaluated_depsgraph_get())["faces"]) > 0, "a text has no faces"
+assert len(job_requests.mesh_of(text, bpy.context.evaluated_depsgraph_get())["faces"]) > 0, (
+    "a text has no faces"
+)
 bpy.data.objects.remove(text)
 bpy.context.view_layer.objects.active = cube
 cube.select_set(True)

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from .backend_requirements import (  # noqa: F401  (the torch build and packages, named here too)
+from .requirements import (  # noqa: F401  (the torch build and packages, named here too)
     BACKEND_REQUIREMENTS,
     FLAVOURS,
     TORCH_INDEX,

@@ -23,17 +23,10 @@ from collections.abc import Sequence
 import bpy
 import numpy as np
 
-from . import rig
+from ..bake import rig
+from ..bake.strokes import Colours, Strokes, as_strokes, colour_hex, spline_point_values, stroke_colours
 from .object_data import DOCUMENT_PROPERTY, colour_material, enum_value, ink_material, plain, point_arrays
 from .pencil import GP_LAYER_NAME, bake_grease_pencil_frames, build_grease_pencil_object
-from .strokes import (
-    Colours,
-    Strokes,
-    as_strokes,
-    colour_hex,
-    spline_point_values,
-    stroke_colours,
-)
 
 SKETCH_TYPES = ("CURVE", "GREASEPENCIL")  # the object types a sketch can be read from
 OUTPUTS = ("CURVE", "GPENCIL", "BOTH")  # which objects a sketch is made as

@@ -10,10 +10,11 @@ import math
 import bpy
 import numpy as np
 
+from ..bake import rig
+from ..bake.strokes import fit_cubic
 from ..core.document.sketch import SketchDocument
 from ..core.errors import Doodle4DError
-from . import objects, rig
-from .strokes import fit_cubic
+from . import objects
 
 
 def is_stroke_curve(obj) -> bool:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
+from ..bake.rig import DEFAULT_KEY_TOLERANCE
 from ..core.config.requests import OPTIONS, Option, default_of, field_of
-from ..operators.rig import DEFAULT_KEY_TOLERANCE
 
 DEVICES = [
     ("auto", "Auto", "CUDA if present, then Apple MPS, then the CPU"),
@@ -53,7 +53,7 @@ BAKE_MODES = [
 
 def key_tolerance_property():
     """How far a baked F-curve may stray from the motion at any frame: as the panel, Bake and
-    Import take it (its bound, :data:`operators.documents.MAX_KEY_TOLERANCE`, is checked where it
+    Import take it (its bound, :data:`blender_data.documents.MAX_KEY_TOLERANCE`, is checked where it
     is used: Blender would clamp silently)."""
     return FloatProperty(
         name="Key Tolerance",

@@ -7,11 +7,7 @@ from collections.abc import Sequence
 
 import bpy
 
-from .strokes import (
-    colour_hex,
-    rgba,
-    spline_point_values,
-)
+from ..bake.strokes import colour_hex, rgba, spline_point_values
 
 DOCUMENT_PROPERTY = "doodle4d_sketch"
 

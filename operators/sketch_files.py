@@ -8,12 +8,12 @@ import bpy
 from bpy.props import CollectionProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
+from ..blender_data import documents, objects
 from ..core.config.recorded import stroke_radius
 from ..core.document.sketch import SketchDocument
 from ..core.errors import Doodle4DError
 from ..core.files import file_to_write
-from ..ui.properties import BAKE_MODES, key_tolerance_property
-from . import documents, objects
+from ..properties.groups import BAKE_MODES, key_tolerance_property
 
 
 def sketch_selected(cls, context) -> bool:

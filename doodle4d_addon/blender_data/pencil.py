@@ -7,8 +7,7 @@ from collections.abc import Sequence
 
 import bpy
 
-from .object_data import DOCUMENT_PROPERTY, gp_ink_material, plain
-from .strokes import (
+from ..bake.strokes import (
     RGBA,
     Colours,
     Strokes,
@@ -18,6 +17,7 @@ from .strokes import (
     sampled_positions,
     stroke_colours,
 )
+from .object_data import DOCUMENT_PROPERTY, gp_ink_material, plain
 
 GP_RADIUS_PROPERTY = "doodle4d_gp_radius"
 GP_COLOURS_PROPERTY = "doodle4d_gp_colours"

@@ -7,12 +7,12 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from ..blender_data import documents, objects
 from ..core.config.fields import to_dict
+from ..core.config.limits import check_start
 from ..core.config.requests import OPTIONS, build_requests
-from ..core.document.sketch import check_start
 from ..core.errors import Doodle4DError
 from ..core.worker.protocol import Generate
-from . import documents, objects
 
 PREVIEW_EVERY = 5
 
