@@ -164,7 +164,7 @@ def lint_imports(tree: Path | None = None) -> subprocess.CompletedProcess:
         command = [sys.executable, "-c", "from importlinter.cli import lint_imports_command as c; c()"]
         return subprocess.run(
             [*command, str(ROOT / "pyproject.toml"), "--no-cache"],
-            cwd=tree,  # on sys.path first (lint-imports puts it there): the staged package, not the checkout's
+            cwd=tree,  # first on sys.path (lint-imports puts it there): the staged package, not ours
             env={**os.environ, "PYTHONPATH": str(tree)},
             capture_output=True,
             text=True,
@@ -182,7 +182,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--validate", action="store_true", help="run Blender's extension validator")
     parser.add_argument("--blender-ext", type=Path, default=None, help="path to blender_ext.py")
     parser.add_argument(
-        "--lint-imports", action="store_true", help="check the import contracts (pyproject.toml) and build nothing"
+        "--lint-imports",
+        action="store_true",
+        help="check the import contracts (pyproject.toml), build nothing",
     )
     args = parser.parse_args(argv)
     if args.lint_imports:

@@ -34,7 +34,7 @@ import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from doodle4d.core.config.estimate import MOTION_VIEWS, TABLE_PATH
+from doodle4d.core.config.estimate import MOTION_VIEW_COUNT, TABLE_PATH
 from doodle4d.core.files import write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,9 +78,9 @@ def row_of(source: str, line: dict, miniatures: bool = False) -> dict | None:
     if peak_mb is None or line.get("model_memory_mb") is None:
         return None
     stage, size = int(line["stage"]), int(line["size"])
-    views = int(line.get("views", MOTION_VIEWS))
+    views = int(line.get("views", MOTION_VIEW_COUNT))
     frames = int(line.get("frames", 1))
-    work = views * size**2 if stage == 1 else MOTION_VIEWS * frames * size**2
+    work = views * size**2 if stage == 1 else MOTION_VIEW_COUNT * frames * size**2
     return {
         "stage": stage,
         "device": device,
@@ -89,7 +89,7 @@ def row_of(source: str, line: dict, miniatures: bool = False) -> dict | None:
         "models": models,
         "options": {"encoder": "vae", **line["options"]},
         "size": size,
-        "views": views if stage == 1 else MOTION_VIEWS,
+        "views": views if stage == 1 else MOTION_VIEW_COUNT,
         "frames": frames,
         "work": work,
         "seconds_per_iteration": float(line["total_s"]),

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from doodle4d.core.config import limits
-from doodle4d.core.config.requests import OPTIONS, REQUESTS, Stage2Settings
+from doodle4d.core.config.requests import OPTIONS, REQUEST_TYPES, Stage2Settings
 from doodle4d.core.config.settings import Schedule
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -176,7 +176,7 @@ def settings_classes() -> dict[type, list[str]]:
             if dataclasses.is_dataclass(kind) and kind is not Schedule:
                 visit(kind, f"{path}.{field.name}")
 
-    for root, request in REQUESTS.items():
+    for root, request in REQUEST_TYPES.items():
         visit(request, root)
     return found
 

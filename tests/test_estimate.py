@@ -249,10 +249,10 @@ def test_the_request_options_are_the_priors_knobs():
 def test_the_device_is_found_without_torch(monkeypatch):
     monkeypatch.setattr(est, "_nvidia_smi", lambda args: "")
     est._auto_device.cache_clear()
-    assert est.resolve_device("auto") in ("cpu", "mps") and est.resolve_device("cuda") == "cuda:0"
+    assert est.device_name("auto") in ("cpu", "mps") and est.device_name("cuda") == "cuda:0"
     monkeypatch.setattr(est, "_nvidia_smi", lambda args: "GPU 0: NVIDIA H100 (UUID: GPU-1)")
     est._auto_device.cache_clear()
-    assert est.resolve_device("auto") == "cuda:0"
+    assert est.device_name("auto") == "cuda:0"
     est._auto_device.cache_clear()
     monkeypatch.setattr(est, "_nvidia_smi", lambda args: "81000")
     assert est.available_memory("cuda:0") == 81000 * MIB

@@ -28,7 +28,7 @@ from doodle4d.core.guidance.base import Guidance, GuidanceOutput
 Built = tuple[Guidance, torch.Tensor, list[str]]
 
 IMAGE_VIEWS = ["front", "left", "back"]
-MOTION_VIEWS = ["front", "right"]
+VIDEO_VIEWS = ["front", "right"]
 FRAMES = 3  # no default names this frame count: a video guidance takes any K
 MODEL_SIZE = 48  # the tiny models see 64 px: the resize to the resolution is exercised
 TARGET_SIZE = 32
@@ -69,8 +69,8 @@ def video_sds(fixture: str) -> Callable[[pytest.FixtureRequest], Built]:
         folder = request.getfixturevalue(fixture)
         settings = VideoSDSettings(model=str(folder), device="cpu", dtype="fp32", resolution=64)
         guidance = VideoSDSGuidance(settings, "a horse galloping")
-        videos = _random(len(MOTION_VIEWS), FRAMES, 3, MODEL_SIZE, MODEL_SIZE)
-        return guidance, videos, MOTION_VIEWS
+        videos = _random(len(VIDEO_VIEWS), FRAMES, 3, MODEL_SIZE, MODEL_SIZE)
+        return guidance, videos, VIDEO_VIEWS
 
     return build
 
@@ -86,10 +86,10 @@ def image_target(request: pytest.FixtureRequest) -> Built:
 def video_target(request: pytest.FixtureRequest) -> Built:
     from doodle4d.core.guidance.video_targets import VideoTargetGuidance
 
-    frames = [_target_images(MOTION_VIEWS) for _ in range(FRAMES)]
-    targets = {view: torch.stack([f[view] for f in frames]) for view in MOTION_VIEWS}  # (K, H, W)
+    frames = [_target_images(VIDEO_VIEWS) for _ in range(FRAMES)]
+    targets = {view: torch.stack([f[view] for f in frames]) for view in VIDEO_VIEWS}  # (K, H, W)
     guidance = VideoTargetGuidance(targets)
-    return guidance, _random(len(MOTION_VIEWS), FRAMES, 3, TARGET_SIZE, TARGET_SIZE), MOTION_VIEWS
+    return guidance, _random(len(VIDEO_VIEWS), FRAMES, 3, TARGET_SIZE, TARGET_SIZE), VIDEO_VIEWS
 
 
 def mesh(request: pytest.FixtureRequest) -> Built:
@@ -288,3 +288,12 @@ def test_drives_its_stage_loop_for_two_iterations(case: Case):
     assert [e.iteration for e in events] == [1, 2]
     names = set(case().terms)
     assert all(names <= set(e.terms) for e in events), (names, events[0].terms)
+
+
+def test_the_registry_refuses_a_second_guidance_of_one_name():
+    from doodle4d.core.guidance import registry
+
+    before = dict(registry.GUIDANCES)
+    with pytest.raises(ValueError, match="'sd' is registered already"):
+        registry.register("sd", "stage1")(lambda request, device, parts: None)
+    assert registry.GUIDANCES == before

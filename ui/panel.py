@@ -37,7 +37,7 @@ def estimate_lines(s) -> list[tuple[str, bool]]:
 def _estimate_lines(values: tuple) -> list[tuple[str, bool]]:
     # Cached by the settings: a draw happens on every redraw, the memory probe reads /proc or
     # asks nvidia-smi.
-    from ..core.config.estimate import available_memory, estimate, resolve_device
+    from ..core.config.estimate import available_memory, device_name, estimate
     from ..core.config.requests import build_requests
     from ..core.errors import Doodle4DError
 
@@ -45,7 +45,7 @@ def _estimate_lines(values: tuple) -> list[tuple[str, bool]]:
         generate, animate = build_requests(dict(values), prompt="estimate", motion_prompt="estimate")
     except Doodle4DError as exc:
         return [(str(exc), True)]
-    memory = available_memory(resolve_device(generate.device))
+    memory = available_memory(device_name(generate.device))
     lines = []
     for request in (generate, animate):
         found = estimate(request, device_memory=memory)

@@ -45,7 +45,7 @@ from .requests import AnimateRequest, GenerateRequest, stage1_settings
 from .stages import Stage
 
 TABLE_PATH = Path(__file__).with_name("estimate_table.json")
-MOTION_VIEWS = 2  # Stage II renders the front and the side video
+MOTION_VIEW_COUNT = 2  # Stage II renders the front and the side video
 # The knobs a row is measured with (bench/stage_speed.py's "options"), and how much a difference
 # in each weighs when no row has the request's own: precision changes the time several times over,
 # the encoder, other hardware (a row's "hardware": the CPU model or the GPU) and channels-last
@@ -153,7 +153,7 @@ def estimate(
     """The time and peak memory of the stage ``request`` runs (Stage I for a
     :class:`GenerateRequest`, Stage II for an :class:`AnimateRequest`), or None when it loads no
     model (a mesh alone). ``device``: where it runs ("cpu", "cuda:0"; default the request's own,
-    "auto" resolved by :func:`resolve_device`); ``device_memory``: bytes free there (e.g.
+    "auto" resolved by :func:`device_name`); ``device_memory``: bytes free there (e.g.
     :func:`available_memory`), for the warning; ``table``: the shipped one by default. The toy
     priors (:mod:`core.config.toy_settings`) get None too: the table is made for the real models' sizes,
     and a toy run takes seconds to a few minutes (docs/models.md)."""
@@ -178,12 +178,12 @@ def estimate(
         iterations = stage2.iterations
         size = settings.resolution
         pixels = size**2 if size else stage2.camera.width * stage2.camera.height
-        work = peak_work = MOTION_VIEWS * stage2.num_frames * pixels
+        work = peak_work = MOTION_VIEW_COUNT * stage2.num_frames * pixels
     else:
         raise TypeError(
             f"estimate takes a GenerateRequest or an AnimateRequest, not {type(request).__name__}"
         )
-    device = resolve_device(device or request.device)
+    device = device_name(device or request.device)
     kind = device.split(":")[0]
     options = {**request_options(request, kind, cpuinfo), "hardware": hardware(device, cpuinfo)}
     try:
@@ -326,8 +326,8 @@ def _shape(row: Mapping[str, Any]) -> str:
 # ------------------------------------------------------------------------- device and precision
 
 
-def resolve_device(setting: str) -> str:
-    """The device a setting names, as core.devices.resolve_device would choose it, without torch:
+def device_name(setting: str) -> str:
+    """The device a setting names, as core.models.devices.resolve_device would choose it, without torch:
     ``auto`` is CUDA when ``nvidia-smi`` lists a GPU, then Apple's MPS on an arm64 Mac, then the
     CPU; ``cuda`` is ``cuda:0``."""
     name = (setting or "auto").strip().lower()

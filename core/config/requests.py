@@ -477,14 +477,14 @@ OPTIONS: tuple[Option, ...] = (
     Option("threads", "Threads", ("generate.threads", "animate.threads")),
 )
 OPTION = {option.name: option for option in OPTIONS}
-REQUESTS = {"generate": GenerateRequest, "animate": AnimateRequest}
+REQUEST_TYPES = {"generate": GenerateRequest, "animate": AnimateRequest}
 
 
 def field_of(path: str) -> dataclasses.Field:
     """The dataclass field at ``generate.stage1.init.num_strokes``; a field with no metadata of its
     own (``camera.width``) takes its parent's (the camera's, "render size")."""
     root, *names = path.split(".")
-    cls: Any = REQUESTS[root]
+    cls: Any = REQUEST_TYPES[root]
     found = parent = None
     for name in names:
         found = {f.name: f for f in dataclasses.fields(cls)}[name]
@@ -498,7 +498,7 @@ def field_of(path: str) -> dataclasses.Field:
 def default_of(path: str) -> Any:
     """The declared default at a dotted path, e.g. ``default_of("animate.stage2.num_frames")`` → 24."""
     root, *names = path.split(".")
-    value: Any = REQUESTS[root]()
+    value: Any = REQUEST_TYPES[root]()
     for name in names:
         value = getattr(value, name)
     return value

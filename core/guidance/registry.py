@@ -26,9 +26,13 @@ GUIDANCES: dict[str, tuple[str, Factory]] = {}
 
 
 def register(name: str, stage: str) -> Callable[[Factory], Factory]:
-    """``@register("sd", "stage1")`` adds a factory for a stage's requests under ``name``."""
+    """``@register("sd", "stage1")`` adds a factory for a stage's requests under ``name``; a name
+    already registered is refused (two factories would otherwise silently become one)."""
 
     def add(factory: Factory) -> Factory:
+        if name in GUIDANCES:
+            known = GUIDANCES[name][1].__qualname__
+            raise ValueError(f"A guidance named {name!r} is registered already ({known}).")
         GUIDANCES[name] = (stage, factory)
         return factory
 

@@ -242,7 +242,7 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
     table, no torch), and a one-sentence warning when this machine's device has less memory free.
     The prompts share every setting, so the first one stands for all. Like the progress lines,
     these are not ``doodle4d.batch:`` lines (those report what happened)."""
-    from ..core.config.estimate import available_memory, estimate, resolve_device
+    from ..core.config.estimate import available_memory, device_name, estimate
     from ..core.config.fields import from_dict
     from ..core.config.requests import AnimateRequest, GenerateRequest
 
@@ -250,7 +250,7 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
     say_toy(args, generate, animate)
     runs = [] if args.document is not None else [from_dict(GenerateRequest, generate)]
     runs += [] if animate is None else [from_dict(AnimateRequest, animate)]
-    device = resolve_device(args.device)
+    device = device_name(args.device)
     free = available_memory(device)
     total = 0.0
     for request in runs:
