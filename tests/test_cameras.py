@@ -243,37 +243,47 @@ def test_perspective_is_still_available():
     assert float((before - after).abs().max()) > 0.1
 
 
-def _gif_ink_box(path) -> tuple[int, int, int, int]:
+def _gif_ink_boxes(path) -> list[tuple[int, int, int, int]]:
+    boxes = []
     with Image.open(path) as gif:
-        gif.seek(0)
-        grey = np.asarray(gif.convert("L"), dtype=np.float32) / 255
-    rows, cols = np.nonzero(grey < 0.9)
-    return int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+        for index in range(gif.n_frames):
+            gif.seek(index)
+            grey = np.asarray(gif.convert("L"), dtype=np.float32) / 255
+            rows, cols = np.nonzero(grey < 0.9)
+            boxes.append((int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())))
+    return boxes
 
 
-def _ink_box(image: torch.Tensor) -> tuple[int, int, int, int]:
-    rows, cols = np.nonzero(image.numpy() < 0.9)
-    return int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+def _turned(static: torch.Tensor, degrees: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+    return static @ torch.tensor([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def test_motion_gifs_are_framed_as_stage_two_saw_them(tmp_path):
-    """The GIFs use motion_cameras with the document's recorded Stage II settings (here a wide
-    frame margin) and its static points, at the GIF size; without recorded settings, the defaults."""
+@pytest.mark.parametrize("case", ["shrinks", "drifts out of Stage II's frame", "turns", "stands still"])
+def test_motion_gifs_frame_the_moving_sketch(tmp_path, case):
+    """Every frame's strokes in both GIFs (no ink on the border) and the motion's extent filling
+    most of the picture: the union of the frames' ink spans at least 75 % of the size in one
+    direction, whatever Stage II's own frame made of it (a small sketch in a wide margin, a
+    sketch that drifts beyond that frame, one that turns, one that stands still)."""
     static = stroke_sketch(offset=(0.5, 0.2, -0.3))
-    frames = jittered_frames(static, k=3)
-    stage2 = Stage2Settings(frame_margin=1.0)
-    recorded = {"motion": to_dict(AnimateRequest(stage2=stage2))}
-    for name, settings, document_settings in [
-        ("recorded", stage2, recorded),
-        ("default", Stage2Settings(), {}),
-        ("old", Stage2Settings(), {"motion": {"stage2": {"raster": {"stroke_width": 2.0}, "bogus": 1}}}),
-    ]:
-        folder = tmp_path / name
-        folder.mkdir()
-        document = SketchDocument(static.numpy(), frames=frames.numpy(), fps=8.0, settings=document_settings)
-        front, side = write_motion_gifs(document, folder, size=96)
-        at_96 = replace(settings, camera=replace(settings.camera, width=96, height=96))
-        expected = render(frames[0], motion_cameras(static, at_96), at_96.raster).image  # (2, 96, 96)
-        for path, image in zip((front, side), expected, strict=True):
-            got, want = _gif_ink_box(path), _ink_box(image)
-            assert all(abs(g - w) <= 1 for g, w in zip(got, want, strict=True)), (name, got, want)
+    k = 5
+    centre = static.reshape(-1, 3).mean(0)
+    if case == "shrinks":
+        frames = torch.stack([centre + (static - centre) * (1 - 0.1 * i) for i in range(k)])
+    elif case == "drifts out of Stage II's frame":
+        frames = torch.stack([static + torch.tensor([0.3 * i, 0.0, 0.2 * i]) for i in range(k)])
+    elif case == "turns":
+        frames = torch.stack([_turned(static, 90 * i / (k - 1)) for i in range(k)])
+    else:
+        frames = static.expand(k, -1, -1, -1).clone()
+    recorded = {"motion": to_dict(AnimateRequest(stage2=Stage2Settings(frame_margin=1.0)))}
+    document = SketchDocument(static.numpy(), frames=frames.numpy(), fps=8.0, settings=recorded)
+    size = 96
+    for path in write_motion_gifs(document, tmp_path, size=size):
+        boxes = _gif_ink_boxes(path)
+        assert len(boxes) == k
+        for top, bottom, left, right in boxes:
+            assert top > 0 and left > 0 and bottom < size - 1 and right < size - 1, (path.name, boxes)
+        top, bottom = min(b[0] for b in boxes), max(b[1] for b in boxes)
+        left, right = min(b[2] for b in boxes), max(b[3] for b in boxes)
+        assert max(bottom - top, right - left) >= 0.75 * size, (path.name, case, boxes)

@@ -22,7 +22,13 @@ from ..config.requests import Stage2Settings
 from ..config.stages import Stage, stage_label
 from ..errors import Doodle4DError
 from ..files import atomic_path, write_atomic
-from ..geometry.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras, motion_cameras
+from ..geometry.cameras import (
+    MOTION_VIEWS,
+    PLANE_AXES,
+    CameraSettings,
+    canonical_cameras,
+    motion_cameras,
+)
 from ..geometry.unit_frame import MeshFrame
 from ..render.raster import RasterSettings, bezier_basis, depth_cue_rgb, render
 from .interchange import write_glb, write_usd
@@ -90,13 +96,21 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
         raise Doodle4DError("This sketch has no motion to write as GIFs; animate it first.")
     stage2 = document_stage2_settings(document)
     camera = replace(stage2.camera, width=size, height=size)
-    if camera.orthographic:
-        camera = motion_framing(document.frames, camera)
-    stage2 = replace(stage2, camera=camera)
-    cameras = motion_cameras(document.control_points, stage2)
     frames = torch.tensor(document.frames, dtype=torch.float32)  # (K, N, 4, 3)
-    out = render(frames, cameras, stage2.raster, with_depth=True)
-    rgb = depth_cue_rgb(out).view(len(MOTION_VIEWS), len(frames), 3, size, size)
+    if camera.orthographic:  # each view framed on what it shows of the motion
+        rgb = torch.stack(
+            [
+                depth_cue_rgb(render(frames, cameras, stage2.raster, with_depth=True))
+                for cameras in (
+                    canonical_cameras([view], motion_framing(document.frames, camera, PLANE_AXES[view]))
+                    for view in MOTION_VIEWS
+                )
+            ]
+        )  # (2, K, 3, H, W)
+    else:
+        cameras = motion_cameras(document.control_points, replace(stage2, camera=camera))
+        out = render(frames, cameras, stage2.raster, with_depth=True)
+        rgb = depth_cue_rgb(out).view(len(MOTION_VIEWS), len(frames), 3, size, size)
     written = []
     for view, name in zip(rgb, ("motion_front.gif", "motion_side.gif"), strict=True):
         pictures = [
@@ -110,12 +124,15 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
     return written
 
 
-def motion_framing(frames: np.ndarray, camera: CameraSettings, margin: float = 0.08) -> CameraSettings:
-    """An orthographic ``camera`` aimed at the moving sketch: frames (K, N, 4, 3) sampled along
+def motion_framing(
+    frames: np.ndarray, camera: CameraSettings, axes: tuple[int, int], margin: float = 0.08
+) -> CameraSettings:
+    """An orthographic ``camera`` aimed at the moving sketch for a view whose picture shows the
+    world ``axes`` (:data:`core.geometry.cameras.PLANE_AXES`): frames (K, N, 4, 3) sampled along
     every stroke, their bounding box over all frames; the target its centre and the half-extent
-    the larger half-side of its front (x, z) and side (y, z) faces, times 1 + ``margin``. Every
-    stroke of every frame is then in both views (up to the stroke's own width), and the
-    sketch's largest extent fills the picture but for the margin."""
+    the larger of its half-sides along ``axes``, times 1 + ``margin``. Every stroke of every frame
+    is then in the view (up to the stroke's own width), and the motion's larger extent fills the
+    picture but for the margin."""
     points = torch.as_tensor(np.asarray(frames, dtype=np.float32))
     basis, _ = bezier_basis(torch.linspace(0.0, 1.0, 16))
     samples = torch.einsum("sj,knjc->knsc", basis, points).reshape(-1, 3)  # (K·N·16, 3)
@@ -124,7 +141,7 @@ def motion_framing(frames: np.ndarray, camera: CameraSettings, margin: float = 0
         raise Doodle4DError("The motion has no finite control points to frame.")
     low, high = finite.amin(0), finite.amax(0)
     centre, half = (low + high) / 2, (high - low) / 2
-    extent = float(half.max()) * (1.0 + margin)
+    extent = float(half[list(axes)].max()) * (1.0 + margin)
     if extent <= 0:  # every stroke at one point: the camera's own extent
         extent = camera.visible_height() / 2
     return replace(
