@@ -252,7 +252,7 @@ class _WorkerOperator:
             return True
         try:
             return self._pump(context)
-        except Exception as exc:  # a bug must not leave a worker running and the panel locked
+        except Exception as exc:  # noqa: BLE001  (a bug must not leave a worker running and the panel locked)
             self._job.kill()
             self.discard(context)
             self._end(context, f"4-Doodle failed while updating the scene: {exc}", {"ERROR"})

@@ -106,7 +106,7 @@ class Running:
     """The batch as a subprocess whose stderr is read as it comes."""
 
     def __init__(self, *args: str, cwd: Path) -> None:
-        self.stdout = open(cwd / "batch.stdout", "w+")  # noqa: SIM115
+        self.stdout = open(cwd / "batch.stdout", "w+")
         self.process = subprocess.Popen(
             [sys.executable, str(BATCH), *args], cwd=cwd, env=ENV, stdout=self.stdout, stderr=subprocess.PIPE
         )

@@ -205,7 +205,7 @@ def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
     except Doodle4DError as exc:
         emit(Error(str(exc)))
         return 2
-    except Exception as exc:  # e.g. a line of gigabytes (MemoryError is not an Exception: it ends us)
+    except Exception as exc:  # noqa: BLE001  (e.g. a line of gigabytes; MemoryError is not an Exception: it ends us)
         emit(Error(f"The worker cannot read its request: {type(exc).__name__}: {exc}"))
         return 2
     on_download(lambda what, ref: emit(download_progress(ref, 0, 0, what=what)))
@@ -299,7 +299,7 @@ def answer(message: Message, emit: Callable[[Message], None], cancel: CancelToke
     except ImportError as exc:
         emit(Error(f"The backend Python lacks a package ({exc}); reinstall the backend."))
         return 1
-    except Exception as exc:  # report, never a silent death: the add-on shows the message
+    except Exception as exc:  # noqa: BLE001  (report, never a silent death: the add-on shows the message)
         traceback.print_exc(file=sys.stderr)
         emit(Error(f"The worker failed: {type(exc).__name__}: {exc}"))
         return 1

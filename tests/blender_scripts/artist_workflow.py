@@ -16,7 +16,7 @@ from pathlib import Path
 import bpy
 
 sys.path.insert(0, str(Path(__file__).parent))
-from operator_calls import attempt  # noqa: E402
+from operator_calls import attempt
 
 zip_path, python, sd_model, work, expected_path = sys.argv[1:6]
 work = Path(work)
