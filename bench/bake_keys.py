@@ -31,6 +31,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+
 from doodle4d.operators import objects, rig  # (bpy and numpy only, as the batch imports them)
 
 START, STEP = 1, 3  # 8 fps motion on a 24 fps scene, as the batch bakes it

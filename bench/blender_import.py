@@ -33,6 +33,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+
 from doodle4d.core.config.recorded import stroke_radius
 from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.operators import objects

@@ -16,9 +16,8 @@ import json
 import sys
 from pathlib import Path
 
-from doodle4d.core.errors import Doodle4DError
-
 from bench import evaluation
+from doodle4d.core.errors import Doodle4DError
 
 
 def main(argv: list[str] | None = None) -> int:

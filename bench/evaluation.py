@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import MOTION_VIEWS, CameraSettings, canonical_cameras

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from doodle4d.core.config.requests import Stage2Settings
 from doodle4d.core.config.settings import Stage1Settings
 from doodle4d.core.optim.loop import CancelToken

@@ -49,6 +49,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from doodle4d.core.config.requests import build_requests, default_of
 from doodle4d.core.mesh.lines import feature_edges
 from doodle4d.core.mesh.loading import load_mesh

@@ -44,6 +44,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from bench import toy_data
+from bench.toy_recognizer import Recognizer, nearest_mesh
 from doodle4d.core.config.requests import build_requests, set_path
 from doodle4d.core.config.settings import CameraSettings, RasterSettings, Schedule
 from doodle4d.core.document.sketch import SketchDocument
@@ -53,9 +56,6 @@ from doodle4d.core.mesh.metrics import bezier_points
 from doodle4d.core.models import toy
 from doodle4d.core.optim.pipeline import animate, generate
 from doodle4d.core.render.raster import render
-
-from bench import toy_data
-from bench.toy_recognizer import Recognizer, nearest_mesh
 
 # On the toy priors, one CPU thread unless --threads says otherwise: runs repeat bit for bit.
 TOY = {"image_model": toy.TOY, "video_model": toy.TOY, "threads": 1}

@@ -54,13 +54,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench import evaluation
 from doodle4d.core.config.fields import from_dict, to_dict
 from doodle4d.core.config.requests import OPTION, AnimateRequest, GenerateRequest, build_requests, set_path
 from doodle4d.core.config.settings import DEFAULT_IMAGE_MODEL, DEFAULT_VIDEO_MODEL
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.files import slug as folder_slug
-
-from bench import evaluation
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_PROMPTS = HERE / "quality_prompts.txt"
@@ -647,6 +646,7 @@ def render_cells(document: Any, views: Sequence[str], cell: int) -> list[Any]:
     motion cell all frames of that motion view, the first light blue and the last black."""
     import numpy as np
     import torch
+
     from doodle4d.core.document.exports import document_camera, document_raster
     from doodle4d.core.geometry.cameras import MOTION_VIEWS
 

@@ -30,6 +30,7 @@ from pathlib import Path
 from types import ModuleType
 
 import torch
+
 from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
 from doodle4d.core.render import raster
 from doodle4d.core.render.raster import RasterSettings, render

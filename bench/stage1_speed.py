@@ -19,11 +19,11 @@ import tempfile
 from pathlib import Path
 
 import torch
+
+from bench.laps import PLAIN, medians, own_seconds, speed_parser, time_stage1
 from doodle4d.core.config.requests import SDSettings
 from doodle4d.core.config.settings import CameraSettings, Stage1Settings
 from doodle4d.core.guidance.sd import StableDiffusionGuidance
-
-from bench.laps import PLAIN, medians, own_seconds, speed_parser, time_stage1
 
 
 def main() -> None:

@@ -20,12 +20,12 @@ import time
 from pathlib import Path
 
 import torch
+
+from bench.laps import PLAIN, medians, own_seconds, speed_parser, time_stage2
 from doodle4d.core.config.requests import Stage2Settings, VideoSDSettings
 from doodle4d.core.config.settings import CameraSettings, InitSettings
 from doodle4d.core.geometry.initialization import random_strokes
 from doodle4d.core.guidance.video import VideoSDSGuidance
-
-from bench.laps import PLAIN, medians, own_seconds, speed_parser, time_stage2
 
 
 def main() -> None:

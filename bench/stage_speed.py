@@ -69,6 +69,10 @@ from diffusers import (
     UNet3DConditionModel,
 )
 from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0
+from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+from bench import real_configs as rc
+from bench.laps import medians, own_seconds, time_stage1, time_stage2
 from doodle4d.core.config.estimate import hardware
 from doodle4d.core.config.requests import SDSettings, Stage2Settings, VideoSDSettings
 from doodle4d.core.config.settings import ENCODERS, CameraSettings, InitSettings, Schedule, Stage1Settings
@@ -77,10 +81,6 @@ from doodle4d.core.guidance.sd import StableDiffusionGuidance
 from doodle4d.core.guidance.sd_loading import SDComponents
 from doodle4d.core.guidance.video import VideoSDComponents, VideoSDSGuidance
 from doodle4d.core.models.devices import auto_on_cpu
-from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
-
-from bench import real_configs as rc
-from bench.laps import medians, own_seconds, time_stage1, time_stage2
 
 DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 STAGE1_VIEWS = ["front", "left", "right", "back"]

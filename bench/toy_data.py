@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+
 from doodle4d.core.config.requests import Stage2Settings, build_requests
 from doodle4d.core.config.settings import CameraSettings, RasterSettings
 from doodle4d.core.geometry.cameras import canonical_cameras, motion_cameras

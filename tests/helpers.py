@@ -185,10 +185,11 @@ def check_outputs(
     """Every file of one finished batch folder, each read back by the library that reads it."""
     import numpy as np
     import trimesh
-    from doodle4d.core.document.interchange import glb_frames
-    from doodle4d.core.document.sketch import SketchDocument
     from PIL import Image
     from pxr import Usd, UsdGeom
+
+    from doodle4d.core.document.interchange import glb_frames
+    from doodle4d.core.document.sketch import SketchDocument
 
     document = SketchDocument.load(folder / "sketch.json")
     assert document.num_frames == frames
@@ -250,6 +251,7 @@ def check_outputs(
 def moving_sketch(strokes: int = 16, frames: int = 24) -> SketchDocument:
     """A sketch turning about Z and rising, with one stroke collapsed to a point (no direction)."""
     import numpy as np
+
     from doodle4d.core.document.sketch import SketchDocument
 
     rng = np.random.default_rng(3)

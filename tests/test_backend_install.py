@@ -14,6 +14,7 @@ import os
 import sys
 
 import pytest
+
 from doodle4d.operators.backend_install import (
     BACKEND_REQUIREMENTS,
     TORCH_INDEX,
@@ -24,7 +25,6 @@ from doodle4d.operators.backend_install import (
     venv_python,
 )
 from doodle4d.operators.worker_client import worker_environment
-
 from tests.helpers import ROOT, run_blender_script
 
 CU128 = "https://download.pytorch.org/whl/cu128"

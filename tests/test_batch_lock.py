@@ -17,9 +17,9 @@ import threading
 from pathlib import Path
 
 import pytest
+
 from doodle4d.batch.fingerprint import changes, fingerprint
 from doodle4d.batch.lock import LOCK_NAME, FolderBusy, FolderLock
-
 from tests.helpers import MESH, batch_in_process
 
 HOLD = """

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from doodle4d.core.config.requests import build_requests
-from doodle4d.core.errors import Doodle4DError
 
 from bench import quality
+from doodle4d.core.config.requests import build_requests
+from doodle4d.core.errors import Doodle4DError
 from tests.helpers import ENV, ROOT
 
 SCRIPT = ("-m", "bench.quality")  # run from the repository root, as the docs say

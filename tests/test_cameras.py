@@ -6,6 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from PIL import Image
+
 from doodle4d.core.config.fields import to_dict
 from doodle4d.core.config.requests import AnimateRequest, Stage2Settings
 from doodle4d.core.document.exports import write_motion_gifs
@@ -21,7 +23,6 @@ from doodle4d.core.geometry.cameras import (
     motion_cameras,
 )
 from doodle4d.core.render.raster import rasterize, render
-from PIL import Image
 
 SETTINGS = CameraSettings(width=200, height=100)
 

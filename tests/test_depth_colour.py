@@ -13,6 +13,7 @@ from dataclasses import replace
 
 import pytest
 import torch
+
 from doodle4d.core.config.settings import FWHM_PER_SIGMA, Schedule
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import motion_cameras

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.models.devices import (
     available_devices,

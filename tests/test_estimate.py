@@ -17,6 +17,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from bench import estimate_table
 from doodle4d.core.config import estimate as est
 from doodle4d.core.config.estimate import (
     Estimate,
@@ -28,8 +30,6 @@ from doodle4d.core.config.estimate import (
     time_left,
 )
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest
-
-from bench import estimate_table
 from tests.helpers import ROOT
 
 MIB = 2**20

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from doodle4d.core.document.sketch import SketchDocument
-from doodle4d.core.errors import Doodle4DError
 
 from bench import evaluation
+from doodle4d.core.document.sketch import SketchDocument
+from doodle4d.core.errors import Doodle4DError
 from tests.helpers import ROOT
 from tests.tiny_eval_models import (
     byte_tokenizer,

@@ -9,6 +9,7 @@ import resource
 import numpy as np
 import pygltflib
 import pytest
+
 from doodle4d.core.document.interchange import MAX_GLB_BYTES, glb_bytes, write_glb, write_usd
 from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.core.errors import Doodle4DError

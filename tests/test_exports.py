@@ -8,11 +8,12 @@ import re
 import numpy as np
 import pytest
 import trimesh
+from PIL import Image
+
 from doodle4d.core.config.recorded import stroke_radius
 from doodle4d.core.config.settings import DEFAULT_LINE_WIDTH, CameraSettings
 from doodle4d.core.document.exports import document_raster, write_glb, write_svg, write_views_png
 from doodle4d.core.document.sketch import SketchDocument
-from PIL import Image
 
 # One straight stroke along x through the origin, seen side-on by the front and back views.
 STROKE = np.array([[[-0.3, 0.0, 0.0], [-0.1, 0.0, 0.0], [0.1, 0.0, 0.0], [0.3, 0.0, 0.0]]])

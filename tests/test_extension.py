@@ -56,6 +56,7 @@ def test_artist_workflow_refine_complete_run_state_presets_drop(
     import json
 
     import numpy as np
+
     from doodle4d.core.config.settings import InitSettings
     from doodle4d.core.document.sketch import SketchDocument
     from doodle4d.core.geometry.initialization import random_strokes

@@ -23,9 +23,9 @@ from importlib.metadata import version as installed_version
 from pathlib import Path
 
 import pytest
-from doodle4d.operators.backend_requirements import BACKEND_REQUIREMENTS, setup_command
 
 import build
+from doodle4d.operators.backend_requirements import BACKEND_REQUIREMENTS, setup_command
 from tests.helpers import ROOT, SCRIPTS, moving_sketch, run_blender_script
 
 # What fetches from the network, by module and by call.

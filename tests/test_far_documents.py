@@ -8,9 +8,10 @@ import re
 
 import numpy as np
 import pytest
+from PIL import Image
+
 from doodle4d.core.document.exports import document_camera, write_svg, write_views_png
 from doodle4d.core.document.sketch import SketchDocument
-from PIL import Image
 
 
 def strokes(offset: float, scale: float = 0.3) -> np.ndarray:

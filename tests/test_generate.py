@@ -5,9 +5,10 @@ from __future__ import annotations
 import weakref
 from pathlib import Path
 
-import doodle4d.core.optim.pipeline as pipeline_module
 import pytest
 import torch
+
+import doodle4d.core.optim.pipeline as pipeline_module
 from doodle4d.core.config.requests import (
     AnimateRequest,
     GenerateRequest,

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import torch
+
 from doodle4d.core.guidance.base import Guidance, GuidanceOutput
 
 # --- How each guidance is built: the one place to adapt when a constructor changes ---------------
@@ -94,6 +95,7 @@ def video_target(request: pytest.FixtureRequest) -> Built:
 
 def mesh(request: pytest.FixtureRequest) -> Built:
     import trimesh
+
     from doodle4d.core.geometry.cameras import CameraSettings
     from doodle4d.core.guidance.mesh import MeshGuidance
     from doodle4d.core.render.raster import RasterSettings

@@ -8,6 +8,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from PIL import Image
+
 from doodle4d.core.config.settings import Stage1Settings
 from doodle4d.core.document.exports import write_loss_plot, write_outputs
 from doodle4d.core.document.sketch import SketchDocument
@@ -17,7 +19,6 @@ from doodle4d.core.guidance.targets import ImageTargetGuidance
 from doodle4d.core.optim.loop import CancelToken, Progress
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.render.raster import RasterSettings, render
-from PIL import Image
 
 VIEWS = ["front", "left", "right", "back", "top"]
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.initialization import InitSettings, random_strokes, strokes_from_array
 

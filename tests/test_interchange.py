@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from doodle4d.core.document.interchange import (
     TUBE_SAMPLES,
     bezier_samples,
@@ -14,7 +15,6 @@ from doodle4d.core.document.interchange import (
     write_usd,
 )
 from doodle4d.core.document.sketch import SketchDocument
-
 from tests.helpers import ROOT, moving_sketch, run_blender_script
 
 RADIUS = 0.005

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+
 from doodle4d.core.config.recorded import stroke_radius
 from doodle4d.core.config.requests import GenerateRequest, build_requests, stage1_settings
 from doodle4d.core.config.settings import InitSettings, MeshSettings, PlateauSettings, Stage1Settings
@@ -41,7 +42,6 @@ from doodle4d.core.optim.pipeline import generate
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.render.raster import RasterSettings, render
 from doodle4d.core.worker.service import mesh_from_message
-
 from tests.helpers import run_blender_script
 
 

@@ -10,6 +10,7 @@ import struct
 
 import pytest
 import trimesh
+
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.mesh import loading
 from doodle4d.core.mesh.declared import declared_triangles

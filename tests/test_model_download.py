@@ -17,10 +17,10 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from doodle4d.core.models.download import _Reporter, files_to_fetch, progress_event
 from doodle4d.core.models.loading import cached_snapshot, load_model, locate, on_download
 from doodle4d.operators.worker_client import WorkerJob, download_status_text, downloaded_text
-
 from tests.helpers import generate_request, run_to_end
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"

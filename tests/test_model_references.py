@@ -5,6 +5,7 @@ a folder entry may be) is refused by the loader instead of an OSError."""
 from __future__ import annotations
 
 import pytest
+
 from doodle4d.core.config.fields import from_dict
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest
 from doodle4d.core.config.settings import MAX_MODEL_REF_CHARS

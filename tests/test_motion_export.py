@@ -9,9 +9,9 @@ import sys
 
 import numpy as np
 import pytest
+
 from doodle4d.core.document.interchange import TUBE_SAMPLES, bezier_samples, glb_frames, tube_rings
 from doodle4d.core.document.sketch import SketchDocument
-
 from tests.helpers import ROOT, moving_sketch, run_blender_script
 
 SCRIPT = ROOT / "tests" / "blender_scripts" / "motion_export.py"
@@ -20,8 +20,9 @@ pytestmark = pytest.mark.blender
 
 
 def test_export_motion_writes_files_other_tools_read(tmp_path, blender_python, extension_zip):
-    from doodle4d.core.config.recorded import stroke_radius
     from pxr import Usd, UsdGeom
+
+    from doodle4d.core.config.recorded import stroke_radius
 
     document = moving_sketch(strokes=5, frames=6)
     sketch = document.save(tmp_path / "moving.json")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from doodle4d.core.config.fields import to_dict
 from doodle4d.core.config.requests import AnimateRequest, Stage2Settings, VideoSDSettings
 from doodle4d.core.document.sketch import SketchDocument
@@ -16,7 +17,6 @@ from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import CameraSettings
 from doodle4d.core.optim.pipeline import animate
 from doodle4d.operators.worker_client import WorkerJob
-
 from tests.helpers import batch_in_process, run_to_end
 
 K, N = 6, 3

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest, Stage2Settings
 from doodle4d.core.config.settings import CameraSettings, MeshSettings, RasterSettings, Stage1Settings
 from doodle4d.core.document.sketch import SketchDocument

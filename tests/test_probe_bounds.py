@@ -11,6 +11,7 @@ import math
 
 import pytest
 import torch
+
 from doodle4d import batch
 from doodle4d.core.config.fields import from_dict
 from doodle4d.core.config.requests import OPTION, AnimateRequest, GenerateRequest, build_requests
@@ -18,7 +19,6 @@ from doodle4d.core.config.settings import MAX_GUIDANCE_SCALE, MAX_PERP_NEG
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.optim.loop import Run, StepOutput, optimise
 from doodle4d.core.worker.service import main as worker_main
-
 from tests.helpers import ROOT, run_blender_script
 
 

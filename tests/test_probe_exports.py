@@ -9,10 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pygltflib
 import pytest
+from PIL import Image
+
 from doodle4d.core.document.exports import write_motion_gifs, write_outputs
 from doodle4d.core.document.interchange import write_glb, write_usd
 from doodle4d.core.document.sketch import SketchDocument
-from PIL import Image
 
 
 def strokes(n: int = 3, seed: int = 0) -> np.ndarray:

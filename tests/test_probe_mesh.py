@@ -10,6 +10,7 @@ import tracemalloc
 import numpy as np
 import pytest
 import trimesh
+
 from doodle4d.core.config.requests import build_requests
 from doodle4d.core.config.settings import MAX_ITERATIONS
 from doodle4d.core.document.sketch import MAX_HISTORY_STAGES, MAX_HISTORY_TERMS, SketchDocument

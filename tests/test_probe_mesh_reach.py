@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+
 from doodle4d.core.config.requests import build_requests
 from doodle4d.core.config.settings import MAX_COORDINATE
 from doodle4d.core.document.sketch import SketchDocument

@@ -6,6 +6,7 @@ what the prompt asks for)."""
 from __future__ import annotations
 
 import pytest
+
 from doodle4d.core.config.requests import build_requests
 from doodle4d.core.models import toy
 

@@ -12,13 +12,13 @@ import sys
 import time
 
 import pytest
+
 from doodle4d import batch
 from doodle4d.batch import driver
 from doodle4d.core.config.fields import from_dict
 from doodle4d.core.config.requests import AnimateRequest, build_requests
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.models import toy
-
 from tests.helpers import ROOT
 
 

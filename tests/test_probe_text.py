@@ -12,6 +12,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pygltflib
 import pytest
+
 from doodle4d import batch
 from doodle4d.core.config.fields import from_dict
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest, build_requests

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.worker import protocol
 from doodle4d.core.worker.protocol import Stage, decode, encode

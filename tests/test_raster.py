@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+
 from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras
 from doodle4d.core.render.raster import (
     RasterSettings,

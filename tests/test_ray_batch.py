@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 
 import pytest
-from doodle4d.batch.cluster import ClusterSettings
 
+from doodle4d.batch.cluster import ClusterSettings
 from tests.helpers import (
     BATCH,
     BPY45,

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from doodle4d.core.config.requests import GenerateRequest, SDSettings
 from doodle4d.core.config.settings import (
     CameraSettings,
@@ -29,7 +30,6 @@ from doodle4d.core.mesh.loading import mesh_from_arrays
 from doodle4d.core.optim.pipeline import generate
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.worker import service as worker
-
 from tests.helpers import batch_in_process
 
 

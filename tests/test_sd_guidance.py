@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from diffusers import DDPMScheduler
+
 from doodle4d.core.config.fields import from_dict, to_dict
 from doodle4d.core.config.requests import SDSettings
 from doodle4d.core.config.settings import AugmentSettings, Schedule
@@ -16,7 +17,6 @@ from doodle4d.core.geometry.cameras import VIEW_NAMES
 from doodle4d.core.guidance.sd import StableDiffusionGuidance, epsilon_from_prediction
 from doodle4d.core.guidance.sd_loading import SINGLE_FILE_CONFIGS, SDComponents, load_sd_components
 from doodle4d.core.render.augment import augment
-
 from tests.tiny_models import (
     IMAGE_SIZE,
     hand_embedding,

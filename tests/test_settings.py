@@ -11,6 +11,7 @@ import sys
 from dataclasses import asdict
 
 import pytest
+
 from doodle4d import batch
 from doodle4d.core.config.fields import from_dict, to_dict
 from doodle4d.core.config.requests import (
@@ -23,7 +24,6 @@ from doodle4d.core.config.requests import (
 )
 from doodle4d.core.config.settings import Schedule
 from doodle4d.core.errors import Doodle4DError
-
 from tests.helpers import ROOT, run_blender_script
 
 KEYWORDS = {  # the operators' keyword arguments for each option: operator → property

@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 import pytest
+
 from doodle4d.core.document.sketch import FORMAT, VERSION, SketchDocument
 from doodle4d.core.errors import Doodle4DError
 

@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 import torch
+
 from doodle4d.core.config.settings import MeshSettings, ReseedSettings, Schedule, Stage1Settings
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.geometry.cameras import CameraSettings, canonical_cameras

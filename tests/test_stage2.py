@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+
 from doodle4d.core.config.settings import FWHM_PER_SIGMA, Schedule
 from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.core.errors import Doodle4DError

@@ -8,6 +8,7 @@ import sys
 
 import pytest
 import torch
+
 from doodle4d.core.models import threads
 from doodle4d.core.models.threads import SMALL_WORK, choose_threads
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 from diffusers import AutoencoderTiny
+
 from doodle4d.core.config.requests import GenerateRequest, SDSettings, VideoSDSettings
 from doodle4d.core.config.settings import ENCODERS
 from doodle4d.core.errors import Doodle4DError

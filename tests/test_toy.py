@@ -9,10 +9,10 @@ import subprocess
 import sys
 
 import pytest
+
 from doodle4d.core.config.estimate import estimate
 from doodle4d.core.config.requests import OPTION, build_requests
 from doodle4d.core.models import toy
-
 from tests.helpers import ENV, ROOT, batch_in_process
 
 
@@ -130,6 +130,7 @@ def test_the_batch_knows_which_flags_were_given():
 def test_the_shipped_priors_load_through_the_one_loader():
     import torch
     from diffusers import UNet2DConditionModel, UNet3DConditionModel
+
     from doodle4d.core.guidance.sd_loading import load_sd_components
     from doodle4d.core.guidance.video import load_video_components
 

@@ -15,6 +15,7 @@ import sys
 import numpy as np
 import pytest
 import trimesh
+
 from doodle4d.core.config.fields import from_dict, to_dict
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest, build_requests
 from doodle4d.core.config.settings import MAX_SEED
@@ -24,7 +25,6 @@ from doodle4d.core.files import atomic_path, parse_json, write_atomic
 from doodle4d.core.geometry.initialization import strokes_from_array
 from doodle4d.core.mesh.loading import MAX_MESH_FACES, load_mesh, mesh_from_arrays
 from doodle4d.core.worker.service import main as worker_main
-
 from tests.helpers import ROOT
 
 

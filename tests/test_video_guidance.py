@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from doodle4d.core.config.fields import from_dict, to_dict
 from doodle4d.core.config.settings import AugmentSettings, Schedule
 from doodle4d.core.errors import Doodle4DError
@@ -19,7 +20,6 @@ from doodle4d.core.guidance.video import (
 )
 from doodle4d.core.models.devices import default_dtype
 from doodle4d.core.render.augment import augment
-
 from tests.tiny_models import IMAGE_SIZE, hand_embedding, scaled_linear_alphas_cumprod
 
 CPU = torch.device("cpu")

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from doodle4d.core.config.fields import to_dict
 from doodle4d.core.config.requests import (
     AnimateRequest,
@@ -14,7 +15,6 @@ from doodle4d.core.config.requests import (
 )
 from doodle4d.core.document.sketch import SketchDocument
 from doodle4d.operators.worker_client import WorkerFailed, WorkerJob, probe_backend
-
 from tests.helpers import generate_request, run_to_end
 
 

@@ -5,6 +5,7 @@ their extraction; the strokes on the lines are shown before the first iteration.
 import sys
 
 import pytest
+
 from doodle4d.core.config.fields import to_dict
 from doodle4d.core.config.requests import build_requests
 from doodle4d.core.worker.protocol import Generate, Stage

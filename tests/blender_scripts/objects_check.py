@@ -15,6 +15,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 from bpy_extras import anim_utils
+
 from doodle4d.operators import objects, strokes  # the installed project (both venvs)
 
 N, K, START, STEP, SAMPLES = 5, 6, 1, 3, 16
