@@ -91,7 +91,8 @@ def sample_bezier(stroke: Stroke, samples: int) -> list[tuple[float, float, floa
     for j in range(samples):
         w0, w1, w2, w3 = _bernstein(j / (samples - 1))
         coords = zip(p0, p1, p2, p3, strict=True)
-        points.append(tuple(w0 * a + w1 * b + w2 * c + w3 * d for a, b, c, d in coords))
+        x, y, z = (w0 * a + w1 * b + w2 * c + w3 * d for a, b, c, d in coords)  # as_strokes: 3 each
+        points.append((x, y, z))
     return points
 
 

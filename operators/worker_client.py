@@ -109,6 +109,7 @@ class WorkerJob:
 
     def _send(self, message: Message | dict[str, Any]) -> None:
         line = encode(message) if isinstance(message, Message) else json.dumps(message) + "\n"
+        assert self.process.stdin is not None  # start_module pipes stdin, stdout and stderr
         try:
             self.process.stdin.write(line)
             self.process.stdin.flush()
@@ -116,6 +117,7 @@ class WorkerJob:
             pass  # the worker is gone; the reader reports how it ended
 
     def _read_stdout(self) -> None:
+        assert self.process.stdout is not None  # start_module's pipe
         for line in self.process.stdout:
             try:
                 self.messages.put(decode(line))
@@ -125,6 +127,7 @@ class WorkerJob:
         self.finished.set()
 
     def _read_stderr(self) -> None:
+        assert self.process.stderr is not None  # start_module's pipe
         for line in self.process.stderr:
             if line.strip():
                 self.stderr_tail.append(line.rstrip())
@@ -210,7 +213,9 @@ def probe_backend(python: str, timeout: float = 60.0, env: Mapping[str, str] | N
     RuntimeError with a message (:class:`WorkerFailed` is one)."""
     job = WorkerJob(python, Probe(), env)
     try:
-        return job.run_until_done(answers=(ProbeInfo.kind,), timeout=timeout)
+        info = job.run_until_done(answers=(ProbeInfo.kind,), timeout=timeout)
+        assert isinstance(info, ProbeInfo)  # the one answer it waits for
+        return info
     except TimeoutError as exc:
         raise RuntimeError(f"The backend Python {python!r} did not answer within {timeout:.0f} s.") from exc
     except WorkerFailed as exc:

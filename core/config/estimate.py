@@ -42,7 +42,7 @@ from typing import Any
 from ..errors import Doodle4DError
 from ..files import parse_json
 from ..worker.protocol import Stage
-from .requests import AnimateRequest, GenerateRequest, stage1_settings
+from .requests import AnimateRequest, GenerateRequest, VideoSDSettings, stage1_settings
 
 TABLE_PATH = Path(__file__).with_name("estimate_table.json")
 MOTION_VIEWS = 2  # Stage II renders the front and the side video
@@ -173,10 +173,10 @@ def estimate(
         work = (views + stage1.top_view_probability) * pixels
         peak_work = (views + (1 if stage1.top_view_probability > 0 else 0)) * pixels
     elif isinstance(request, AnimateRequest):
-        stage, settings = 2, request.video
+        stage = 2
         stage2 = request.stage2
         iterations = stage2.iterations
-        size = settings.resolution
+        size = request.video.resolution
         pixels = size**2 if size else stage2.camera.width * stage2.camera.height
         work = peak_work = MOTION_VIEWS * stage2.num_frames * pixels
     else:
@@ -252,13 +252,13 @@ def request_options(
     def auto(value: bool | None) -> bool:
         return on_cpu if value is None else bool(value)
 
-    stage2 = isinstance(request, AnimateRequest)
     return {
         "dtype": precision(request.precision, device, cpuinfo),
         "sdpa": True,
         "channels_last": auto(settings.channels_last),
         "compile": False,
-        "sequential_views": stage2 and (request.low_memory or not settings.batch_views),
+        "sequential_views": isinstance(settings, VideoSDSettings)
+        and (request.low_memory or not settings.batch_views),
         "vae_slicing": request.low_memory or auto(settings.enable_vae_slicing),
         "vae_checkpointing": request.low_memory or auto(settings.gradient_checkpointing),
         "encoder": settings.encoder,

@@ -7,11 +7,14 @@ import math
 import types
 import typing
 import unicodedata
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from ..errors import Doodle4DError
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 
 def to_dict(settings: Any) -> dict[str, Any]:
@@ -51,7 +54,7 @@ def checked(value: Any, hint: Any, meta: Any, name: str) -> Any:
             return None
         (hint,) = [a for a in args if a is not type(None)]
         return checked(value, hint, meta, name)
-    if dataclasses.is_dataclass(hint):
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         if isinstance(value, hint):
             check_fields(value, name)
             return value
@@ -153,7 +156,7 @@ def known_fields(cls: type, data: dict) -> dict:
         if f.name not in data:
             continue
         value, hint = data[f.name], hints[f.name]
-        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint) and isinstance(value, dict):
             value = known_fields(hint, value)
         known[f.name] = value
     return known

@@ -530,8 +530,9 @@ def build_requests(
     unknown = sorted(set(values) - set(OPTION))
     if unknown:
         raise Doodle4DError(f"Unknown option {unknown[0]!r}; known: {', '.join(OPTION)}.")
-    requests = {"generate": GenerateRequest(prompt=prompt, mesh=mesh), "animate": AnimateRequest()}
-    requests["animate"].motion_prompt = motion_prompt
+    generate, animate = GenerateRequest(prompt=prompt, mesh=mesh), AnimateRequest()
+    animate.motion_prompt = motion_prompt
+    requests: dict[str, GenerateRequest | AnimateRequest] = {"generate": generate, "animate": animate}
 
     def set_option(name: str, value: Any) -> None:
         for path in OPTION[name].paths if name in OPTION else (name,):
@@ -546,12 +547,12 @@ def build_requests(
         models,
         set(values) if given is None else set(given),
         motion_prompt=motion_prompt,
-        motion_negative_prompt=requests["animate"].video.negative_prompt,
+        motion_negative_prompt=animate.video.negative_prompt,
     )
     for name, value in applied:
         paths = OPTION[name].paths if name in OPTION else (name,)
         root = "generate" if paths[0].startswith("generate.") else "animate"
         requests[root].toy_defaults += (f"{name}={value}",)
-    requests["generate"].validate()
-    requests["animate"].validate()
-    return requests["generate"], requests["animate"]
+    generate.validate()
+    animate.validate()
+    return generate, animate

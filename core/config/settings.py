@@ -428,8 +428,8 @@ class MeshSettings:
         scale = min(1.0, self.render_size / max(stage1.width, stage1.height))
         if scale == 1.0:
             return stage1
-        size = {"width": max(1, round(stage1.width * scale)), "height": max(1, round(stage1.height * scale))}
-        return dataclasses.replace(stage1, **size)
+        width, height = max(1, round(stage1.width * scale)), max(1, round(stage1.height * scale))
+        return dataclasses.replace(stage1, width=width, height=height)
 
     def validate(self) -> None:
         if self.up not in MESH_UP_AXES:

@@ -66,19 +66,22 @@ def choose_threads(
     """The thread count for a job. A ``setting`` above 0 is used as it is. Otherwise: one thread
     for work under :data:`SMALL_WORK`, else the cores other processes leave free (at least one),
     never more than an OMP_NUM_THREADS ``cap``. On a GPU (``device_type`` not ``cpu``): None."""
-    facts = {"setting": setting, "cores": cores, "busy": busy, "work": work, "cap": cap}
+
+    def chosen(threads: int | None, reason: str) -> ThreadChoice:
+        return ThreadChoice(threads, reason, setting=setting, cores=cores, busy=busy, work=work, cap=cap)
+
     if device_type != "cpu":
-        return ThreadChoice(None, f"{device_type}: left as it is", **facts)
+        return chosen(None, f"{device_type}: left as it is")
     if setting > 0:
-        return ThreadChoice(setting, "the threads setting", **facts)
+        return chosen(setting, "the threads setting")
     if work < SMALL_WORK:
-        return ThreadChoice(1, "small work", **facts)
+        return chosen(1, "small work")
     if cap == 1:  # whatever the machine does, as the tests and Ray's one-CPU workers have it
-        return ThreadChoice(1, "OMP_NUM_THREADS", **facts)
+        return chosen(1, "OMP_NUM_THREADS")
     threads = max(1, min(cores, math.floor(cores - (busy or 0.0) + 0.5)))
     if cap is not None and threads > cap:
-        return ThreadChoice(cap, "OMP_NUM_THREADS", **facts)
-    return ThreadChoice(threads, "the cores other processes leave free", **facts)
+        return chosen(cap, "OMP_NUM_THREADS")
+    return chosen(threads, "the cores other processes leave free")
 
 
 def usable_cores() -> int:

@@ -67,6 +67,8 @@ class Message(Mapping):
     ``Mapping``'s equality: a message equals its wire dict, and another message with the same one."""
 
     kind: ClassVar[str]
+    # What @dataclass gives every message class; declared so a type checker reads a Message as one.
+    __dataclass_fields__: ClassVar[dict[str, dataclasses.Field[Any]]]
 
     def wire(self) -> dict[str, Any]:
         """The message as its JSON object: ``type`` first, then the fields, an absent one left out."""
@@ -471,7 +473,8 @@ def from_wire(data: Any, family: Family = EVENTS) -> Message:
     role = family.role
     if not isinstance(data, dict):
         raise Doodle4DError(f"The worker got no {role} object; update the extension.")
-    cls = family.kinds.get(data.get("type")) if isinstance(data.get("type"), str) else None
+    kind = data.get("type")
+    cls = family.kinds.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise Doodle4DError(
             f"4-Doodle's worker protocol does not know the {role} {shown(data.get('type'))}; "

@@ -16,6 +16,7 @@ if not __package__:
     _spec = importlib.util.spec_from_file_location(
         "doodle4d", _here / "__init__.py", submodule_search_locations=[str(p) for p in _rooms]
     )
+    assert _spec is not None and _spec.loader is not None  # a file location always has both
     sys.modules["doodle4d"] = _package = importlib.util.module_from_spec(_spec)
     _spec.loader.exec_module(_package)
     from doodle4d.batch import main

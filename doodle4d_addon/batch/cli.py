@@ -248,7 +248,8 @@ def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None
 
     generate, animate = requests(entries[0], args)
     say_toy(args, generate, animate)
-    runs = [] if args.document is not None else [from_dict(GenerateRequest, generate)]
+    runs: list[GenerateRequest | AnimateRequest] = []
+    runs += [] if args.document is not None else [from_dict(GenerateRequest, generate)]
     runs += [] if animate is None else [from_dict(AnimateRequest, animate)]
     device = resolve_device(args.device)
     free = available_memory(device)

@@ -54,7 +54,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from ..core.errors import Doodle4DError
 from ..core.worker import protocol
@@ -207,7 +207,7 @@ class ModelCache:
                 self.kept[name] = (key, components)
             return components
 
-        cached.model_cache = self
+        cached.model_cache = self  # type: ignore[attr-defined]  # the mark install() looks for
         return cached
 
     def use(self, enabled: bool) -> None:
@@ -313,6 +313,7 @@ class PromptWorker:
                 shown[event.stage] = tenth
                 emit(protocol.RayProgress(event.stage, event.iteration, event.total, event.loss))
 
+        message: protocol.Animate | protocol.Pipeline
         if job.get("document") is not None:
             message = protocol.Animate(document=job["document"], request=animate)
         else:
@@ -341,7 +342,7 @@ class PromptWorker:
 
 
 # ------------------------------------------------------------------------ the cluster, driven here
-def _worker_died() -> tuple[type, ...]:
+def _worker_died() -> tuple[type[BaseException], ...]:
     """Ray's errors that say the worker process (or its node) went away, not that the prompt failed."""
     from ray import exceptions as rx
 
@@ -374,7 +375,7 @@ class RayCluster:
         self.build_blend = build_blend
         self.workers: list = []
         self.connected = False
-        self.stdout = None
+        self.stdout: TextIO | None = None
         self.staging: list[Path] = []  # copies of the code for ray.init to upload, removed on close
 
     def __enter__(self) -> RayCluster:
@@ -512,6 +513,7 @@ class RayCluster:
         attempts = {job["key"]: 0 for job in pending}
         running: dict[Any, tuple[Any, dict]] = {}  # a prompt's call (its stream) -> (worker, job)
         waking: dict[Any, Any] = {}  # a died worker's ready() call -> the worker
+        ready: list[Any]  # the streams of running prompts (ObjectRefGenerator) and ready() calls
         while pending or running:
             if not (idle or running or waking):  # every worker is gone for good
                 while pending:

@@ -12,8 +12,10 @@ import signal
 import socket
 import sys
 import threading
+from collections.abc import Callable, Mapping
 from contextlib import contextmanager
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from ..core.errors import Doodle4DError
@@ -61,7 +63,7 @@ class Signals:
     def __init__(self, wait_s: float = STOP_WAIT_S) -> None:
         self.received: int | None = None
         self.deferring = False
-        self.previous: dict[int, object] = {}
+        self.previous: dict[int, Callable[[int, FrameType | None], Any] | int | None] = {}
         self.wait_s = wait_s
         self.taken = threading.Event()
         self.watch: tuple[socket.socket, socket.socket, int] | None = None
@@ -271,6 +273,7 @@ def run_ray(plan: Plan, signals: Signals) -> int:
             prompts[name] = (index, entry, folder)
             jobs.append(job_of(entry, name, plan, blend_on_worker))
         if jobs:
+            cluster: RayCluster | RelayCluster
             if plan.backend is None:
                 cluster = RayCluster(settings, save_blend if blend_on_worker else None)
             else:
@@ -297,7 +300,13 @@ def run_ray(plan: Plan, signals: Signals) -> int:
 
 
 def on_event(
-    plan: Plan, report: Report, bar: BatchBar, retries: int, prompt: tuple, event: dict, signals: Signals
+    plan: Plan,
+    report: Report,
+    bar: BatchBar,
+    retries: int,
+    prompt: tuple,
+    event: Mapping[str, Any],
+    signals: Signals,
 ) -> None:
     """One event of one prompt from the cluster: the bar moved, a line said, a folder written."""
     index, entry, folder = prompt
@@ -337,7 +346,7 @@ def on_event(
                       worker=event["worker"], models_loaded=event["models_loaded"])  # fmt: skip
 
 
-def received(event: dict):
+def received(event: Mapping[str, Any]):
     """:func:`.outputs.write_prompt`'s ``fill`` for a prompt's result from the cluster: the files'
     bytes written as they came, the ``.blend``'s objects when the worker built it."""
     from ..core.document.sketch import SketchDocument

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 from ..core.worker.protocol import Animate, Pipeline
 
@@ -12,7 +13,7 @@ def run_in_process(
     generate: dict,
     animate: dict | None,
     folder: Path,
-    bars: Callable[[dict], None],
+    bars: Callable[[Mapping[str, Any]], None],
     static=None,
     start: dict | None = None,
 ):
@@ -33,5 +34,6 @@ def job_message(
     """The worker's message for one prompt: ``pipeline`` (with ``start``'s strokes), or ``animate``
     for a document given with --document; its files go into ``folder``."""
     if static is not None:
+        assert animate is not None  # the command line refuses --document with --no-motion
         return Animate(document=static.to_dict(), request=animate, outputs=str(folder))
     return Pipeline(generate=generate, animate=animate, outputs=str(folder), **(start or {}))

@@ -301,7 +301,11 @@ def entry_record(entry: PromptEntry, plan: Plan) -> dict:
         "seed": entry.seed,
         "mesh": str(Path(args.mesh).resolve()) if args.mesh else "",
         **({"document": str(Path(args.document).resolve())} if args.document else {}),
-        **({"init": str(Path(args.init).resolve()), "locked": start["locked"]} if args.init else {}),
+        **(
+            {"init": str(Path(args.init).resolve()), "locked": start["locked"]}
+            if args.init and start is not None
+            else {}
+        ),
         "fingerprint": fingerprint({"generate": generate, "animate": animate}, inputs),
     }
 

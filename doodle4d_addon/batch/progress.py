@@ -5,6 +5,8 @@ Python) a line at every tenth of a stage. Like the estimate, these are not ``doo
 from __future__ import annotations
 
 import sys
+from collections.abc import Mapping
+from typing import Any
 
 from ..core.config.estimate import RateTracker, format_duration  # standard library only
 from ..core.worker.protocol import stage_label
@@ -22,15 +24,17 @@ class Bars:
     measured rate (core.estimate.RateTracker, as the panel shows it)."""
 
     def __init__(self, name: str) -> None:
-        self.name, self.bar, self.stage, self.shown = name, None, None, -1
+        self.name, self.shown = name, -1
+        self.bar: Any = None  # a tqdm bar, where tqdm is installed
+        self.stage: str | None = None
         self.rate: RateTracker | None = None
         self.drawing = False  # a tqdm bar's line ("\r…", no newline) may be open on stderr
 
-    def __call__(self, event: dict) -> None:
+    def __call__(self, event: Mapping[str, Any]) -> None:
         if event["stage"] != self.stage:
             self.close()
             self.stage = event["stage"]
-            label = padded_label(self.stage)
+            label = padded_label(event["stage"])
             self.label = f"{label} {self.name}"
             try:
                 from tqdm import tqdm
@@ -50,6 +54,7 @@ class Bars:
             self.bar.update(event["iteration"] - self.bar.n)
             self.bar.set_postfix(loss=f"{event['loss']:.4g}")
             return
+        assert self.rate is not None  # set with the stage above
         left = self.rate.update(event["iteration"])
         tenth = 10 * event["iteration"] // event["total"]
         if tenth != self.shown:
@@ -111,7 +116,7 @@ class BatchBar:
         self.running.add(key)
         self._show()
 
-    def progress(self, key: str, event: dict) -> None:
+    def progress(self, key: str, event: Mapping[str, Any]) -> None:
         label = padded_label(event["stage"])
         self.latest = f"{label} {key}: {event['iteration']}/{event['total']} loss {event['loss']:.4g}"
         if self.bar is None:

@@ -64,6 +64,7 @@ class RelayCluster:
         return self
 
     def _read_stdout(self) -> None:
+        assert self.process is not None and self.process.stdout is not None  # __enter__'s pipes
         for line in self.process.stdout:
             try:
                 event = decode(line, RELAY_EVENTS)
@@ -74,6 +75,7 @@ class RelayCluster:
         self.events.put(Exit(code=self.process.wait()))
 
     def _read_stderr(self) -> None:
+        assert self.process is not None and self.process.stderr is not None  # __enter__'s pipes
         for line in self.process.stderr:
             if line.strip():
                 self.stderr_tail.append(line.rstrip())
@@ -85,7 +87,8 @@ class RelayCluster:
         if process is None:
             return
         try:
-            process.stdin.close()
+            if process.stdin is not None:
+                process.stdin.close()
         except OSError:
             pass
         for stop in (None, process.terminate, process.kill):  # asked, then told, then ended
@@ -98,6 +101,7 @@ class RelayCluster:
                 continue
 
     def run(self, jobs: list[dict]) -> Iterator[Message]:
+        assert self.process is not None and self.process.stdin is not None  # run inside `with`
         try:
             self.process.stdin.write(encode(RayBatch(cluster=asdict(self.settings), jobs=jobs)))
             self.process.stdin.flush()
@@ -142,6 +146,7 @@ def relay_main(stdin: IO[str] | None = None) -> int:
             message = decode(stdin.readline(), RELAY_REQUESTS)
         except Doodle4DError as exc:
             raise Doodle4DError(f"The Ray relay got no batch request ({exc}); update 4-Doodle.") from exc
+        assert isinstance(message, RayBatch)  # the one kind RELAY_REQUESTS reads
         if importlib.util.find_spec("ray") is None:
             raise Doodle4DError(
                 f"The backend Python {sys.executable} has no ray: install it there with "

@@ -3,8 +3,9 @@ stock Blender, which has no torch, runs the batch."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 from .local import job_message
 from .plan import PromptFailed
@@ -14,7 +15,7 @@ def run_in_worker(
     generate: dict,
     animate: dict | None,
     folder: Path,
-    bars: Callable[[dict], None],
+    bars: Callable[[Mapping[str, Any]], None],
     python: str,
     static=None,
     start: dict | None = None,
@@ -34,4 +35,4 @@ def run_in_worker(
         reply = job.run_until_done(on_progress=bars)
     except WorkerFailed as exc:
         raise PromptFailed(str(exc)) from exc
-    return SketchDocument.from_dict(reply.document)
+    return SketchDocument.from_dict(reply["document"])
