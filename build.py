@@ -22,6 +22,11 @@ extension validator on each zip.
     python build.py                       # dist/repo/: the zip, index.json, index.html
     python build.py --listing --validate  # dist/doodle4d-<version>-listing.zip, validated
     python build.py --validate --blender-ext /path/to/bl_pkg/cli/blender_ext.py
+    python build.py --tree dist/typecheck  # dist/typecheck/doodle4d/: the zip's files, unzipped
+
+``--tree`` writes the same files as a folder named after the extension's id, the package Blender
+imports and the type checker reads (``.ci/gate``): relative imports resolve there as they do in
+Blender.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -94,6 +100,20 @@ def build(out_dir: Path, listing: bool = False, version: str | None = None) -> P
     return target
 
 
+def tree(out_dir: Path, listing: bool = False) -> Path:
+    """Write the extension's files, as the zip holds them, into ``out_dir/<id>/`` (emptied first;
+    modification times kept, so a type checker's cache stays valid) and return that folder."""
+    target = out_dir / manifest()["id"]
+    if target.exists():
+        shutil.rmtree(target)
+    target.mkdir(parents=True)
+    (target / "blender_manifest.toml").write_text(manifest_text(listing), encoding="utf-8")
+    for source, name in package_files(listing):
+        (target / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source, target / name)
+    return target
+
+
 def repository(repo_dir: Path, validator: Path | None = None, version: str | None = None) -> Path:
     """Build the self-hosted zip into ``repo_dir`` in place of any earlier version's (a listing
     holds one version of an extension: Blender offers it as an update to an older one) and
@@ -142,8 +162,14 @@ def main(argv: list[str] | None = None) -> None:
         help="the extensions.blender.org build: no backend install, no downloads, no repository",
     )
     parser.add_argument("--validate", action="store_true", help="run Blender's extension validator")
+    parser.add_argument(
+        "--tree", type=Path, default=None, metavar="DIR", help="write the package as a folder, DIR/doodle4d/"
+    )
     parser.add_argument("--blender-ext", type=Path, default=None, help="path to blender_ext.py")
     args = parser.parse_args(argv)
+    if args.tree is not None:
+        print(tree(args.tree, listing=args.listing))
+        return
     if args.listing:
         archive = build(args.out, listing=True)
     else:

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up .venv for 4-Doodle: torch first and pinned (so pip never swaps in a multi-GB CUDA build),
-# then the project with its model and dev extras (diffusers, transformers, pytest, ruff, bpy 5.0),
+# then the project with its model and dev extras (diffusers, transformers, pytest, ruff, mypy, bpy 5.0),
 # and .venv45 with Blender 4.5 LTS as a module for the tests.
 # Idempotent: a second run with the same pyproject.toml and setup script does nothing.
 # pip byte-compiles every wheel it installs (a minute here): without it, where the environment sets
