@@ -14,7 +14,7 @@ makes), ``gpencil`` or ``both`` (what the batch makes by default); the Grease Pe
 colours as in the batch unless ``--no-depth-colours``.
 
 The documents are random (``--seed``): N short cubic strokes in a unit cube, as a
-:class:`core.sketch.SketchDocument`, so the control points arrive as a numpy array and the JSON
+:class:`core.document.sketch.SketchDocument`, so the control points arrive as a numpy array and the JSON
 holds what a real one does; with ``--frames K`` each frame moves every stroke a little. The
 ``bpy`` is the one of the Python that runs this (``.venv``: 5.0.1, ``.venv45``: 4.5). One JSON line
 per case (bpy version, strokes, frames, output, seconds: the best of ``--repeat`` runs, and every

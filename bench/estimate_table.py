@@ -1,11 +1,11 @@
-"""Build the estimate table the product reads (``core/estimate_table.json``) from benchmark lines.
+"""Build the estimate table the product reads (``core/config/estimate_table.json``) from benchmark lines.
 
-    python -m bench.estimate_table          # bench/results/stage_speed*.jsonl -> core/estimate_table.json
+    python -m bench.estimate_table          # bench/results/stage_speed*.jsonl -> the table
     python -m bench.estimate_table --check  # exit 1 if the shipped table is not what the results give
     python -m bench.estimate_table --results a.jsonl b.jsonl --out /tmp/table.json
 
 Every line ``bench/stage_speed.py`` printed for a real-size run (``"bench": "stage_speed"``, no
-``error``; miniature runs only with ``--miniatures``) becomes a row of ``core.estimate``:
+``error``; miniature runs only with ``--miniatures``) becomes a row of ``core.config.estimate``:
 
     stage, device ("cpu", "cuda"), threads, options   the combination measured (bench's "options";
                                                       "encoder" is "vae" in lines older than it)
@@ -42,8 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
 ABOUT = (
     "Seconds per iteration and peak memory measured by bench/stage_speed.py with real-size random-weight "
-    "networks; made by bench/estimate_table.py, read by core/estimate.py. CPU peaks are the whole process's "
-    "resident set; CUDA peaks are the allocator's (the driver's context comes on top)."
+    "networks; made by bench/estimate_table.py, read by core/config/estimate.py. CPU peaks are the whole "
+    "process's resident set; CUDA peaks are the allocator's (the driver's context comes on top)."
 )
 MIB = 2**20
 

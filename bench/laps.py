@@ -1,7 +1,7 @@
 """Wall-clock laps of the product's own optimisation step, for the speed benchmarks.
 
-``core.stage1.run_stage1`` and ``core.stage2.run_stage2`` take a ``hook`` told as each phase of an
-iteration ends (``core.loop.Hook``: ``render``, ``guidance``, ``backward``, ``step``).
+``core.optim.stage1.run_stage1`` and ``core.optim.stage2.run_stage2`` take a ``hook`` told as each phase of an
+iteration ends (``core.optim.loop.Hook``: ``render``, ``guidance``, ``backward``, ``step``).
 :class:`StepLaps` is that hook; the benchmarks run the stages themselves and only split the phases
 finer, by timing what the product calls anyway, never by calling anything of their own:
 
@@ -23,7 +23,7 @@ finer, by timing what the product calls anyway, never by calling anything of the
     step            to the ``step`` phase: Adam
 
 An iteration starts when the loop checks its cancel token (:attr:`StepLaps.cancel`, which never
-cancels; ``core.loop.optimise`` checks it once as each iteration begins), so the stage's set-up
+cancels; ``core.optim.loop.optimise`` checks it once as each iteration begins), so the stage's set-up
 before the first iteration and what runs after Adam (re-seeding, progress) stay out of the laps.
 On CUDA every lap synchronizes the device first.
 """

@@ -2,8 +2,8 @@
 
 Every prompt of ``--prompts`` (default ``bench/quality_prompts.txt``: the paper's named subjects and
 LiveSketch's captions, ``prompt | motion prompt`` per line) is run through Stage I and Stage II
-(``core.pipeline``) once per setting variant, and each run's outputs are written with
-``core.exports.write_outputs`` into ``OUT/<variant>/<slug>/``, so each variant folder is a batch
+(``core.optim.pipeline``) once per setting variant, and each run's outputs are written with
+``core.document.exports.write_outputs`` into ``OUT/<variant>/<slug>/``, so each variant folder is a batch
 folder: ``bench/evaluation.py`` scores it (CLIP T2I per view, CLIP I2I and X-CLIP per motion view,
 the VLM rubric with ``--vlm``) and writes its per-view ``metrics.csv``/``metrics.md`` there. Then:
 
@@ -64,7 +64,7 @@ from doodle4d.core.files import slug as folder_slug
 HERE = Path(__file__).resolve().parent
 DEFAULT_PROMPTS = HERE / "quality_prompts.txt"
 
-# The variants issue 12 asks about, each against the shipped defaults.
+# The setting variants compared, each against the shipped defaults.
 DEFAULT_VARIANTS: list[dict[str, Any]] = [
     {
         "name": "default",
@@ -115,7 +115,7 @@ COLUMNS: tuple[str, ...] = (
 LABEL_WIDTH = 200
 HEADER_HEIGHT = 40
 GROUP_GAP = 8
-MOTION_CELLS: tuple[str, ...] = ("front motion", "side motion")  # core.cameras.MOTION_VIEWS' order
+MOTION_CELLS: tuple[str, ...] = ("front motion", "side motion")  # core.geometry.cameras.MOTION_VIEWS' order
 ONION_FIRST = (0.55, 0.75, 1.0)  # the first frame's colour in a motion cell; the last one is black
 
 
@@ -272,8 +272,8 @@ def _field_parent(request: Any, root: str, path: str, variant: str) -> Any:
 
 
 def apply_variant(generate: GenerateRequest, animate: AnimateRequest, variant: Variant) -> None:
-    """Set each of the variant's paths on the requests (``core.settings.set_path``), then check
-    the stages' settings as :func:`core.settings.build_requests` does."""
+    """Set each of the variant's paths on the requests (``core.config.requests.set_path``), then check
+    the stages' settings as :func:`core.config.requests.build_requests` does."""
     requests = {"generate": generate, "animate": animate}
     for key, value in variant.set.items():
         paths = OPTION[key].paths if key in OPTION else (key,)
@@ -308,7 +308,7 @@ class Job:
     generate: GenerateRequest
     animate: AnimateRequest | None
     folder: Path
-    static: Any = None  # the Stage I core.sketch.SketchDocument once run (or resumed)
+    static: Any = None  # the Stage I core.document.sketch.SketchDocument once run (or resumed)
     document: Any = None  # the finished document (static, or animated with motion)
     stage1_s: float = math.nan
     stage2_s: float = math.nan
@@ -324,7 +324,7 @@ class Job:
 
 
 def option_values(args: argparse.Namespace) -> dict[str, Any]:
-    """The options every run shares (``core.settings.OPTIONS`` names), from the command line."""
+    """The options every run shares (``core.config.requests.OPTIONS`` names), from the command line."""
     values: dict[str, Any] = {
         "image_model": args.image_model,
         "video_model": args.video_model,
@@ -362,7 +362,7 @@ def plan(
 
 
 def _same_request(recorded: Any, request: Any) -> bool:
-    """Whether a document's record of a run (``core.pipeline.recorded_settings``: the request's
+    """Whether a document's record of a run (``core.optim.pipeline.pipeline.recorded_settings``: the request's
     fields, its ``device`` resolved) holds ``request``; the device may differ."""
     if not isinstance(recorded, dict):
         return False

@@ -54,7 +54,7 @@ def sketch(num_strokes: int, seed: int = 0) -> torch.Tensor:
 
 
 # Where the rasterizer lay before the core had rooms, and how its imports read then.
-FLAT_RASTER_FILE = "core/raster.py"
+FLAT_RASTER_FILE = "core/render/raster.py"
 FLAT_IMPORTS = {
     "from .cameras import": "from ..geometry.cameras import",
     "from .settings import": "from ..config.settings import",
@@ -63,7 +63,7 @@ FLAT_IMPORTS = {
 
 def baseline_file(spec: str) -> tuple[Path, str]:
     """A rasterizer file and what it is: ``spec`` is a path, or a git revision whose
-    core/render/raster.py (or, before the core had rooms, core/raster.py with its imports read
+    core/render/raster.py (or, before the core had rooms, core/render/raster.py with its imports read
     as they are now) is written to a temporary file."""
     if Path(spec).is_file():
         return Path(spec).resolve(), str(Path(spec).resolve())
@@ -87,7 +87,7 @@ def git(*args: str) -> str:
 
 def load_baseline(path: Path) -> ModuleType:
     """The file as a module inside the package, so that its relative imports resolve."""
-    spec = importlib.util.spec_from_file_location("doodle4d.core.render.raster_baseline", path)
+    spec = importlib.util.spec_from_file_location("doodle4d.core.render.raster.render.raster_baseline", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclasses look their module up while they are made
     spec.loader.exec_module(module)

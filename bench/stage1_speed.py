@@ -3,7 +3,7 @@
     python -m bench.stage1_speed                         # the tests' tiny SD, built on the fly
     python -m bench.stage1_speed --model PATH_OR_ID      # any SD model the guidance loads
 
-The iterations are ``core.stage1.run_stage1``'s own (the 4 views, the top view turned off so every
+The iterations are ``core.optim.stage1.run_stage1``'s own (the 4 views, the top view turned off so every
 iteration renders the same 4), timed piece by piece through its ``hook`` by ``bench/laps.py``,
 with the backward split at the images: "own code" is the rasterizer forward and backward and the
 Adam step; the networks are the VAE encoder (forward and backward) and the UNet. The small

@@ -1,4 +1,4 @@
-"""Seconds per Stage II iteration and peak memory, through ``core.stage2.run_stage2`` itself.
+"""Seconds per Stage II iteration and peak memory, through ``core.optim.stage2.run_stage2`` itself.
 
     python -m bench.stage2_speed                      # the tests' tiny text-to-video model
     python -m bench.stage2_speed --model PATH_OR_ID   # any ModelScope-layout model

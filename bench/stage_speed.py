@@ -13,14 +13,14 @@ The networks are the real architectures (``bench/real_configs.py``: SD 2.1-base 
 the OpenCLIP ViT-H text encoder, ModelScope's UNet3D, TAESD for ``--encoder tiny``) with RANDOM
 weights: no download is needed, and compute and memory depend on the shapes only. They are handed
 to the project's own guidance (``StableDiffusionGuidance`` / ``VideoSDSGuidance`` through
-``components=``), and the iterations are the product's own: ``core.stage1.run_stage1`` (the 4
-views, the top view turned off so every iteration renders the same 4) and ``core.stage2.run_stage2``
+``components=``), and the iterations are the product's own: ``core.optim.stage1.run_stage1`` (the 4
+views, the top view turned off so every iteration renders the same 4) and ``core.optim.stage2.run_stage2``
 (front and side, the motion schedules held where a 1000-step run is at 3/4: global and local
 motion both on), timed through their ``hook`` by ``bench/laps.py``, which says where each piece
 begins and ends:
 
     motion          Stage II: the motion field's displacements (MotionField.displacement)
-    render          the rasterizer forward (core.raster.render)
+    render          the rasterizer forward (core.render.raster.render)
     encode          the encoder forward (encode_images / encode_frames): the VAE's, or TAESD's
     unet            timestep/noise draw + the CFG UNet call(s) (no gradients)
     vae_backward    the SDS gradient back through the encoder (VAE or TAESD) to the images (+ the small
@@ -474,7 +474,7 @@ def sweep(args: argparse.Namespace) -> None:
 
 # ---------------------------------------------------------------- the encoders side by side
 
-# What --compare-encoders reports of each run, and the speed-up issue 18 aims at per stage.
+# What --compare-encoders reports of each run, and the speed-up aimed at per stage.
 COMPARED = ("total_s", "encode_s", "unet_s", "vae_backward_s", "peak_rss_mb", "peak_memory_mb", "build_s")
 SPEEDUP_GOAL = {1: 2.0, 2: 1.4}
 

@@ -4,8 +4,8 @@ This folder is the package ``doodle4d``: in the built extension its files are th
 ``core``, ``operators`` and ``ui`` beside them as subpackages (see ``build.py``); in the repository
 setuptools' ``package-dir`` nests the same folders under the same name (``pyproject.toml``). So the
 worker (``python -m doodle4d.core.worker``), the batch (``python -m doodle4d.batch``), ``blender -c
-doodle4d ARGS`` (the batch, as ``blender -b --python batch/__main__.py -- ARGS``) and the tests import each
-module once, under one name.
+doodle4d ARGS`` (the batch, as ``blender -b --python doodle4d_addon/batch/__main__.py -- ARGS``)
+and the tests import each module once, under one name.
 
 Importing the package needs no bpy (the worker's Python has none): Blender's parts are imported
 when Blender registers the extension.

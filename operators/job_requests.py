@@ -22,7 +22,7 @@ def settings(context):
 
 
 def option_values(op, context, keywords: dict[str, str]) -> dict:
-    """The panel's values of core.settings.OPTIONS, with the operator's keyword arguments (those
+    """The panel's values of core.config.requests.OPTIONS, with the operator's keyword arguments (those
     set by the caller, ``is_property_set``) in place of the panel's: ``keywords`` maps the
     operator's property names to option names."""
     s = settings(context)

@@ -1,7 +1,7 @@
 """Generate (Refine, Complete), Sketch Selected Mesh, Animate, Cancel: modal operators that drive
 the worker process.
 
-The worker (``core/worker.py``) runs the optimisation; these operators only start it, drain its
+The worker (``core/worker/service.py``) runs the optimisation; these operators only start it, drain its
 messages from a timer on Blender's main thread (the only thread that touches bpy), update the
 live preview and turn the final document into objects. In background mode (``blender -b``) modal
 operators do not run, so the same job runs blocking.
@@ -233,7 +233,7 @@ class _WorkerOperator:
         state = run_state(context)
         state.running, state.iteration, state.loss, state.message = True, 0, 0.0, "starting the worker"
         state.stage, state.total, state.seconds_left = "", 0, -1.0
-        self._tracker = None  # the time left of the stage running now (core.estimate.RateTracker)
+        self._tracker = None  # the time left of the stage running now (core.config.estimate.RateTracker)
         self._abandoned = False
         self._cancel_at = None
         self._done = False

@@ -1,5 +1,5 @@
 """File → Export → 4-Doodle Motion: the active sketch, with its motion, as an animated glTF (.glb)
-or USD curves (.usda / .usd / .usdc), written by ``core.interchange``.
+or USD curves (.usda / .usd / .usdc), written by ``core.document.interchange``.
 
 Blender's own Python may lack pygltflib or pxr: then the file is written by the backend Python (the
 worker's ``export`` request, which loads no model), so the same menu works in a stock Blender.

@@ -500,7 +500,7 @@ def build_sketch_objects(
     points and renamed) or, when no Curve is asked for, is removed.
     With ``select`` the objects made are the selection and the first is active, as after any "Add".
     ``radius``: half the strokes' width in scene units, the Curve's bevel and the pencil's radius
-    (callers pass ``core.config.stroke_radius(document.settings)``, the width the guidance saw);
+    (callers pass ``core.config.recorded.stroke_radius(document.settings)``, the width the guidance saw);
     None keeps :func:`build_curve_object`'s and :func:`build_grease_pencil_object`'s own defaults.
     Returns the objects made, the Curve first.
     """

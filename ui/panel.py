@@ -26,7 +26,7 @@ def progress_text(state) -> str:
 
 def estimate_lines(s) -> list[tuple[str, bool]]:
     """The expected time and peak memory of Generate and Animate with the panel's settings, and
-    a warning when the device has less memory (``core.estimate``, from the benchmarks' table):
+    a warning when the device has less memory (``core.config.estimate``, from the benchmarks' table):
     (text, is a warning) lines."""
     from ..core.config.requests import OPTIONS
 

@@ -2,7 +2,7 @@
 (on the WindowManager: it belongs to the running Blender and is never saved, so a file saved
 during a run reopens ready to run).
 
-The knobs shared with the batch are made from ``core.settings.OPTIONS``: their defaults,
+The knobs shared with the batch are made from ``core.config.requests.OPTIONS``: their defaults,
 descriptions and bounds are the settings dataclasses' own."""
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def soft_bounds(meta) -> dict:
 
 
 def option_property(option: Option):
-    """The panel property of one of core.settings.OPTIONS: its default, description and bounds
+    """The panel property of one of core.config.requests.OPTIONS: its default, description and bounds
     are the settings dataclass's, so they are declared once."""
     default, meta = option.default, option.meta
     common = {"name": option.label, "description": option.doc}
@@ -114,7 +114,7 @@ ENCODERS = [
 ENUM_ITEMS = {"device": DEVICES, "precision": PRECISIONS, "mesh_up": MESH_UP_AXES, "encoder": ENCODERS}
 
 # The panel's own settings (what to draw, how the result lands in the scene), then every option of
-# core.settings.OPTIONS, then the run state the operators write and the panel shows.
+# core.config.requests.OPTIONS, then the run state the operators write and the panel shows.
 _annotations = {
     "prompt": text_property("generate.prompt", "Prompt"),
     "motion_prompt": text_property("animate.motion_prompt", "Motion"),

@@ -1,6 +1,6 @@
 """How long a run will take and how much memory it needs, known before any weights load.
 
-The numbers come from a table the benchmarks write (``core/estimate_table.json``, made by
+The numbers come from a table the benchmarks write (``core/config/estimate_table.json``, made by
 ``bench/estimate_table.py`` from the lines ``bench/stage_speed.py`` leaves in ``bench/results/``):
 one row per measured combination of stage, device, precision, encoder and memory knobs, each with
 its seconds per iteration, the process's peak memory (CPU: the resident set; CUDA: the allocator's
@@ -243,7 +243,7 @@ def request_options(
 ) -> dict:
     """The knobs ``request`` runs with on ``device`` ("cpu", "cuda", "mps"), as
     ``bench/stage_speed.py`` names them: what ``core.guidance.registry.prior_knobs`` and
-    ``core.devices.auto_on_cpu`` make of the request (None is on for the CPU; Low Memory forces
+    ``core.models.devices.auto_on_cpu`` make of the request (None is on for the CPU; Low Memory forces
     slicing and checkpointing on, and Stage II's views one at a time). The product runs SDPA
     attention and no ``torch.compile``."""
     settings = request.image if isinstance(request, GenerateRequest) else request.video
@@ -327,7 +327,7 @@ def _shape(row: Mapping[str, Any]) -> str:
 
 
 def resolve_device(setting: str) -> str:
-    """The device a setting names, as core.devices.resolve_device would choose it, without torch:
+    """The device a setting names, as core.models.devices.resolve_device would choose it, without torch:
     ``auto`` is CUDA when ``nvidia-smi`` lists a GPU, then Apple's MPS on an arm64 Mac, then the
     CPU; ``cuda`` is ``cuda:0``."""
     name = (setting or "auto").strip().lower()
@@ -381,7 +381,7 @@ def _nvidia_smi(args: list[str]) -> str:
 
 def precision(setting: str, device: str, cpuinfo: str = "/proc/cpuinfo") -> str:
     """The dtype a precision setting becomes on ``device`` ("cpu", "cuda", "mps"):
-    ``core.devices.default_dtype`` for ``auto`` (fp16 on CUDA, bf16 on a CPU with bf16 in
+    ``core.models.devices.default_dtype`` for ``auto`` (fp16 on CUDA, bf16 on a CPU with bf16 in
     hardware, otherwise fp32), the setting itself otherwise."""
     name = (setting or "auto").strip().lower()
     if name != "auto":
@@ -411,8 +411,8 @@ def hardware(device: str, cpuinfo: str = "/proc/cpuinfo") -> str | None:
     return None
 
 
-# Here, not in core.devices (which imports torch): Blender's Python calls the estimate, and
-# core.devices' precision choice imports this one.
+# Here, not in core.models.devices (which imports torch): Blender's Python calls the estimate, and
+# core.models.devices' precision choice imports this one.
 @functools.cache
 def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """Whether this CPU multiplies bf16 in hardware: x86 AVX512-BF16 or AMX-BF16 in /proc/cpuinfo.

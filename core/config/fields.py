@@ -97,7 +97,7 @@ def checked(value: Any, hint: Any, meta: Any, name: str) -> Any:
 
 def check_fields(settings: Any, where: str) -> None:
     """Check every field of a settings dataclass as :func:`from_dict` checks what it reads (for
-    settings built in code or set option by option, e.g. by ``core.settings.build_requests``)."""
+    settings built in code or set option by option, e.g. by ``core.config.requests.build_requests``)."""
     hints = typing.get_type_hints(type(settings))
     for f in dataclasses.fields(settings):
         checked(getattr(settings, f.name), hints[f.name], f.metadata, _join(where, f.name))

@@ -86,7 +86,7 @@ class SDSettings:
     ``gradient_checkpointing`` recomputes the VAE encoder in the backward instead of storing
     its activations (the UNet never needs it: it runs without gradients).
     ``channels_last``: channels-last convolution weights for the UNet and VAE. For these three,
-    ``None`` is auto: on for the CPU, off on CUDA/MPS (``core.devices.auto_on_cpu``).
+    ``None`` is auto: on for the CPU, off on CUDA/MPS (``core.models.devices.auto_on_cpu``).
     ``augment``: LiveSketch's augmentation of each view before SDS (off by default for images).
     ``encoder``: what encodes the views for SDS: ``vae`` (the model's own VAE encoder) or ``tiny``
     (``tiny_encoder_model``, a TAESD ``AutoencoderTiny``: a few times faster forward and backward;
@@ -205,18 +205,18 @@ class Stage2Settings:
     LiveSketch). ``lambda_smooth``, the ``alpha`` and ``local_ramp`` schedules are not given in the
     paper: α(s) = 1 − exp(−5 s) lets motion reach full amplitude after about half the run; the
     local deformation joins after half the run (so turns are learnt as turns) and ramps up
-    linearly; λ_s = 0.1 is untuned (no real video model could be run here) and worth adjusting
-    per prompt. ``loop`` makes the time encoding periodic, so the last frame flows into the first.
+    linearly; λ_s = 0.1 is not tuned on a real video model and worth adjusting per prompt.
+    ``loop`` makes the time encoding periodic, so the last frame flows into the first.
 
     The front and side videos are the paper's plane projections (eq. 4-5): the ``camera`` is
     orthographic by default, so a stroke moving in depth leaves a view unchanged. With
     ``ortho_half_extent`` unset, the frame is fitted to the static sketch once per run (the same
-    extent for every frame and both views; :func:`core.cameras.motion_cameras`), with
+    extent for every frame and both views; :func:`core.geometry.cameras.motion_cameras`), with
     ``frame_margin`` of room around it so the motion stays in frame. A perspective camera
     (``orthographic=False``) is still available.
 
     Re-animating around an animator's keys (a document's ``pinned`` frames,
-    :func:`core.stage2.run_stage2` ``pins``): the field is first fitted to the current animation
+    :func:`core.optim.stage2.run_stage2` ``pins``): the field is first fitted to the current animation
     for ``warm_start_iterations`` (Adam, MSE), the pinned frames are rendered as the animator set
     them, and ``pin_weight`` · Σ‖field frame − pin‖² keeps the field's own frames at the pins, so
     the frames around them follow; α and the local ramp are 1 (the motion already exists).
@@ -308,7 +308,7 @@ class GenerateRequest:
     """Stage I: ``prompt`` drives image SDS with the ``image`` prior; ``mesh`` adds (or, without a
     prompt, is) the weight-free mesh guidance, as ``mesh_sketch`` says (:class:`MeshSettings`).
 
-    ``precision`` is the diffusion model's dtype (see ``core.devices.default_dtype``);
+    ``precision`` is the diffusion model's dtype (see ``core.models.devices.default_dtype``);
     ``low_memory`` encodes the views one at a time and recomputes the VAE encoder in the backward
     on every device (on the CPU it is so by default: it costs no time there; docs/performance.md).
     ``device`` and ``precision`` override the prior's own ``device`` and ``dtype``. ``threads``:
@@ -348,7 +348,7 @@ class GenerateRequest:
     toy_defaults: tuple[str, ...] = ()
 
     def validate(self) -> None:
-        """Every field's type and bounds (``core.config.check_fields``), then each stage's checks."""
+        """Every field's type and bounds (``core.config.fields.check_fields``), then each stage's checks."""
         from ..models import toy
         from .fields import check_fields
 
@@ -380,7 +380,7 @@ class AnimateRequest:
     toy_defaults: tuple[str, ...] = ()  # as GenerateRequest's, for the toy video prior
 
     def validate(self) -> None:
-        """Every field's type and bounds (``core.config.check_fields``), then Stage II's checks."""
+        """Every field's type and bounds (``core.config.fields.check_fields``), then Stage II's checks."""
         from ..models import toy
         from .fields import check_fields
 

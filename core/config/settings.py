@@ -195,7 +195,7 @@ class RasterSettings:
 
 @dataclass
 class AugmentSettings:
-    """LiveSketch's augmentation before SDS (``core.augment``): a random perspective warp (each
+    """LiveSketch's augmentation before SDS (``core.render.augment``): a random perspective warp (each
     corner moved inward by up to ``perspective`` × half the image size, with probability
     ``perspective_probability``), then a random square crop of ``crop_scale`` of the area resized
     back to the frame size, ``fill`` (white) outside the image. One draw per clip: all frames of a
@@ -239,7 +239,7 @@ class InitSettings:
 @dataclass
 class ReseedSettings:
     """Opt-in re-seeding of useless strokes (``every`` = 0, the default, turns it off); see
-    :mod:`core.reseed`. Every ``every`` iterations inside the window [``start``, ``until``)
+    :mod:`core.optim.reseed`. Every ``every`` iterations inside the window [``start``, ``until``)
     (fractions of the run), a stroke whose removal raises the guidance loss by less than
     ``min_gain`` × the median stroke's rise is moved to where the guidance most wants ink, out of
     ``candidates`` points in a ball of ``radius``; ``floor`` keeps the per-view product finite."""

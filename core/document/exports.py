@@ -1,6 +1,6 @@
 """Files made from a sketch document: SVG per view, views.png (the four side views,
 depth-coloured) and the motion GIFs; and ``write_outputs``, all of them into a batch folder, with
-the GLB and USD files of :mod:`core.interchange`.
+the GLB and USD files of :mod:`core.document.interchange`.
 
 SVG: each stroke's control points are projected with the view's camera, which gives a 2D cubic
 Bézier (the paper's approximation), written as one ``<path d="M … C …">`` per stroke; an animated
@@ -82,7 +82,7 @@ def write_motion_gifs(document: SketchDocument, folder: str | Path, size: int = 
     strokes depth-coloured, one GIF frame per animation frame at the document's fps.
 
     They are framed as the video prior saw them: Stage II's cameras
-    (:func:`core.cameras.motion_cameras`) for the document's static control points and its recorded
+    (:func:`core.geometry.cameras.motion_cameras`) for the document's static control points and its recorded
     Stage II settings (:func:`document_stage2_settings`), at ``size``² pixels, with its stroke
     width (a fraction of the image height, so the same at any size)."""
     if document.frames is None:

@@ -44,9 +44,10 @@ class SketchDocument:
     ``frames``: (K, N, 4, 3) float absolute control points per frame, or None when not animated.
     ``settings``: the settings the sketch was made with (JSON-serialisable), for reproducibility.
     ``history``: per stage (``"stage1"``, ``"stage2"``), the loss and each of its terms at every
-    iteration (numbers, null where not finite), for convergence curves (``core.exports.write_loss_plot``).
+    iteration (numbers, null where not finite), for convergence curves
+    (``core.document.exports.write_loss_plot``).
     ``pinned``: indices of the frames an animator set (their ``frames`` are kept as they are when
-    the sketch is animated again; :func:`core.stage2.run_stage2` ``pins``).
+    the sketch is animated again; :func:`core.optim.stage2.run_stage2` ``pins``).
     """
 
     control_points: np.ndarray

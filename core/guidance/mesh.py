@@ -150,7 +150,7 @@ class MeshGuidance(ImageTargetGuidance):
 
     @functools.cached_property
     def reseed_pieces(self) -> np.ndarray:
-        """Where re-seeding (:mod:`core.reseed`) may put a stroke: ``lines`` cut into
+        """Where re-seeding (:mod:`core.optim.reseed`) may put a stroke: ``lines`` cut into
         ``MeshSettings.reseed_pieces`` strokes."""
         return cover_with_strokes(self.lines, self.settings.reseed_pieces)
 

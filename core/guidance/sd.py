@@ -365,7 +365,7 @@ class StableDiffusionGuidance(FrozenPrior):
         """SDS loss of the (V, 3, H, W) views in [0, 1]; see the class docstring for its scale.
 
         With ``settings.augment`` on, each view is first warped by its own random homography
-        (:mod:`core.augment`), drawn from ``generator`` before t and ε.
+        (:mod:`core.render.augment`), drawn from ``generator`` before t and ε.
         """
         images = augment(images, self.settings.augment, generator)  # (V, 3, H, W)
         latents = self.encode_images(images)  # (V, 4, h, w)

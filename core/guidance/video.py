@@ -244,7 +244,7 @@ class VideoSDSGuidance(FrozenPrior):
 
         ``step`` / ``total`` place the run on the ``t_max`` schedule. With ``settings.augment`` on
         (the default), each view's clip is first warped by one random homography for all its
-        frames (:mod:`core.augment`, LiveSketch's), drawn from ``generator`` before t and ε.
+        frames (:mod:`core.render.augment`, LiveSketch's), drawn from ``generator`` before t and ε.
         """
         if images.shape[1] < 2:
             raise Doodle4DError(

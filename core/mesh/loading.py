@@ -21,7 +21,7 @@ from .declared import declared_triangles
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 # The largest mesh read (a 2M-triangle scan takes about a minute to read and line up; more is a
-# film asset to decimate first) and the coordinates a sketch document holds (core.sketch).
+# film asset to decimate first) and the coordinates a sketch document holds (core.document.sketch).
 MAX_MESH_FACES = 2_000_000
 MAX_MESH_FILE_BYTES = 1 << 30
 MIN_MESH_EXTENT = 1e-6
@@ -200,7 +200,7 @@ class MeshFrame:
     @classmethod
     def recorded(cls, settings: Any) -> MeshFrame | None:
         """The frame a document's settings record (``settings["mesh_frame"]``), or None for a
-        sketch that is not of a mesh; the scale read as :func:`core.config.frame_scale` reads it."""
+        sketch that is not of a mesh; the scale read as :func:`core.config.recorded.frame_scale` reads it."""
         data = settings.get("mesh_frame") if isinstance(settings, dict) else None
         if not isinstance(data, dict):
             return None

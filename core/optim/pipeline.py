@@ -1,6 +1,6 @@
 """The stages as the worker and the batch run them: a request in, a sketch document out.
 
-A request (:mod:`core.settings`) names its guidance by data (a prompt and an image model, a mesh,
+A request (:mod:`core.config.settings`) names its guidance by data (a prompt and an image model, a mesh,
 or both; a motion prompt and a video model); :func:`~core.guidance.registry.build_guidance` makes
 it, the stage runs, and the document records every setting used and what ``auto`` resolved to.
 """
@@ -48,7 +48,7 @@ def generate(
     to sketch instead of ``request.mesh``'s file). Returns the document and whether it was
     cancelled.
 
-    With a mesh, Stage I runs in the mesh's unit frame (:class:`core.mesh.MeshFrame`): the
+    With a mesh, Stage I runs in the mesh's unit frame (:class:`core.guidance.mesh.MeshFrame`): the
     strokes start on its lines, and the document's control points, ``init_points`` and the
     live preview's points are in the mesh's own coordinates (the document records the frame as
     ``settings["mesh_frame"]``).
@@ -56,7 +56,7 @@ def generate(
     ``init_points`` (an artist's strokes, in their own place and size) are refined in a unit
     frame fitted to them the same way, so a sketch drawn at any scale is seen by the cameras as
     a generated one is; ``locked`` of them stay exactly as given and ``request.new_strokes`` are
-    added (*Complete*, :func:`core.initialization.starting_strokes`). The document records
+    added (*Complete*, :func:`core.geometry.initialization.starting_strokes`). The document records
     ``settings["start"]``: how many strokes were given, which were locked, how many added."""
     device = resolve_device(request.device)
     guidance = guidance or build_guidance(request, device, mesh=mesh)
@@ -156,7 +156,7 @@ def animate(
     mesh's unit frame (its motion is learnt at the scale the defaults are made for) and its
     frames come back in the mesh's coordinates. A document with ``pinned`` frames is animated
     again around them: its frames are the starting motion and the pinned ones stay as they are
-    (:func:`core.stage2.run_stage2` ``initial`` and ``pins``)."""
+    (:func:`core.optim.stage2.run_stage2` ``initial`` and ``pins``)."""
     device = resolve_device(request.device)
     guidance = guidance or build_guidance(request, device)
     frame = MeshFrame.recorded(document.settings)

@@ -58,7 +58,7 @@ def reseed_strokes(
 ) -> list[int]:
     """Move the useless strokes (see :class:`ReseedSettings`) to where the ink demand is largest:
     onto the piece of line that wants it most when the guidance draws lines (a mesh's, see
-    :meth:`core.mesh.MeshGuidance.reseed_pieces`), else to the best point of the init's ball.
+    :meth:`core.guidance.mesh.MeshGuidance.reseed_pieces`), else to the best point of the init's ball.
     Strokes in ``keep`` (locked by the artist) are never moved. Returns the moved indices."""
     reseed, raster = settings.reseed, settings.raster
     n, views = points.shape[0], cameras.names

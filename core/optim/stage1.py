@@ -79,9 +79,9 @@ def run_stage1(
     ``init_points`` (N, 4, 3) refines given strokes instead of the random init; ``locked``
     (indices into them) stay exactly as given — no gradient reaches them, re-seeding never moves
     them — and then ``add_strokes`` new random strokes are appended after the given ones
-    (:func:`core.initialization.starting_strokes`). With
+    (:func:`core.geometry.initialization.starting_strokes`). With
     ``checkpoint``, state is saved every ``checkpoint_every`` iterations and on cancel, and a run
-    that finds a checkpoint there resumes from it (:func:`core.loop.optimise`). All randomness
+    that finds a checkpoint there resumes from it (:func:`core.optim.loop.optimise`). All randomness
     (the top-view coin, the guidance's timesteps and noise) comes from one generator seeded with
     ``seed``.
     """

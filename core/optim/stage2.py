@@ -201,9 +201,9 @@ def run_stage2(
     loss on the two (2, K, 3, H, W) videos, adds λ_s·L_smooth and steps Adam on the motion field.
     The magnitude α and the local part's weight follow ``settings.alpha`` and
     ``settings.local_ramp`` over s = (iteration + 1) / iterations. Checkpoints, cancel and seeds
-    behave as in Stage I (:func:`core.loop.optimise`).
+    behave as in Stage I (:func:`core.optim.loop.optimise`).
 
-    The views are :func:`core.cameras.motion_cameras`: by default orthographic plane projections
+    The views are :func:`core.geometry.cameras.motion_cameras`: by default orthographic plane projections
     (front (x, z), side (y, z)) with one frame fitted to the static sketch for the whole run.
 
     Re-animation around an animator's keys: ``initial`` (K, N, 4, 3), the current animation, is

@@ -17,7 +17,7 @@ one :class:`~.protocol.Result` or :class:`~.protocol.Error`; for a probe a
 :class:`~.protocol.ProbeInfo`; for an export (no torch loaded) :class:`~.protocol.Exported`; for a
 download (no torch either) progress events of stage ``download`` (``iteration``/``total`` count
 the models) then :class:`~.protocol.Downloaded`. A job whose hub model is not in the cache emits
-a ``download`` progress event naming it before that model is fetched (``core.models.on_download``).
+a ``download`` progress event naming it before that model is fetched (``core.models.loading.on_download``).
 
 Library output that would land on stdout is sent to stderr, so stdout carries only the protocol.
 """
@@ -119,7 +119,7 @@ def mesh_from_message(message: Generate | Pipeline):
 
 
 def request_from(cls: type, data: Any, where: str):
-    """A request from its message dict: every field checked (``core.config.from_dict``), then
+    """A request from its message dict: every field checked (``core.config.fields.from_dict``), then
     the request's own checks (``validate``); every problem is one sentence naming the field."""
     request = from_dict(cls, data, where)
     request.validate()
@@ -128,7 +128,7 @@ def request_from(cls: type, data: Any, where: str):
 
 def export(message: Export) -> Exported:
     """Write the message's document as the file its ``path`` names (the formats of
-    :mod:`core.interchange`), for a Blender whose Python lacks pxr or pygltflib."""
+    :mod:`core.document.interchange`), for a Blender whose Python lacks pxr or pygltflib."""
     from ..document.interchange import write_motion
     from ..document.sketch import SketchDocument
 

@@ -68,7 +68,7 @@ def number(option: Option):
 
 
 def add_option(parser: argparse.ArgumentParser, option: Option) -> None:
-    """``--flag`` for one of core.settings.OPTIONS: its default, help and choices from there."""
+    """``--flag`` for one of core.config.requests.OPTIONS: its default, help and choices from there."""
     default, help_text = option.default, f"{option.doc} (default: {option.default})"
     if "max" in option.meta:
         help_text = f"{option.doc} (default: {option.default}, at most {option.meta['max']})"
@@ -93,7 +93,7 @@ OTHER_FLAGS = {"generate.prompt": "--prompt", "animate.motion_prompt": "--motion
 
 
 def flag_of(message: str) -> str | None:
-    """The flag a core.settings refusal is about (it names the setting by its dotted path)."""
+    """The flag a core.config.settings refusal is about (it names the setting by its dotted path)."""
     paths = {path: o.cli for o in OPTIONS for path in o.paths} | OTHER_FLAGS
     for path in sorted(paths, key=len, reverse=True):
         if f"setting {path} " in message or f"setting {path}." in message:
@@ -186,7 +186,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                 f"{' and '.join(given)} set a prompt's sketch; for a mesh alone use "
                 "--mesh-strokes and --mesh-iters"
             )
-    for option in OPTIONS:  # the bounds of core.settings, named by the flag
+    for option in OPTIONS:  # the bounds of core.config.settings, named by the flag
         value, low, high = getattr(args, option.name), option.meta.get("min"), option.meta.get("max")
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             continue
@@ -194,7 +194,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             parser.error(f"{option.cli} must be at least {low}, not {short(value)}")
         if high is not None and value > high:
             parser.error(f"{option.cli} must be at most {high}, not {short(value)}")
-    try:  # every other check of the requests (core.settings), as a prompt would meet it
+    try:  # every other check of the requests (core.config.settings), as a prompt would meet it
         requests(PromptEntry(args.prompt or "", args.motion, args.seed), args)
     except Doodle4DError as exc:
         flag = flag_of(str(exc))
@@ -238,7 +238,7 @@ def find_backend(args: argparse.Namespace) -> str | None:
 
 # -------------------------------------------------------------------------------------- estimate
 def print_estimate(args: argparse.Namespace, entries: list[PromptEntry]) -> None:
-    """Each stage's expected time and peak memory per prompt (core.estimate: the benchmarks'
+    """Each stage's expected time and peak memory per prompt (core.config.estimate: the benchmarks'
     table, no torch), and a one-sentence warning when this machine's device has less memory free.
     The prompts share every setting, so the first one stands for all. Like the progress lines,
     these are not ``doodle4d.batch:`` lines (those report what happened)."""

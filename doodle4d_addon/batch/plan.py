@@ -247,7 +247,7 @@ def entry_of(line: str, where: str, args: argparse.Namespace) -> PromptEntry:
 
 
 def requests(entry: PromptEntry, args: argparse.Namespace) -> tuple[dict, dict | None]:
-    """The entry's requests (core.settings, built from the options as the panel builds them), as
+    """The entry's requests (core.config.settings, built from the options as the panel builds them), as
     the worker protocol's plain dicts."""
     from ..core.config.fields import to_dict
     from ..core.config.requests import build_requests

@@ -21,7 +21,7 @@ class Bars:
     """One progress bar per stage, fed by progress events: tqdm where it is installed (its time
     left is from its own measured rate; ``initial`` keeps a resumed run's jump out of that rate),
     else (a stock Blender's Python) a line at every tenth of the stage with the time left from the
-    measured rate (core.estimate.RateTracker, as the panel shows it)."""
+    measured rate (core.config.estimate.RateTracker, as the panel shows it)."""
 
     def __init__(self, name: str) -> None:
         self.name, self.shown = name, -1
