@@ -1,4 +1,4 @@
-"""Nothing lost when two things happen at once (issue 27): one batch at a time on an output folder
+"""Nothing lost when two things happen at once: one batch at a time on an output folder
 (a second is refused in one line naming the holder, or waits with --wait; a holder that was killed
 leaves the folder free); an input that lies where the batch writes is refused before anything runs;
 --resume compares the contents of what decides a result (an input edited in place, a setting, a

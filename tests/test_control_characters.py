@@ -1,4 +1,4 @@
-"""Issue 42, class 7: text with control characters is refused in a request, before any work, naming
+"""Text with control characters is refused in a request, before any work, naming
 the setting and the batch's flag (prompts, negative prompts, model references, the mesh file, the
 view template: all of it lands in SVG titles, USD data, glTF names and Blender names), and a
 document that brings such text still writes files their own readers accept (every SVG parses as

@@ -1,4 +1,4 @@
-"""Issue 42, classes 10 and 11: the files written from a sketch say what the document says, as
+"""The files written from a sketch say what the document says, as
 the libraries that read them see it. Each motion GIF has one frame per animation frame, read back
 with Pillow, also where the motion stands still or the sketch is a dot; the USD extent holds the
 extent USD itself computes (widths included) at the default time and at every time sample, static

@@ -1,4 +1,4 @@
-"""Issue 42, class 12: the mesh path's memory grows with the work, not with the square of a mesh's
+"""The mesh path's memory grows with the work, not with the square of a mesh's
 parts (its line ends are joined through a grid of near pairs, never a dense distance array;
 measured with tracemalloc, which sees numpy's allocations), and a sketch file whose bulk is a loss
 history is refused in one sentence instead of being read and written out again whole."""

@@ -1,4 +1,4 @@
-"""Issue 42, class 13: a mesh inside the input bound (every vertex within 10⁶) whose sketch could
+"""A mesh inside the input bound (every vertex within 10⁶) whose sketch could
 leave a document's bound is refused before work, in one sentence naming the mesh (its file) and the
 size to scale it to; every sketch of a mesh that is read stays within the bound (a stroke that a run
 would take far beyond every view is brought back to the mesh frame's reach)."""

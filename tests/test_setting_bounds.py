@@ -1,4 +1,4 @@
-"""Issue 42, classes 4 and 16: every number a run reads has a bound that fits it, checked before any
+"""Every number a run reads has a bound that fits it, checked before any
 work, in one sentence naming the setting (and the flag where there is one), the same through the
 options (panel and batch), the worker's request and the batch's flags; a loss that is no longer a
 number stops the run naming what to lower; a signal is honoured even inside one long computation."""
@@ -200,6 +200,6 @@ def test_the_panel_ends_where_the_settings_end_and_generate_refuses_as_the_batch
     }
     env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin"}
     run_blender_script(
-        blender_python, ROOT / "tests" / "blender_scripts" / "probe_bounds.py", extension_zip,
+        blender_python, ROOT / "tests" / "blender_scripts" / "slider_bounds.py", extension_zip,
         json.dumps(expected), env=env, timeout=300,
     )  # fmt: skip

@@ -1,4 +1,4 @@
-"""Issue 42, class 16: a run is stopped when asked, also in the middle of one long iteration: the
+"""A run is stopped when asked, also in the middle of one long iteration: the
 toy priors refuse model sizes far beyond the 64 px they were trained at (before any work, naming
 the flag), and the batch's signal handling ends the batch within seconds when its main thread is
 held by one long computation."""
@@ -97,7 +97,7 @@ def test_a_signal_during_one_long_computation_stops_the_batch_within_its_wait(si
     assert f"interrupted by {signal.Signals(signum).name}" in line and "--resume" in line, err
 
 
-def test_a_signal_the_main_thread_takes_in_time_is_raised_there_as_before():
+def test_a_signal_the_main_thread_takes_in_time_is_raised_in_the_main_thread():
     signals = driver.Signals(wait_s=30)
     signals.install()
     try:

@@ -74,7 +74,7 @@ def test_only_the_toy_model_brings_its_defaults():
         ("a suzanne turning left", "a suzanne turning right"),
         ("a teapot turning right", "a teapot turning left"),
         ("  Turning Left ", "turning right"),  # any case, spaces around
-        # both turns: the swapped prompt would name both again and oppose the prompt (issue 42)
+        # both turns: the swapped prompt would name both again and oppose the prompt
         ("a cube turning left and turning right", ""),
         ("a teapot jumping", ""),  # no opposite in the toy world: no negative prompt
         ("a teapot swaying", ""),

@@ -1,4 +1,4 @@
-"""Issue 42, class 5: the toy video prior's automatic negative prompt never opposes its prompt. A
+"""The toy video prior's automatic negative prompt never opposes its prompt. A
 motion prompt that names one turn plainly gets the opposite turn; one that names both ways, a
 negated turn, a spin or a back-and-forth gets none (the swapped prompt would ask against some of
 what the prompt asks for)."""

@@ -1,5 +1,5 @@
 """One validation for requests, documents, meshes and the worker's messages: every bad input is
-one sentence that names what is wrong (issue 14's classes: unbounded sizes, hostile JSON, damaged
+one sentence that names what is wrong (its classes: unbounded sizes, hostile JSON, damaged
 documents, wrong input used silently, raw messages from the worker). The batch's own classes are
 in tests/test_batch_robust.py; damaged documents in Blender in tests/test_damaged_documents.py."""
 

@@ -36,12 +36,12 @@ IMAGE_DEFAULTS: dict[str, Any] = {
 }
 # Settings with no option, which follow the toy image prior: a larger step and strokes that start
 # 0.15 long rather than the paper's dots (its 4000 steps grow them; the toy's 200 must move faster).
-# 200 steps of 0.015 draw the prompted object as often as 400 of 0.01 did (bench/prompt_following.py,
-# 30 runs: views named right 92.0 % against 91.3 %, nearest mesh 83 % against 87 %; docs/models.md).
+# 200 steps of 0.015 draw the prompted object as often as 400 of 0.01 (30 runs: views named right
+# 92.0 % and 91.3 %, nearest mesh 83 % and 87 %; bench/results/prompt_following/, docs/models.md).
 # The CPU's memory and speed knobs for a real model (docs/performance.md) cost a model this small
 # time and save it nothing: the VAE's gradient checkpointing (off: a third less time per iteration,
-# the same bits), its slicing and channels-last weights (both off: a Stage I iteration 79-94 ->
-# 49-52 ms, a Stage II one 381-402 -> 208 ms on one thread; docs/models.md).
+# the same bits), its slicing and channels-last weights (off: a Stage I iteration 49-52 ms, a
+# Stage II one 208 ms on one thread; on: 79-94 and 381-402 ms; docs/models.md).
 IMAGE_PATHS: dict[str, Any] = {
     "generate.stage1.lr": 0.015,
     "generate.stage1.init.max_displacement": 0.05,
@@ -57,12 +57,13 @@ VIDEO_DEFAULTS: dict[str, Any] = {
     "motion_guidance_scale": 10.0,
 }
 # 100 iterations: the motions show as often as at 150 and turn as far (36 runs: the prompted motion
-# 9/9, 9/9, 9/9 and 5/9 against 9/9, 8/9, 9/9 and 4/9; docs/models.md).
+# 9/9, 9/9, 9/9 and 5/9 at 100, 9/9, 8/9, 9/9 and 4/9 at 150; bench/results/prompt_following/).
 # The model's own 64 px, a step ten times the paper's (the toy's 100 iterations move the sketch), and
 # the frames it was trained on: strokes coloured by depth, which tell a turn's direction. A negative
 # prompt (a turn's opposite, :func:`opposite_motion`) works through Perp-Neg, weight 1. Its first
-# frame is left free (``anchor_first`` off): held at rest, the turns grew from a few degrees to tens
-# but every motion jumped to its pose at frame 1 and jumping turned instead (docs/models.md).
+# frame is left free (``anchor_first`` off): held at rest, the turns reach tens of degrees instead
+# of a few, but every motion jumps to its pose at frame 1 and jumping turns instead
+# (bench/results/prompt_following/stage2_anchored_cpu.jsonl, docs/models.md).
 VIDEO_PATHS: dict[str, Any] = {
     "animate.video.resolution": 64,
     "animate.stage2.depth_colour": True,
@@ -189,6 +190,6 @@ def announcement(models: dict[str, str], applied: list[tuple[str, Any]]) -> str:
     shown = [(name.rsplit(".", 1)[-1], value) for name, value in applied]
     settings = ", ".join(f'{n} "{v}"' if n.endswith("prompt") else f"{n} {v}" for n, v in shown) or "none"
     return (
-        f"toy {' and '.join(kinds)} prior{'s' if len(kinds) > 1 else ''} (trained here on this "
+        f"toy {' and '.join(kinds)} prior{'s' if len(kinds) > 1 else ''} (small models trained on this "
         f"product's own drawings, not Stable Diffusion or ModelScope): {knows}; set for them: {settings}"
     )

@@ -1,4 +1,4 @@
-"""In a fresh Blender with the extension installed (issue 42, classes 4 and 7): the panel's and
+"""In a fresh Blender with the extension installed: the panel's and
 the operators' properties for the guidance scales have sliders that end where the settings
 dataclasses' bounds end, and a value typed past them (1e38) is refused by Generate in one sentence
 before any worker starts, not clamped; and Generate refuses a prompt with a control character before any
