@@ -29,6 +29,11 @@ layers of docs/architecture.md and what Blender's side may never import) are che
 the zip holds, staged under its one package name (:func:`stage`): in the repository setuptools
 maps ``core/``, ``operators/`` and ``ui/`` into the package by a finder that import-linter does
 not follow, so a plain ``lint-imports`` would see ``doodle4d_addon/`` alone.
+    python build.py --tree dist/typecheck  # dist/typecheck/doodle4d/: the zip's files, unzipped
+
+``--tree`` writes the same files as a folder named after the extension's id, the package Blender
+imports and the type checker reads (``.ci/gate``): relative imports resolve there as they do in
+Blender.
 """
 
 from __future__ import annotations
@@ -101,6 +106,20 @@ def build(out_dir: Path, listing: bool = False, version: str | None = None) -> P
         for source, name in package_files(listing):
             archive.write(source, name)
     partial.replace(target)
+    return target
+
+
+def tree(out_dir: Path, listing: bool = False) -> Path:
+    """Write the extension's files, as the zip holds them, into ``out_dir/<id>/`` (emptied first;
+    modification times kept, so a type checker's cache stays valid) and return that folder."""
+    target = out_dir / manifest()["id"]
+    if target.exists():
+        shutil.rmtree(target)
+    target.mkdir(parents=True)
+    (target / "blender_manifest.toml").write_text(manifest_text(listing), encoding="utf-8")
+    for source, name in package_files(listing):
+        (target / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source, target / name)
     return target
 
 
@@ -180,6 +199,9 @@ def main(argv: list[str] | None = None) -> None:
         help="the extensions.blender.org build: no backend install, no downloads, no repository",
     )
     parser.add_argument("--validate", action="store_true", help="run Blender's extension validator")
+    parser.add_argument(
+        "--tree", type=Path, default=None, metavar="DIR", help="write the package as a folder, DIR/doodle4d/"
+    )
     parser.add_argument("--blender-ext", type=Path, default=None, help="path to blender_ext.py")
     parser.add_argument(
         "--lint-imports",
@@ -191,6 +213,9 @@ def main(argv: list[str] | None = None) -> None:
         result = lint_imports()
         print(result.stdout + result.stderr, end="")
         raise SystemExit(result.returncode)
+    if args.tree is not None:
+        print(tree(args.tree, listing=args.listing))
+        return
     if args.listing:
         archive = build(args.out, listing=True)
     else:

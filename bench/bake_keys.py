@@ -31,6 +31,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+
 from doodle4d.bake import rig  # (bpy and numpy only, as the batch imports them)
 from doodle4d.blender_data import objects
 

@@ -17,11 +17,11 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from doodle4d.backend.worker_client import WorkerJob, download_status_text, downloaded_text
 from doodle4d.core.models.download import _Reporter, files_to_fetch
 from doodle4d.core.models.loading import cached_snapshot, load_model, locate, on_download
 from doodle4d.core.worker.protocol import download_progress as progress_event
-
 from tests.helpers import generate_request, run_to_end
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+
 from doodle4d.core.config.stages import Stage, stage_label
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.worker import protocol

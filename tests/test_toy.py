@@ -10,11 +10,11 @@ import subprocess
 import sys
 
 import pytest
+
 from doodle4d.core.config import toy_settings
 from doodle4d.core.config.estimate import estimate
 from doodle4d.core.config.requests import OPTION, build_requests
 from doodle4d.core.models import toy
-
 from tests.helpers import ENV, ROOT, batch_in_process
 
 
@@ -85,7 +85,7 @@ def test_only_the_toy_model_brings_its_defaults():
         ("a suzanne turning left", "a suzanne turning right"),
         ("a teapot turning right", "a teapot turning left"),
         ("  Turning Left ", "turning right"),  # any case, spaces around
-        # both turns: the swapped prompt would name both again and oppose the prompt (issue 42)
+        # both turns: the swapped prompt would name both again and oppose the prompt
         ("a cube turning left and turning right", ""),
         ("a teapot jumping", ""),  # no opposite in the toy world: no negative prompt
         ("a teapot swaying", ""),
@@ -141,6 +141,7 @@ def test_the_batch_knows_which_flags_were_given():
 def test_the_shipped_priors_load_through_the_one_loader():
     import torch
     from diffusers import UNet2DConditionModel, UNet3DConditionModel
+
     from doodle4d.core.guidance.sd_loading import load_sd_components
     from doodle4d.core.guidance.video import load_video_components
 

@@ -1,5 +1,5 @@
 """One validation for requests, documents, meshes and the worker's messages: every bad input is
-one sentence that names what is wrong (issue 14's classes: unbounded sizes, hostile JSON, damaged
+one sentence that names what is wrong (its classes: unbounded sizes, hostile JSON, damaged
 documents, wrong input used silently, raw messages from the worker). The batch's own classes are
 in tests/test_batch_robust.py; damaged documents in Blender in tests/test_damaged_documents.py."""
 
@@ -15,6 +15,7 @@ import sys
 import numpy as np
 import pytest
 import trimesh
+
 from doodle4d.core.config.fields import from_dict, to_dict
 from doodle4d.core.config.limits import MAX_SEED
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest, build_requests
@@ -24,7 +25,6 @@ from doodle4d.core.files import atomic_path, parse_json, write_atomic
 from doodle4d.core.geometry.initialization import strokes_from_array
 from doodle4d.core.mesh.loading import MAX_MESH_FACES, load_mesh, mesh_from_arrays
 from doodle4d.core.worker.service import main as worker_main
-
 from tests.helpers import ROOT
 
 

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from doodle4d.backend.worker_client import WorkerFailed, WorkerJob, probe_backend
 from doodle4d.core.config.fields import to_dict
 from doodle4d.core.config.requests import (
@@ -14,7 +15,6 @@ from doodle4d.core.config.requests import (
     VideoSDSettings,
 )
 from doodle4d.core.document.sketch import SketchDocument
-
 from tests.helpers import generate_request, run_to_end
 
 

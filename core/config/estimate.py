@@ -1,6 +1,6 @@
 """How long a run will take and how much memory it needs, known before any weights load.
 
-The numbers come from a table the benchmarks write (``core/estimate_table.json``, made by
+The numbers come from a table the benchmarks write (``core/config/estimate_table.json``, made by
 ``bench/estimate_table.py`` from the lines ``bench/stage_speed.py`` leaves in ``bench/results/``):
 one row per measured combination of stage, device, precision, encoder and memory knobs, each with
 its seconds per iteration, the process's peak memory (CPU: the resident set; CUDA: the allocator's
@@ -41,7 +41,7 @@ from typing import Any
 
 from ..errors import Doodle4DError
 from ..files import parse_json
-from .requests import AnimateRequest, GenerateRequest, stage1_settings
+from .requests import AnimateRequest, GenerateRequest, VideoSDSettings, stage1_settings
 from .stages import Stage
 
 TABLE_PATH = Path(__file__).with_name("estimate_table.json")
@@ -173,10 +173,10 @@ def estimate(
         work = (views + stage1.top_view_probability) * pixels
         peak_work = (views + (1 if stage1.top_view_probability > 0 else 0)) * pixels
     elif isinstance(request, AnimateRequest):
-        stage, settings = 2, request.video
+        stage = 2
         stage2 = request.stage2
         iterations = stage2.iterations
-        size = settings.resolution
+        size = request.video.resolution
         pixels = size**2 if size else stage2.camera.width * stage2.camera.height
         work = peak_work = MOTION_VIEW_COUNT * stage2.num_frames * pixels
     else:
@@ -243,7 +243,7 @@ def request_options(
 ) -> dict:
     """The knobs ``request`` runs with on ``device`` ("cpu", "cuda", "mps"), as
     ``bench/stage_speed.py`` names them: what ``core.guidance.registry.prior_knobs`` and
-    ``core.devices.auto_on_cpu`` make of the request (None is on for the CPU; Low Memory forces
+    ``core.models.devices.auto_on_cpu`` make of the request (None is on for the CPU; Low Memory forces
     slicing and checkpointing on, and Stage II's views one at a time). The product runs SDPA
     attention and no ``torch.compile``."""
     settings = request.image if isinstance(request, GenerateRequest) else request.video
@@ -252,13 +252,13 @@ def request_options(
     def auto(value: bool | None) -> bool:
         return on_cpu if value is None else bool(value)
 
-    stage2 = isinstance(request, AnimateRequest)
     return {
         "dtype": precision(request.precision, device, cpuinfo),
         "sdpa": True,
         "channels_last": auto(settings.channels_last),
         "compile": False,
-        "sequential_views": stage2 and (request.low_memory or not settings.batch_views),
+        "sequential_views": isinstance(settings, VideoSDSettings)
+        and (request.low_memory or not settings.batch_views),
         "vae_slicing": request.low_memory or auto(settings.enable_vae_slicing),
         "vae_checkpointing": request.low_memory or auto(settings.gradient_checkpointing),
         "encoder": settings.encoder,
@@ -381,7 +381,7 @@ def _nvidia_smi(args: list[str]) -> str:
 
 def precision(setting: str, device: str, cpuinfo: str = "/proc/cpuinfo") -> str:
     """The dtype a precision setting becomes on ``device`` ("cpu", "cuda", "mps"):
-    ``core.devices.default_dtype`` for ``auto`` (fp16 on CUDA, bf16 on a CPU with bf16 in
+    ``core.models.devices.default_dtype`` for ``auto`` (fp16 on CUDA, bf16 on a CPU with bf16 in
     hardware, otherwise fp32), the setting itself otherwise."""
     name = (setting or "auto").strip().lower()
     if name != "auto":
@@ -411,8 +411,8 @@ def hardware(device: str, cpuinfo: str = "/proc/cpuinfo") -> str | None:
     return None
 
 
-# Here, not in core.devices (which imports torch): Blender's Python calls the estimate, and
-# core.devices' precision choice imports this one.
+# Here, not in core.models.devices (which imports torch): Blender's Python calls the estimate, and
+# core.models.devices' precision choice imports this one.
 @functools.cache
 def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """Whether this CPU multiplies bf16 in hardware: x86 AVX512-BF16 or AMX-BF16 in /proc/cpuinfo.

@@ -29,12 +29,12 @@ IMAGE_DEFAULTS: dict[str, Any] = {
 }
 # Settings with no option, which follow the toy image prior: a larger step and strokes that start
 # 0.15 long rather than the paper's dots (its 4000 steps grow them; the toy's 200 must move faster).
-# 200 steps of 0.015 draw the prompted object as often as 400 of 0.01 did (bench/prompt_following.py,
-# 30 runs: views named right 92.0 % against 91.3 %, nearest mesh 83 % against 87 %; docs/models.md).
+# 200 steps of 0.015 draw the prompted object as often as 400 of 0.01 (30 runs: views named right
+# 92.0 % and 91.3 %, nearest mesh 83 % and 87 %; bench/results/prompt_following/, docs/models.md).
 # The CPU's memory and speed knobs for a real model (docs/performance.md) cost a model this small
 # time and save it nothing: the VAE's gradient checkpointing (off: a third less time per iteration,
-# the same bits), its slicing and channels-last weights (both off: a Stage I iteration 79-94 ->
-# 49-52 ms, a Stage II one 381-402 -> 208 ms on one thread; docs/models.md).
+# the same bits), its slicing and channels-last weights (off: a Stage I iteration 49-52 ms, a
+# Stage II one 208 ms on one thread; on: 79-94 and 381-402 ms; docs/models.md).
 IMAGE_PATHS: dict[str, Any] = {
     "generate.stage1.lr": 0.015,
     "generate.stage1.init.max_displacement": 0.05,

@@ -1,6 +1,6 @@
 """Files made from a sketch document: SVG per view, views.png (the four side views,
 depth-coloured) and the motion GIFs; and ``write_outputs``, all of them into a batch folder, with
-the GLB and USD files of :mod:`core.interchange`.
+the GLB and USD files of :mod:`core.document.interchange`.
 
 SVG: each stroke's control points are projected with the view's camera, which gives a 2D cubic
 Bézier (the paper's approximation), written as one ``<path d="M … C …">`` per stroke; an animated

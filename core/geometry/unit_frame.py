@@ -61,7 +61,7 @@ class MeshFrame:
     @classmethod
     def recorded(cls, settings: Any) -> MeshFrame | None:
         """The frame a document's settings record (``settings["mesh_frame"]``), or None for a
-        sketch that is not of a mesh; the scale read as :func:`core.config.frame_scale` reads it."""
+        sketch that is not of a mesh; the scale read as :func:`core.config.recorded.frame_scale` reads it."""
         data = settings.get("mesh_frame") if isinstance(settings, dict) else None
         if not isinstance(data, dict):
             return None

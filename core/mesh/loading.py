@@ -18,7 +18,7 @@ from .declared import declared_triangles
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 # The largest mesh read (a 2M-triangle scan takes about a minute to read and line up; more is a
-# film asset to decimate first) and the coordinates a sketch document holds (core.sketch).
+# film asset to decimate first) and the coordinates a sketch document holds (core.document.sketch).
 MAX_MESH_FACES = 2_000_000
 MAX_MESH_FILE_BYTES = 1 << 30
 MIN_MESH_EXTENT = 1e-6

@@ -47,6 +47,6 @@ def announcement(models: dict[str, str], applied: list[tuple[str, Any]]) -> str:
     shown = [(name.rsplit(".", 1)[-1], value) for name, value in applied]
     settings = ", ".join(f'{n} "{v}"' if n.endswith("prompt") else f"{n} {v}" for n, v in shown) or "none"
     return (
-        f"toy {' and '.join(kinds)} prior{'s' if len(kinds) > 1 else ''} (trained here on this "
+        f"toy {' and '.join(kinds)} prior{'s' if len(kinds) > 1 else ''} (small models trained on this "
         f"product's own drawings, not Stable Diffusion or ModelScope): {knows}; set for them: {settings}"
     )

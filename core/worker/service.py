@@ -17,7 +17,7 @@ one :class:`~.protocol.Result` or :class:`~.protocol.Error`; for a probe a
 :class:`~.protocol.ProbeInfo`; for an export (no torch loaded) :class:`~.protocol.Exported`; for a
 download (no torch either) progress events of stage ``download`` (``iteration``/``total`` count
 the models) then :class:`~.protocol.Downloaded`. A job whose hub model is not in the cache emits
-a ``download`` progress event naming it before that model is fetched (``core.models.on_download``).
+a ``download`` progress event naming it before that model is fetched (``core.models.loading.on_download``).
 
 Library output that would land on stdout is sent to stderr, so stdout carries only the protocol.
 """
@@ -121,7 +121,7 @@ def mesh_from_message(message: Generate | Pipeline):
 
 
 def request_from(cls: type, data: Any, where: str):
-    """A request from its message dict: every field checked (``core.config.from_dict``), then
+    """A request from its message dict: every field checked (``core.config.fields.from_dict``), then
     the request's own checks (``validate``); every problem is one sentence naming the field."""
     request = from_dict(cls, data, where)
     request.validate()
@@ -130,7 +130,7 @@ def request_from(cls: type, data: Any, where: str):
 
 def export(message: Export) -> Exported:
     """Write the message's document as the file its ``path`` names (the formats of
-    :mod:`core.interchange`), for a Blender whose Python lacks pxr or pygltflib."""
+    :mod:`core.document.interchange`), for a Blender whose Python lacks pxr or pygltflib."""
     from ..document.interchange import write_motion
     from ..document.sketch import SketchDocument
 
@@ -222,7 +222,7 @@ def main(stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> int:
     except Doodle4DError as exc:
         emit(Error(str(exc)))
         return 2
-    except Exception as exc:  # e.g. a line of gigabytes (MemoryError is not an Exception: it ends us)
+    except Exception as exc:  # noqa: BLE001  (e.g. a line of gigabytes; MemoryError is not an Exception: it ends us)
         emit(Error(f"The worker cannot read its request: {type(exc).__name__}: {exc}"))
         return 2
     on_download(lambda what, ref: emit(download_progress(ref, 0, 0, what=what)))
@@ -320,7 +320,7 @@ def answer(message: Message, emit: Callable[[Message], None], cancel: CancelToke
     except ImportError as exc:
         emit(Error(f"The backend Python lacks a package ({exc}); reinstall the backend."))
         return 1
-    except Exception as exc:  # report, never a silent death: the add-on shows the message
+    except Exception as exc:  # noqa: BLE001  (report, never a silent death: the add-on shows the message)
         traceback.print_exc(file=sys.stderr)
         emit(Error(f"The worker failed: {type(exc).__name__}: {exc}"))
         return 1

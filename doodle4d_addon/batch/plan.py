@@ -249,7 +249,7 @@ def entry_of(line: str, where: str, args: argparse.Namespace) -> PromptEntry:
 
 
 def requests(entry: PromptEntry, args: argparse.Namespace) -> tuple[dict, dict | None]:
-    """The entry's requests (core.settings, built from the options as the panel builds them), as
+    """The entry's requests (core.config.settings, built from the options as the panel builds them), as
     the worker protocol's plain dicts."""
     from ..core.config.fields import to_dict
     from ..core.config.requests import build_requests
@@ -303,7 +303,11 @@ def entry_record(entry: PromptEntry, plan: Plan) -> dict:
         "seed": entry.seed,
         "mesh": str(Path(args.mesh).resolve()) if args.mesh else "",
         **({"document": str(Path(args.document).resolve())} if args.document else {}),
-        **({"init": str(Path(args.init).resolve()), "locked": start["locked"]} if args.init else {}),
+        **(
+            {"init": str(Path(args.init).resolve()), "locked": start["locked"]}
+            if args.init and start is not None
+            else {}
+        ),
         "fingerprint": fingerprint({"generate": generate, "animate": animate}, inputs),
     }
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 from bpy_extras import anim_utils
+
 from doodle4d.bake import strokes  # the installed project (both venvs)
 from doodle4d.blender_data import objects
 

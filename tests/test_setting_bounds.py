@@ -1,4 +1,4 @@
-"""Issue 42, classes 4 and 16: every number a run reads has a bound that fits it, checked before any
+"""Every number a run reads has a bound that fits it, checked before any
 work, in one sentence naming the setting (and the flag where there is one), the same through the
 options (panel and batch), the worker's request and the batch's flags; a loss that is no longer a
 number stops the run naming what to lower; a signal is honoured even inside one long computation."""
@@ -11,6 +11,7 @@ import math
 
 import pytest
 import torch
+
 from doodle4d import batch
 from doodle4d.core.config.fields import from_dict
 from doodle4d.core.config.limits import MAX_GUIDANCE_SCALE, MAX_PERP_NEG
@@ -18,7 +19,6 @@ from doodle4d.core.config.requests import OPTION, AnimateRequest, GenerateReques
 from doodle4d.core.errors import Doodle4DError
 from doodle4d.core.optim.loop import Run, StepOutput, optimise
 from doodle4d.core.worker.service import main as worker_main
-
 from tests.helpers import ROOT, run_blender_script
 
 
@@ -200,6 +200,6 @@ def test_the_panel_ends_where_the_settings_end_and_generate_refuses_as_the_batch
     }
     env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin"}
     run_blender_script(
-        blender_python, ROOT / "tests" / "blender_scripts" / "probe_bounds.py", extension_zip,
+        blender_python, ROOT / "tests" / "blender_scripts" / "slider_bounds.py", extension_zip,
         json.dumps(expected), env=env, timeout=300,
     )  # fmt: skip

@@ -1,4 +1,4 @@
-"""Issue 42, classes 10 and 11: the files written from a sketch say what the document says, as
+"""The files written from a sketch say what the document says, as
 the libraries that read them see it. Each motion GIF has one frame per animation frame, read back
 with Pillow, also where the motion stands still or the sketch is a dot; the USD extent holds the
 extent USD itself computes (widths included) at the default time and at every time sample, static
@@ -9,10 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pygltflib
 import pytest
+from PIL import Image
+
 from doodle4d.core.document.exports import write_motion_gifs, write_outputs
 from doodle4d.core.document.interchange import write_glb, write_usd
 from doodle4d.core.document.sketch import SketchDocument
-from PIL import Image
 
 
 def strokes(n: int = 3, seed: int = 0) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Issue 42, class 7: text with control characters is refused in a request, before any work, naming
+"""Text with control characters is refused in a request, before any work, naming
 the setting and the batch's flag (prompts, negative prompts, model references, the mesh file, the
 view template: all of it lands in SVG titles, USD data, glTF names and Blender names), and a
 document that brings such text still writes files their own readers accept (every SVG parses as
@@ -12,6 +12,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pygltflib
 import pytest
+
 from doodle4d import batch
 from doodle4d.core.config.fields import from_dict
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest, build_requests
