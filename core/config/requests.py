@@ -282,6 +282,12 @@ class Stage2Settings:
     max_translation: float = setting(
         0.0, doc="Largest global translation per axis, in sketch radii (0: unbounded)", min=0.0, max=100.0
     )
+    motion_search: bool = False
+    search_draws: int = setting(
+        16, doc="Noise draws the motion search ranks its candidates on", min=1, max=1024
+    )
+    search_t_min: float = setting(0.05, doc="The motion search's lowest t (a fraction)", min=0.0, max=1.0)
+    search_t_max: float = setting(0.6, doc="The motion search's highest t (a fraction)", min=0.0, max=1.0)
     max_scale_change: float = setting(
         0.0, doc="Largest change of the global scale, a fraction (0: unbounded)", min=0.0, max=0.99
     )

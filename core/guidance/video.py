@@ -237,6 +237,55 @@ class VideoSDSGuidance(FrozenPrior):
         """L = 0.5 Σ (z - sg(z - g))², whose gradient w.r.t. ``latents`` is exactly g."""
         return detached_target_loss(latents, self.sds_grad(latents.detach(), t, noise)[0])
 
+    @torch.no_grad()
+    def rank(
+        self,
+        clips: torch.Tensor,
+        draws: int,
+        generator: RNG,
+        t_range: tuple[float, float],
+        batch: int = 8,
+    ) -> torch.Tensor:
+        """How much the motion prompt helps the model denoise each of C candidate clips
+        (C, V, K, 3, H, W) in [0, 1]: (C,), lower is better, the prior's own judgement with no
+        optimisation (a diffusion model as a zero-shot classifier, Li et al. 2023).
+
+        For each of ``draws`` (t, ε), shared by every candidate (common random numbers, so the
+        candidates are compared on the same noise), t ~ U[t_range] as fractions of the
+        schedule: the ε-prediction error under the prompt minus its mean under the other branches
+        of the UNet batch (the negative prompt, and with Perp-Neg the empty one), averaged over
+        the views, frames and draws. ``batch`` candidates go through one UNet call."""
+        n, views = clips.shape[:2]
+        latents = torch.cat(  # (C·V, 4, K, h, w), candidate-major
+            [self.encode_frames(clips[i : i + batch].flatten(0, 1)) for i in range(0, n, batch)]
+        )
+        last = self.num_train_timesteps - 1
+        low = min(int(t_range[0] * self.num_train_timesteps), last)
+        high = min(max(int(t_range[1] * self.num_train_timesteps), low), last)
+        rng_device = generator.device if generator is not None else torch.device("cpu")
+        branches = len(self.branches)
+        totals = torch.zeros(n, branches)
+        for _ in range(draws):
+            t = torch.randint(low, high + 1, (1,), generator=generator, device=rng_device)
+            noise = torch.randn((views, *latents.shape[1:]), generator=generator, device=rng_device)
+            noise = noise.to(self.device).repeat(n, 1, 1, 1, 1)  # the same ε for every candidate
+            alpha_bar = self.alphas_cumprod[t.to(self.device)].view(1, 1, 1, 1, 1)
+            noisy = alpha_bar.sqrt() * latents + (1 - alpha_bar).sqrt() * noise
+            chunk = batch * views
+            for i in range(0, n * views, chunk):
+                x_t = noisy[i : i + chunk]
+                m = x_t.shape[0]
+                text = torch.cat([embedding.expand(m, -1, -1) for embedding in self.branches])
+                steps = t.to(self.device).expand(m * branches)
+                prediction = self.unet(
+                    torch.cat([x_t] * branches).to(self.dtype), steps, encoder_hidden_states=text
+                ).sample.float()
+                eps = self.epsilon(prediction, torch.cat([x_t] * branches), steps)
+                error = ((eps - torch.cat([noise[i : i + chunk]] * branches)) ** 2).flatten(1).mean(1)
+                error = error.view(branches, m // views, views).mean(2)  # (branches, candidates)
+                totals[i // views : i // views + m // views] += error.T.cpu() / draws
+        return totals[:, 0] - totals[:, 1:].mean(1)
+
     def score(
         self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG
     ) -> GuidanceOutput:

@@ -188,6 +188,8 @@ def animate(
         result.frames = result.frames.astype(np.result_type(result.frames, document.frames))
         result.frames[document.pinned] = document.frames[document.pinned]
     settings = settings_record(request, device, guidance, threads)
+    if result.search is not None:  # what the prior chose to start from (Stage2Settings.motion_search)
+        settings["motion_search_result"] = result.search
     fps = request.stage2.fps
     return result.document(document, request.motion_prompt, settings, fps, document.pinned), result.cancelled
 

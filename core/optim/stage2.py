@@ -32,8 +32,10 @@ from ..document.sketch import SketchDocument
 from ..errors import Doodle4DError
 from ..geometry.cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, motion_cameras
 from ..guidance.base import Guidance
+from ..guidance.combined import guidance_parts
 from ..render.raster import render, render_depth_colour
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
+from .motion_search import candidate_motions, search_motion
 
 STAGE = Stage.STAGE2
 
@@ -68,6 +70,27 @@ def axis_angle_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     return eye + sin * cross + (1 - cos) * (cross @ cross)
 
 
+def rigid_displacement(static: torch.Tensor, params: torch.Tensor, settings: Stage2Settings) -> torch.Tensor:
+    """The displacement (K, N, 4, 3) of the sketch ``static`` (N, 4, 3) by K similarity
+    transforms about its centre, ``params`` (K, 7): rotation vector (radians), log scale and
+    translation (metres), the scale kept within ``max_scale_change`` and the translation within
+    ``max_translation`` sketch radii per axis (smooth clamps, where they are set)."""
+    k = params.shape[0]
+    log_scale, translation = params[:, 3], params[:, 4:]
+    if settings.max_scale_change > 0:  # a smooth clamp of the scale to [1 / (1 + b), 1 + b]
+        limit = math.log1p(settings.max_scale_change)
+        log_scale = limit * torch.tanh(log_scale / limit)
+    relative = static - static.reshape(-1, 3).mean(0)  # about the centre
+    if settings.max_translation > 0:  # a smooth clamp of each axis to ± that many radii
+        radius = float(relative.reshape(-1, 3).norm(dim=-1).max().clamp_min(1e-6))
+        limit = settings.max_translation * radius
+        translation = limit * torch.tanh(translation / limit)
+    rotation = axis_angle_matrix(params[:, :3])  # (K, 3, 3)
+    scale = torch.exp(log_scale).view(k, 1, 1, 1)
+    turned = torch.einsum("kij,npj->knpi", rotation, relative) * scale  # exactly `relative` at rest
+    return (turned - relative) + translation.view(k, 1, 1, 3)
+
+
 class MotionField(nn.Module):
     """Displacements Δp^(k) of a fixed static sketch for K frames.
 
@@ -84,6 +107,7 @@ class MotionField(nn.Module):
         self.register_buffer("static", static.detach().clone())  # (N, 4, 3)
         self.settings = settings
         self.anchored = anchored
+        self.base: torch.Tensor | None = None  # (K, 7) a searched global motion (motion_search)
         n_points = static.shape[0] * 4
         n_time = 2 * settings.time_frequencies
         self.local = nn.Sequential(
@@ -113,14 +137,17 @@ class MotionField(nn.Module):
     def displacement(self, k: int, alpha: float = 1.0, local: float = 1.0) -> torch.Tensor:
         """Δp for K frames: (K, N, 4, 3); ``local`` weighs the local part (0 leaves it out).
 
-        α scales the displacement (the paper's), or with ``rigid_alpha`` the global part's rotation,
-        log scale and translation, so that every frame of the growing motion is a rigid copy."""
+        α scales the displacement (the paper's), or with ``rigid_alpha`` or a searched global
+        motion (:attr:`base`) the global part's own rotation, log scale and translation on top of
+        that base (which α leaves whole), so that every frame of the growing motion is a rigid
+        copy of the sketch."""
         static = self.static
         n = static.shape[0]
         time = self.time_features(k)  # (K, 2F)
+        on_parameters = self.settings.rigid_alpha or self.base is not None
         total = static.new_zeros(k, n, 4, 3)
         if self.settings.global_motion:
-            total = total + self.rigid(self.global_(time), alpha if self.settings.rigid_alpha else 1.0)
+            total = total + self.rigid(self.global_(time), alpha if on_parameters else 1.0)
         if self.settings.local_motion and local > 0:
             planes = []
             for index, view in enumerate(MOTION_VIEWS):
@@ -132,34 +159,23 @@ class MotionField(nn.Module):
                     out = out - out[:1]
                 planes.append(out.view(k, n, 4, 2))
             deformation = local * self.settings.local_weight * recombine(planes[0], planes[1])
-            total = total + (alpha * deformation if self.settings.rigid_alpha else deformation)
-        return total if self.settings.rigid_alpha else alpha * total
+            total = total + (alpha * deformation if on_parameters else deformation)
+        return total if on_parameters else alpha * total
 
     def rigid(self, params: torch.Tensor, alpha: float = 1.0) -> torch.Tensor:
-        """The global part's displacement (K, N, 4, 3) from its (K, 7) parameters (rotation vector,
-        log scale, translation) times ``alpha``, about the sketch's centre."""
-        k = params.shape[0]
+        """The global part's displacement (K, N, 4, 3) from the MLP's (K, 7) output: rotation
+        vector, log scale and translation, each times its gain (``rotation_gain``,
+        ``translation_gain``) and ``alpha``, added to the searched :attr:`base` if there is one."""
         if self.anchored:  # identity rotation, unit scale, no translation at frame 0
             params = params - params[:1]
-        params = alpha * params
         settings = self.settings
-        rotvec = params[:, :3] if settings.rotation_gain == 1 else settings.rotation_gain * params[:, :3]
-        log_scale = params[:, 3]
-        if settings.max_scale_change > 0:  # a smooth clamp of the scale to [1 / (1 + b), 1 + b]
-            limit = math.log1p(settings.max_scale_change)
-            log_scale = limit * torch.tanh(log_scale / limit)
-        translation = params[:, 4:]
-        if settings.translation_gain != 1:
-            translation = settings.translation_gain * translation
-        relative = self.static - self.static.reshape(-1, 3).mean(0)  # about the centre
-        if settings.max_translation > 0:  # a smooth clamp of each axis to ± that many radii
-            radius = float(relative.reshape(-1, 3).norm(dim=-1).max().clamp_min(1e-6))
-            limit = settings.max_translation * radius
-            translation = limit * torch.tanh(translation / limit)
-        rotation = axis_angle_matrix(rotvec)  # (K, 3, 3)
-        scale = torch.exp(log_scale).view(k, 1, 1, 1)
-        turned = torch.einsum("kij,npj->knpi", rotation, relative) * scale  # exactly `relative` at rest
-        return (turned - relative) + translation.view(k, 1, 1, 3)
+        params = alpha * params
+        if settings.rotation_gain != 1 or settings.translation_gain != 1:
+            gains = params.new_tensor([settings.rotation_gain] * 3 + [1.0] + [settings.translation_gain] * 3)
+            params = params * gains
+        if self.base is not None:
+            params = self.base + params
+        return rigid_displacement(self.static, params, settings)
 
     def frames(self, k: int, alpha: float = 1.0, local: float = 1.0) -> torch.Tensor:
         """Absolute control points of every frame, p^(0) + Δp^(k): (K, N, 4, 3)."""
@@ -182,6 +198,7 @@ class Stage2Result:
     cancelled: bool
     last_loss: float
     history: dict[str, list[float | None]] = field(default_factory=dict)
+    search: dict | None = None  # what the motion search chose (motion_search), for the document
 
     def document(
         self,
@@ -255,6 +272,10 @@ def run_stage2(
     generator = torch.Generator().manual_seed(int(seed))
     cameras = motion_cameras(static.cpu(), settings).to(device)  # framed once, on the static sketch
     existing = initial is not None or bool(pinned.any())
+    search = None
+    ranker = _ranker(guidance)
+    if settings.motion_search and not existing and ranker is not None:
+        field_.base, search = _search(field_, static, cameras, settings, ranker, seed)
 
     def schedules(iteration: int) -> tuple[float, float]:
         if existing:  # the motion is there already: no ramp from rest
@@ -267,10 +288,7 @@ def run_stage2(
         own = static + field_.displacement(k, alpha, local)  # (K, N, 4, 3)
         frames = torch.where(pinned.view(k, 1, 1, 1), pin_values, own)
         displacement = frames - static
-        if settings.depth_colour:  # the clips a prior trained on depth-coloured strokes knows
-            images = render_depth_colour(frames, cameras, static, settings.raster)
-        else:
-            images = render(frames, cameras, settings.raster).rgb()  # (2·K, 3, H, W), view-major
+        images = _videos(frames, cameras, static, settings).flatten(0, 1)  # (2·K, 3, H, W), view-major
         if hook is not None:
             hook("render", images)
         videos = images.view(len(MOTION_VIEWS), k, 3, s.height, s.width)
@@ -296,8 +314,8 @@ def run_stage2(
         generator=generator,
         seed=seed,
         fingerprint=tuple(static.shape),
-        state=lambda: {"field": field_.state_dict()},
-        load=lambda state: field_.load_state_dict(state["field"]),
+        state=lambda: {"field": field_.state_dict(), "base": field_.base},
+        load=lambda state: _load(field_, state),
         preview_every=settings.preview_every,
         checkpoint_every=settings.checkpoint_every,
         diverged="lower the setting animate.video.guidance_scale (--motion-guidance-scale), "
@@ -308,8 +326,52 @@ def run_stage2(
         final = field_.frames(k, *schedules(outcome.iterations_done - 1))
         final = torch.where(pinned.view(k, 1, 1, 1), pin_values, final)
     return Stage2Result(
-        final.cpu().numpy(), outcome.iterations_done, outcome.cancelled, outcome.last_loss, outcome.history
+        final.cpu().numpy(),
+        outcome.iterations_done,
+        outcome.cancelled,
+        outcome.last_loss,
+        outcome.history,
+        search,
     )
+
+
+def _videos(frames: torch.Tensor, cameras, static: torch.Tensor, settings: Stage2Settings) -> torch.Tensor:
+    """The front and side videos of frames (K, N, 4, 3) as the prior takes them: (2, K, 3, H, W)."""
+    if settings.depth_colour:  # the clips a prior trained on depth-coloured strokes knows
+        images = render_depth_colour(frames, cameras, static, settings.raster)
+    else:
+        images = render(frames, cameras, settings.raster).rgb()  # (2·K, 3, H, W), view-major
+    return images.view(len(MOTION_VIEWS), len(frames), *images.shape[1:])
+
+
+def _ranker(guidance: Guidance):
+    """The part of ``guidance`` that can rank candidate clips (a video prior's ``rank``), or None."""
+    return next((part for part in guidance_parts(guidance) if hasattr(part, "rank")), None)
+
+
+def _search(field_: MotionField, static, cameras, settings: Stage2Settings, ranker, seed: int):
+    """The global base motion the prior ranks best (:mod:`core.optim.motion_search`) and the record."""
+    k = settings.num_frames
+    radius = float((static.reshape(-1, 3) - static.reshape(-1, 3).mean(0)).norm(dim=-1).max())
+    candidates = candidate_motions(k, radius, settings.loop)
+    generator = torch.Generator().manual_seed(int(seed))
+    t_range = (settings.search_t_min, settings.search_t_max)
+
+    def clips(params: torch.Tensor) -> torch.Tensor:
+        frames = static + rigid_displacement(static, params.to(static), settings)
+        return _videos(frames, cameras, static, settings)
+
+    def rank(batch: torch.Tensor) -> torch.Tensor:
+        return ranker.rank(batch, settings.search_draws, generator, t_range)
+
+    chosen, record = search_motion(candidates, clips, rank)
+    record |= {"draws": settings.search_draws, "t": list(t_range)}
+    return chosen.params.to(static), record
+
+
+def _load(field_: MotionField, state: dict) -> None:
+    field_.load_state_dict(state["field"])
+    field_.base = state.get("base")
 
 
 def _as_frames(frames: np.ndarray, k: int, static: torch.Tensor, what: str) -> torch.Tensor:
