@@ -28,9 +28,11 @@ from dataclasses import dataclass
 import torch
 
 AXES = ("x", "y", "z")
-TURNS_DEG = (45.0, 90.0)  # a turn at a steady rate, over the clip
-ROCKS_DEG = (15.0, 30.0)  # a rock out and back, sin(2πs)
-HOPS = (0.25, 0.5)  # sketch radii, up and down, sin(πs)
+TURNS_DEG = (45.0, 90.0)  # a turn in place about the vertical at a steady rate, over the clip
+TUMBLES_DEG = (90.0,)  # a turn about a horizontal axis (a flip), over the clip
+ROCKS_DEG = (15.0, 30.0)  # a rock out and back about any axis, sin(2πs)
+HOPS = (0.25, 0.5)  # sketch radii up and down again, sin(πs)
+SHIFTS = (0.25,)  # sketch radii along a horizontal axis and back, sin(πs)
 
 
 @dataclass(frozen=True)
@@ -44,22 +46,30 @@ class Candidate:
 
 
 def candidate_motions(k: int, radius: float, loop: bool = False) -> list[Candidate]:
-    """The still sketch, then per axis and direction the turns of :data:`TURNS_DEG` (angle ∝ s),
-    the rocks of :data:`ROCKS_DEG` (angle ∝ sin 2πs) and the hops of :data:`HOPS` sketch radii
-    ``radius`` (offset ∝ sin πs), over s = k / (K − 1), or k / K when the motion loops."""
+    """The motions a standing sketch can make in one clip, over s = k / (K − 1) (k / K when the
+    motion loops): standing still; turning in place about the vertical z either way by
+    :data:`TURNS_DEG` (angle ∝ s); flipping about x or y either way by :data:`TUMBLES_DEG`;
+    rocking about any axis either way by :data:`ROCKS_DEG` (angle ∝ sin 2πs); hopping up by
+    :data:`HOPS` sketch radii ``radius`` (lift ∝ sin πs); shifting along x or y either way by
+    :data:`SHIFTS` radii (∝ sin πs). Not sinking down: a standing sketch has the ground below."""
     s = torch.arange(k, dtype=torch.float32) / (k if loop else max(k - 1, 1))
-    profiles = {
-        "turn": (TURNS_DEG, s, 0, math.radians(1.0)),
-        "rock": (ROCKS_DEG, torch.sin(2 * math.pi * s), 0, math.radians(1.0)),
-        "hop": (HOPS, torch.sin(math.pi * s), 4, radius),
-    }
+    once, wave, arc = s, torch.sin(2 * math.pi * s), torch.sin(math.pi * s)
+    degree = math.radians(1.0)
+    # (kind, axes, signs, amplitudes, profile, first parameter of the axis block, unit)
+    families = (
+        ("turn", "z", (1.0, -1.0), TURNS_DEG, once, 0, degree),
+        ("turn", "xy", (1.0, -1.0), TUMBLES_DEG, once, 0, degree),
+        ("rock", "xyz", (1.0, -1.0), ROCKS_DEG, wave, 0, degree),
+        ("hop", "z", (1.0,), HOPS, arc, 4, radius),
+        ("shift", "xy", (1.0, -1.0), SHIFTS, arc, 4, radius),
+    )
     candidates = [Candidate("still", torch.zeros(k, 7))]
-    for kind, (amplitudes, profile, offset, unit) in profiles.items():
-        for axis_index, axis in enumerate(AXES):
-            for sign in (1.0, -1.0):
+    for kind, axes, signs, amplitudes, profile, first, unit in families:
+        for axis in axes:
+            for sign in signs:
                 for amplitude in amplitudes:
                     params = torch.zeros(k, 7)
-                    params[:, offset + axis_index] = sign * amplitude * unit * profile
+                    params[:, first + AXES.index(axis)] = sign * amplitude * unit * profile
                     name = f"{kind} {axis} {'+' if sign > 0 else '-'}{amplitude:g}"
                     candidates.append(Candidate(name, params))
     return candidates
@@ -68,19 +78,25 @@ def candidate_motions(k: int, radius: float, loop: bool = False) -> list[Candida
 def search_motion(
     candidates: list[Candidate],
     render: Callable[[torch.Tensor], torch.Tensor],
-    rank: Callable[[torch.Tensor], torch.Tensor],
+    rank: Callable[[torch.Tensor, int], torch.Tensor],
+    draws: int,
+    finalists: int = 6,
 ) -> tuple[Candidate, dict]:
-    """The candidate whose clips ``rank`` scores lowest, and a record of the search.
+    """The candidate the prior ranks best, found in two rounds, and a record of the search.
 
     ``render`` (K, 7) params → the clips (V, K, 3, H, W) Stage II would hand the prior;
-    ``rank`` (C, V, K, 3, H, W) → (C,) scores. The record: the chosen name and every candidate's
-    score (rounded), for the document."""
+    ``rank`` (C, V, K, 3, H, W) clips and a number of draws → (C,) scores, lower is better.
+    Round one scores every candidate on a quarter of ``draws``; round two scores the best
+    ``finalists`` again on ``draws`` fresh ones and chooses among them (successive halving: the
+    clear losers cost a few draws only). The record: the chosen name, and each finalist's
+    round-two score and each other candidate's round-one score (rounded), for the document."""
     with torch.no_grad():
         clips = torch.stack([render(candidate.params) for candidate in candidates])
-        scores = rank(clips)
-    best = int(torch.argmin(scores))
-    record = {
-        "chosen": candidates[best].name,
-        "scores": {c.name: round(float(v), 7) for c, v in zip(candidates, scores, strict=True)},
-    }
+        first = rank(clips, max(1, draws // 4))
+        order = torch.argsort(first)[: max(1, min(finalists, len(candidates)))]
+        second = rank(clips[order], draws)
+    best = int(order[int(torch.argmin(second))])
+    scores = {c.name: round(float(v), 7) for c, v in zip(candidates, first, strict=True)}
+    finals = {candidates[int(i)].name: round(float(v), 7) for i, v in zip(order, second, strict=True)}
+    record = {"chosen": candidates[best].name, "finalists": finals, "first_round": scores}
     return candidates[best], record

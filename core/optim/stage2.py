@@ -361,10 +361,10 @@ def _search(field_: MotionField, static, cameras, settings: Stage2Settings, rank
         frames = static + rigid_displacement(static, params.to(static), settings)
         return _videos(frames, cameras, static, settings)
 
-    def rank(batch: torch.Tensor) -> torch.Tensor:
-        return ranker.rank(batch, settings.search_draws, generator, t_range)
+    def rank(batch: torch.Tensor, draws: int) -> torch.Tensor:
+        return ranker.rank(batch, draws, generator, t_range)
 
-    chosen, record = search_motion(candidates, clips, rank)
+    chosen, record = search_motion(candidates, clips, rank, settings.search_draws)
     record |= {"draws": settings.search_draws, "t": list(t_range)}
     return chosen.params.to(static), record
 
