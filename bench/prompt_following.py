@@ -61,7 +61,7 @@ from doodle4d.core.render.raster import render
 # On the toy priors, one CPU thread unless --threads says otherwise: runs repeat bit for bit.
 TOY = {"image_model": toy_settings.TOY, "video_model": toy_settings.TOY, "threads": 1}
 MESH_FOLDER = Path(tempfile.gettempdir()) / f"doodle4d-toy-meshes-{os.getpid()}"  # the five shapes' STL files
-MOTION_OBJECTS = ("teapot", "suzanne", "beetle")
+MOTION_OBJECTS = ("teapot", "suzanne", "beetle", *toy_data.UNSEEN)  # two the priors never saw
 
 
 # --------------------------------------------------------------------------- measuring a sketch
@@ -312,7 +312,7 @@ def run_stage1(
 
 def motion_sketch(name: str, seed: int) -> SketchDocument:
     """The mesh path's sketch of the object, kept in the unit frame (a seed the priors never saw)."""
-    paths = toy_data.mesh_paths(MESH_FOLDER)
+    paths = {**toy_data.mesh_paths(MESH_FOLDER), **toy_data.unseen_meshes(MESH_FOLDER)}
     points = toy_data.sketch_mesh(paths[name], 16, 100 + seed)
     return SketchDocument(control_points=points, prompt=f"a {name}", seed=seed)
 
@@ -328,17 +328,67 @@ def run_stage2(
     )
     start = time.perf_counter()
     document, _ = animate(static, request)
-    fit = fit_motion(document.frames)
-    row = {
+    row = motion_row(name, motion, seed, document.frames, time.perf_counter() - start)
+    search = document.settings.get("motion", {}).get("motion_search_result")
+    if search:
+        row["search_chose"] = search["chosen"]
+    return row, document
+
+
+def motion_row(name: str, motion: str, seed: int, frames: np.ndarray, seconds: float, tree: str = "") -> dict:
+    """A Stage II run's line: its fit (:func:`fit_motion`), the prompted kind (``ok``), the goals
+    (:func:`motion_goals`) and the time; ``tree`` names the commit it ran on (empty: this one)."""
+    fit = fit_motion(frames)
+    return {
         "stage": "stage2",
+        "tree": tree or "this tree",
         "object": name,
         "motion": motion,
         "seed": seed,
         **fit,
         "ok": motion_ok(motion, fit),
+        **motion_goals(motion, fit),
+        "seconds": round(seconds, 2),
     }
-    row["seconds"] = round(time.perf_counter() - start, 2)
-    return row, document
+
+
+Run = tuple[str, str, int, SketchDocument]  # object, motion, seed, static sketch
+
+
+def baseline_rows(revision: str, runs: list[Run], scratch: Path) -> list[dict]:
+    """The same Stage II runs (object, motion, seed, static sketch) on another commit: its tree
+    as a worktree (:func:`bench.contention.baseline_tree`), :mod:`bench.motion_driver` run there
+    with one thread, its frames read with this tree's :func:`motion_row`."""
+    import subprocess
+    import sys
+
+    from bench.contention import baseline_tree, git
+
+    tree, name = baseline_tree(revision, scratch)
+    try:
+        jobs = []
+        for index, (obj, motion, seed, static) in enumerate(runs):
+            points = scratch / f"static-{index}.npy"
+            np.save(points, np.asarray(static.control_points, dtype=np.float32))
+            prompt = toy_data.MOTION_PROMPT.format(name=obj, motion=motion)
+            jobs.append(
+                {"points": str(points), "motion_prompt": prompt, "seed": seed, "name": f"run-{index}"}
+            )
+        (scratch / "jobs.json").write_text(json.dumps(jobs), encoding="utf-8")
+        env = {**os.environ, "PYTHONPATH": str(tree / "pkg"), "OMP_NUM_THREADS": "1"}
+        driver = Path(__file__).resolve().parent / "motion_driver.py"
+        subprocess.run(
+            [sys.executable, str(driver), str(scratch / "jobs.json"), str(scratch / "frames")],
+            cwd=tree, env=env, check=True,
+        )  # fmt: skip
+        rows = []
+        for index, (obj, motion, seed, _) in enumerate(runs):
+            frames = np.load(scratch / "frames" / f"run-{index}.npy")
+            timing = json.loads((scratch / "frames" / f"run-{index}.json").read_text(encoding="utf-8"))
+            rows.append(motion_row(obj, motion, seed, frames, timing["seconds"], name))
+        return rows
+    finally:
+        git("worktree", "remove", "--force", str(tree))
 
 
 @torch.no_grad()
@@ -559,17 +609,27 @@ def sheet(rows: list[list[torch.Tensor]], path: Path, scale: int = 1) -> None:
 
 @torch.no_grad()
 def overlay(document: SketchDocument) -> torch.Tensor:
-    """The front view of the frames, each darker than the one before: (64, 64)."""
-    from doodle4d.core.geometry.cameras import motion_cameras
+    """The front view of the frames framed on the motion (every frame in view), each darker than
+    the one before: (64, 64)."""
+    from doodle4d.core.document.exports import motion_framing
+    from doodle4d.core.geometry.cameras import PLANE_AXES
 
-    cameras = motion_cameras(document.frames[0], toy_data.stage2_settings(len(document.frames)))
+    settings = toy_data.stage2_settings(len(document.frames))
+    camera = motion_framing(document.frames, settings.camera, PLANE_AXES["front"])
+    cameras = canonical_cameras(["front"], camera)
     frames = torch.as_tensor(np.asarray(document.frames, dtype=np.float32))
-    ink = 1 - toy_data.reduce(render(frames, cameras, RasterSettings()).rgb())[: len(frames)]  # front
+    ink = 1 - toy_data.reduce(render(frames, cameras, RasterSettings()).rgb())  # front
     weights = torch.linspace(0.25, 1.0, len(frames))[:, None, None]
     return 1 - (ink * weights).amax(0)
 
 
 def _mean(rows: list[dict], key: str, digits: int) -> float:
+    """The runs' mean of ``key`` (of |sway|, whose sign is the rock's first way), or for the scale
+    the lowest and the highest of all their frames."""
+    if key == "scale_min":
+        return round(min(r[key] for r in rows), digits)
+    if key == "scale_max":
+        return round(max(r[key] for r in rows), digits)
     return round(float(np.mean([abs(r[key]) if key == "sway_max_deg" else r[key] for r in rows])), digits)
 
 
@@ -588,9 +648,16 @@ MEANS = {
     ),
     "stage2": (
         ("ok", "ok", 3),
+        ("reaches", "reaches", 3),
+        ("scale_ok", "scale_ok", 3),
+        ("rigid_ok", "rigid_ok", 3),
         ("turn_deg", "turn_deg", 2),
+        ("turn_max_deg", "turn_max_deg", 2),
         ("lift_range", "lift_range", 4),
         ("sway_max_deg", "sway_max_deg", 2),
+        ("scale_min", "scale_min", 3),
+        ("scale_max", "scale_max", 3),
+        ("unexplained", "unexplained", 3),
         ("first_step", "first_step", 2),
         ("seconds", "seconds", 1),
     ),
@@ -606,9 +673,9 @@ def summarise(rows: list[dict]) -> list[dict]:
         ("prior", "motion"),
         ("orientation", "variant"),
     ):
-        for value in dict.fromkeys(r[by] for r in rows if r["stage"] == stage):
-            mine = [r for r in rows if r["stage"] == stage and r[by] == value]
-            line = {"summary": stage, by: value, "runs": len(mine)}
+        for tree, value in dict.fromkeys((r.get("tree", ""), r[by]) for r in rows if r["stage"] == stage):
+            mine = [r for r in rows if r["stage"] == stage and r[by] == value and r.get("tree", "") == tree]
+            line = {"summary": stage, **({"tree": tree} if tree else {}), by: value, "runs": len(mine)}
             out.append(line | {name: _mean(mine, key, digits) for name, key, digits in MEANS[stage]})
     return out
 
@@ -627,12 +694,17 @@ def markdown(summary: list[dict], differs: list[dict], breaks: dict | None) -> s
     ]
     stage2 = [
         [
+            s.get("tree", ""),
             s["motion"],
             s["runs"],
             f"{s['ok']:.0%}",
+            f"{s['reaches']:.0%}",
             s["turn_deg"],
-            s["lift_range"],
             s["sway_max_deg"],
+            s["lift_range"],
+            f"{s['scale_min']:.2f}–{s['scale_max']:.2f}",
+            f"{s['scale_ok']:.0%}",
+            s["unexplained"],
             s["first_step"],
             s["seconds"],
         ]
@@ -647,12 +719,17 @@ def markdown(summary: list[dict], differs: list[dict], breaks: dict | None) -> s
     lines += [""] + table(
         "Stage II on the toy video prior",
         [
+            "tree",
             "motion",
             "runs",
-            "shows the prompted motion",
-            "mean turn (°)",
-            "lift (radii)",
-            "sway (°)",
+            "the prompted kind",
+            "reaches its goal",
+            "mean turn at the last frame (°)",
+            "mean peak sway (°)",
+            "mean lift (radii)",
+            "scale, every frame",
+            "scale within 0.85–1.15",
+            "unexplained share",
             "first step / mean step",
             "s / run",
         ],
@@ -714,6 +791,15 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         "--iterations", type=int, default=None, help="Stage I iterations (default: the toy's)"
     )
     parser.add_argument("--motion-iterations", type=int, default=None)
+    parser.add_argument(
+        "--motion-first-seed", type=int, default=1, help="Stage II's seeds start here (the tests use 0)"
+    )
+    parser.add_argument(
+        "--baseline", default="", help="a git revision whose Stage II runs beside this tree's"
+    )
+    parser.add_argument(
+        "--baseline-rows", type=Path, help="a prompt_following.jsonl whose Stage II rows stand beside these"
+    )
     parser.add_argument("--breaks", action="store_true", help="run the short checks under each break")
     parser.add_argument("--results", type=Path, help="append the summary lines here (JSON lines)")
     parser.add_argument("--threads", type=int, default=1, help="CPU threads per run (0: the thread policy)")
@@ -763,30 +849,41 @@ def main(argv: list[str] | None = None) -> int:
                     row, _ = run_stage1(name, seed, variant, model, objects, args.iterations, False, views)
                     keep(row | {"stage": "orientation"})
     differs = []
-    if "stage2" in parts:
-        motion_rows = []
+    runs: list[Run] = []
+    if "stage2" in parts or args.baseline:
+        seeds = range(args.motion_first_seed, args.motion_first_seed + args.seeds)
         for name in args.motion_objects.split(","):
-            for seed in range(args.seeds):
+            for seed in seeds:
                 static = motion_sketch(name, seed)
-                documents = {}
-                for motion in toy_data.MOTIONS:
-                    row, documents[motion.name] = run_stage2(
-                        name, motion.name, seed, static, args.motion_iterations
-                    )
-                    keep(row)
-                a, b = documents["turning left"].frames, documents["jumping"].frames
-                radius = float(
-                    np.linalg.norm(a[0].reshape(-1, 3) - a[0].reshape(-1, 3).mean(0), axis=1).max()
-                )
-                differs.append(
-                    {
-                        "object": name,
-                        "seed": seed,
-                        "left_vs_jumping": float(np.linalg.norm(a - b, axis=-1).mean() / radius),
-                    }
-                )
-                motion_rows.append([overlay(documents[m.name]) for m in toy_data.MOTIONS])
+                runs += [(name, motion.name, seed, static) for motion in toy_data.MOTIONS]
+    if "stage2" in parts:
+        motion_rows, documents = [], {}
+        for name, motion, seed, static in runs:
+            row, documents[motion] = run_stage2(name, motion, seed, static, args.motion_iterations)
+            keep(row)
+            if len(documents) < len(toy_data.MOTIONS):
+                continue
+            a, b = documents["turning left"].frames, documents["jumping"].frames
+            radius = float(np.linalg.norm(a[0].reshape(-1, 3) - a[0].reshape(-1, 3).mean(0), axis=1).max())
+            differs.append(
+                {
+                    "object": name,
+                    "seed": seed,
+                    "left_vs_jumping": float(np.linalg.norm(a - b, axis=-1).mean() / radius),
+                }
+            )
+            motion_rows.append([overlay(documents[m.name]) for m in toy_data.MOTIONS])
+            documents = {}
         sheet(motion_rows, args.out / "motion_sheet.png", 2)
+    if args.baseline:
+        scratch = Path(tempfile.mkdtemp(prefix="doodle4d-pf-baseline-"))
+        for row in baseline_rows(args.baseline, runs, scratch):
+            keep(row)
+    if args.baseline_rows:
+        for line in args.baseline_rows.read_text(encoding="utf-8").splitlines():
+            row = json.loads(line)
+            if row.get("stage") == "stage2" and row.get("tree", "this tree") != "this tree":
+                keep(row)
     if "prior" in parts:
         for row in motion_losses(args.motion_objects.split(","), args.seeds):
             keep(row)

@@ -102,6 +102,37 @@ def shape_meshes(folder: Path) -> dict[str, Path]:
     return paths
 
 
+UNSEEN = ("chair", "mug")  # meshes outside the toy world: neither prior saw them, nor their names
+
+
+def unseen_meshes(folder: Path) -> dict[str, Path]:
+    """Two Z-up STL meshes the priors never saw: a chair (a seat on four legs, a back) and a mug
+    (a cylinder with a handle)."""
+    import trimesh
+
+    folder.mkdir(parents=True, exist_ok=True)
+    seat = trimesh.creation.box((1.0, 1.0, 0.12), trimesh.transformations.translation_matrix((0, 0, 0.5)))
+    back = trimesh.creation.box((1.0, 0.12, 0.9), trimesh.transformations.translation_matrix((0, 0.44, 1.0)))
+    legs = [
+        trimesh.creation.box((0.1, 0.1, 0.5), trimesh.transformations.translation_matrix((x, y, 0.22)))
+        for x in (-0.42, 0.42)
+        for y in (-0.42, 0.42)
+    ]
+    body = trimesh.creation.cylinder(radius=0.5, height=1.1, sections=48)
+    handle = trimesh.creation.torus(major_radius=0.3, minor_radius=0.07)
+    handle.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, (1, 0, 0)))
+    handle.apply_translation((0.62, 0.0, 0.0))
+    made = {
+        "chair": trimesh.util.concatenate([seat, back, *legs]),
+        "mug": trimesh.util.concatenate([body, handle]),
+    }
+    paths = {}
+    for name, mesh in made.items():
+        paths[name] = folder / f"{name}.stl"
+        mesh.export(paths[name])
+    return paths
+
+
 def mesh_paths(folder: Path) -> dict[str, Path]:
     return {**{name: SHARED_MESHES / f"{name}.obj" for name in SHARED}, **shape_meshes(folder)}
 
