@@ -169,6 +169,13 @@ class VIEW3D_PT_doodle4d_mesh(_SubPanel, bpy.types.Panel):
         for name in ("mesh_file", "mesh_up", "mesh_strokes", "mesh_iterations"):
             col.prop(s, name)
         col.operator("doodle4d.sketch_mesh", icon="OUTLINER_OB_MESH")
+        # Then animate that sketch: the offline workflow needs no prompt and, on the toy video
+        # prior, nothing downloaded (docs/artist.md, "Animate a mesh of your own").
+        col.separator()
+        col.label(text="Then animate the sketch:")
+        col.prop(s, "motion_prompt")
+        col.prop(s, "video_model")
+        col.operator("doodle4d.animate", icon="PLAY")
         _prestart_once()
 
 

@@ -244,6 +244,7 @@ class VideoSDSGuidance(FrozenPrior):
         draws: int,
         generator: RNG,
         t_range: tuple[float, float],
+        against: str = "negative",
         batch: int = 8,
     ) -> torch.Tensor:
         """How much the motion prompt helps the model denoise each of C candidate clips
@@ -253,11 +254,12 @@ class VideoSDSGuidance(FrozenPrior):
         For each of ``draws`` (t, ε), shared by every candidate (common random numbers, so the
         candidates are compared on the same noise), t ~ U[t_range] as fractions of the
         schedule, the ε-prediction error e of each branch of the UNet batch, averaged over the
-        views, frames and draws; the score is e_prompt − e_negative (the negative prompt, or the
-        empty one), and with Perp-Neg (e_prompt − e_empty) − w (e_negative − e_empty), w =
-        ``perp_neg``: as in the guidance, what the negative prompt shares with the prompt (with *a
-        teapot turning right* against *a teapot turning left*: the teapot, a turn) does not count
-        for a candidate, what sets them apart does. ``batch`` candidates go through one UNet call."""
+        views, frames and draws. The score is e_prompt − e_other: ``against="negative"`` the
+        negative prompt's branch (with *a teapot turning right* against *a teapot turning left*:
+        what both share, the teapot and a turn, does not count; what sets them apart does),
+        ``against="empty"`` the empty prompt's (how much the prompt helps at all), where the batch
+        has both (Perp-Neg); otherwise the one other branch. ``batch`` candidates go through one
+        UNet call."""
         n, views = clips.shape[:2]
         latents = torch.cat(  # (C·V, 4, K, h, w), candidate-major
             [self.encode_frames(clips[i : i + batch].flatten(0, 1)) for i in range(0, n, batch)]
@@ -287,10 +289,10 @@ class VideoSDSGuidance(FrozenPrior):
                 error = ((eps - torch.cat([noise[i : i + chunk]] * branches)) ** 2).flatten(1).mean(1)
                 error = error.view(branches, m // views, views).mean(2)  # (branches, candidates)
                 totals[i // views : i // views + m // views] += error.T.cpu() / draws
-        if self.empty_embedding is not None:  # Perp-Neg's branches: prompt, empty, negative
-            prompt, empty, negative = totals.unbind(1)
-            return (prompt - empty) - self.settings.perp_neg * (negative - empty)
-        return totals[:, 0] - totals[:, 1]  # the prompt against the negative (or empty) prompt
+        if against not in ("negative", "empty"):
+            raise ValueError(f"against must be 'negative' or 'empty', not {against!r}")
+        other = 1 if self.empty_embedding is None or against == "empty" else 2  # prompt, empty, negative
+        return totals[:, 0] - totals[:, other]
 
     def score(
         self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG

@@ -78,23 +78,28 @@ def candidate_motions(k: int, radius: float, loop: bool = False) -> list[Candida
 def search_motion(
     candidates: list[Candidate],
     render: Callable[[torch.Tensor], torch.Tensor],
-    rank: Callable[[torch.Tensor, int], torch.Tensor],
+    rank: Callable[[torch.Tensor, int, str], torch.Tensor],
     draws: int,
     finalists: int = 6,
 ) -> tuple[Candidate, dict]:
     """The candidate the prior ranks best, found in two rounds, and a record of the search.
 
     ``render`` (K, 7) params → the clips (V, K, 3, H, W) Stage II would hand the prior;
-    ``rank`` (C, V, K, 3, H, W) clips and a number of draws → (C,) scores, lower is better.
-    Round one scores every candidate on a quarter of ``draws``; round two scores the best
-    ``finalists`` again on ``draws`` fresh ones and chooses among them (successive halving: the
-    clear losers cost a few draws only). The record: the chosen name, and each finalist's
-    round-two score and each other candidate's round-one score (rounded), for the document."""
+    ``rank`` (C, V, K, 3, H, W) clips, a number of draws and what the prompt is scored against →
+    (C,) scores, lower is better (:meth:`core.guidance.video.VideoSDSGuidance.rank`).
+
+    Round one scores every candidate on a quarter of ``draws`` by how much the prompt helps
+    against the empty prompt (which motions it asks for at all); round two scores the best
+    ``finalists`` on ``draws`` fresh ones against the negative prompt, where there is one (which
+    of them it asks for rather than what the negative prompt names: a turn's direction when the
+    negative prompt is the opposite turn), and chooses among them. The clear losers cost a few
+    draws only. The record: the chosen name, the finalists' round-two scores and every
+    candidate's round-one score (rounded), for the document."""
     with torch.no_grad():
         clips = torch.stack([render(candidate.params) for candidate in candidates])
-        first = rank(clips, max(1, draws // 4))
+        first = rank(clips, max(1, draws // 4), "empty")
         order = torch.argsort(first)[: max(1, min(finalists, len(candidates)))]
-        second = rank(clips[order], draws)
+        second = rank(clips[order], draws, "negative")
     best = int(order[int(torch.argmin(second))])
     scores = {c.name: round(float(v), 7) for c, v in zip(candidates, first, strict=True)}
     finals = {candidates[int(i)].name: round(float(v), 7) for i, v in zip(order, second, strict=True)}

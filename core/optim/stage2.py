@@ -361,8 +361,8 @@ def _search(field_: MotionField, static, cameras, settings: Stage2Settings, rank
         frames = static + rigid_displacement(static, params.to(static), settings)
         return _videos(frames, cameras, static, settings)
 
-    def rank(batch: torch.Tensor, draws: int) -> torch.Tensor:
-        return ranker.rank(batch, draws, generator, t_range)
+    def rank(batch: torch.Tensor, draws: int, against: str) -> torch.Tensor:
+        return ranker.rank(batch, draws, generator, t_range, against)
 
     chosen, record = search_motion(candidates, clips, rank, settings.search_draws)
     record |= {"draws": settings.search_draws, "t": list(t_range)}
