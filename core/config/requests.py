@@ -284,7 +284,7 @@ class Stage2Settings:
     )
     motion_search: bool = False
     search_draws: int = setting(
-        8, doc="Noise draws the motion search ranks its candidates on", min=1, max=1024
+        16, doc="Noise draws the motion search ranks its candidates on", min=1, max=1024
     )
     search_t_min: float = setting(0.05, doc="The motion search's lowest t (a fraction)", min=0.0, max=1.0)
     search_t_max: float = setting(0.6, doc="The motion search's highest t (a fraction)", min=0.0, max=1.0)

@@ -267,8 +267,12 @@ class VideoSDSGuidance(FrozenPrior):
         last = self.num_train_timesteps - 1
         low = min(int(t_range[0] * self.num_train_timesteps), last)
         high = min(max(int(t_range[1] * self.num_train_timesteps), low), last)
+        if against not in ("negative", "empty"):
+            raise ValueError(f"against must be 'negative' or 'empty', not {against!r}")
+        other = 1 if self.empty_embedding is None or against == "empty" else 2  # prompt, empty, negative
+        embeddings = [self.branches[0], self.branches[other]]  # only the two branches it compares
         rng_device = generator.device if generator is not None else torch.device("cpu")
-        branches = len(self.branches)
+        branches = len(embeddings)
         totals = torch.zeros(n, branches)
         for _ in range(draws):
             t = torch.randint(low, high + 1, (1,), generator=generator, device=rng_device)
@@ -280,7 +284,7 @@ class VideoSDSGuidance(FrozenPrior):
             for i in range(0, n * views, chunk):
                 x_t = noisy[i : i + chunk]
                 m = x_t.shape[0]
-                text = torch.cat([embedding.expand(m, -1, -1) for embedding in self.branches])
+                text = torch.cat([embedding.expand(m, -1, -1) for embedding in embeddings])
                 steps = t.to(self.device).expand(m * branches)
                 prediction = self.unet(
                     torch.cat([x_t] * branches).to(self.dtype), steps, encoder_hidden_states=text
@@ -289,10 +293,7 @@ class VideoSDSGuidance(FrozenPrior):
                 error = ((eps - torch.cat([noise[i : i + chunk]] * branches)) ** 2).flatten(1).mean(1)
                 error = error.view(branches, m // views, views).mean(2)  # (branches, candidates)
                 totals[i // views : i // views + m // views] += error.T.cpu() / draws
-        if against not in ("negative", "empty"):
-            raise ValueError(f"against must be 'negative' or 'empty', not {against!r}")
-        other = 1 if self.empty_embedding is None or against == "empty" else 2  # prompt, empty, negative
-        return totals[:, 0] - totals[:, other]
+        return totals[:, 0] - totals[:, 1]
 
     def score(
         self, images: torch.Tensor, views: Views, step: int, total: int, generator: RNG

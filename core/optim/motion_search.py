@@ -80,7 +80,7 @@ def search_motion(
     render: Callable[[torch.Tensor], torch.Tensor],
     rank: Callable[[torch.Tensor, int, str], torch.Tensor],
     draws: int,
-    finalists: int = 6,
+    finalists: int = 8,
 ) -> tuple[Candidate, dict]:
     """The candidate the prior ranks best, found in two rounds, and a record of the search.
 

@@ -1,0 +1,102 @@
+"""In a fresh Blender (BLENDER_USER_RESOURCES empty): install the extension zip, point it at a
+backend Python, and animate a mesh of the artist's own offline: Sketch Selected Mesh on a chair
+made here from cubes (a shape the toy priors never saw), then Animate on the toy video prior with
+each motion prompt given, both through the panel's operators and the real worker. Each step is
+checked here, with a message:
+
+* the Mesh panel draws the motion prompt, the video model and the Animate button under Sketch
+  Selected Mesh;
+* the sketch is active after Sketch Selected Mesh, and Animate needs nothing else: no prompt, no
+  download (the toy video prior ships with the extension);
+* each motion's frames (the document the sketch holds) read by ``bench/motion_fit.py``: the
+  prompted kind and its goal (a turn of 45° or more the prompted way, a sway of 12°, a lift of
+  0.3 radii with a turn under 10°), every frame's scale within 0.85–1.15; printed as
+  ``MOTION <prompt> <json>``.
+
+argv: zip, backend python, work folder, motion prompts (comma-separated)
+"""
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+from bench.motion_fit import fit_motion, motion_goals, motion_ok  # noqa: E402  (NumPy only)
+
+zip_path, python, work, motions = sys.argv[1], sys.argv[2], Path(sys.argv[3]), sys.argv[4].split(",")
+MODULE = "bl_ext.user_default.doodle4d"
+
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+assert MODULE in bpy.context.preferences.addons, f"{MODULE} not enabled after install"
+bpy.context.preferences.addons[MODULE].preferences.backend_python = python
+panel = importlib.import_module(MODULE + ".ui.panel")
+bpy.ops.wm.read_homefile(use_empty=True)
+s = bpy.context.scene.doodle4d
+
+
+class Recorder:
+    """A stand-in layout that records what a panel draws."""
+
+    def __init__(self, log: dict) -> None:
+        self.log = log
+
+    def prop(self, data, name, **_):
+        self.log["props"].append(name)
+
+    def operator(self, idname, **_):
+        self.log["operators"].append(idname)
+        return Recorder(self.log)
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: Recorder(self.log)
+
+
+log = {"props": [], "operators": []}
+cls = panel.VIEW3D_PT_doodle4d_mesh
+cls.draw(type("Panel", (), {"layout": Recorder(log), "draw_settings": cls.draw_settings})(), bpy.context)
+after = log["operators"].index("doodle4d.sketch_mesh")
+assert "doodle4d.animate" in log["operators"][after:], f"no Animate under Sketch Selected Mesh: {log}"
+assert {"motion_prompt", "video_model"} <= set(log["props"]), f"the Mesh panel's rows: {log['props']}"
+
+# A chair: a seat, a back and four legs, joined into one mesh object.
+parts = [((0, 0, 0.5), (0.5, 0.5, 0.06)), ((0, 0.44, 1.0), (0.5, 0.06, 0.45))]
+parts += [((x, y, 0.22), (0.05, 0.05, 0.25)) for x in (-0.42, 0.42) for y in (-0.42, 0.42)]
+for location, scale in parts:
+    bpy.ops.mesh.primitive_cube_add(size=2.0, location=location, scale=scale)
+for obj in bpy.data.objects:
+    obj.select_set(True)
+bpy.ops.object.join()
+chair = bpy.context.active_object
+chair.name = "Chair"
+
+s.prompt, s.video_model, s.mesh_strokes = "", "toy", 16
+result = bpy.ops.doodle4d.sketch_mesh(device="cpu")
+run = bpy.context.window_manager.doodle4d_run
+assert result == {"FINISHED"}, f"Sketch Selected Mesh gave {result}: {run.message}"
+sketch = bpy.context.view_layer.objects.active
+assert sketch is not None and sketch.name == "Chair Sketch", f"active after sketching: {sketch}"
+
+failures = []
+for motion in motions:
+    bpy.context.view_layer.objects.active = sketch
+    sketch.select_set(True)
+    s.motion_prompt = motion
+    result = bpy.ops.doodle4d.animate(device="cpu", bake=False)
+    assert result == {"FINISHED"}, f"Animate '{motion}' gave {result}: {run.message}"
+    document = json.loads(sketch["doodle4d_sketch"])
+    frames = np.asarray(document["frames"], dtype=np.float64)
+    fit = fit_motion(frames)
+    goals = motion_goals(motion, fit)
+    kind = motion_ok(motion, fit)
+    shown = {k: fit[k] for k in ("turn_deg", "sway_max_deg", "lift_range", "scale_min", "scale_max")}
+    chosen = document["settings"]["motion"].get("motion_search_result", {}).get("chosen")
+    print(f"MOTION {motion} {json.dumps({**shown, 'kind': kind, **goals, 'search': chosen})}", flush=True)
+    if not (kind and goals["reaches"] and goals["scale_ok"]):
+        failures.append(f"{motion}: {shown}, search {chosen}")
+assert not failures, "motions that did not reach their goals: " + "; ".join(failures)
+print("OK")
