@@ -366,29 +366,33 @@ def short_checks(stage1_iterations: int = 200) -> dict:
 
 MAX_JUMP = 1.5  # sketch radii: the short motion check's highest jump
 MIN_JUMP = 0.15  # and its lowest: a quarter of the clips' jump
+MIN_TURN_SHARE = 0.5  # of the clips' 90°: the short check's turn reaches 45° at the last frame
 
 
-def short_motion_checks(iterations: int = 60, name: str = "cube") -> dict:
-    """The motion's short check, on the shipped video prior: the mesh path's sketch of ``name``
-    (a seed the priors never saw; a shape made here, so no ../shared/meshes is needed) through
-    Stage II under "jumping" and under "turning left". The
-    jumping run must lift the sketch more than it turns or rocks it (:func:`motion_ok`), by
-    more than twice what the turning run lifts it (the same sketch, two prompts, two motions) and
-    by at least :data:`MIN_JUMP` and at most :data:`MAX_JUMP` sketch radii: the clips jump 0.2 of
-    a sketch 0.7 across, about half a radius, and neither a sketch lifted a quarter of that nor one
-    thrown three times as high is a jump the prior was shown.
-    (Left against right is not among them: the video prior alone tells them apart, a test of its
-    own, and through Stage II the turn's sign is the benchmark's to report, over three objects and
-    seeds: one run's turn of a few degrees is no verdict, and a third run would take the tests past
-    their two minutes.)"""
+def short_motion_checks(iterations: int | None = None, name: str = "cube") -> dict:
+    """The motion's short check, on the shipped video prior with the toy defaults: the mesh
+    path's sketch of ``name`` (a seed the priors never saw; a shape made here, so no
+    ../shared/meshes is needed) through Stage II under "jumping" and under "turning left".
+
+    - The jumping run must lift the sketch more than it turns or rocks it (:func:`motion_ok`), by
+      more than twice what the turning run lifts it (the same sketch, two prompts, two motions)
+      and by at least :data:`MIN_JUMP` and at most :data:`MAX_JUMP` sketch radii: the clips jump
+      0.2 of a sketch 0.7 across, about half a radius, and neither a sketch lifted a quarter of
+      that nor one thrown three times as high is a jump the prior was shown.
+    - The turning run must turn the sketch left by at least :data:`MIN_TURN_SHARE` of the clips'
+      90° at its last frame.
+    - In both, every frame's scale stays within :data:`bench.motion_fit.SCALE_BOUNDS`."""
     static = motion_sketch(name, 0)
     results = {}
+    keys = ("lift_range", "turn_deg", "turn_max_deg", "sway_max_deg", "scale_min", "scale_max", "ok")
     for motion in ("jumping", "turning left"):
         row, _ = run_stage2(name, motion, 0, static, iterations)
-        results[motion] = {key: row[key] for key in ("lift_range", "turn_max_deg", "sway_max_deg", "ok")}
+        results[motion] = {key: row[key] for key in keys} | {"scale_ok": row["scale_ok"]}
     jumping, turning = results["jumping"], results["turning left"]
     lift = jumping["lift_range"]
-    results["passed"] = jumping["ok"] and 2 * turning["lift_range"] < lift and MIN_JUMP <= lift <= MAX_JUMP
+    jumps = jumping["ok"] and 2 * turning["lift_range"] < lift and MIN_JUMP <= lift <= MAX_JUMP
+    turns = turning["turn_deg"] >= MIN_TURN_SHARE * 90
+    results["passed"] = bool(jumps and turns and jumping["scale_ok"] and turning["scale_ok"])
     return results
 
 
@@ -457,7 +461,19 @@ def _break_timestep_weight():
     return _patched(sd.FrozenPrior, "distill", distill)
 
 
+def _break_global_part():
+    """The global part frozen: every whole-sketch rotation, scale and translation (the motion
+    search's base included) does nothing; only the local deformation moves the sketch."""
+    from doodle4d.core.optim import stage2
+
+    def nothing(static, params, settings):
+        return static.new_zeros(params.shape[0], *static.shape) + 0 * params.sum()
+
+    return _patched(stage2, "rigid_displacement", nothing)
+
+
 BREAKS = {
+    "global_part_frozen": _break_global_part,
     "guidance_sign": _break_guidance_sign,
     "latent_scale": _break_latent_scale,
     "view_prompt_swapped": _break_view_prompt,

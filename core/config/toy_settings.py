@@ -46,20 +46,28 @@ IMAGE_PATHS: dict[str, Any] = {
 VIDEO_DEFAULTS: dict[str, Any] = {
     "frames": 8,
     "motion_size": 128,
-    "motion_iterations": 100,
+    "motion_iterations": 50,
     "motion_guidance_scale": 10.0,
 }
-# 100 iterations: the motions show as often as at 150 and turn as far (36 runs: the prompted motion
-# 9/9, 9/9, 9/9 and 5/9 against 9/9, 8/9, 9/9 and 4/9; docs/models.md).
-# The model's own 64 px, a step ten times the paper's (the toy's 100 iterations move the sketch), and
-# the frames it was trained on: strokes coloured by depth, which tell a turn's direction. A negative
-# prompt (a turn's opposite, :func:`opposite_motion`) works through Perp-Neg, weight 1. Its first
-# frame is left free (``anchor_first`` off): held at rest, the turns grew from a few degrees to tens
-# but every motion jumped to its pose at frame 1 and jumping turned instead (docs/models.md).
+# The model's own 64 px, a step ten times the paper's, and the frames it was trained on: strokes
+# coloured by depth, which tell a turn's direction. A negative prompt (a turn's opposite,
+# :func:`opposite_motion`) works through Perp-Neg, weight 1. The first frame is left free
+# (``anchor_first`` off: held at rest, every motion jumps to its pose at frame 1;
+# bench/results/prompt_following/stage2_anchored_cpu.jsonl, docs/models.md).
+# The motion: from rest, video SDS on this prior stops at 6-22° of a 90° turn, because a turn of
+# 20-45° denoises worse under the caption than the still sketch while 90° denoises best
+# (docs/models.md, "The motion search"). So Stage II starts from the whole-sketch motion the prior
+# ranks best (``motion_search``) and refines it for 50 iterations, the global part at a step of
+# 1e-4 (it keeps the motion the search found), the scale within 10 %, the local deformation at a
+# quarter weight (the toy world's motions are rigid).
 VIDEO_PATHS: dict[str, Any] = {
     "animate.video.resolution": 64,
     "animate.stage2.depth_colour": True,
     "animate.stage2.lr": 1e-3,
+    "animate.stage2.motion_search": True,
+    "animate.stage2.global_lr": 1e-4,
+    "animate.stage2.max_scale_change": 0.1,
+    "animate.stage2.local_weight": 0.25,
     "animate.video.gradient_checkpointing": False,
     "animate.video.enable_vae_slicing": False,
     "animate.video.channels_last": False,
