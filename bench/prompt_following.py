@@ -189,6 +189,15 @@ def run_stage1(
     return row, document
 
 
+def motion_prompt(name: str, motion: str) -> str:
+    """What a user types for the motion: ``a teapot turning left`` for an object of the toy world,
+    the motion alone (``turning left``) for a mesh of one's own, whose name the priors never read
+    (the Mesh panel's offline workflow, ``--mesh FILE --motion "jumping"``)."""
+    if name in toy_data.UNSEEN:
+        return motion
+    return toy_data.MOTION_PROMPT.format(name=name, motion=motion)
+
+
 def motion_sketch(name: str, seed: int) -> SketchDocument:
     """The mesh path's sketch of the object, kept in the unit frame (a seed the priors never saw)."""
     paths = {**toy_data.mesh_paths(MESH_FOLDER), **toy_data.unseen_meshes(MESH_FOLDER)}
@@ -202,9 +211,7 @@ def run_stage2(
     values = {**TOY, "seed": seed}
     if iterations is not None:
         values["motion_iterations"] = iterations
-    _, request = build_requests(
-        values, motion_prompt=toy_data.MOTION_PROMPT.format(name=name, motion=motion), given=set(values)
-    )
+    _, request = build_requests(values, motion_prompt=motion_prompt(name, motion), given=set(values))
     start = time.perf_counter()
     document, _ = animate(static, request)
     row = motion_row(name, motion, seed, document.frames, time.perf_counter() - start)
@@ -249,7 +256,7 @@ def baseline_rows(revision: str, runs: list[Run], scratch: Path) -> list[dict]:
         for index, (obj, motion, seed, static) in enumerate(runs):
             points = scratch / f"static-{index}.npy"
             np.save(points, np.asarray(static.control_points, dtype=np.float32))
-            prompt = toy_data.MOTION_PROMPT.format(name=obj, motion=motion)
+            prompt = motion_prompt(obj, motion)
             jobs.append(
                 {"points": str(points), "motion_prompt": prompt, "seed": seed, "name": f"run-{index}"}
             )
