@@ -271,7 +271,10 @@ class Stage2Settings:
     anchor_first: bool = False
     rigid_alpha: bool = False
     global_lr: float = setting(
-        0.0, doc="Learning rate of the global part (0: the same as lr)", min=0.0, max=MAX_LEARNING_RATE
+        0.0,
+        doc="Learning rate of the global part on a searched motion (0: lr)",
+        min=0.0,
+        max=MAX_LEARNING_RATE,
     )
     rotation_gain: float = setting(
         1.0, doc="Gain of the global rotation (its step per iteration)", above=0.0, max=1000.0

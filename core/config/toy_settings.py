@@ -46,7 +46,7 @@ IMAGE_PATHS: dict[str, Any] = {
 VIDEO_DEFAULTS: dict[str, Any] = {
     "frames": 8,
     "motion_size": 128,
-    "motion_iterations": 50,
+    "motion_iterations": 100,
     "motion_guidance_scale": 10.0,
 }
 # The model's own 64 px, a step ten times the paper's, and the frames it was trained on: strokes
@@ -57,9 +57,9 @@ VIDEO_DEFAULTS: dict[str, Any] = {
 # The motion: from rest, video SDS on this prior stops at 6-22° of a 90° turn, because a turn of
 # 20-45° denoises worse under the caption than the still sketch while 90° denoises best
 # (docs/models.md, "The motion search"). So Stage II starts from the whole-sketch motion the prior
-# ranks best (``motion_search``) and refines it for 50 iterations, the global part at a step of
-# 1e-4 (it keeps the motion the search found), the scale within 10 %, the local deformation at a
-# quarter weight (the toy world's motions are rigid).
+# ranks best (``motion_search``; from rest when it ranks standing still best) and refines it, the
+# global part at a step of 1e-4 on a searched motion (it keeps what the search found), the scale
+# within 10 %, the local deformation at a quarter weight (the toy world's motions are rigid).
 VIDEO_PATHS: dict[str, Any] = {
     "animate.video.resolution": 64,
     "animate.stage2.depth_colour": True,

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import torch
 
 AXES = ("x", "y", "z")
+STILL = "still"
 TURNS_DEG = (45.0, 90.0)  # a turn in place about the vertical at a steady rate, over the clip
 TUMBLES_DEG = (90.0,)  # a turn about a horizontal axis (a flip), over the clip
 ROCKS_DEG = (15.0, 30.0)  # a rock out and back about any axis, sin(2πs)
@@ -63,7 +64,7 @@ def candidate_motions(k: int, radius: float, loop: bool = False) -> list[Candida
         ("hop", "z", (1.0,), HOPS, arc, 4, radius),
         ("shift", "xy", (1.0, -1.0), SHIFTS, arc, 4, radius),
     )
-    candidates = [Candidate("still", torch.zeros(k, 7))]
+    candidates = [Candidate(STILL, torch.zeros(k, 7))]
     for kind, axes, signs, amplitudes, profile, first, unit in families:
         for axis in axes:
             for sign in signs:
@@ -92,13 +93,18 @@ def search_motion(
     against the empty prompt (which motions it asks for at all); round two scores the best
     ``finalists`` on ``draws`` fresh ones against the negative prompt, where there is one (which
     of them it asks for rather than what the negative prompt names: a turn's direction when the
-    negative prompt is the opposite turn), and chooses among them. The clear losers cost a few
-    draws only. The record: the chosen name, the finalists' round-two scores and every
+    negative prompt is the opposite turn), and chooses among them. Standing still is always a
+    finalist: a motion is chosen only when the prior ranks it above no motion at all (Stage II
+    then starts from rest, as without the search). The clear losers cost a few draws only. The
+    record: the chosen name, the finalists' round-two scores and every
     candidate's round-one score (rounded), for the document."""
     with torch.no_grad():
         clips = torch.stack([render(candidate.params) for candidate in candidates])
         first = rank(clips, max(1, draws // 4), "empty")
         order = torch.argsort(first)[: max(1, min(finalists, len(candidates)))]
+        still = [i for i, c in enumerate(candidates) if c.name == STILL]
+        if still and still[0] not in order.tolist():  # standing still is always among the finalists
+            order = torch.cat([order, torch.tensor(still)])
         second = rank(clips[order], draws, "negative")
     best = int(order[int(torch.argmin(second))])
     scores = {c.name: round(float(v), 7) for c, v in zip(candidates, first, strict=True)}

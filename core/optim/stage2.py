@@ -35,7 +35,7 @@ from ..guidance.base import Guidance
 from ..guidance.combined import guidance_parts
 from ..render.raster import render, render_depth_colour
 from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
-from .motion_search import candidate_motions, search_motion
+from .motion_search import STILL, candidate_motions, search_motion
 
 STAGE = Stage.STAGE2
 
@@ -265,10 +265,6 @@ def run_stage2(
     pinned, pin_values = _pins(pins, k, static)
     if initial is not None:
         _warm_start(field_, _as_frames(initial, k, static, "initial"), settings)
-    groups = [{"params": list(field_.local.parameters())}, {"params": list(field_.global_.parameters())}]
-    if settings.global_lr > 0:
-        groups[1]["lr"] = settings.global_lr
-    optimizer = torch.optim.Adam(groups, lr=settings.lr)
     generator = torch.Generator().manual_seed(int(seed))
     cameras = motion_cameras(static.cpu(), settings).to(device)  # framed once, on the static sketch
     existing = initial is not None or bool(pinned.any())
@@ -276,6 +272,10 @@ def run_stage2(
     ranker = _ranker(guidance)
     if settings.motion_search and not existing and ranker is not None:
         field_.base, search = _search(field_, static, cameras, settings, ranker, seed)
+    groups = [{"params": list(field_.local.parameters())}, {"params": list(field_.global_.parameters())}]
+    if settings.global_lr > 0 and field_.base is not None:  # refining the motion the search found
+        groups[1]["lr"] = settings.global_lr
+    optimizer = torch.optim.Adam(groups, lr=settings.lr)
 
     def schedules(iteration: int) -> tuple[float, float]:
         if existing:  # the motion is there already: no ramp from rest
@@ -366,6 +366,8 @@ def _search(field_: MotionField, static, cameras, settings: Stage2Settings, rank
 
     chosen, record = search_motion(candidates, clips, rank, settings.search_draws)
     record |= {"draws": settings.search_draws, "t": list(t_range)}
+    if chosen.name == STILL:  # the prior prefers no motion to every one offered: start from rest
+        return None, record
     return chosen.params.to(static), record
 
 
