@@ -278,15 +278,19 @@ def baseline_rows(revision: str, runs: list[Run], scratch: Path) -> list[dict]:
 
 
 @torch.no_grad()
-def caption_losses(c, clip: torch.Tensor, states: torch.Tensor, draws: int, generator) -> torch.Tensor:
+def caption_losses(
+    c, clip: torch.Tensor, states: torch.Tensor, draws: int, generator, t_range=(0.02, 0.98)
+) -> torch.Tensor:
     """The video prior's ε-prediction loss on one clip (2, K, 3, S, S) (front and side, in [0, 1])
-    under each caption's text states (M, L, D), at ``draws`` (t, ε) shared by all: (M,)."""
+    under each caption's text states (M, L, D), at ``draws`` (t, ε) shared by all, t ~ U[t_range]
+    as fractions of the 1000 training steps: (M,)."""
     rgb = clip.reshape(-1, *clip.shape[-3:]) * 2 - 1
     latents = c.vae.encode(rgb).latent_dist.mean * c.vae.config.scaling_factor
     videos = latents.reshape(2, -1, *latents.shape[1:]).permute(0, 2, 1, 3, 4)  # (2, 4, K, h, w)
     losses = torch.zeros(len(states))
     for _ in range(draws):
-        t = torch.randint(20, 980, (1,), generator=generator).expand(2)
+        low, high = round(t_range[0] * 1000), round(t_range[1] * 1000)
+        t = torch.randint(low, high, (1,), generator=generator).expand(2)
         noise = torch.randn(videos.shape, generator=generator)
         noisy = c.scheduler.add_noise(videos, noise, t)
         for i in range(len(states)):
@@ -333,6 +337,50 @@ def motion_losses(
                         "ok": lowest == motion,
                     }
                 )
+    return rows
+
+
+def turn_landscape(
+    name: str = "teapot", amplitudes=(0, 15, 30, 45, 60, 90, 120), draws: int = 32, t_range=(0.02, 0.3)
+) -> list[dict]:
+    """Why video SDS from rest stops short: the toy video prior's ε-prediction error on the clips
+    of the mesh path's sketch of ``name`` (seed 0) turning left by each amplitude (degrees, at a
+    steady rate over the clip), under *a NAME turning left*, the empty prompt and *a NAME turning
+    right*, on ``draws`` (t, ε) shared by all, t ~ U[t_range]. No optimisation."""
+    from doodle4d.core.geometry.cameras import motion_cameras
+    from doodle4d.core.guidance.sd import encode_prompt
+    from doodle4d.core.guidance.video import load_video_components
+    from doodle4d.core.render.raster import render_depth_colour
+
+    cpu = torch.device("cpu")
+    c = load_video_components(str(toy.folder("video")), cpu, torch.float32)
+    captions = {"left": f"a {name} turning left", "empty": "", "right": f"a {name} turning right"}
+    states = torch.cat([encode_prompt(c.tokenizer, c.text_encoder, text, cpu) for text in captions.values()])
+    static = torch.as_tensor(np.asarray(motion_sketch(name, 0).control_points, dtype=np.float32))
+    k = toy_data.FRAMES
+    cameras = motion_cameras(static, toy_data.stage2_settings(k))
+    centre = static.reshape(-1, 3).mean(0)
+    rows = []
+    for amplitude in amplitudes:
+        turns = [toy_data.rotation("z", amplitude * i / (k - 1)) for i in range(k)]
+        frames = torch.stack([(static - centre) @ r.T + centre for r in turns])
+        with torch.no_grad():
+            images = render_depth_colour(frames, cameras, static, RasterSettings())
+            clip = toy_data.reduce_rgb(images).reshape(2, k, 3, toy_data.SIZE, toy_data.SIZE)
+        generator = torch.Generator().manual_seed(0)
+        losses = caption_losses(c, clip, states, draws, generator, t_range)
+        errors = dict(zip(captions, (float(v) for v in losses), strict=True))
+        rows.append(
+            {
+                "stage": "landscape",
+                "object": name,
+                "turn_deg": amplitude,
+                "t": list(t_range),
+                **{f"error_{key}": round(value, 6) for key, value in errors.items()},
+                "left_minus_empty": round(errors["left"] - errors["empty"], 6),
+                "left_minus_right": round(errors["left"] - errors["right"], 6),
+            }
+        )
     return rows
 
 
@@ -685,7 +733,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--only",
         default="stage1,stage2,ablations",
-        help="which parts to run: stage1, stage2, ablations, orientation, prior (or none, with --breaks)",
+        help="which parts to run: stage1, stage2, ablations, orientation, prior, landscape (or none)",
     )
     parser.add_argument("--ablation-seeds", type=int, default=1)
     parser.add_argument("--ablation-objects", default="cube,teapot,torus", help="the ablations' objects")
@@ -786,6 +834,9 @@ def main(argv: list[str] | None = None) -> int:
             row = json.loads(line)
             if row.get("stage") == "stage2" and row.get("tree", "this tree") != "this tree":
                 keep(row)
+    if "landscape" in parts:
+        for row in turn_landscape():
+            keep(row)
     if "prior" in parts:
         for row in motion_losses(args.motion_objects.split(","), args.seeds):
             keep(row)
