@@ -424,10 +424,15 @@ MIN_JUMP = 0.15  # and its lowest: a quarter of the clips' jump
 MIN_TURN_SHARE = 0.5  # of the clips' 90°: the short check's turn reaches 45° at the last frame
 
 
-def short_motion_checks(iterations: int | None = None, name: str = "cube") -> dict:
+TEAPOT_SKETCH = Path(__file__).resolve().parents[1] / "tests" / "data" / "teapot_sketch.json"
+
+
+def short_motion_checks(iterations: int | None = None, name: str = "teapot") -> dict:
     """The motion's short check, on the shipped video prior with the toy defaults: the mesh
-    path's sketch of ``name`` (a seed the priors never saw; a shape made here, so no
-    ../shared/meshes is needed) through Stage II under "jumping" and under "turning left".
+    path's sketch of ``name`` (seed 0: one the priors never saw; the teapot's is kept in
+    ``tests/data/teapot_sketch.json``, so a fresh clone needs no ../shared/meshes; a turn needs an
+    object that is not round about the vertical, which the shapes made here all are) through
+    Stage II under "jumping" and under "turning left".
 
     - The jumping run must lift the sketch more than it turns or rocks it (:func:`motion_ok`), by
       more than twice what the turning run lifts it (the same sketch, two prompts, two motions)
@@ -437,7 +442,9 @@ def short_motion_checks(iterations: int | None = None, name: str = "cube") -> di
     - The turning run must turn the sketch left by at least :data:`MIN_TURN_SHARE` of the clips'
       90° at its last frame.
     - In both, every frame's scale stays within :data:`bench.motion_fit.SCALE_BOUNDS`."""
-    static = motion_sketch(name, 0)
+    static = (
+        SketchDocument.from_json(TEAPOT_SKETCH.read_text()) if name == "teapot" else motion_sketch(name, 0)
+    )
     results = {}
     keys = ("lift_range", "turn_deg", "turn_max_deg", "sway_max_deg", "scale_min", "scale_max", "ok")
     for motion in ("jumping", "turning left"):

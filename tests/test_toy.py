@@ -209,9 +209,12 @@ def test_the_prompt_decides_the_sketch():
 @pytest.mark.models
 @pytest.mark.slow
 def test_the_prompt_decides_the_motion():
-    """One sketch (a cube's) through Stage II under "jumping" and under "turning left", on the
-    shipped priors: the first lifts it more than it turns it, more than twice as high as the
-    second, and by 0.15 to 1.5 sketch radii (the clips jump half a radius)."""
+    """One sketch (the mesh path's teapot, tests/data/teapot_sketch.json) through Stage II under
+    "jumping" and under "turning left", on the shipped priors at the toy defaults: the first lifts
+    it more than it turns it, more than twice as high as the second, and by 0.15 to 1.5 sketch
+    radii (the clips jump half a radius); the second turns it left by 45° or more (half the
+    clips' 90°); in both every frame's scale stays within 0.85–1.15. `bench/prompt_following.py
+    --breaks` shows it fails with the global part frozen."""
     from bench.prompt_following import short_motion_checks
 
     results = short_motion_checks()
