@@ -108,7 +108,8 @@ MAX_UNEXPLAINED = 0.5  # the share of a rigid motion the similarity fits may lea
 
 
 def motion_goals(motion: str, fit: dict) -> dict:
-    """Pass/fail of a fit against the goals: ``reaches`` (the prompted kind and its amplitude:
+    """Pass/fail of a fit against the goals: ``reaches`` (the prompted kind, :func:`motion_ok`, and
+    its amplitude:
     a turn of at least :data:`MIN_TURN_DEG` the prompted way at the last frame, a sway of at least
     :data:`MIN_SWAY_DEG` at its peak, a lift of at least :data:`MIN_LIFT` radii with no turn over
     :data:`MAX_JUMP_TURN_DEG`), ``scale_ok`` (every frame's scale within :data:`SCALE_BOUNDS`) and
@@ -118,11 +119,12 @@ def motion_goals(motion: str, fit: dict) -> dict:
     elif motion == "turning right":
         reaches = fit["turn_deg"] <= -MIN_TURN_DEG
     elif motion == "swaying":
-        reaches = motion_ok(motion, fit) and abs(fit["sway_max_deg"]) >= MIN_SWAY_DEG
+        reaches = abs(fit["sway_max_deg"]) >= MIN_SWAY_DEG
     elif motion == "jumping":
         reaches = fit["lift_range"] >= MIN_LIFT and abs(fit["turn_max_deg"]) < MAX_JUMP_TURN_DEG
     else:
         raise ValueError(motion)
+    reaches = reaches and motion_ok(motion, fit)  # the prompted kind first, then its amplitude
     low, high = SCALE_BOUNDS
     return {
         "reaches": bool(reaches),

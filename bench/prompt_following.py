@@ -755,7 +755,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         "--baseline", default="", help="a git revision whose Stage II runs beside this tree's"
     )
     parser.add_argument(
-        "--baseline-rows", type=Path, help="a prompt_following.jsonl whose Stage II rows stand beside these"
+        "--rows",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="prompt_following.jsonl files whose rows join this run's tables (their goals read again)",
     )
     parser.add_argument("--breaks", action="store_true", help="run the short checks under each break")
     parser.add_argument("--results", type=Path, help="append the summary lines here (JSON lines)")
@@ -836,11 +840,12 @@ def main(argv: list[str] | None = None) -> int:
         scratch = Path(tempfile.mkdtemp(prefix="doodle4d-pf-baseline-"))
         for row in baseline_rows(args.baseline, runs, scratch):
             keep(row)
-    if args.baseline_rows:
-        for line in args.baseline_rows.read_text(encoding="utf-8").splitlines():
+    for path in args.rows:  # runs made elsewhere (in parallel, or on another commit)
+        for line in path.read_text(encoding="utf-8").splitlines():
             row = json.loads(line)
-            if row.get("stage") == "stage2" and row.get("tree", "this tree") != "this tree":
-                keep(row)
+            if row.get("stage") == "stage2" and "scale_min" in row:
+                row |= {"ok": motion_ok(row["motion"], row), **motion_goals(row["motion"], row)}
+            keep(row)
     if "landscape" in parts:
         for row in turn_landscape():
             keep(row)
