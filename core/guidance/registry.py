@@ -2,7 +2,9 @@
 runners never hold an if-chain of priors, and a new prior is one registered factory.
 
 Each factory takes the request, the resolved device and the run's inputs that are not settings
-(``mesh``: geometry sent from Blender instead of a file) and returns ``(guidance, weight)``, or
+(``mesh``: geometry sent from Blender instead of a file; ``models``: the
+:class:`~core.models.cache.ModelCache` a job keeps its models in, or None) and returns
+``(guidance, weight)``, or
 None when the request does not ask for it (no prompt, no mesh). Stage I's factories that apply are
 summed (:class:`CombinedGuidance`), in the order they were registered. Factories import their
 models lazily, so looking up the registry loads no model library.
@@ -19,6 +21,7 @@ import torch
 from ..config.requests import AnimateRequest, GenerateRequest, stage1_settings
 from ..config.stages import Stage
 from ..errors import Doodle4DError
+from ..models.cache import ModelCache
 from .base import Guidance
 
 Factory = Callable[[Any, torch.device, dict[str, Any]], "tuple[Guidance, float] | None"]
@@ -40,17 +43,22 @@ def register(name: str, stage: str) -> Callable[[Factory], Factory]:
 
 
 def build_guidance(
-    request: GenerateRequest | AnimateRequest, device: torch.device, *, mesh: Any = None
+    request: GenerateRequest | AnimateRequest,
+    device: torch.device,
+    *,
+    mesh: Any = None,
+    models: ModelCache | None = None,
 ) -> Guidance:
     """The guidance ``request`` asks for: every registered factory of its stage that applies.
-    ``mesh``: a loaded mesh (trimesh) to sketch instead of ``request.mesh``'s file."""
+    ``mesh``: a loaded mesh (trimesh) to sketch instead of ``request.mesh``'s file; ``models``:
+    where the model guidances load their models through, kept between jobs (None: loaded afresh)."""
     from .combined import CombinedGuidance
 
     stage = Stage.STAGE1 if isinstance(request, GenerateRequest) else Stage.STAGE2
     parts = [
         part
         for kind, factory in GUIDANCES.values()
-        if kind == stage and (part := factory(request, device, {"mesh": mesh})) is not None
+        if kind == stage and (part := factory(request, device, {"mesh": mesh, "models": models})) is not None
     ]
     if not parts:
         raise Doodle4DError(
@@ -68,7 +76,7 @@ def _image_sds(request: GenerateRequest, device: torch.device, inputs: dict) -> 
     from .sd import StableDiffusionGuidance
 
     settings = dataclasses.replace(request.image, **prior_knobs(request, device))
-    return StableDiffusionGuidance(settings, request.prompt), 1.0
+    return StableDiffusionGuidance(settings, request.prompt, models=inputs.get("models")), 1.0
 
 
 @register("mesh", Stage.STAGE1)
@@ -96,7 +104,7 @@ def _video_sds(request: AnimateRequest, device: torch.device, inputs: dict) -> t
     settings = dataclasses.replace(request.video, **prior_knobs(request, device))
     if request.low_memory:
         settings.batch_views = False
-    return VideoSDSGuidance(settings, request.motion_prompt), 1.0
+    return VideoSDSGuidance(settings, request.motion_prompt, models=inputs.get("models")), 1.0
 
 
 def prior_knobs(request: GenerateRequest | AnimateRequest, device: torch.device) -> dict[str, Any]:

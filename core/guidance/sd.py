@@ -38,6 +38,7 @@ from ..config.requests import SDSettings
 from ..config.settings import DEFAULT_TINY_ENCODER, ENCODERS
 from ..errors import Doodle4DError
 from ..geometry.cameras import VIEW_NAMES
+from ..models.cache import ModelCache, load_with
 from ..models.devices import auto_on_cpu, resolve_device, resolve_dtype, to_channels_last
 from ..render.augment import augment
 from .base import RNG, GuidanceBase, GuidanceOutput, Views
@@ -83,14 +84,22 @@ class FrozenPrior(GuidanceBase):
     """What image and video SDS share: a frozen UNet, encoder (the VAE's or TAESD's) and text
     encoder, the model's own noise schedule (ᾱ_t), and the encoder's memory knobs."""
 
-    def adopt(self, components, settings, what: str, kind: str, resolution_hint: str) -> None:
+    def adopt(
+        self,
+        components,
+        settings,
+        what: str,
+        kind: str,
+        resolution_hint: str,
+        models: ModelCache | None = None,
+    ) -> None:
         """Take ``components`` after checking what SDS needs of them; ``what``/``kind``/
         ``resolution_hint`` word the errors ("SDS", "a Stable Diffusion model", "use 512 ...").
 
         With ``settings.encoder == "tiny"`` the views are encoded by ``components.tiny_encoder``
         (loaded from ``settings.tiny_encoder_model`` on the UNet's device and dtype when the
-        components have none) and the VAE is let go; the slicing and checkpointing knobs then
-        apply to the tiny encoder."""
+        components have none, through ``models`` when the job keeps its models) and the VAE is
+        let go; the slicing and checkpointing knobs then apply to the tiny encoder."""
         prediction_type = components.scheduler.config.prediction_type
         if prediction_type not in PREDICTION_TYPES:
             raise Doodle4DError(
@@ -117,7 +126,7 @@ class FrozenPrior(GuidanceBase):
         slicing = auto_on_cpu(settings.enable_vae_slicing, self.device)
         checkpointing = auto_on_cpu(settings.gradient_checkpointing, self.device)
         if settings.encoder == "tiny":
-            self.tiny_encoder = self._tiny_encoder(components, settings)
+            self.tiny_encoder = self._tiny_encoder(components, settings, models)
             self.tiny_slicing, self.tiny_checkpointing = slicing, checkpointing
             self.vae = None  # SDS never decodes, and TAESD encodes: the VAE's 84 M parameters go
         else:
@@ -137,13 +146,18 @@ class FrozenPrior(GuidanceBase):
         side = (self.settings.resolution or size) // self.vae_scale
         return float(self._unet_parameters * side * side * images * self.guidance_branches)
 
-    def _tiny_encoder(self, components, settings) -> AutoencoderTiny:
+    def _tiny_encoder(self, components, settings, models: ModelCache | None) -> AutoencoderTiny:
         """The components' tiny encoder, or the one ``settings.tiny_encoder_model`` names, once its
         latents are shown to be the UNet's: as many channels, the same downscaling as the VAE."""
         tiny = getattr(components, "tiny_encoder", None)
         if tiny is None:
-            tiny = load_tiny_encoder(
-                settings.tiny_encoder_model, self.device, self.dtype, settings.allow_pickle
+            tiny = load_with(
+                models,
+                load_tiny_encoder,
+                settings.tiny_encoder_model,
+                self.device,
+                self.dtype,
+                settings.allow_pickle,
             )
         channels, unet_channels = tiny.config.latent_channels, self.unet.config.in_channels
         scale = 2 ** (len(tiny.config.encoder_block_out_channels) - 1)
@@ -296,14 +310,25 @@ class StableDiffusionGuidance(FrozenPrior):
     ``terms["t"]`` the mean drawn t as a fraction of ``num_train_timesteps``.
     """
 
-    def __init__(self, settings: SDSettings, prompt: str, *, components: SDComponents | None = None) -> None:
+    def __init__(
+        self,
+        settings: SDSettings,
+        prompt: str,
+        *,
+        components: SDComponents | None = None,
+        models: ModelCache | None = None,
+    ) -> None:
+        """``components``: the model's parts, already loaded; else they are loaded from
+        ``settings.model``, through ``models`` when the job keeps its models between jobs."""
         prompt = prompt.strip()
         if not prompt:
             raise Doodle4DError("The prompt is empty: describe what to draw, for example 'a horse'.")
         _check_settings(settings)
         if components is None:
             device = resolve_device(settings.device)
-            components = load_sd_components(
+            components = load_with(
+                models,
+                load_sd_components,
                 settings.model,
                 device,
                 resolve_dtype(settings.dtype, device),
@@ -314,7 +339,7 @@ class StableDiffusionGuidance(FrozenPrior):
         self.prompt = prompt
         self.guidance_branches = 2  # the view prompts and the negative prompt
         hint = "use 512 for SD 2.1-base or 768 for SD 2.1"
-        self.adopt(components, settings, "SDS", "a Stable Diffusion model", hint)
+        self.adopt(components, settings, "SDS", "a Stable Diffusion model", hint, models)
         # Every view a camera can have is encoded now, so the text encoder (340 M parameters for
         # SD 2.x, 1.3 GB in fp32) is released before the first step instead of idling in memory.
         self._view_embeddings = {view: self.encode_text(self.view_prompt(view)) for view in VIEW_NAMES}

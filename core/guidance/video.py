@@ -37,6 +37,7 @@ from ..config.requests import VideoSDSettings
 from ..config.settings import DEFAULT_VIDEO_MODEL
 from ..errors import Doodle4DError
 from ..models import toy
+from ..models.cache import ModelCache, load_with
 from ..models.devices import resolve_device, resolve_dtype
 from ..models.loading import freeze, load_model, locate, pickled_only, use_safetensors
 from ..render.augment import augment
@@ -153,8 +154,15 @@ class VideoSDSGuidance(FrozenPrior):
     layout = "video"
 
     def __init__(
-        self, settings: VideoSDSettings, motion_prompt: str, *, components: VideoSDComponents | None = None
+        self,
+        settings: VideoSDSettings,
+        motion_prompt: str,
+        *,
+        components: VideoSDComponents | None = None,
+        models: ModelCache | None = None,
     ) -> None:
+        """``components``: the model's parts, already loaded; else they are loaded from
+        ``settings.model``, through ``models`` when the job keeps its models between jobs."""
         motion_prompt = motion_prompt.strip()
         if not motion_prompt:
             raise Doodle4DError(
@@ -163,12 +171,18 @@ class VideoSDSGuidance(FrozenPrior):
         _check_settings(settings)
         if components is None:
             device = resolve_device(settings.device)
-            components = load_video_components(
-                settings.model, device, resolve_dtype(settings.dtype, device), settings.allow_pickle
+            components = load_with(
+                models,
+                load_video_components,
+                settings.model,
+                device,
+                resolve_dtype(settings.dtype, device),
+                settings.allow_pickle,
             )
         self.settings = settings
         self.motion_prompt = motion_prompt
-        self.adopt(components, settings, "video SDS", "a text-to-video model", "use 256, ModelScope's own")
+        hint = "use 256, ModelScope's own"
+        self.adopt(components, settings, "video SDS", "a text-to-video model", hint, models)
         self.motion_embedding = self.encode_text(motion_prompt)  # (1, L, D)
         self.negative_embedding = self.encode_text(settings.negative_prompt)  # (1, L, D)
         # Perp-Neg: an empty prompt's branch beside the negative one (guided_epsilon_perp_neg).

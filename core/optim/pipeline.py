@@ -27,6 +27,7 @@ from ..guidance.base import Guidance
 from ..guidance.combined import guidance_parts
 from ..guidance.mesh import MeshGuidance
 from ..guidance.registry import build_guidance
+from ..models.cache import ModelCache
 from ..models.devices import release_memory, resolve_device
 from ..models.threads import ThreadPolicy, work_of
 from .loop import CancelToken, ProgressCallback, ProgressReport
@@ -44,10 +45,11 @@ def generate(
     locked: Sequence[int] = (),
     guidance: Guidance | None = None,
     mesh: Any = None,
+    models: ModelCache | None = None,
 ) -> tuple[SketchDocument, bool]:
     """Run Stage I for ``request`` (with ``guidance`` if already built from it; ``mesh``: geometry
-    to sketch instead of ``request.mesh``'s file). Returns the document and whether it was
-    cancelled.
+    to sketch instead of ``request.mesh``'s file; ``models``: the cache its model is loaded
+    through, kept between jobs, or None). Returns the document and whether it was cancelled.
 
     With a mesh, Stage I runs in the mesh's unit frame (:class:`core.geometry.unit_frame.MeshFrame`): the
     strokes start on its lines, and the document's control points, ``init_points`` and the
@@ -60,7 +62,7 @@ def generate(
     added (*Complete*, :func:`core.geometry.initialization.starting_strokes`). The document records
     ``settings["start"]``: how many strokes were given, which were locked, how many added."""
     device = resolve_device(request.device)
-    guidance = guidance or build_guidance(request, device, mesh=mesh)
+    guidance = guidance or build_guidance(request, device, mesh=mesh, models=models)
     meshes = [part for part in guidance_parts(guidance) if isinstance(part, MeshGuidance)]
     frame = meshes[0].frame if meshes else None
     settings = stage1_settings(request, has_mesh=bool(meshes))
@@ -151,15 +153,17 @@ def animate(
     cancel: CancelToken | None = None,
     checkpoint: str | Path | None = None,
     guidance: Guidance | None = None,
+    models: ModelCache | None = None,
 ) -> tuple[SketchDocument, bool]:
-    """Run Stage II on ``document``'s strokes; returns the animated document and whether it was
+    """Run Stage II on ``document``'s strokes (its video model loaded through ``models`` as for
+    :func:`generate`); returns the animated document and whether it was
     cancelled (then the frames are those reached so far). A sketch of a mesh moves in the
     mesh's unit frame (its motion is learnt at the scale the defaults are made for) and its
     frames come back in the mesh's coordinates. A document with ``pinned`` frames is animated
     again around them: its frames are the starting motion and the pinned ones stay as they are
     (:func:`core.optim.stage2.run_stage2` ``initial`` and ``pins``)."""
     device = resolve_device(request.device)
-    guidance = guidance or build_guidance(request, device)
+    guidance = guidance or build_guidance(request, device, models=models)
     frame = MeshFrame.recorded(document.settings)
     points = document.control_points if frame is None else frame.to_unit(document.control_points)
     initial = pins = None
@@ -247,16 +251,17 @@ def pipeline(
     mesh: Any = None,
     init_points: np.ndarray | None = None,
     locked: Sequence[int] = (),
+    models: ModelCache | None = None,
 ) -> tuple[SketchDocument, bool]:
     """Stage I, then (with ``animate_request``) Stage II. Returns the document and whether it was
-    cancelled. ``mesh``, ``init_points`` and ``locked`` as for :func:`generate`.
+    cancelled. ``mesh``, ``init_points``, ``locked`` and ``models`` as for :func:`generate`.
 
     The image model is loaded and the video model checked (reference, folder, UNet class; no
     weights) first, so a wrong model fails in seconds rather than after Stage I; the video model is
     loaded only once Stage I's models are released, so a run needs the larger stage's memory, not
     the sum (docs/performance.md, "What a run needs")."""
     device = resolve_device(generate_request.device)
-    guidance = build_guidance(generate_request, device, mesh=mesh)
+    guidance = build_guidance(generate_request, device, mesh=mesh, models=models)
     if animate_request is not None:
         from ..guidance.video import check_video_model  # diffusers: only a run that animates
 
@@ -273,5 +278,7 @@ def pipeline(
     del guidance
     release_memory(device)
     if animate_request is not None and not cancelled:
-        document, cancelled = animate(document, animate_request, progress=progress, cancel=cancel)
+        document, cancelled = animate(
+            document, animate_request, progress=progress, cancel=cancel, models=models
+        )
     return document, cancelled

@@ -34,6 +34,7 @@ from typing import IO, Any
 
 from ..config.fields import from_dict
 from ..errors import Doodle4DError
+from ..models.cache import ModelCache
 from ..models.hub import quiet_model_libraries
 from ..models.loading import on_download
 from ..optim.loop import CancelToken, ProgressReport
@@ -154,12 +155,15 @@ def progress_message(report: ProgressReport) -> Progress:
     )
 
 
-def run_job(message: Job, emit: Callable[[Message], None], cancel: CancelToken):
+def run_job(
+    message: Job, emit: Callable[[Message], None], cancel: CancelToken, models: ModelCache | None = None
+):
     """Carry out one ``generate``, ``animate`` or ``pipeline`` message: its progress emitted as
     protocol messages (:func:`progress_message`), its files written into the folder its
     ``outputs`` names (unless cancelled); returns the document and whether it was cancelled. The
     worker (:func:`main`, which emits the result), the batch in process and its Ray workers all
-    run their jobs here."""
+    run their jobs here; ``models``: the cache the job's models are loaded through (a Ray worker's,
+    kept for its next prompts), or None to load them afresh."""
     from ..config.requests import AnimateRequest, GenerateRequest
     from ..document.exports import write_outputs
     from ..document.sketch import SketchDocument
@@ -178,6 +182,7 @@ def run_job(message: Job, emit: Callable[[Message], None], cancel: CancelToken):
             init_points=message.init_points,
             locked=message.locked or (),
             mesh=mesh_from_message(message),
+            models=models,
         )
     if isinstance(message, Pipeline):
         generate_request = request_from(GenerateRequest, message.generate, "generate")
@@ -190,12 +195,13 @@ def run_job(message: Job, emit: Callable[[Message], None], cancel: CancelToken):
             mesh=mesh_from_message(message),
             init_points=message.init_points,
             locked=message.locked or (),
+            models=models,
         )
     else:
         document = SketchDocument.from_dict(message.document)
         request = request_from(AnimateRequest, message.request, "request")
         document, cancelled = animate(
-            document, request, progress=progress, cancel=cancel, checkpoint=message.checkpoint
+            document, request, progress=progress, cancel=cancel, checkpoint=message.checkpoint, models=models
         )
     if message.outputs and not cancelled:
         write_outputs(document, message.outputs)

@@ -14,9 +14,12 @@
 worker process that exits after it, so every prompt would load Stable Diffusion and the video
 model again; a process-wide cache in a task's worker would not survive that, nor be placed by
 Ray. An actor is one long-lived process that holds its GPU (``num_gpus=gpus_per_prompt``) and its
-models: :class:`ModelCache` keeps the last model each loader loaded, so consecutive prompts that
-use the same models (every prompt of a batch does) load them once per worker. The driver sends a
-worker its next prompt only when it is idle, so the prompts spread over the workers as they finish.
+models: its :class:`~core.models.cache.ModelCache`, handed to each prompt's job
+(``core.worker.service.run_job``'s ``models``), keeps the last model each loader loaded, so
+consecutive prompts that use the same models (every prompt of a batch does) load them once per
+worker (off for ``low_memory`` requests, whose Stage I models must be gone before Stage II loads
+its own). The driver sends a worker its next prompt only when it is idle, so the prompts spread
+over the workers as they finish.
 
 *Faults.* A worker process that dies in a prompt (killed, out of memory, its node lost) is
 restarted by Ray (``max_restarts=-1``) and the prompt is sent again, at most
@@ -57,6 +60,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ..core.errors import Doodle4DError
+from ..core.models.cache import ModelCache
 from ..core.worker import protocol
 from ..core.worker.launch import package_folder
 from .outputs import describe
@@ -163,59 +167,6 @@ def settings_of(args: argparse.Namespace) -> ClusterSettings:
     return ClusterSettings(address=args.ray or LOCAL, **values)
 
 
-# Each loader the guidances call by name (``core.guidance.sd``/``video`` look them up at call time).
-LOADERS = (
-    ("sd", "load_sd_components"),
-    ("sd", "load_tiny_encoder"),
-    ("video", "load_video_components"),
-)
-
-
-class ModelCache:
-    """The models a worker loaded, kept for its next prompts: each loader in :data:`LOADERS` is
-    wrapped so that a call with the same arguments as the last returns the components it loaded
-    then. One model per loader is kept (the last), so a worker holds at most an image model, a
-    video model and a tiny encoder; the pipeline itself runs unchanged. Off for ``low_memory``
-    requests, whose Stage I models must be gone before Stage II loads its own."""
-
-    def __init__(self) -> None:
-        self.kept: dict[str, tuple[tuple, Any]] = {}
-        self.loads = 0
-        self.enabled = True
-
-    def install(self) -> None:
-        from ..core.guidance import sd, video
-
-        modules = {"sd": sd, "video": video}
-        for module_name, name in LOADERS:
-            module = modules[module_name]
-            load = getattr(module, name, None)
-            if load is not None and getattr(load, "model_cache", None) is not self:
-                setattr(module, name, self.keeping(name, load))
-
-    def keeping(self, name: str, load: Callable) -> Callable:
-        def cached(*args, **kwargs):
-            if kwargs.get("weights", True) is False:  # check_video_model: reads no weights, keeps nothing
-                return load(*args, **kwargs)
-            key = (args, tuple(sorted(kwargs.items())))
-            if self.enabled and name in self.kept and self.kept[name][0] == key:
-                return self.kept[name][1]
-            self.kept.pop(name, None)  # the previous model goes before the next one loads
-            components = load(*args, **kwargs)
-            self.loads += 1
-            if self.enabled:
-                self.kept[name] = (key, components)
-            return components
-
-        cached.model_cache = self  # type: ignore[attr-defined]  # the mark install() looks for
-        return cached
-
-    def use(self, enabled: bool) -> None:
-        self.enabled = enabled
-        if not enabled:
-            self.kept.clear()
-
-
 def _renamed(value: Any, old: str, new: str) -> Any:
     """``value`` with every string equal to ``old`` replaced by ``new`` (dicts and lists walked)."""
     if isinstance(value, dict):
@@ -296,7 +247,6 @@ class PromptWorker:
         from ..core.worker.service import run_job
 
         quiet_model_libraries()
-        self.cache.install()
         generate, animate = job["generate"], job["animate"]
         self.cache.use(not any((r or {}).get("low_memory") for r in (generate, animate)))
         mesh = job.get("mesh")
@@ -318,7 +268,7 @@ class PromptWorker:
             message = protocol.Animate(document=job["document"], request=animate)
         else:
             message = protocol.Pipeline(generate=generate, animate=animate, **(job.get("start") or {}))
-        document, _ = run_job(message, progress, CancelToken())
+        document, _ = run_job(message, progress, CancelToken(), models=self.cache)
         if mesh is not None:  # the document names the mesh as the batch was given it, not this copy
             document.settings = _renamed(document.settings, generate["mesh"], mesh["path"])
         write_outputs(document, folder / "out")
