@@ -203,6 +203,7 @@ class DOODLE4D_OT_download_models(_SteppedOperator, bpy.types.Operator):
             self._outcome = self._outcome or ("ERROR", str(exc))
             return True
         if answer is not None:
+            assert isinstance(answer, Downloaded)  # the one answer it waits for
             self._outcome = ("INFO", downloaded_text(answer))
         return answer is not None
 

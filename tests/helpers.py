@@ -290,16 +290,16 @@ def generate_request(model: Path, iterations: int = 3, strokes: int = 5) -> dict
     return {"type": "generate", "request": to_dict(request)}
 
 
-def run_to_end(job, timeout: float = 300, on_message=None) -> list[dict]:
+def run_to_end(job, timeout: float = 300, on_message=None) -> list:
     """Every message of a ``WorkerJob`` up to its ``exit``, each passed to ``on_message`` too."""
-    seen: list[dict] = []
+    seen: list = []
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         for message in job.poll():
             seen.append(message)
             if on_message is not None:
                 on_message(message)
-            if message["type"] == "exit":
+            if message.kind == "exit":
                 return seen
         time.sleep(0.02)
     job.kill()

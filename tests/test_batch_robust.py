@@ -705,6 +705,7 @@ def test_a_signal_that_cuts_a_progress_bar_leaves_the_batchs_next_line_on_its_ow
     the batch's next line to the bar's: the bar's line is ended when the bars close. Once, a CI run
     lost "interrupted by SIGTERM" that way (the SIGTERM came as the second prompt's bar was made)."""
     from doodle4d.batch.progress import Bars
+    from doodle4d.core.worker.protocol import Progress
 
     stream = CutStream(cut_at)
     monkeypatch.setattr(sys, "stderr", stream)
@@ -712,7 +713,7 @@ def test_a_signal_that_cuts_a_progress_bar_leaves_the_batchs_next_line_on_its_ow
     with pytest.raises(KeyboardInterrupt):
         for stage in ("stage1", "stage2"):  # the second closes the first's bar
             for iteration in range(1, 4):
-                bars({"stage": stage, "iteration": iteration, "total": 20, "loss": 0.5})
+                bars(Progress(stage, iteration, 20, 0.5))
     try:
         bars.close()  # as run_here's ``finally`` closes them on the way out
     except KeyboardInterrupt:  # the cut came in this close: the batch goes on to say so

@@ -30,6 +30,7 @@ from doodle4d.core.config.estimate import (
     time_left,
 )
 from doodle4d.core.config.requests import AnimateRequest, GenerateRequest
+from doodle4d.core.worker.protocol import Progress
 from tests.helpers import ROOT
 
 MIB = 2**20
@@ -324,7 +325,7 @@ def test_without_tqdm_the_batch_says_the_time_left_at_the_measured_rate(capsys, 
     monkeypatch.setattr(batch.progress, "RateTracker", clock)
     bars = batch.Bars("a-horse")
     for iteration in (1, 2, 3):  # a tenth of the stage each
-        bars({"stage": "stage1", "iteration": iteration, "total": 10, "loss": 0.5})
+        bars(Progress("stage1", iteration, 10, 0.5))
     assert capsys.readouterr().err.splitlines() == [
         "Stage I  a-horse: 1/10 loss 0.5",  # nothing measured yet
         "Stage I  a-horse: 2/10 loss 0.5, about 4 min left",  # 8 × 30 s

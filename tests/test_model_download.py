@@ -21,6 +21,7 @@ import pytest
 from doodle4d.backend.worker_client import WorkerJob, download_status_text, downloaded_text
 from doodle4d.core.models.download import _Reporter, files_to_fetch
 from doodle4d.core.models.loading import cached_snapshot, load_model, locate, on_download
+from doodle4d.core.worker.protocol import Downloaded
 from doodle4d.core.worker.protocol import download_progress as progress_event
 from tests.helpers import generate_request, run_to_end
 
@@ -142,7 +143,7 @@ def test_the_hub_clients_byte_bars_become_progress_events(monkeypatch):
     import doodle4d.core.models.download as download_module
 
     monkeypatch.setattr(download_module, "REPORT_EVERY_S", 0.0)
-    events: list[dict] = []
+    events: list = []
 
     def step(model: str, k: int, n: int, **fields) -> None:  # as the worker turns each step into a message
         events.append(progress_event(model, k, n, **fields))
@@ -155,10 +156,10 @@ def test_the_hub_clients_byte_bars_become_progress_events(monkeypatch):
         files.update(1)
         bar.update(600)
     last = events[-1]
-    assert last["type"] == "progress" and last["stage"] == "download"
-    assert (last["iteration"], last["total"], last["model"]) == (1, 2, "owner/name")
-    assert (last["bytes"], last["bytes_total"], last["files"], last["files_total"]) == (1000, 1000, 1, 3)
-    assert [e["bytes"] for e in events] == [400, 400, 1000]
+    assert last.kind == "progress" and last.stage == "download"
+    assert (last.iteration, last.total, last.model) == (1, 2, "owner/name")
+    assert (last.bytes, last.bytes_total, last.files, last.files_total) == (1000, 1000, 1, 3)
+    assert [e.bytes for e in events] == [400, 400, 1000]
     assert download_status_text(last) == "downloading owner/name (model 1 of 2): 1.0 kB of 1.0 kB"
 
 
@@ -170,8 +171,8 @@ def test_status_lines_say_what_is_happening():
     assert (
         download_status_text(progress_event("/m", 1, 2, status="local")) == "/m (model 1 of 2): already local"
     )
-    assert downloaded_text({"models": []}).startswith("No models to download")
-    done = {"models": [{"model": "a/b", "status": "downloaded"}, {"model": "/m", "status": "cached"}]}
+    assert downloaded_text(Downloaded(models=[])).startswith("No models to download")
+    done = Downloaded(models=[{"model": "a/b", "status": "downloaded"}, {"model": "/m", "status": "cached"}])
     assert downloaded_text(done) == "Models ready: a/b (downloaded), /m (already in the models folder)."
 
 
@@ -226,7 +227,7 @@ def test_a_job_is_told_before_an_uncached_hub_model_is_fetched(tmp_path, monkeyp
 
 
 # --- The worker's download request, offline ---------------------------------------------------------
-def download(tmp_path: Path, models: list[str], **env: str) -> list[dict]:
+def download(tmp_path: Path, models: list[str], **env: str) -> list:
     env = {"HF_HUB_CACHE": str(tmp_path / "cache"), "HF_HUB_OFFLINE": "1", **env}
     return run_to_end(WorkerJob(sys.executable, {"type": "download", "models": models}, env), timeout=120)
 
@@ -236,9 +237,9 @@ def test_local_folders_and_files_are_already_there(tmp_path):
     (tmp_path / "sd").mkdir()
     (tmp_path / "video.safetensors").write_bytes(b"")
     seen = download(tmp_path, [str(tmp_path / "sd"), str(tmp_path / "video.safetensors")])
-    assert [m["type"] for m in seen] == ["progress", "progress", "downloaded", "exit"], seen
-    assert [m["status"] for m in seen[-2]["models"]] == ["local", "local"]
-    assert [(m["iteration"], m["total"], m["stage"]) for m in seen[:2]] == [
+    assert [m.kind for m in seen] == ["progress", "progress", "downloaded", "exit"], seen
+    assert [entry["status"] for entry in seen[-2].models] == ["local", "local"]
+    assert [(m.iteration, m.total, m.stage) for m in seen[:2]] == [
         (1, 2, "download"),
         (2, 2, "download"),
     ]
@@ -247,19 +248,17 @@ def test_local_folders_and_files_are_already_there(tmp_path):
 @pytest.mark.slow
 def test_an_uncached_hub_id_offline_fails_in_one_sentence_and_a_cached_one_is_there(tmp_path):
     seen = download(tmp_path, ["nobody/doodle4d-not-cached"])
-    error = next(m for m in seen if m["type"] == "error")["message"]
+    error = next(m for m in seen if m.kind == "error").message
     assert error.startswith(
         "The model 'nobody/doodle4d-not-cached' is not in the models folder and downloads are off"
     )
-    assert "\n" not in error and seen[-1]["code"] == 1
+    assert "\n" not in error and seen[-1].code == 1
     snapshot = cache_entry(tmp_path / "cache", "owner/cached", sd_files())
     seen = download(tmp_path, ["owner/cached"])
-    assert seen[-2] == {
-        "type": "downloaded",
-        "models": [{"model": "owner/cached", "status": "cached", "path": str(snapshot)}],
-    }
+    entry = {"model": "owner/cached", "status": "cached", "path": str(snapshot)}
+    assert seen[-2] == Downloaded(models=[entry])
     seen = download(tmp_path, ["not a model"])
-    error = next(m for m in seen if m["type"] == "error")["message"]
+    error = next(m for m in seen if m.kind == "error").message
     assert error == (
         "The model 'not a model' is neither a local folder or file nor a hub id (owner/name): "
         "fix it in the panel."
@@ -272,8 +271,8 @@ def test_a_cached_hub_id_loads_offline_through_the_hub_path(tmp_path, tiny_sd_ep
     cache_entry(tmp_path / "cache", "test-owner/tiny-sd", copy=tiny_sd_eps)
     env = {"HF_HUB_CACHE": str(tmp_path / "cache"), "HF_HUB_OFFLINE": "1"}
     seen = run_to_end(WorkerJob(sys.executable, generate_request(Path("test-owner/tiny-sd"), 2), env))
-    assert [m["type"] for m in seen] == ["ready", "progress", "progress", "result", "exit"], seen[-2:]
-    assert all(m["stage"] != "download" for m in seen if m["type"] == "progress")
+    assert [m.kind for m in seen] == ["ready", "progress", "progress", "result", "exit"], seen[-2:]
+    assert all(m.stage != "download" for m in seen if m.kind == "progress")
 
 
 @pytest.fixture
@@ -321,13 +320,13 @@ def test_a_job_with_an_uncached_hub_model_says_downloading_before_it_fetches(tmp
         "HF_ENDPOINT": empty_hub,
     }
     seen = run_to_end(WorkerJob(sys.executable, generate_request(Path("nobody/not-cached"), 2), env))
-    kinds = [m["type"] for m in seen]
+    kinds = [m.kind for m in seen]
     assert kinds == ["ready", "progress", "error", "exit"], seen
     notice = seen[1]
-    assert (notice["stage"], notice["model"], notice["what"]) == (
+    assert (notice.stage, notice.model, notice.what) == (
         "download",
         "nobody/not-cached",
         "Stable Diffusion",
     )
     assert download_status_text(notice) == "downloading nobody/not-cached …"
-    assert "could not be fetched" in seen[2]["message"] and "\n" not in seen[2]["message"]
+    assert "could not be fetched" in seen[2].message and "\n" not in seen[2].message

@@ -75,7 +75,7 @@ def test_the_worker_keeps_a_documents_pins(tiny_t2v_eps):
     document = edited_document(pinned=[5])
     message = {"type": "animate", "document": document.to_dict(), "request": to_dict(request(tiny_t2v_eps))}
     seen = run_to_end(WorkerJob(sys.executable, message))
-    result = SketchDocument.from_dict(next(m for m in seen if m["type"] == "result")["document"])
+    result = SketchDocument.from_dict(next(m for m in seen if m.kind == "result").document)
     assert result.pinned == [5] and np.abs(result.frames[5] - document.frames[5]).max() < 1e-4
 
 

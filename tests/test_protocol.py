@@ -6,6 +6,7 @@ import inspect
 import json
 import subprocess
 import sys
+from collections.abc import Mapping
 
 import pytest
 
@@ -99,10 +100,15 @@ def test_the_wire_is_the_bare_dicts_it_replaced():
     assert "NaN" in encode(protocol.Progress("stage1", 1, 3, float("nan")))  # a diverged loss still goes
 
 
-def test_a_message_reads_as_its_wire_dict():
+def test_a_message_is_read_by_its_attributes_and_its_dict_is_only_the_wires():
     event = EXAMPLES["download progress"]
-    assert event["type"] == "progress" and event["stage"] == "download" and event.get("status") is None
-    assert "bytes" in event and "what" not in event and {**event}["files_total"] == 3
+    assert event.kind == "progress" and event.stage == "download" and event.status is None
+    wire = event.wire()
+    assert "bytes" in wire and "what" not in wire and wire["files_total"] == 3
+    assert not isinstance(event, Mapping)
+    with pytest.raises(TypeError):
+        event["stage"]  # no longer a dict
+    assert event == protocol.from_wire(wire) and event != wire
 
 
 @pytest.mark.parametrize(

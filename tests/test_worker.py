@@ -21,20 +21,20 @@ from tests.helpers import generate_request, run_to_end
 @pytest.mark.slow
 def test_probe():
     info = probe_backend(sys.executable)
-    assert info["torch"] and info["devices"][-1] == "cpu" and info["cuda"] in (False, True)
+    assert info.torch and info.devices[-1] == "cpu" and info.cuda in (False, True)
 
 
 @pytest.mark.models
 def test_generate_streams_progress_then_a_result(tiny_sd_eps):
     job = WorkerJob(sys.executable, generate_request(tiny_sd_eps))
     seen = run_to_end(job)
-    kinds = [m["type"] for m in seen]
+    kinds = [m.kind for m in seen]
     assert kinds == ["ready", "progress", "progress", "progress", "result", "exit"], kinds
-    assert [m["iteration"] for m in seen if m["type"] == "progress"] == [1, 2, 3]
-    assert np.asarray(seen[1]["control_points"]).shape == (5, 4, 3)  # the live preview
-    document = SketchDocument.from_dict(seen[-2]["document"])
+    assert [m.iteration for m in seen if m.kind == "progress"] == [1, 2, 3]
+    assert np.asarray(seen[1].control_points).shape == (5, 4, 3)  # the live preview
+    document = SketchDocument.from_dict(seen[-2].document)
     assert document.num_strokes == 5 and document.prompt == "a horse" and document.seed == 2
-    assert not seen[-2]["cancelled"] and seen[-1]["code"] == 0
+    assert not seen[-2].cancelled and seen[-1].code == 0
 
 
 @pytest.mark.models
@@ -50,8 +50,8 @@ def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
     )
     message = {"type": "animate", "document": static.to_dict(), "request": to_dict(request)}
     seen = run_to_end(WorkerJob(sys.executable, message))
-    result = next(m for m in seen if m["type"] == "result")
-    document = SketchDocument.from_dict(result["document"])
+    result = next(m for m in seen if m.kind == "result")
+    document = SketchDocument.from_dict(result.document)
     assert document.num_frames == 4 and document.motion_prompt == "a cat jumping"
     assert np.array_equal(document.control_points, static.control_points)
 
@@ -60,38 +60,38 @@ def test_animate_through_the_worker(tiny_sd_eps, tiny_t2v_eps):
 def test_cancel_mid_run_returns_a_consistent_result(tiny_sd_eps):
     job = WorkerJob(sys.executable, generate_request(tiny_sd_eps, iterations=500))
 
-    def cancel_after_first(message: dict) -> None:
-        if message["type"] == "progress" and message["iteration"] == 1:
+    def cancel_after_first(message) -> None:
+        if message.kind == "progress" and message.iteration == 1:
             job.cancel()
 
     seen = run_to_end(job, on_message=cancel_after_first)
-    result = next(m for m in seen if m["type"] == "result")
-    assert result["cancelled"]
-    done = [m["iteration"] for m in seen if m["type"] == "progress"]
+    result = next(m for m in seen if m.kind == "result")
+    assert result.cancelled
+    done = [m.iteration for m in seen if m.kind == "progress"]
     assert done[-1] < 10  # stopped within an iteration or two of the request, not at 500
-    assert SketchDocument.from_dict(result["document"]).num_strokes == 5
+    assert SketchDocument.from_dict(result.document).num_strokes == 5
 
 
 @pytest.mark.models
 def test_killed_worker_is_reported(tiny_sd_eps):
     job = WorkerJob(sys.executable, generate_request(tiny_sd_eps, iterations=500))
 
-    def kill_after_first(message: dict) -> None:
-        if message["type"] == "progress":
+    def kill_after_first(message) -> None:
+        if message.kind == "progress":
             job.kill()
 
     seen = run_to_end(job, on_message=kill_after_first)
-    assert seen[-1]["type"] == "exit" and seen[-1]["code"] != 0
-    assert not any(m["type"] == "result" for m in seen)
-    assert "stopped unexpectedly" in job.crash_message(seen[-1]["code"])
+    assert seen[-1].kind == "exit" and seen[-1].code != 0
+    assert not any(m.kind == "result" for m in seen)
+    assert "stopped unexpectedly" in job.crash_message(seen[-1].code)
 
 
 @pytest.mark.models
 def test_run_until_done_feeds_the_progress_and_returns_the_result(tiny_sd_eps):
-    seen: list[dict] = []
+    seen: list = []
     result = WorkerJob(sys.executable, generate_request(tiny_sd_eps)).run_until_done(on_progress=seen.append)
-    assert result["type"] == "result" and [m["iteration"] for m in seen] == [1, 2, 3]
-    assert SketchDocument.from_dict(result["document"]).num_strokes == 5
+    assert result.kind == "result" and [m.iteration for m in seen] == [1, 2, 3]
+    assert SketchDocument.from_dict(result.document).num_strokes == 5
 
 
 @pytest.mark.slow
@@ -106,11 +106,11 @@ def test_run_until_done_raises_the_workers_error_and_stops_it(tmp_path):
 def test_errors_come_back_as_one_sentence(tmp_path):
     request = generate_request(tmp_path / "missing-model")
     seen = run_to_end(WorkerJob(sys.executable, request))
-    error = next(m for m in seen if m["type"] == "error")
-    assert "does not exist" in error["message"] and "\n" not in error["message"]
+    error = next(m for m in seen if m.kind == "error")
+    assert "does not exist" in error.message and "\n" not in error.message
     bad = {"type": "generate", "request": {"no_such_setting": 1}}
-    error = next(m for m in run_to_end(WorkerJob(sys.executable, bad)) if m["type"] == "error")
-    assert "Unknown setting 'request.no_such_setting'" in error["message"]
+    error = next(m for m in run_to_end(WorkerJob(sys.executable, bad)) if m.kind == "error")
+    assert "Unknown setting 'request.no_such_setting'" in error.message
 
 
 def test_missing_backend_python_is_a_clear_error(tmp_path):

@@ -9,9 +9,9 @@ while it is None where the dicts left it out.
 
 Two conversations share the format, each with its own kinds (:data:`REQUESTS` / :data:`EVENTS`
 for the worker, ``python -m doodle4d.core.worker``; :data:`RELAY_REQUESTS` / :data:`RELAY_EVENTS`
-for the batch's Ray relay, ``python -m doodle4d.batch.relay``). A message also reads as its wire
-dict (``message["iteration"]``, ``message.get("model")``), so a reader written against the dicts
-reads the dataclasses unchanged.
+for the batch's Ray relay, ``python -m doodle4d.batch.relay``). A message is read by its typed
+attributes (``message.iteration``, ``message.kind``); its dict is only the wire's
+(:meth:`Message.wire` writes it, :func:`from_wire` reads it back).
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import dataclasses
 import json
 import types
 import typing
-from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -35,16 +34,17 @@ def _absent() -> Any:
     return field(default=None, metadata={"absent": True})
 
 
-class Message(Mapping):
-    """One protocol message; ``kind`` is its ``"type"`` on the wire. Its dataclasses keep
-    ``Mapping``'s equality: a message equals its wire dict, and another message with the same one."""
+class Message:
+    """One protocol message; ``kind`` is its ``"type"`` on the wire. Read it by its attributes; two
+    messages are equal when they are of one class with equal fields (the dataclasses' equality)."""
 
     kind: ClassVar[str]
     # What @dataclass gives every message class; declared so a type checker reads a Message as one.
     __dataclass_fields__: ClassVar[dict[str, dataclasses.Field[Any]]]
 
     def wire(self) -> dict[str, Any]:
-        """The message as its JSON object: ``type`` first, then the fields, an absent one left out."""
+        """The message as its JSON object, for the wire only (:func:`encode`; :func:`from_wire` is
+        the way back): ``type`` first, then the fields, an absent one left out."""
         out: dict[str, Any] = {"type": self.kind}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
@@ -52,18 +52,9 @@ class Message(Mapping):
                 out[f.name] = value
         return out
 
-    def __getitem__(self, key: str) -> Any:
-        return self.wire()[key]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self.wire())
-
-    def __len__(self) -> int:
-        return len(self.wire())
-
 
 # ------------------------------------------------------------------------- the worker's requests
-@dataclass(eq=False)
+@dataclass
 class Probe(Message):
     """Ask the backend what it has (no job runs); answered by :class:`ProbeInfo`."""
 
@@ -73,7 +64,7 @@ class Probe(Message):
     after the answer it imports what a job runs and waits for the job's request line."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Generate(Message):
     """Stage I: a new sketch, from random strokes, the artist's strokes or a mesh."""
 
@@ -94,7 +85,7 @@ class Generate(Message):
     ends it), so what it keeps in memory (a mesh's lines, :mod:`core.mesh.cache`) serves the next."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Animate(Message):
     """Stage II: motion for an existing sketch."""
 
@@ -112,7 +103,7 @@ class Animate(Message):
     ends it), so what it keeps in memory (a mesh's lines, :mod:`core.mesh.cache`) serves the next."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Pipeline(Message):
     """Stage I, then (with ``animate``) Stage II, as one job: the batch's prompt."""
 
@@ -134,7 +125,7 @@ class Pipeline(Message):
     ends it), so what it keeps in memory (a mesh's lines, :mod:`core.mesh.cache`) serves the next."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Export(Message):
     """Write a document as a .glb, .usd, .usda or .usdc file (no torch); answered by :class:`Exported`."""
 
@@ -145,7 +136,7 @@ class Export(Message):
     """The file to write; its suffix is its format."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Download(Message):
     """Fetch models into the models folder (no torch loaded); answered by :class:`Downloaded`."""
 
@@ -154,7 +145,7 @@ class Download(Message):
     """Hub ids, local folders or files, fetched in this order."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Cancel(Message):
     """Stop after the current iteration; the worker still sends its :class:`Result`."""
 
@@ -162,7 +153,7 @@ class Cancel(Message):
 
 
 # --------------------------------------------------------------------------- the worker's events
-@dataclass(eq=False)
+@dataclass
 class Ready(Message):
     """Torch is imported and the job starts."""
 
@@ -173,7 +164,7 @@ class Ready(Message):
     """The device the job runs on, where the worker says it."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Progress(Message):
     """One step of a stage: an iteration of Stage I or II, or a model of a download."""
 
@@ -210,7 +201,7 @@ class Progress(Message):
     iteration): whether the lines came from the worker's cache, their extraction skipped."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Result(Message):
     """The job's sketch: the last message of a generate, animate or pipeline job that succeeded."""
 
@@ -221,7 +212,7 @@ class Result(Message):
     """Whether the job was cancelled (the document holds the sketch so far)."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Error(Message):
     """The job failed; the last message."""
 
@@ -230,7 +221,7 @@ class Error(Message):
     """One sentence for the user, saying what to do."""
 
 
-@dataclass(eq=False)
+@dataclass
 class ProbeInfo(Message):
     """What the backend has: the answer to :class:`Probe`."""
 
@@ -249,7 +240,7 @@ class ProbeInfo(Message):
     """Its diffusers version, or None."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Exported(Message):
     """The file an :class:`Export` wrote."""
 
@@ -258,7 +249,7 @@ class Exported(Message):
     """The file written."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Downloaded(Message):
     """What a :class:`Download` left in place: per model ``{"model", "status", "path"}``, status
     ``local``, ``cached`` or ``downloaded``."""
@@ -268,7 +259,7 @@ class Downloaded(Message):
     """One entry per model asked for, in order."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Exit(Message):
     """Not sent by the worker: the add-on's note that the worker process ended."""
 
@@ -278,7 +269,7 @@ class Exit(Message):
 
 
 # ----------------------------------------------------------------------- the Ray relay's messages
-@dataclass(eq=False)
+@dataclass
 class RayBatch(Message):
     """The relay's one request: run these jobs on this cluster."""
 
@@ -289,7 +280,7 @@ class RayBatch(Message):
     """One job per prompt (``batch.cluster.job_of``)."""
 
 
-@dataclass(eq=False)
+@dataclass
 class RayReady(Message):
     """The workers were asked for."""
 
@@ -302,7 +293,7 @@ class RayReady(Message):
     """CPUs each worker holds."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Started(Message):
     """A worker took a prompt."""
 
@@ -315,7 +306,7 @@ class Started(Message):
     """Which attempt of the prompt this is (1 the first)."""
 
 
-@dataclass(eq=False)
+@dataclass
 class RayProgress(Message):
     """A prompt's progress, at every tenth of each stage."""
 
@@ -334,7 +325,7 @@ class RayProgress(Message):
     """Which attempt of the prompt this is."""
 
 
-@dataclass(eq=False)
+@dataclass
 class Retry(Message):
     """A prompt's worker died; the prompt runs again."""
 
@@ -347,7 +338,7 @@ class Retry(Message):
     """Ray's error, on one line."""
 
 
-@dataclass(eq=False)
+@dataclass
 class RayResult(Message):
     """A prompt's sketch and every file it wrote."""
 
@@ -370,7 +361,7 @@ class RayResult(Message):
     """Which attempt of the prompt this is."""
 
 
-@dataclass(eq=False)
+@dataclass
 class RayError(Message):
     """A prompt failed."""
 
@@ -385,20 +376,26 @@ class RayError(Message):
     """Which attempt of the prompt this is."""
 
 
-@dataclass(eq=False)
+@dataclass
 class End(Message):
     """Every prompt of the batch is done."""
 
     kind: ClassVar[str] = "end"
 
 
-@dataclass(eq=False)
+@dataclass
 class Fatal(Message):
     """The batch cannot run at all (no ray, no cluster)."""
 
     kind: ClassVar[str] = "fatal"
     message: str
     """One sentence for the user."""
+
+
+PromptEvent = Started | RayProgress | Retry | RayResult | RayError
+"""What the cluster says of one prompt (its ``key`` names it); with :class:`RayReady` first, every
+event a Ray batch's driver reads (``batch.cluster.RayCluster.run``)."""
+ClusterEvent = RayReady | PromptEvent
 
 
 class Family:

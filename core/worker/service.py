@@ -110,7 +110,7 @@ def probe() -> ProbeInfo:
 def mesh_from_message(message: Generate | Pipeline):
     """The mesh a request carries as ``{"vertices": [[x, y, z]], "faces": [[i, j, k]]}``
     (world space, Blender's axes: no up-axis conversion), or None."""
-    data = message.get("mesh")  # a message, or its plain dict
+    data = message.mesh
     if data is None:
         return None
 
@@ -156,7 +156,7 @@ def progress_message(report: ProgressReport) -> Progress:
 
 
 def run_job(
-    message: Job, emit: Callable[[Message], None], cancel: CancelToken, models: ModelCache | None = None
+    message: Job, emit: Callable[[Progress], None], cancel: CancelToken, models: ModelCache | None = None
 ):
     """Carry out one ``generate``, ``animate`` or ``pipeline`` message: its progress emitted as
     protocol messages (:func:`progress_message`), its files written into the folder its

@@ -2,7 +2,7 @@
 cancel, kill.
 
 Stdlib only (no bpy, no torch): a reader thread turns the worker's stdout lines into messages
-(:func:`core.worker.protocol.decode`: typed dataclasses, which also read as the wire dicts) on a
+(:func:`core.worker.protocol.decode`: typed dataclasses, read by their attributes) on a
 queue, which the modal operator drains on Blender's main thread from a timer, so the UI never
 waits on the worker; a blocking caller (the batch, an export, background mode) waits for the
 answer with :meth:`WorkerJob.run_until_done` instead.
@@ -27,6 +27,7 @@ from ..core.errors import Doodle4DError
 from ..core.worker.launch import start_module
 from ..core.worker.protocol import (
     Cancel,
+    Downloaded,
     Error,
     Exit,
     Message,
@@ -233,30 +234,28 @@ def _size(count: float) -> str:
     return f"{int(count)} B"
 
 
-def download_status_text(message: Mapping[str, Any]) -> str:
+def download_status_text(message: Progress) -> str:
     """What a ``progress`` event of stage ``download`` means, for a status line: "downloading
     owner/name (model 1 of 2): 1.2 GB of 4.9 GB", or "downloading owner/name …" when the worker
     only knows that a job's model is being fetched."""
-    model = message.get("model") or "a model"
-    status = message.get("status")
-    k, n = message.get("iteration") or 0, message.get("total") or 0
+    model = message.model or "a model"
+    k, n = message.iteration or 0, message.total or 0
     where = f" (model {k} of {n})" if n else ""
-    if status == "local":
+    if message.status == "local":
         return f"{model}{where}: already local"
-    if status == "cached":
+    if message.status == "cached":
         return f"{model}{where}: already in the models folder"
-    done, total = message.get("bytes"), message.get("bytes_total")
-    if total:
-        return f"downloading {model}{where}: {_size(done or 0)} of {_size(total)}"
-    if message.get("files_total"):
-        return f"downloading {model}{where}: file {message.get('files', 0)} of {message['files_total']}"
+    if message.bytes_total:
+        return f"downloading {model}{where}: {_size(message.bytes or 0)} of {_size(message.bytes_total)}"
+    if message.files_total:
+        return f"downloading {model}{where}: file {message.files or 0} of {message.files_total}"
     return f"downloading {model}{where} …"
 
 
-def downloaded_text(message: Mapping[str, Any]) -> str:
+def downloaded_text(message: Downloaded) -> str:
     """The ``downloaded`` message as one sentence: what is now there, and how it got there."""
     said = {"local": "already local", "cached": "already in the models folder", "downloaded": "downloaded"}
-    models = message.get("models") or []
+    models = message.models or []
     if not models:
         return "No models to download: set the image and video models in the panel."
     parts = [f"{entry['model']} ({said.get(entry['status'], entry['status'])})" for entry in models]

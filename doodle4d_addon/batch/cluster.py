@@ -447,7 +447,7 @@ class RayCluster:
             ready.append(job)
         return ready
 
-    def run(self, jobs: list[dict], stop: threading.Event | None = None) -> Iterator[protocol.Message]:
+    def run(self, jobs: list[dict], stop: threading.Event | None = None) -> Iterator[protocol.ClusterEvent]:
         """Every job's events, as they come: ``ready`` first (the workers asked for), then per job
         ``started``, ``progress``, ``retry`` (its worker died; it runs again), and one ``result``
         or ``error``. A worker gets its next job when it is idle; one that died gets its next job

@@ -12,7 +12,7 @@ import signal
 import socket
 import sys
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 from types import FrameType
@@ -20,6 +20,7 @@ from typing import Any
 
 from ..core.errors import Doodle4DError
 from ..core.files import write_atomic
+from ..core.worker.protocol import PromptEvent, RayError, RayProgress, RayReady, RayResult, Retry, Started
 from .outputs import failure_line, failure_message, write_prompt, write_summary
 from .plan import (
     ERRORS_LOG,
@@ -282,15 +283,15 @@ def run_ray(plan: Plan, signals: Signals) -> int:
                 if isinstance(cluster, RelayCluster):
                     cluster.say = bar.say
                 for event in cluster.run(jobs):
-                    if event["type"] == "ready":
-                        where = f"{event['num_gpus']:g} GPU" if "num_gpus" in event else "one CPU"
-                        count, workers = len(jobs), event["workers"]
+                    if isinstance(event, RayReady):
+                        where = "one CPU" if event.num_gpus is None else f"{event.num_gpus:g} GPU"
+                        count, workers = len(jobs), event.workers
                         bar.say(
                             f"doodle4d.batch: {count} prompt{'s' * (count != 1)} on {workers} Ray "
                             f"worker{'s' * (workers != 1)} ({where} each)"
                         )
                         continue
-                    on_event(plan, report, bar, settings.retries, prompts[event["key"]], event, signals)
+                    on_event(plan, report, bar, settings.retries, prompts[event.key], event, signals)
         signals.check()
     except KeyboardInterrupt as exc:
         return report.interrupted(exc)
@@ -305,31 +306,31 @@ def on_event(
     bar: BatchBar,
     retries: int,
     prompt: tuple,
-    event: Mapping[str, Any],
+    event: PromptEvent,
     signals: Signals,
 ) -> None:
     """One event of one prompt from the cluster: the bar moved, a line said, a folder written."""
     index, entry, folder = prompt
-    name, kind = folder.name, event["type"]
-    if kind == "started":
+    name = folder.name
+    if isinstance(event, Started):
         bar.started(name)
-    elif kind == "progress":
+    elif isinstance(event, RayProgress):
         bar.progress(name, event)
-    elif kind == "retry":
+    elif isinstance(event, Retry):
         bar.retried(name)
         bar.say(
-            f"doodle4d.batch: {name}: its Ray worker died ({event['reason']}); running it again "
-            f"(attempt {event['attempts'] + 1} of {retries + 1})"
+            f"doodle4d.batch: {name}: its Ray worker died ({event.reason}); running it again "
+            f"(attempt {event.attempts + 1} of {retries + 1})"
         )
-    elif kind == "error":
+    elif isinstance(event, RayError):
         message = failure_line(
-            event["message"], event.get("traceback", ""), folder, entry, report.log,
+            event.message, event.traceback, folder, entry, report.log,
             where=", on a Ray worker", limit=None,
         )  # fmt: skip
         bar.finished(name, done=False)
         bar.say(f"doodle4d.batch: {name}: {message}")
-        report.record(index, entry, name, "failed", error=message, attempts=event["attempts"])
-    elif kind == "result":
+        report.record(index, entry, name, "failed", error=message, attempts=event.attempts)
+    elif isinstance(event, RayResult):
         try:
             timings = write_prompt(folder, entry, plan, signals, received(event))
         except KeyboardInterrupt:
@@ -338,24 +339,24 @@ def on_event(
             message = failure_message(exc, folder, entry, report.log)
             bar.finished(name, done=False)
             bar.say(f"doodle4d.batch: {name}: {message}")
-            report.record(index, entry, name, "failed", error=message, attempts=event["attempts"])
+            report.record(index, entry, name, "failed", error=message, attempts=event.attempts)
             return
         bar.finished(name, done=True)
         bar.say(f"doodle4d.batch: {name}: wrote {folder} ({json.dumps(timings)})")
-        report.record(index, entry, name, "done", **timings, attempts=event["attempts"],
-                      worker=event["worker"], models_loaded=event["models_loaded"])  # fmt: skip
+        report.record(index, entry, name, "done", **timings, attempts=event.attempts,
+                      worker=event.worker, models_loaded=event.models_loaded)  # fmt: skip
 
 
-def received(event: Mapping[str, Any]):
+def received(event: RayResult):
     """:func:`.outputs.write_prompt`'s ``fill`` for a prompt's result from the cluster: the files'
     bytes written as they came, the ``.blend``'s objects when the worker built it."""
     from ..core.document.sketch import SketchDocument
 
     def fill(partial: Path) -> tuple:
-        for name, data in event["files"].items():
+        for name, data in event.files.items():
             if name != Path(name).name or name.startswith(".") or name == MARKER:
                 raise PromptFailed(f"the worker sent a file named {name!r}; update 4-Doodle on that node")
             write_atomic(partial / name, data)
-        return SketchDocument.from_dict(event["document"]), event.get("objects"), event["seconds"]
+        return SketchDocument.from_dict(event.document), event.objects, event.seconds
 
     return fill

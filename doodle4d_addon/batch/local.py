@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
-from ..core.worker.protocol import Animate, Pipeline
+from ..core.worker.protocol import Animate, Pipeline, Progress
 
 
 def run_in_process(
     generate: dict,
     animate: dict | None,
     folder: Path,
-    bars: Callable[[Mapping[str, Any]], None],
+    bars: Callable[[Progress], None],
     static=None,
     start: dict | None = None,
 ):

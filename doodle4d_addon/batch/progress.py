@@ -5,11 +5,11 @@ Python) a line at every tenth of a stage. Like the estimate, these are not ``doo
 from __future__ import annotations
 
 import sys
-from collections.abc import Mapping
 from typing import Any
 
 from ..core.config.estimate import RateTracker, format_duration  # standard library only
 from ..core.config.stages import stage_label
+from ..core.worker.protocol import Progress, RayProgress
 
 
 def padded_label(stage: str) -> str:
@@ -30,11 +30,11 @@ class Bars:
         self.rate: RateTracker | None = None
         self.drawing = False  # a tqdm bar's line ("\r…", no newline) may be open on stderr
 
-    def __call__(self, event: Mapping[str, Any]) -> None:
-        if event["stage"] != self.stage:
+    def __call__(self, event: Progress) -> None:
+        if event.stage != self.stage:
             self.close()
-            self.stage = event["stage"]
-            label = padded_label(event["stage"])
+            self.stage = event.stage
+            label = padded_label(event.stage)
             self.label = f"{label} {self.name}"
             try:
                 from tqdm import tqdm
@@ -43,23 +43,23 @@ class Bars:
             else:
                 self.drawing = True  # tqdm draws as it is made: a signal may cut in before it is ours
                 self.bar = tqdm(
-                    total=event["total"],
-                    initial=event["iteration"],
+                    total=event.total,
+                    initial=event.iteration,
                     desc=self.label,
                     unit="it",
                     file=sys.stderr,
                 )
-            self.rate = RateTracker(event["total"])
+            self.rate = RateTracker(event.total)
         if self.bar is not None:
-            self.bar.update(event["iteration"] - self.bar.n)
-            self.bar.set_postfix(loss=f"{event['loss']:.4g}")
+            self.bar.update(event.iteration - self.bar.n)
+            self.bar.set_postfix(loss=f"{event.loss:.4g}")
             return
         assert self.rate is not None  # set with the stage above
-        left = self.rate.update(event["iteration"])
-        tenth = 10 * event["iteration"] // event["total"]
+        left = self.rate.update(event.iteration)
+        tenth = 10 * event.iteration // event.total
         if tenth != self.shown:
             self.shown = tenth
-            done, total, loss = event["iteration"], event["total"], event["loss"]
+            done, total, loss = event.iteration, event.total, event.loss
             eta = "" if left is None else f", about {format_duration(left)} left"
             print(f"{self.label}: {done}/{total} loss {loss:.4g}{eta}", file=sys.stderr, flush=True)
 
@@ -116,9 +116,9 @@ class BatchBar:
         self.running.add(key)
         self._show()
 
-    def progress(self, key: str, event: Mapping[str, Any]) -> None:
-        label = padded_label(event["stage"])
-        self.latest = f"{label} {key}: {event['iteration']}/{event['total']} loss {event['loss']:.4g}"
+    def progress(self, key: str, event: RayProgress) -> None:
+        label = padded_label(event.stage)
+        self.latest = f"{label} {key}: {event.iteration}/{event.total} loss {event.loss:.4g}"
         if self.bar is None:
             print(self.latest, file=sys.stderr, flush=True)
         self._show()

@@ -26,6 +26,7 @@ from ..core.worker.launch import start_module
 from ..core.worker.protocol import (
     RELAY_EVENTS,
     RELAY_REQUESTS,
+    ClusterEvent,
     End,
     Exit,
     Fatal,
@@ -100,7 +101,7 @@ class RelayCluster:
             except subprocess.TimeoutExpired:
                 continue
 
-    def run(self, jobs: list[dict]) -> Iterator[Message]:
+    def run(self, jobs: list[dict]) -> Iterator[ClusterEvent]:
         assert self.process is not None and self.process.stdin is not None  # run inside `with`
         try:
             self.process.stdin.write(encode(RayBatch(cluster=asdict(self.settings), jobs=jobs)))
@@ -121,6 +122,7 @@ class RelayCluster:
                 raise Doodle4DError(
                     f"The backend Python that drives the Ray cluster stopped (exit code {event.code}): {last}"
                 )
+            assert isinstance(event, ClusterEvent)  # what RELAY_EVENTS reads, End and Fatal aside
             if isinstance(event, RayResult):
                 event = replace(event, files={n: base64.b64decode(d) for n, d in event.files.items()})
             yield event

@@ -3,10 +3,10 @@ stock Blender, which has no torch, runs the batch."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
+from ..core.worker.protocol import Progress, Result
 from .local import job_message
 from .plan import PromptFailed
 
@@ -15,7 +15,7 @@ def run_in_worker(
     generate: dict,
     animate: dict | None,
     folder: Path,
-    bars: Callable[[Mapping[str, Any]], None],
+    bars: Callable[[Progress], None],
     python: str,
     static=None,
     start: dict | None = None,
@@ -35,4 +35,5 @@ def run_in_worker(
         reply = job.run_until_done(on_progress=bars)
     except WorkerFailed as exc:
         raise PromptFailed(str(exc)) from exc
-    return SketchDocument.from_dict(reply["document"])
+    assert isinstance(reply, Result)  # the one answer it waits for
+    return SketchDocument.from_dict(reply.document)

@@ -190,14 +190,14 @@ class Op:
 s.mesh_strokes, s.mesh_iterations = 12, 7
 s.prompt = "a box"
 message = jobs.sketch_mesh_request(Op(), bpy.context)
-request = message["request"]
-assert message["type"] == "generate" and message["mesh"]["name"] == "Cube", message.keys()
+request = message.request
+assert message.kind == "generate" and message.mesh["name"] == "Cube", message
 assert request["prompt"] == "a box" and request["mesh"] == "", (request["prompt"], request["mesh"])
 assert (request["mesh_sketch"]["strokes"], request["mesh_sketch"]["iterations"]) == (12, 7), request[
     "mesh_sketch"
 ]
 assert request["stage1"]["preview_every"] == jobs.PREVIEW_EVERY, request["stage1"]["preview_every"]
-request = jobs.sketch_mesh_request(Op(prompt="", mesh_iterations=150), bpy.context)["request"]
+request = jobs.sketch_mesh_request(Op(prompt="", mesh_iterations=150), bpy.context).request
 assert request["prompt"] == "" and request["mesh_sketch"]["iterations"] == 150, request["mesh_sketch"]
 s.prompt = ""
 
