@@ -55,7 +55,7 @@ PACKAGES = ("core", "operators", "ui")
 SKIP_DIRS = {"__pycache__", ".pytest_cache", ".ruff_cache"}
 SKIP_SUFFIXES = {".pyc", ".pyo", ".blend1"}
 # What installs the backend or downloads models (names in the zip): not in the listing build.
-LISTING_LEAVES_OUT = frozenset({"online.py", "backend/install.py", "core/models/download.py"})
+LISTING_LEAVES_OUT = frozenset({"operators/online.py", "backend/install.py", "core/models/download.py"})
 # The listing build's only network use: the batch's Ray runner, at an address the user gives.
 LISTING_NETWORK = "Reach a Ray cluster when the batch runs with --ray"
 

@@ -61,12 +61,7 @@ def unregister() -> None:
 
 
 def _preference_classes() -> tuple:
-    """The preferences' classes, with Install Backend and Download Models in the self-hosted build
-    (the listing build has no ``online`` module)."""
+    """The preferences' class (its buttons' operators register with the other operators)."""
     from . import preferences
 
-    if not preferences.ONLINE:
-        return preferences.classes
-    from . import online
-
-    return (*online.classes, *preferences.classes)
+    return preferences.classes

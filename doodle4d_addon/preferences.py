@@ -2,10 +2,10 @@
 
 A stock Blender has no torch, so the core runs in a worker process with a Python that has torch
 and diffusers: one the user points at or, in the self-hosted build, one installed into this
-extension's user folder (``bpy.utils.extension_path_user``) with *Install Backend* (``online.py``).
+extension's user folder (``bpy.utils.extension_path_user``) with *Install Backend* (``operators/online.py``).
 The models folder is the Hugging Face cache the worker loads hub models from. The listing build
 for extensions.blender.org installs and downloads nothing (build.py ``--listing`` leaves
-``online.py`` out): the preferences show the one command that makes a backend and fetches the
+``operators/online.py`` out): the preferences show the one command that makes a backend and fetches the
 panel's models, and the worker never goes online (``HF_HUB_OFFLINE=1``).
 """
 
@@ -16,15 +16,14 @@ import sys
 from pathlib import Path
 
 import bpy
-from bpy.props import EnumProperty, StringProperty
+from bpy.props import StringProperty
 
 from .backend import worker_client
 from .backend.requirements import setup_command, venv_python
-from .backend.worker_client import probe_backend
 from .core.errors import Doodle4DError
 
 PACKAGE = __package__
-ONLINE = importlib.util.find_spec(f"{PACKAGE}.online") is not None
+ONLINE = importlib.util.find_spec(f"{PACKAGE}.operators.online") is not None
 """True in the self-hosted build (Install Backend, Download Models); False in the listing build."""
 GPU_NAME = "GPU (Metal)" if sys.platform == "darwin" else "GPU (CUDA)"
 GPU_DESCRIPTION = (
@@ -104,47 +103,6 @@ def _redraw_preferences() -> None:
                 area.tag_redraw()
 
 
-class DOODLE4D_OT_check_backend(bpy.types.Operator):
-    """Ask the backend Python what it has: torch version, devices and the models folder"""
-
-    bl_idname = "doodle4d.check_backend"
-    bl_label = "Check Backend"
-
-    def execute(self, context):
-        prefs = _prefs(context)
-        try:
-            info = probe_backend(backend_python())
-        except (Doodle4DError, RuntimeError) as exc:
-            prefs.backend_status = str(exc)
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        prefs.backend_status = (
-            f"torch {info.torch}, diffusers {info.diffusers or 'missing'}, "
-            f"devices: {', '.join(info.devices)}, models in {info.models or 'no hub client'}"
-        )
-        self.report({"INFO"}, prefs.backend_status)
-        return {"FINISHED"}
-
-
-class DOODLE4D_OT_copy_setup_command(bpy.types.Operator):
-    """Copy to the clipboard the one command that makes a backend Python with torch and diffusers
-    and fetches the panel's models; run it in a terminal, then set Backend Python"""
-
-    bl_idname = "doodle4d.copy_setup_command"
-    bl_label = "Copy Setup Command"
-
-    flavour: EnumProperty(name="Torch", items=FLAVOUR_ITEMS, default="GPU")
-
-    def execute(self, context):
-        command = _prefs(context).setup_command = backend_setup_command(context, self.flavour)
-        context.window_manager.clipboard = command
-        self.report(
-            {"INFO"},
-            f"Copied: run it in a terminal, then set Backend Python to {installed_backend_python()}.",
-        )
-        return {"FINISHED"}
-
-
 def backend_setup_command(context, flavour: str) -> str:
     """The setup command for this platform: a backend in the extension's user folder, and the
     panel's hub models (not local folders or files) into the models folder or the default cache."""
@@ -187,14 +145,14 @@ class Doodle4DPreferences(bpy.types.AddonPreferences):
         layout = self.layout
         layout.prop(self, "backend_python")
         row = layout.row()
-        row.operator(DOODLE4D_OT_check_backend.bl_idname, icon="CHECKMARK")
+        row.operator("doodle4d.check_backend", icon="CHECKMARK")
         if ONLINE:
             row.operator_menu_enum(
                 "doodle4d.install_backend", "flavour", text="Install Backend", icon="IMPORT"
             )
         else:
             row.operator_menu_enum(
-                DOODLE4D_OT_copy_setup_command.bl_idname,
+                "doodle4d.copy_setup_command",
                 "flavour",
                 text="Copy Setup Command",
                 icon="COPYDOWN",
@@ -218,5 +176,6 @@ class Doodle4DPreferences(bpy.types.AddonPreferences):
             )
 
 
-classes = (DOODLE4D_OT_check_backend, DOODLE4D_OT_copy_setup_command, Doodle4DPreferences)
-"""The preferences' classes; the self-hosted build registers ``online.classes`` too."""
+classes = (Doodle4DPreferences,)
+"""The preferences' class; its buttons' operators are ``operators.backend_check``'s (and, in the
+self-hosted build, ``operators.online``'s)."""

@@ -11,7 +11,7 @@ import pytest
 
 from tests.helpers import ROOT, run_blender_script
 
-pytestmark = pytest.mark.blender  # ui.presets imports bpy
+pytestmark = pytest.mark.blender  # operators.presets imports bpy
 
 
 @pytest.mark.parametrize(
@@ -21,14 +21,14 @@ pytestmark = pytest.mark.blender  # ui.presets imports bpy
      ("Draft", "'Draft' is a built-in preset"), (" paper ", "'paper' is a built-in preset")],
 )  # fmt: skip
 def test_a_bad_preset_name_is_one_sentence(name, words):
-    from doodle4d.ui.presets import preset_name_problem
+    from doodle4d.operators.presets import preset_name_problem
 
     problem = preset_name_problem(name)
     assert problem and words in problem and problem.count(". ") == 0 and "\n" not in problem
 
 
 def test_a_good_preset_name_passes():
-    from doodle4d.ui.presets import preset_name_problem
+    from doodle4d.operators.presets import preset_name_problem
 
     assert preset_name_problem("My Look") is None and preset_name_problem("Draft 2") is None
 

@@ -1,19 +1,18 @@
-"""The sidebar panel, its presets and the scene settings it shows."""
+"""The sidebar panel and its presets menu; the scene settings it shows are ``properties``'."""
 
 import bpy
 
 from ..properties import groups
-from . import panel, presets
+from . import panel, presets_menu
 
 
 def register() -> None:
     groups.register()
-    for cls in (*presets.classes, *panel.classes):
+    for cls in (*presets_menu.classes, *panel.classes):
         bpy.utils.register_class(cls)
-    presets.write_builtin()
 
 
 def unregister() -> None:
-    for cls in reversed((*presets.classes, *panel.classes)):
+    for cls in reversed((*presets_menu.classes, *panel.classes)):
         bpy.utils.unregister_class(cls)
     groups.unregister()

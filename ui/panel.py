@@ -12,8 +12,8 @@ import bpy
 
 from ..core.config.estimate import format_duration
 from ..core.config.stages import Stage, stage_label
-from . import presets
-from .presets import MENU, DOODLE4D_OT_preset_add
+from ..operators import presets
+from ..operators.presets import MENU, DOODLE4D_OT_preset_add
 
 
 def progress_text(state) -> str:

@@ -27,7 +27,7 @@ jobs = sys.modules[MODULE + ".operators.jobs"]
 objects = sys.modules[MODULE + ".blender_data.objects"]
 pencil = sys.modules[MODULE + ".blender_data.pencil"]
 documents = sys.modules[MODULE + ".blender_data.documents"]
-presets = sys.modules[MODULE + ".ui.presets"]
+presets = sys.modules[MODULE + ".operators.presets"]
 expected = json.loads(Path(expected_path).read_text())
 TINY = dict(iterations=3, image_model=sd_model, device="cpu", size=64, sds_resolution=64, seed=0)
 

@@ -14,12 +14,12 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, StringProperty
 
-from .backend.install import LOG_NAME, BackendInstall, install_steps
-from .backend.worker_client import WorkerFailed, WorkerJob, download_status_text, downloaded_text
-from .core.config.stages import Stage
-from .core.errors import Doodle4DError
-from .core.worker.protocol import Download, Downloaded, Progress
-from .preferences import FLAVOUR_ITEMS, _prefs, _redraw_preferences, backend_folder, backend_python
+from ..backend.install import LOG_NAME, BackendInstall, install_steps
+from ..backend.worker_client import WorkerFailed, WorkerJob, download_status_text, downloaded_text
+from ..core.config.stages import Stage
+from ..core.errors import Doodle4DError
+from ..core.worker.protocol import Download, Downloaded, Progress
+from ..preferences import FLAVOUR_ITEMS, _prefs, _redraw_preferences, backend_folder, backend_python
 
 TICK_S = 0.5
 INSTALL_OFFLINE = (

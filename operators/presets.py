@@ -1,11 +1,12 @@
-"""Presets of the panel's settings: Blender's own (``AddPresetBase``), with *Draft* and *Paper*
-built in and the artist's saved beside them.
+"""The presets' operators (apply one, save or remove one) and what they write: Blender's own presets
+(``AddPresetBase``), with *Draft*, *Paper* and *Toy Priors* built in and the artist's saved beside
+them; the menu that lists them is ``ui.presets_menu``.
 
 A preset is a Python file that sets ``scene.doodle4d`` values, as Blender's presets are. The
 built-in ones are written from :data:`BUILTIN` (so their values are declared here once; *Paper*
 is every setting's default, the paper's numbers) into the extension's user folder when the
 extension registers; the artist's go where Blender puts every preset
-(``scripts/presets/doodle4d``). The menu lists both.
+(``scripts/presets/doodle4d``).
 """
 
 from __future__ import annotations
@@ -118,22 +119,6 @@ class DOODLE4D_OT_preset_apply(bpy.types.Operator):
         return {"CANCELLED"}
 
 
-class DOODLE4D_MT_presets(bpy.types.Menu):
-    bl_label = "Presets"
-    bl_idname = MENU
-    preset_subdir = SUBDIR
-    preset_operator = DOODLE4D_OT_preset_apply.bl_idname
-
-    def draw(self, context):
-        self.path_menu(
-            [str(builtin_folder()), *bpy.utils.preset_paths(SUBDIR)],
-            self.preset_operator,
-            props_default={"menu_idname": self.bl_idname},
-            filter_ext=lambda ext: ext.lower() == ".py",
-            add_operator=DOODLE4D_OT_preset_add.bl_idname,
-        )
-
-
 MAX_PRESET_NAME = 64
 
 
@@ -170,4 +155,4 @@ class DOODLE4D_OT_preset_add(AddPresetBase, bpy.types.Operator):
         return super().execute(context)
 
 
-classes = (DOODLE4D_OT_preset_apply, DOODLE4D_MT_presets, DOODLE4D_OT_preset_add)
+classes = (DOODLE4D_OT_preset_apply, DOODLE4D_OT_preset_add)
