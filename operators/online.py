@@ -14,12 +14,12 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, StringProperty
 
-from .backend.install import LOG_NAME, BackendInstall, install_steps
-from .backend.worker_client import WorkerFailed, WorkerJob, download_status_text, downloaded_text
-from .core.config.stages import Stage
-from .core.errors import Doodle4DError
-from .core.worker.protocol import Download, Downloaded, Progress
-from .preferences import FLAVOUR_ITEMS, _prefs, _redraw_preferences, backend_folder, backend_python
+from ..backend.install import LOG_NAME, BackendInstall, install_steps
+from ..backend.worker_client import WorkerFailed, WorkerJob, download_status_text, downloaded_text
+from ..core.config.stages import Stage
+from ..core.errors import Doodle4DError
+from ..core.worker.protocol import Download, Downloaded, Progress
+from ..preferences import FLAVOUR_ITEMS, _prefs, _redraw_preferences, backend_folder, backend_python
 
 TICK_S = 0.5
 INSTALL_OFFLINE = (
@@ -203,6 +203,7 @@ class DOODLE4D_OT_download_models(_SteppedOperator, bpy.types.Operator):
             self._outcome = self._outcome or ("ERROR", str(exc))
             return True
         if answer is not None:
+            assert isinstance(answer, Downloaded)  # the one answer it waits for
             self._outcome = ("INFO", downloaded_text(answer))
         return answer is not None
 
