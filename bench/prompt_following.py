@@ -590,35 +590,37 @@ def _mean(rows: list[dict], key: str, digits: int) -> float:
     return round(float(np.mean([abs(r[key]) if key == "sway_max_deg" else r[key] for r in rows])), digits)
 
 
-# What a summary line averages, per stage: (its key, the rows' key, digits).
+# What a summary line averages, per stage: (its key, digits), read from the rows' key of that name
+# (or ROW_KEYS' where they differ).
 MEANS = {
     "stage1": (
-        ("view_accuracy", "view_accuracy", 3),
-        ("nearest_accuracy", "nearest_ok", 3),
-        ("seconds", "seconds", 1),
+        ("view_accuracy", 3),
+        ("nearest_accuracy", 3),
+        ("seconds", 1),
     ),
-    "prior": (("ok", "ok", 3),),
+    "prior": (("ok", 3),),
     "orientation": (
-        ("front_back_ok", "front_back_ok", 3),
-        ("front_back_margin", "front_back_margin", 2),
-        ("view_accuracy", "view_accuracy", 3),
+        ("front_back_ok", 3),
+        ("front_back_margin", 2),
+        ("view_accuracy", 3),
     ),
     "stage2": (
-        ("ok", "ok", 3),
-        ("reaches", "reaches", 3),
-        ("scale_ok", "scale_ok", 3),
-        ("rigid_ok", "rigid_ok", 3),
-        ("turn_deg", "turn_deg", 2),
-        ("turn_max_deg", "turn_max_deg", 2),
-        ("lift_range", "lift_range", 4),
-        ("sway_max_deg", "sway_max_deg", 2),
-        ("scale_min", "scale_min", 3),
-        ("scale_max", "scale_max", 3),
-        ("unexplained", "unexplained", 3),
-        ("first_step", "first_step", 2),
-        ("seconds", "seconds", 1),
+        ("ok", 3),
+        ("reaches", 3),
+        ("scale_ok", 3),
+        ("rigid_ok", 3),
+        ("turn_deg", 2),
+        ("turn_max_deg", 2),
+        ("lift_range", 4),
+        ("sway_max_deg", 2),
+        ("scale_min", 3),
+        ("scale_max", 3),
+        ("unexplained", 3),
+        ("first_step", 2),
+        ("seconds", 1),
     ),
 }
+ROW_KEYS = {"nearest_accuracy": "nearest_ok"}
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -633,7 +635,9 @@ def summarise(rows: list[dict]) -> list[dict]:
         for tree, value in dict.fromkeys((r.get("tree", ""), r[by]) for r in rows if r["stage"] == stage):
             mine = [r for r in rows if r["stage"] == stage and r[by] == value and r.get("tree", "") == tree]
             line = {"summary": stage, **({"tree": tree} if tree else {}), by: value, "runs": len(mine)}
-            out.append(line | {name: _mean(mine, key, digits) for name, key, digits in MEANS[stage]})
+            out.append(
+                line | {name: _mean(mine, ROW_KEYS.get(name, name), digits) for name, digits in MEANS[stage]}
+            )
     return out
 
 

@@ -304,3 +304,19 @@ def run_to_end(job, timeout: float = 300, on_message=None) -> list:
         time.sleep(0.02)
     job.kill()
     raise AssertionError(f"the worker did not finish: {seen[-3:]}")
+
+
+@contextlib.contextmanager
+def encoded_texts(components):
+    """The texts ``components.text_encoder`` encodes inside the block, decoded (CLIP lowercases):
+    a forward hook that records each call's token ids."""
+    texts: list[str] = []
+    hook = components.text_encoder.register_forward_hook(
+        lambda module, args, out: texts.append(
+            components.tokenizer.decode(args[0][0], skip_special_tokens=True)
+        )
+    )
+    try:
+        yield texts
+    finally:
+        hook.remove()

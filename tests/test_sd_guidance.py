@@ -17,6 +17,7 @@ from doodle4d.core.geometry.cameras import VIEW_NAMES
 from doodle4d.core.guidance.sd import StableDiffusionGuidance, epsilon_from_prediction
 from doodle4d.core.guidance.sd_loading import SINGLE_FILE_CONFIGS, SDComponents, load_sd_components
 from doodle4d.core.render.augment import augment
+from tests.helpers import encoded_texts
 from tests.tiny_models import (
     IMAGE_SIZE,
     hand_embedding,
@@ -205,9 +206,7 @@ def test_timesteps_follow_the_decaying_schedule(eps_components: SDComponents):
 
 @pytest.mark.models
 def test_prompts_are_encoded_at_construction_and_the_encoder_released(eps_components: SDComponents):
-    encoded: list[torch.Tensor] = []
-    hook = eps_components.text_encoder.register_forward_hook(lambda m, args, out: encoded.append(args[0]))
-    try:
+    with encoded_texts(eps_components) as texts:
         guidance = StableDiffusionGuidance(
             tiny_settings(negative_prompt="blurry"), PROMPT, components=eps_components
         )
@@ -215,10 +214,6 @@ def test_prompts_are_encoded_at_construction_and_the_encoder_released(eps_compon
         images = random_images(4)
         guidance(images, ["front", "back", "front", "left"], step=0, total=2)
         guidance(images, ["left", "top", "back", "right"], step=1, total=2)
-    finally:
-        hook.remove()
-    tokenizer = eps_components.tokenizer
-    texts = [tokenizer.decode(ids[0], skip_special_tokens=True) for ids in encoded]  # CLIP lowercases
     assert texts == [guidance.view_prompt(view).lower() for view in VIEW_NAMES] + ["blurry"]
     with pytest.raises(Doodle4DError, match="Unknown view 'side'"):
         guidance.view_embeddings(["side"])

@@ -20,6 +20,7 @@ from doodle4d.core.guidance.video import (
 )
 from doodle4d.core.models.devices import default_dtype
 from doodle4d.core.render.augment import augment
+from tests.helpers import encoded_texts
 from tests.tiny_models import IMAGE_SIZE, hand_embedding, scaled_linear_alphas_cumprod
 
 CPU = torch.device("cpu")
@@ -228,18 +229,13 @@ def test_timesteps_follow_the_decaying_schedule_like_stage_one(eps_components: V
 
 @pytest.mark.models
 def test_prompts_are_encoded_once_at_construction(eps_components: VideoSDComponents):
-    encoded: list[torch.Tensor] = []
-    hook = eps_components.text_encoder.register_forward_hook(lambda m, args, out: encoded.append(args[0]))
-    try:
+    with encoded_texts(eps_components) as texts:
         guidance = VideoSDSGuidance(
             tiny_settings(negative_prompt="static"), PROMPT, components=eps_components
         )
         guidance(random_videos(frames=2), VIEWS, step=0, total=2)
         guidance(random_videos(frames=2), VIEWS, step=1, total=2)
-    finally:
-        hook.remove()
-    tokenizer = eps_components.tokenizer
-    assert [tokenizer.decode(ids[0], skip_special_tokens=True) for ids in encoded] == [PROMPT, "static"]
+    assert texts == [PROMPT, "static"]
     assert guidance.text_encoder is None
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+from panel_recorder import Recorder
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
@@ -39,23 +40,6 @@ bpy.context.preferences.addons[MODULE].preferences.backend_python = python
 panel = importlib.import_module(MODULE + ".ui.panel")
 bpy.ops.wm.read_homefile(use_empty=True)
 s = bpy.context.scene.doodle4d
-
-
-class Recorder:
-    """A stand-in layout that records what a panel draws."""
-
-    def __init__(self, log: dict) -> None:
-        self.log = log
-
-    def prop(self, data, name, **_):
-        self.log["props"].append(name)
-
-    def operator(self, idname, **_):
-        self.log["operators"].append(idname)
-        return Recorder(self.log)
-
-    def __getattr__(self, name):
-        return lambda *args, **kwargs: Recorder(self.log)
 
 
 log = {"props": [], "operators": []}

@@ -30,6 +30,7 @@ import bpy
 from mathutils import Matrix, Vector
 from mathutils.bvhtree import BVHTree
 from operator_calls import attempt
+from panel_recorder import Recorder
 
 zip_path, python, work = sys.argv[1:4]
 work = Path(work)
@@ -68,26 +69,6 @@ def bounds(points) -> tuple[Vector, Vector]:
     lo = Vector([min(p[i] for p in points) for i in range(3)])
     hi = Vector([max(p[i] for p in points) for i in range(3)])
     return lo, hi
-
-
-class Recorder:
-    """A stand-in for a UILayout that records what a panel draws."""
-
-    def __init__(self, log: dict) -> None:
-        self.log = log
-
-    def prop(self, data, name, **_):
-        self.log["props"].append(name)
-
-    def operator(self, idname, **_):
-        self.log["operators"].append(idname)
-        return Recorder(self.log)  # the button's properties, which a panel may set
-
-    def __getattr__(self, name):
-        return lambda *args, **kwargs: Recorder(self.log)
-
-    def __setattr__(self, name, value):
-        object.__setattr__(self, name, value)
 
 
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
