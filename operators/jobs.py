@@ -48,6 +48,7 @@ from ..properties.job_requests import (
     MESH_TYPES,
     PREVIEW_EVERY,
     option_values,
+    set_by_user,
     sketch_mesh_request,
     stage1_request,
 )
@@ -513,12 +514,14 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
             documents.check_bake(s.frame_step, s.key_tolerance)
         keep = self.keep_keys if self.properties.is_property_set("keep_keys") else s.keep_keys
         values = option_values(self, context, ANIMATE_KEYWORDS)
+        given = set_by_user(self, context, ANIMATE_KEYWORDS)
         if not keep or document.frames is None:
             document.pinned = []
         elif document.pinned:  # the pins are frames of this motion: animate the same frames again
             values["frames"] = document.num_frames
+            given.add("frames")
         self._static = document
-        _, animate = build_requests(values, motion_prompt=motion)
+        _, animate = build_requests(values, motion_prompt=motion, given=given)
         animate.stage2.preview_every = PREVIEW_EVERY
         return Animate(document=document.to_dict(), request=to_dict(animate))
 

@@ -126,3 +126,19 @@ def test_the_panel_and_operators_take_every_default_from_the_dataclasses(
         blender_python, ROOT / "tests" / "blender_scripts" / "settings_defaults.py", extension_zip,
         json.dumps(expected), env=env, timeout=300,
     )  # fmt: skip
+
+
+@pytest.mark.blender
+def test_the_panel_with_the_toy_models_takes_the_toy_defaults_it_was_not_given(
+    tmp_path, blender_python, extension_zip
+):
+    """Video Model set to toy in the panel, the rest at their defaults: Animate's request has the
+    toy priors' frames, size, iterations and guidance, as the batch's has for flags not given; the
+    panel values the artist changed and the keywords a caller set are kept."""
+    from doodle4d.core.config.toy_settings import IMAGE_DEFAULTS, VIDEO_DEFAULTS
+
+    env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin"}
+    run_blender_script(
+        blender_python, ROOT / "tests" / "blender_scripts" / "toy_panel_defaults.py", extension_zip,
+        json.dumps({**IMAGE_DEFAULTS, **VIDEO_DEFAULTS}), env=env, timeout=300,
+    )  # fmt: skip

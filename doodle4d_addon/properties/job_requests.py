@@ -4,6 +4,8 @@ the batch builds them from its flags (core.config.requests.build_requests)."""
 
 from __future__ import annotations
 
+import math
+
 import bpy
 import numpy as np
 
@@ -31,6 +33,22 @@ def option_values(op, context, keywords: dict[str, str]) -> dict:
         if op.properties.is_property_set(prop):
             values[name] = getattr(op, prop)
     return values
+
+
+def set_by_user(op, context, keywords: dict[str, str]) -> set[str]:
+    """The options the artist chose: those whose panel value is not its default (floats compared
+    at Blender's single precision) and the operator's keyword arguments set by the caller. With the
+    toy priors the others take the toy defaults, as the batch's flags not given do
+    (:func:`core.config.toy_settings.apply_defaults`)."""
+    s = settings(context)
+    chosen = {option.name for option in OPTIONS if not _same(getattr(s, option.name), option.default)}
+    return chosen | {name for prop, name in keywords.items() if op.properties.is_property_set(prop)}
+
+
+def _same(value, default) -> bool:
+    if isinstance(default, float) and isinstance(value, (int, float)):
+        return math.isclose(value, default, rel_tol=1e-6, abs_tol=1e-9)
+    return value == default
 
 
 GENERATE_KEYWORDS = {
@@ -93,7 +111,8 @@ def stage1_request(op, context) -> Generate:
             "The prompt is empty: describe what to draw, for example 'a horse', or choose a mesh file."
         )
     keywords = {**GENERATE_KEYWORDS, "new_strokes": "new_strokes"}
-    generate, _ = build_requests(option_values(op, context, keywords), prompt=prompt, mesh=mesh)
+    values, given = option_values(op, context, keywords), set_by_user(op, context, keywords)
+    generate, _ = build_requests(values, prompt=prompt, mesh=mesh, given=given)
     generate.stage1.preview_every = PREVIEW_EVERY
     if op.start_from == "RANDOM":
         return Generate(request=to_dict(generate))
@@ -136,6 +155,8 @@ def sketch_mesh_request(op, context) -> Generate:
     alone, with the mesh run's strokes and iterations."""
     prompt = op.prompt if op.properties.is_property_set("prompt") else settings(context).prompt
     mesh = mesh_of(context.active_object, context.evaluated_depsgraph_get())
-    generate, _ = build_requests(option_values(op, context, SKETCH_MESH_KEYWORDS), prompt=prompt)
+    values = option_values(op, context, SKETCH_MESH_KEYWORDS)
+    given = set_by_user(op, context, SKETCH_MESH_KEYWORDS)
+    generate, _ = build_requests(values, prompt=prompt, given=given)
     generate.stage1.preview_every = PREVIEW_EVERY
     return Generate(request=to_dict(generate), mesh=mesh)
