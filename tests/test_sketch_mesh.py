@@ -31,3 +31,12 @@ def test_sketch_selected_mesh_lies_on_the_object(tmp_path, blender_python, exten
     )
     shown = ("PRECISION", "FIRST PREVIEW")  # the measured numbers, for the log
     print(*(line for line in result.stdout.splitlines() if any(word in line for word in shown)), sep="\n")
+
+
+@pytest.mark.blender
+def test_blender_quits_after_the_mesh_panel_asked_for_its_worker(tmp_path, blender_python, extension_zip):
+    """The Mesh panel's prestart timer, never run in the background, does not keep Blender from
+    exiting (it hung the Blender 4.5 module at exit)."""
+    env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin"}
+    script = ROOT / "tests" / "blender_scripts" / "panel_exit.py"
+    run_blender_script(blender_python, script, extension_zip, env=env, timeout=60)

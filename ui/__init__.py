@@ -13,6 +13,7 @@ def register() -> None:
 
 
 def unregister() -> None:
+    panel.cancel_prestart()
     for cls in reversed((*presets_menu.classes, *panel.classes)):
         bpy.utils.unregister_class(cls)
     groups.unregister()

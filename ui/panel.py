@@ -6,6 +6,7 @@ by default (Blender's ``bl_parent_id`` / ``DEFAULT_CLOSED``)."""
 
 from __future__ import annotations
 
+import atexit
 import functools
 
 import bpy
@@ -195,10 +196,20 @@ def _prestart_once() -> None:
             pass  # never an error from a panel's draw
         return None
 
+    _PRESTART["timer"] = start
     bpy.app.timers.register(start, first_interval=0.0)
+    atexit.register(cancel_prestart)  # before Blender's own exit frees the timer
 
 
-_PRESTART = {"asked": False}
+def cancel_prestart() -> None:
+    """Drop the prestart timer if it has not run (Blender in the background runs no timers): a
+    Python timer left to Blender's exit hangs the Blender 4.5 module there; unregister calls it too."""
+    timer = _PRESTART.pop("timer", None)
+    if timer is not None and bpy.app.timers.is_registered(timer):
+        bpy.app.timers.unregister(timer)
+
+
+_PRESTART: dict = {"asked": False}
 
 
 class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
