@@ -42,6 +42,7 @@ from doodle4d.core.optim.loop import ProgressReport
 from doodle4d.core.optim.pipeline import generate
 from doodle4d.core.optim.stage1 import run_stage1
 from doodle4d.core.render.raster import RasterSettings, render
+from doodle4d.core.worker.protocol import REQUESTS, Generate, from_wire
 from doodle4d.core.worker.service import mesh_from_message
 from tests.helpers import run_blender_script
 
@@ -175,18 +176,23 @@ def test_the_sketch_lands_on_the_mesh_in_its_own_units(tmp_path):
 
 
 def test_the_worker_takes_geometry_and_refuses_broken_geometry():
+    def carrying(mesh=None) -> Generate:  # the message as the worker reads it from the wire
+        return from_wire(
+            {"type": "generate", "request": {}, **({"mesh": mesh} if mesh is not None else {})}, REQUESTS
+        )
+
     box = trimesh.creation.box()
-    mesh = mesh_from_message({"mesh": {"vertices": box.vertices.tolist(), "faces": box.faces.tolist()}})
+    mesh = mesh_from_message(carrying({"vertices": box.vertices.tolist(), "faces": box.faces.tolist()}))
     assert np.allclose(mesh.bounds, box.bounds)  # no axis turn: Blender sends its own axes
-    assert mesh_from_message({}) is None
+    assert mesh_from_message(carrying()) is None
     with pytest.raises(Doodle4DError, match="vertices and faces"):
-        mesh_from_message({"mesh": {"vertices": []}})
+        mesh_from_message(carrying({"vertices": []}))
     with pytest.raises(Doodle4DError, match=r"shape \(V, 3\)"):
-        mesh_from_message({"mesh": {"vertices": [[0, 0]], "faces": [["a", "b", "c"]]}})
+        mesh_from_message(carrying({"vertices": [[0, 0]], "faces": [["a", "b", "c"]]}))
     with pytest.raises(Doodle4DError, match="not lists of vertex coordinates"):
-        mesh_from_message({"mesh": {"vertices": [[0, 0, "x"]], "faces": [[0, 0, 0]]}})
+        mesh_from_message(carrying({"vertices": [[0, 0, "x"]], "faces": [[0, 0, 0]]}))
     with pytest.raises(Doodle4DError, match="no faces"):
-        mesh_from_message({"mesh": {"vertices": [[0, 0, 0]], "faces": []}})
+        mesh_from_message(carrying({"vertices": [[0, 0, 0]], "faces": []}))
 
 
 # --- Targets an abstraction can follow -------------------------------------------------------------
