@@ -25,7 +25,7 @@ import time
 import torch
 
 from bench import toy_data
-from bench.prompt_following import TOY, motion_prompt, motion_sketch
+from bench.prompt_following import TOY, _patched, motion_prompt, motion_sketch
 from doodle4d.core.config.requests import build_requests
 from doodle4d.core.guidance.video import VideoSDSGuidance
 from doodle4d.core.optim import stage2
@@ -57,13 +57,8 @@ def scores(name: str, seed: int, motion: str, draws: int) -> tuple[list[str], di
         found["names"] = [c.name for c in candidates]
         raise _Scored
 
-    old = stage2.search_motion
-    stage2.search_motion = score_all
-    try:
-        with contextlib.suppress(_Scored):
-            animate(motion_sketch(name, seed), request)
-    finally:
-        stage2.search_motion = old
+    with _patched(stage2, "search_motion", score_all), contextlib.suppress(_Scored):
+        animate(motion_sketch(name, seed), request)
     names = found.pop("names")
     return names, found
 
