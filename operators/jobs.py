@@ -53,11 +53,13 @@ from ..properties.job_requests import (
     stage1_request,
 )
 from ..properties.job_requests import settings as _settings
+from .sketch_files import active_object_is, sketch_selected
 
 CANCEL_GRACE_S = 1.0  # after Esc, how long the worker may take to answer before it is killed
 STOP_WAIT_S = 2.0  # how long a stopped worker may take to exit before it is left to the OS
 _ACTIVE: dict[str, object] = {"operator": None}
 _WARM: dict[str, WorkerJob | None] = {"job": None}  # the worker kept between runs
+SELECT_MESH = "Select a mesh object: the sketch follows the active object's surface"
 BUSY = "4-Doodle is already running a job: wait for it or cancel it first"
 
 
@@ -196,8 +198,11 @@ def unregister_handlers() -> None:
 
 
 class _WorkerOperator:
-    """What the worker's operators share: start a job, pump its messages, finish or clean up."""
+    """What the worker's operators share: start a job, pump its messages, finish or clean up; and
+    the keyword arguments every job takes (unset ones take the panel's values)."""
 
+    seed: option_property(OPTION["seed"])
+    device: option_property(OPTION["device"])
     _job: WorkerJob | None = None
     _abandoned = False  # stopped from outside (a file load): the scene it worked on is gone
 
@@ -348,10 +353,8 @@ class _SketchOperator(_WorkerOperator):
     prompt: StringProperty(name="Prompt", description="What to draw (unset: the panel's prompt)", default="")
     strokes: option_property(OPTION["strokes"])
     iterations: option_property(OPTION["iterations"])
-    seed: option_property(OPTION["seed"])
     guidance_scale: option_property(OPTION["guidance_scale"])
     image_model: option_property(OPTION["image_model"])
-    device: option_property(OPTION["device"])
     output: EnumProperty(name="Output", description="The objects made (unset: the panel's)", items=OUTPUTS)
     size: option_property(OPTION["size"])
     sds_resolution: option_property(OPTION["sds_resolution"])
@@ -452,11 +455,7 @@ class DOODLE4D_OT_sketch_mesh(_SketchOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        if obj is None or obj.type not in MESH_TYPES:
-            cls.poll_message_set("Select a mesh object: the sketch follows the active object's surface")
-            return False
-        return _idle(cls)
+        return active_object_is(cls, context, lambda obj: obj.type in MESH_TYPES, SELECT_MESH) and _idle(cls)
 
     def request(self, context) -> Generate:
         self._preview_obj = None
@@ -476,9 +475,7 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
     motion_prompt: StringProperty(name="Motion", description="How it moves (unset: the panel's)", default="")
     iterations: option_property(OPTION["motion_iterations"])
     frames: option_property(OPTION["frames"])
-    seed: option_property(OPTION["seed"])
     video_model: option_property(OPTION["video_model"])
-    device: option_property(OPTION["device"])
     size: option_property(OPTION["motion_size"])
     bake: BoolProperty(name="Bake", description="Bake the motion into keyframes when done", default=True)
     keep_keys: BoolProperty(
@@ -490,11 +487,7 @@ class DOODLE4D_OT_animate(_WorkerOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        if obj is None or obj.type not in objects.SKETCH_TYPES:
-            cls.poll_message_set("Select a sketch: a Curve or Grease Pencil object")
-            return False
-        return _idle(cls)
+        return sketch_selected(cls, context) and _idle(cls)
 
     def request(self, context) -> Animate:
         s = _settings(context)

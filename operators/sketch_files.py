@@ -15,14 +15,23 @@ from ..core.errors import Doodle4DError
 from ..core.files import file_to_write
 from ..properties.groups import BAKE_MODES, key_tolerance_property
 
+SELECT_SKETCH = "Select a sketch: a Curve or Grease Pencil object"
+SELECT_DOCUMENT = "Select a 4-Doodle sketch (made by Generate or Import) to bake its motion"
+
+
+def active_object_is(cls, context, accepts, reason: str) -> bool:
+    """An operator's poll on the active object: True when there is one and ``accepts(obj)``, else
+    False with ``reason`` as the poll message (what to select)."""
+    obj = context.active_object
+    if obj is None or not accepts(obj):
+        cls.poll_message_set(reason)
+        return False
+    return True
+
 
 def sketch_selected(cls, context) -> bool:
     """An operator's poll for a sketch: a Curve or Grease Pencil object is active, else the reason."""
-    obj = context.active_object
-    if obj is None or obj.type not in objects.SKETCH_TYPES:
-        cls.poll_message_set("Select a sketch: a Curve or Grease Pencil object")
-        return False
-    return True
+    return active_object_is(cls, context, lambda obj: obj.type in objects.SKETCH_TYPES, SELECT_SKETCH)
 
 
 class DOODLE4D_OT_bake(bpy.types.Operator):
@@ -42,11 +51,7 @@ class DOODLE4D_OT_bake(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = context.active_object
-        if obj is None or objects.DOCUMENT_PROPERTY not in obj:
-            cls.poll_message_set("Select a 4-Doodle sketch (made by Generate or Import) to bake its motion")
-            return False
-        return True
+        return active_object_is(cls, context, lambda obj: objects.DOCUMENT_PROPERTY in obj, SELECT_DOCUMENT)
 
     def execute(self, context):
         settings = context.scene.doodle4d

@@ -95,25 +95,30 @@ class VIEW3D_PT_doodle4d(_Doodle4DPanel, bpy.types.Panel):
 class _SubPanel(_Doodle4DPanel):
     bl_parent_id = "VIEW3D_PT_doodle4d"
 
+    shown: tuple[str, ...] = ()  # the scene settings the panel draws first, in this order
+
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
-        self.draw_settings(context, context.scene.doodle4d, layout.column())
+        s, col = context.scene.doodle4d, layout.column()
+        for name in self.shown:
+            col.prop(s, name)
+        self.draw_settings(context, s, col)
 
     def draw_settings(self, context, s, col) -> None:
-        raise NotImplementedError
+        """What the panel draws after :attr:`shown` (buttons, labels, more settings)."""
 
 
 class VIEW3D_PT_doodle4d_prompt(_SubPanel, bpy.types.Panel):
     bl_label = "Prompt"
     bl_idname = "VIEW3D_PT_doodle4d_prompt"
 
+    shown = ("prompt", "motion_prompt")
+
     def draw_settings(self, context, s, col) -> None:
         from ..properties.job_requests import selected_sketches
 
-        col.prop(s, "prompt")
-        col.prop(s, "motion_prompt")
         row = col.row(align=True)
         row.operator("doodle4d.generate", icon="GREASEPENCIL").start_from = "RANDOM"
         row.operator("doodle4d.animate", icon="PLAY")
@@ -127,17 +132,9 @@ class VIEW3D_PT_doodle4d_sketch(_SubPanel, bpy.types.Panel):
     bl_label = "Sketch"
     bl_idname = "VIEW3D_PT_doodle4d_sketch"
 
+    shown = tuple("strokes stroke_width iterations seed guidance_scale negative_prompt new_strokes".split())
+
     def draw_settings(self, context, s, col) -> None:
-        for name in (
-            "strokes",
-            "stroke_width",
-            "iterations",
-            "seed",
-            "guidance_scale",
-            "negative_prompt",
-            "new_strokes",
-        ):
-            col.prop(s, name)
         col.separator()
         col.prop(s, "output")
         col.prop(s, "depth_colours")
@@ -147,16 +144,9 @@ class VIEW3D_PT_doodle4d_motion(_SubPanel, bpy.types.Panel):
     bl_label = "Motion"
     bl_idname = "VIEW3D_PT_doodle4d_motion"
 
-    def draw_settings(self, context, s, col) -> None:
-        for name in (
-            "motion_iterations",
-            "frames",
-            "motion_guidance_scale",
-            "motion_negative_prompt",
-            "augment",
-            "motion_size",
-        ):
-            col.prop(s, name)
+    shown = tuple(
+        "motion_iterations frames motion_guidance_scale motion_negative_prompt augment motion_size".split()
+    )
 
 
 class VIEW3D_PT_doodle4d_mesh(_SubPanel, bpy.types.Panel):
@@ -164,11 +154,11 @@ class VIEW3D_PT_doodle4d_mesh(_SubPanel, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_doodle4d_mesh"
     bl_options = {"DEFAULT_CLOSED"}
 
+    # A mesh to sketch: a file (Generate reads it, with its up axis) or the active object (Sketch
+    # Selected Mesh); no prompt needed, and a prompt guides it too.
+    shown = ("mesh_file", "mesh_up", "mesh_strokes", "mesh_iterations")
+
     def draw_settings(self, context, s, col) -> None:
-        # A mesh to sketch: a file (Generate reads it, with its up axis) or the active object
-        # (Sketch Selected Mesh); no prompt needed, and a prompt guides it too.
-        for name in ("mesh_file", "mesh_up", "mesh_strokes", "mesh_iterations"):
-            col.prop(s, name)
         col.operator("doodle4d.sketch_mesh", icon="OUTLINER_OB_MESH")
         # Then animate that sketch: the offline workflow needs no prompt and, on the toy video
         # prior, nothing downloaded (docs/artist.md, "Animate a mesh of your own").
@@ -217,20 +207,11 @@ class VIEW3D_PT_doodle4d_models(_SubPanel, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_doodle4d_models"
     bl_options = {"DEFAULT_CLOSED"}
 
+    shown = tuple("image_model video_model device precision low_memory threads size sds_resolution".split())
+
     def draw_settings(self, context, s, col) -> None:
         from ..preferences import ONLINE, download_status
 
-        for name in (
-            "image_model",
-            "video_model",
-            "device",
-            "precision",
-            "low_memory",
-            "threads",
-            "size",
-            "sds_resolution",
-        ):
-            col.prop(s, name)
         # The toy priors, where the models are chosen: nothing to download, minutes on a CPU.
         toy_preset = col.operator("doodle4d.preset_apply", text="Use Toy Priors (offline demo)", icon="PLAY")
         toy_preset.filepath = str(presets.builtin_path("Toy Priors"))
@@ -252,9 +233,9 @@ class VIEW3D_PT_doodle4d_bake(_SubPanel, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_doodle4d_bake"
     bl_options = {"DEFAULT_CLOSED"}
 
+    shown = ("keep_keys", "bake_mode", "key_tolerance", "start_frame", "frame_step")
+
     def draw_settings(self, context, s, col) -> None:
-        for name in ("keep_keys", "bake_mode", "key_tolerance", "start_frame", "frame_step"):
-            col.prop(s, name)
         col.operator("doodle4d.bake", icon="KEYFRAME")
 
 

@@ -44,7 +44,10 @@ s = bpy.context.scene.doodle4d
 
 log = {"props": [], "operators": []}
 cls = panel.VIEW3D_PT_doodle4d_mesh
-cls.draw(type("Panel", (), {"layout": Recorder(log), "draw_settings": cls.draw_settings})(), bpy.context)
+cls.draw(
+    type("Panel", (), {"layout": Recorder(log), "draw_settings": cls.draw_settings, "shown": cls.shown})(),
+    bpy.context,
+)
 after = log["operators"].index("doodle4d.sketch_mesh")
 assert "doodle4d.animate" in log["operators"][after:], f"no Animate under Sketch Selected Mesh: {log}"
 assert {"motion_prompt", "video_model"} <= set(log["props"]), f"the Mesh panel's rows: {log['props']}"

@@ -17,7 +17,10 @@ bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo="user_defaul
 panel = importlib.import_module(MODULE + ".ui.panel")
 log = {"props": [], "operators": []}
 cls = panel.VIEW3D_PT_doodle4d_mesh
-cls.draw(type("Panel", (), {"layout": Recorder(log), "draw_settings": cls.draw_settings})(), bpy.context)
+cls.draw(
+    type("Panel", (), {"layout": Recorder(log), "draw_settings": cls.draw_settings, "shown": cls.shown})(),
+    bpy.context,
+)
 assert "doodle4d.sketch_mesh" in log["operators"], f"the Mesh panel drew {log}"
 assert panel._PRESTART["asked"] and bpy.app.timers.is_registered(panel._PRESTART["timer"]), "no prestart"
 print("OK")

@@ -109,7 +109,11 @@ for obj in (empty, wire):
 # The panel draws only what exists: the mesh rows and the Sketch Selected Mesh button among them.
 log = {"props": [], "operators": []}
 for cls in panel.classes:  # the panel and its sub-panels
-    attributes = {"layout": Recorder(log), "draw_settings": getattr(cls, "draw_settings", None)}
+    attributes = {
+        "layout": Recorder(log),
+        "draw_settings": getattr(cls, "draw_settings", None),
+        "shown": getattr(cls, "shown", ()),
+    }
     cls.draw(type("Panel", (), attributes)(), bpy.context)
 missing = [name for name in log["props"] if name not in s.bl_rna.properties]
 assert not missing, f"the panel draws properties that do not exist: {missing}"
