@@ -174,7 +174,7 @@ def test_a_loss_that_stops_being_a_number_ends_the_run_naming_what_to_lower():
         scale = 1.0 if iteration < 2 else math.inf  # the third iteration's guidance overflows
         return StepOutput(loss=(point * scale).pow(2).sum(), terms={}, preview=lambda: point.detach().numpy())
 
-    run = Run("stage1", 10, step, optimizer, torch.Generator(), 0, (3,), dict, lambda state: None,
+    run = Run("stage1", 10, step, optimizer, torch.Generator().manual_seed(0), (3,), dict, lambda state: None,
               diverged="lower the setting generate.image.guidance_scale (--guidance-scale)")  # fmt: skip
     with pytest.raises(Doodle4DError) as caught:
         optimise(run)

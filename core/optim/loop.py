@@ -151,15 +151,14 @@ class Run:
     """One optimisation as :func:`optimise` drives it. ``step(iteration, hook)`` builds the loss;
     ``after_step`` runs after Adam's step (re-seeding); ``stop(done, history)`` ends the run early
     (a plateau, not a cancel) when it returns True; ``state()``/``load(state)`` are the
-    stage's own checkpoint entries (its parameters); ``fingerprint`` and ``seed`` identify the
-    run a checkpoint belongs to."""
+    stage's own checkpoint entries (its parameters); ``fingerprint`` and the seed ``generator``
+    was seeded with (``initial_seed()``) identify the run a checkpoint belongs to."""
 
     stage: str
     total: int
     step: Callable[[int, Hook | None], StepOutput]
     optimizer: torch.optim.Optimizer
     generator: torch.Generator
-    seed: int
     fingerprint: tuple[int, ...]
     state: Callable[[], dict[str, Any]]
     load: Callable[[dict[str, Any]], None]
@@ -215,7 +214,8 @@ def optimise(
     ``run.stop`` says the run is done. On cancel the state is saved
     (so the run can go on later, bit-identical to an uninterrupted one); once done the
     checkpoint is removed."""
-    state = restore_run(checkpoint, run.stage, run.seed, run.fingerprint, run.optimizer, run.generator)
+    seed = run.generator.initial_seed()  # read before a checkpoint's generator state is restored
+    state = restore_run(checkpoint, run.stage, seed, run.fingerprint, run.optimizer, run.generator)
     first = 0
     history: dict[str, list[float | None]] = {}
     if state is not None:
@@ -225,7 +225,7 @@ def optimise(
 
     def save(iteration: int) -> None:
         store_run(
-            checkpoint, run.stage, iteration, run.seed, run.fingerprint, run.optimizer, run.generator,
+            checkpoint, run.stage, iteration, seed, run.fingerprint, run.optimizer, run.generator,
             history=history, **run.state(),
         )  # fmt: skip
 

@@ -23,19 +23,17 @@ from ..geometry.cameras import canonical_cameras
 from ..geometry.initialization import starting_strokes
 from ..guidance.base import Guidance
 from ..render.raster import render
-from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
+from .loop import CancelToken, Hook, Outcome, ProgressCallback, Run, StepOutput, optimise
 from .reseed import reseed_strokes
 
 STAGE = Stage.STAGE1
 
 
 @dataclass
-class Stage1Result:
-    control_points: np.ndarray  # (N, 4, 3)
-    iterations_done: int
-    cancelled: bool
-    last_loss: float
-    history: dict[str, list[float | None]] = field(default_factory=dict)
+class Stage1Result(Outcome):
+    """The loop's :class:`Outcome` and what the stage made."""
+
+    control_points: np.ndarray = field(kw_only=True)  # (N, 4, 3)
 
     def document(self, prompt: str, seed: int, settings: dict[str, Any]) -> SketchDocument:
         return SketchDocument(
@@ -136,7 +134,6 @@ def run_stage1(
         step=step,
         optimizer=optimizer,
         generator=generator,
-        seed=seed,
         fingerprint=(*points.shape, *keep),
         state=lambda: {"points": points.detach().cpu()},
         load=load,
@@ -149,10 +146,4 @@ def run_stage1(
         checkpoint_every=settings.checkpoint_every,
     )
     outcome = optimise(run, progress=progress, cancel=cancel, checkpoint=checkpoint, hook=hook)
-    return Stage1Result(
-        points.detach().cpu().numpy(),
-        outcome.iterations_done,
-        outcome.cancelled,
-        outcome.last_loss,
-        outcome.history,
-    )
+    return Stage1Result(**vars(outcome), control_points=points.detach().cpu().numpy())

@@ -34,7 +34,7 @@ from ..geometry.cameras import MOTION_VIEWS, PLANE_AXES, SHARED_AXIS, motion_cam
 from ..guidance.base import Guidance
 from ..guidance.combined import guidance_parts
 from ..render.raster import render, render_depth_colour
-from .loop import CancelToken, Hook, ProgressCallback, Run, StepOutput, optimise
+from .loop import CancelToken, Hook, Outcome, ProgressCallback, Run, StepOutput, optimise
 from .motion_search import STILL, candidate_motions, search_motion
 
 STAGE = Stage.STAGE2
@@ -192,12 +192,10 @@ def smoothness_loss(displacement: torch.Tensor, loop: bool = False) -> torch.Ten
 
 
 @dataclass
-class Stage2Result:
-    frames: np.ndarray  # (K, N, 4, 3)
-    iterations_done: int
-    cancelled: bool
-    last_loss: float
-    history: dict[str, list[float | None]] = field(default_factory=dict)
+class Stage2Result(Outcome):
+    """The loop's :class:`Outcome` and what the stage made."""
+
+    frames: np.ndarray = field(kw_only=True)  # (K, N, 4, 3)
     search: dict | None = None  # what the motion search chose (motion_search), for the document
 
     def document(
@@ -312,7 +310,6 @@ def run_stage2(
         step=step,
         optimizer=optimizer,
         generator=generator,
-        seed=seed,
         fingerprint=tuple(static.shape),
         state=lambda: {"field": field_.state_dict(), "base": field_.base},
         load=lambda state: _load(field_, state),
@@ -325,14 +322,7 @@ def run_stage2(
     with torch.no_grad():  # the frames as the last step taken left them, the pins as they were set
         final = field_.frames(k, *schedules(outcome.iterations_done - 1))
         final = torch.where(pinned.view(k, 1, 1, 1), pin_values, final)
-    return Stage2Result(
-        final.cpu().numpy(),
-        outcome.iterations_done,
-        outcome.cancelled,
-        outcome.last_loss,
-        outcome.history,
-        search,
-    )
+    return Stage2Result(**vars(outcome), frames=final.cpu().numpy(), search=search)
 
 
 def _videos(frames: torch.Tensor, cameras, static: torch.Tensor, settings: Stage2Settings) -> torch.Tensor:
