@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from diffusers import DDPMScheduler
 
 from doodle4d.core.config.fields import from_dict, to_dict
 from doodle4d.core.config.requests import SDSettings
@@ -20,7 +19,9 @@ from doodle4d.core.render.augment import augment
 from tests.helpers import encoded_texts
 from tests.tiny_models import (
     IMAGE_SIZE,
+    assert_loaded_for_guidance,
     hand_embedding,
+    losses_on_one_draw,
     save_ldm_single_file,
     save_tiny_sd,
     scaled_linear_alphas_cumprod,
@@ -236,12 +237,7 @@ def test_settings_are_json_and_default_to_the_sd2_community_mirror():
 def test_loading_a_local_diffusers_folder(request, fixture: str, prediction_type: str):
     folder: Path = request.getfixturevalue(fixture)
     c = load_sd_components(str(folder), CPU, torch.float32)
-    assert isinstance(c.scheduler, DDPMScheduler)
-    assert c.scheduler.config.prediction_type == prediction_type
-    torch.testing.assert_close(c.scheduler.alphas_cumprod, scaled_linear_alphas_cumprod())
-    for module in (c.unet, c.vae, c.text_encoder):
-        assert not module.training
-        assert not any(p.requires_grad for p in module.parameters())
+    assert_loaded_for_guidance(c, prediction_type)
 
 
 def assert_same_weights(a: SDComponents, b: SDComponents) -> None:
@@ -264,12 +260,8 @@ def test_loading_a_single_safetensors_file(tiny_sd_v: Path, v_components: SDComp
         tiny_settings(model=str(path), single_file_config=str(tiny_sd_v), dtype="fp32"), PROMPT
     )
     folder = StableDiffusionGuidance(tiny_settings(), PROMPT, components=v_components)
-    images = random_images()
-    losses = [
-        g(images, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(13)).loss
-        for g in (single, folder)
-    ]
-    assert losses[0].item() == losses[1].item()
+    single_loss, folder_loss = losses_on_one_draw((single, folder), random_images(), VIEWS)
+    assert single_loss == folder_loss
 
 
 @pytest.mark.models

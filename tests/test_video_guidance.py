@@ -21,7 +21,13 @@ from doodle4d.core.guidance.video import (
 from doodle4d.core.models.devices import default_dtype
 from doodle4d.core.render.augment import augment
 from tests.helpers import encoded_texts
-from tests.tiny_models import IMAGE_SIZE, hand_embedding, scaled_linear_alphas_cumprod
+from tests.tiny_models import (
+    IMAGE_SIZE,
+    assert_loaded_for_guidance,
+    hand_embedding,
+    losses_on_one_draw,
+    scaled_linear_alphas_cumprod,
+)
 
 CPU = torch.device("cpu")
 VIEWS = ["front", "right"]
@@ -258,17 +264,10 @@ def test_settings_are_json_with_the_modelscope_defaults():
     "fixture, prediction_type", [("tiny_t2v_eps", "epsilon"), ("tiny_t2v_v", "v_prediction")]
 )
 def test_loading_a_local_diffusers_folder(request, fixture: str, prediction_type: str):
-    from diffusers import DDPMScheduler
-
     folder: Path = request.getfixturevalue(fixture)
     assert json.loads((folder / "model_index.json").read_text())["_class_name"] == "TextToVideoSDPipeline"
     c = load_video_components(str(folder), CPU, torch.float32)
-    assert isinstance(c.scheduler, DDPMScheduler)
-    assert c.scheduler.config.prediction_type == prediction_type
-    torch.testing.assert_close(c.scheduler.alphas_cumprod, scaled_linear_alphas_cumprod())
-    for module in (c.unet, c.vae, c.text_encoder):
-        assert not module.training
-        assert not any(p.requires_grad for p in module.parameters())
+    assert_loaded_for_guidance(c, prediction_type)
 
 
 @pytest.mark.models
@@ -277,12 +276,8 @@ def test_settings_route_loads_the_folder_like_a_hub_id(tiny_t2v_eps: Path, eps_c
     given = VideoSDSGuidance(tiny_settings(), PROMPT, components=eps_components)
     assert loaded.device == CPU and loaded.dtype == torch.float32
     assert VideoSDSGuidance(tiny_settings(model=str(tiny_t2v_eps)), PROMPT).dtype == default_dtype(CPU)
-    videos = random_videos()
-    losses = [
-        g(videos, VIEWS, step=0, total=1, generator=torch.Generator().manual_seed(13)).loss
-        for g in (loaded, given)
-    ]
-    assert losses[0].item() == losses[1].item()
+    loaded_loss, given_loss = losses_on_one_draw((loaded, given), random_videos(), VIEWS)
+    assert loaded_loss == given_loss
 
 
 @pytest.mark.models

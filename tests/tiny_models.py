@@ -18,6 +18,7 @@ import torch
 from diffusers import (
     AutoencoderKL,
     DDIMScheduler,
+    DDPMScheduler,
     PNDMScheduler,
     StableDiffusionPipeline,
     UNet2DConditionModel,
@@ -45,6 +46,25 @@ def scaled_linear_alphas_cumprod() -> torch.Tensor:
     scheduler: (1000,)."""
     betas = torch.linspace(0.00085**0.5, 0.012**0.5, 1000, dtype=torch.float64) ** 2
     return torch.cumprod(1 - betas, 0).float()
+
+
+def assert_loaded_for_guidance(components, prediction_type: str) -> None:
+    """What a loader hands a guidance: DDPM with the checkpoint's prediction type on Stable
+    Diffusion's scaled-linear schedule, and every module frozen in eval mode."""
+    assert isinstance(components.scheduler, DDPMScheduler)
+    assert components.scheduler.config.prediction_type == prediction_type
+    torch.testing.assert_close(components.scheduler.alphas_cumprod, scaled_linear_alphas_cumprod())
+    for module in (components.unet, components.vae, components.text_encoder):
+        assert not module.training
+        assert not any(p.requires_grad for p in module.parameters())
+
+
+def losses_on_one_draw(guidances, inputs: torch.Tensor, views) -> list[float]:
+    """Each guidance's loss on ``inputs`` with the same seeded draw of t and noise."""
+    return [
+        float(g(inputs, views, step=0, total=1, generator=torch.Generator().manual_seed(13)).loss)
+        for g in guidances
+    ]
 
 
 def hand_embedding(components, text: str) -> torch.Tensor:
