@@ -46,7 +46,7 @@ IMAGE_PATHS: dict[str, Any] = {
 VIDEO_DEFAULTS: dict[str, Any] = {
     "frames": 8,
     "motion_size": 128,
-    "motion_iterations": 100,
+    "motion_iterations": 60,
     "motion_guidance_scale": 10.0,
 }
 # The model's own 64 px, a step ten times the paper's, and the frames it was trained on: strokes
@@ -59,12 +59,15 @@ VIDEO_DEFAULTS: dict[str, Any] = {
 # (docs/models.md, "The motion search"). So Stage II starts from the whole-sketch motion the prior
 # ranks best (``motion_search``; from rest when it ranks standing still best) and refines it, the
 # global part at a step of 1e-4 on a searched motion (it keeps what the search found), the scale
-# within 10 %, the local deformation at a quarter weight (the toy world's motions are rigid).
+# within 10 %, the local deformation at a quarter weight (the toy world's motions are rigid). The
+# search ranks on 8 noise draws (2 in its first round), not 16: it picks the prompted kind as often
+# at half the cost (bench/results/search_cost_cpu.jsonl), and 60 iterations refine what it found.
 VIDEO_PATHS: dict[str, Any] = {
     "animate.video.resolution": 64,
     "animate.stage2.depth_colour": True,
     "animate.stage2.lr": 1e-3,
     "animate.stage2.motion_search": True,
+    "animate.stage2.search_draws": 8,
     "animate.stage2.global_lr": 1e-4,
     "animate.stage2.max_scale_change": 0.1,
     "animate.stage2.local_weight": 0.25,
