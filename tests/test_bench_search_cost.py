@@ -6,19 +6,23 @@ from __future__ import annotations
 from bench.search_cost import summarise
 
 
-def row(name: str, motion: str, seed: int, **chosen: str) -> dict:
-    found = {"object": name, "seed": seed, "motion": motion}
-    for variant, choice in chosen.items():
-        key = variant.replace("_", ":")
-        found |= {f"{key}_chose": choice, f"{key}_ok": False, f"{key}_s": 2.0}
-    return found
+def row(name: str, motion: str, seed: int, chosen: str) -> dict:
+    """A bench row of the one variant 8:8 (its own _ok left False: the summary reads the choice)."""
+    return {
+        "object": name,
+        "seed": seed,
+        "motion": motion,
+        "8:8_chose": chosen,
+        "8:8_ok": False,
+        "8:8_s": 2.0,
+    }
 
 
 def test_the_summary_counts_the_prompted_kind_per_group_and_the_choices_shared_with_stage_two():
     rows = [
-        row("teapot", "turning left", 1, **{"8_8": "turn z +90"}),
-        row("teapot", "jumping", 1, **{"8_8": "rock y +30"}),
-        row("chair", "turning left", 1, **{"8_8": "shift x -0.25"}),
+        row("teapot", "turning left", 1, "turn z +90"),
+        row("teapot", "jumping", 1, "rock y +30"),
+        row("chair", "turning left", 1, "shift x -0.25"),
     ]
     shipped = {
         ("teapot", 1, "turning left"): "turn z +45",

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
-from panel_recorder import Recorder
+from panel_recorder import draw_recorded
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
@@ -44,10 +44,7 @@ s = bpy.context.scene.doodle4d
 
 log = {"props": [], "operators": []}
 cls = panel.VIEW3D_PT_doodle4d_mesh
-cls.draw(
-    type("Panel", (), {"layout": Recorder(log), "draw_settings": cls.draw_settings, "shown": cls.shown})(),
-    bpy.context,
-)
+draw_recorded(cls, bpy.context, log)
 after = log["operators"].index("doodle4d.sketch_mesh")
 assert "doodle4d.animate" in log["operators"][after:], f"no Animate under Sketch Selected Mesh: {log}"
 assert {"motion_prompt", "video_model"} <= set(log["props"]), f"the Mesh panel's rows: {log['props']}"

@@ -10,17 +10,14 @@ import importlib
 import sys
 
 import bpy
-from panel_recorder import Recorder
+from panel_recorder import draw_recorded
 
 MODULE = "bl_ext.user_default.doodle4d"
 bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo="user_default", enable_on_install=True)
 panel = importlib.import_module(MODULE + ".ui.panel")
 log = {"props": [], "operators": []}
 cls = panel.VIEW3D_PT_doodle4d_mesh
-cls.draw(
-    type("Panel", (), {"layout": Recorder(log), "draw_settings": cls.draw_settings, "shown": cls.shown})(),
-    bpy.context,
-)
+draw_recorded(cls, bpy.context, log)
 assert "doodle4d.sketch_mesh" in log["operators"], f"the Mesh panel drew {log}"
 assert panel._PRESTART["asked"] and bpy.app.timers.is_registered(panel._PRESTART["timer"]), "no prestart"
 print("OK")

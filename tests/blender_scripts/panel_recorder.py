@@ -18,3 +18,15 @@ class Recorder:
 
     def __setattr__(self, name, value):
         object.__setattr__(self, name, value)
+
+
+def draw_recorded(cls, context, log: dict) -> None:
+    """Call the panel class ``cls``'s ``draw`` on a stand-in for its instance: every attribute the
+    panel's own Python classes define (its settings lists, ``draw_settings``), a :class:`Recorder`
+    as its layout. A registered Panel cannot be instantiated outside Blender's drawing."""
+    package = cls.__module__.split(".")[0]  # the extension's own classes, not Blender's bases
+    attributes = {}
+    for base in reversed(cls.__mro__):
+        if base.__module__.split(".")[0] == package:
+            attributes |= {name: value for name, value in vars(base).items() if not name.startswith("__")}
+    cls.draw(type("Panel", (), {**attributes, "layout": Recorder(log)})(), context)

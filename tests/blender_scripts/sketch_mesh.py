@@ -30,7 +30,7 @@ import bpy
 from mathutils import Matrix, Vector
 from mathutils.bvhtree import BVHTree
 from operator_calls import attempt
-from panel_recorder import Recorder
+from panel_recorder import draw_recorded
 
 zip_path, python, work = sys.argv[1:4]
 work = Path(work)
@@ -109,12 +109,7 @@ for obj in (empty, wire):
 # The panel draws only what exists: the mesh rows and the Sketch Selected Mesh button among them.
 log = {"props": [], "operators": []}
 for cls in panel.classes:  # the panel and its sub-panels
-    attributes = {
-        "layout": Recorder(log),
-        "draw_settings": getattr(cls, "draw_settings", None),
-        "shown": getattr(cls, "shown", ()),
-    }
-    cls.draw(type("Panel", (), attributes)(), bpy.context)
+    draw_recorded(cls, bpy.context, log)
 missing = [name for name in log["props"] if name not in s.bl_rna.properties]
 assert not missing, f"the panel draws properties that do not exist: {missing}"
 for idname in log["operators"]:
